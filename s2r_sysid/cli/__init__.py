@@ -1,0 +1,58 @@
+"""``s2r-sysid``: a thin command line over the library.
+
+Each subcommand lives in its own module here. A module's ``register(subparsers)`` adds
+its parser and sets ``func``: a function that turns the parsed options into a typed,
+frozen config and calls one plain ``run_*`` function of the library, which writes the
+resolved config next to its outputs. User mistakes raise ``S2RError`` and are printed as
+one line, without a traceback.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+
+from s2r_sysid.errors import S2RError
+
+#: Subcommand modules, in the order ``--help`` lists them.
+COMMAND_MODULES = ("demo", "log", "rig", "fit", "compare", "diagnose", "bench")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="s2r-sysid",
+        description="Why does a simulation-trained cart-pole policy fail on the real rig? "
+        "Identify the rig, diagnose the sim-to-real gap, fix the simulator.",
+    )
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    sub.required = True
+    for name in COMMAND_MODULES:
+        try:
+            module = importlib.import_module(f"s2r_sysid.cli.{name}")
+        except ModuleNotFoundError as exc:
+            if exc.name == f"s2r_sysid.cli.{name}":
+                continue
+            raise
+        module.register(sub)
+    return parser
+
+
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        result = args.func(args)
+    except S2RError as exc:
+        print(f"s2r-sysid: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("s2r-sysid: interrupted", file=sys.stderr)
+        return 130
+    return int(result or 0)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,1 @@
+"""Compare models with rig logs and diagnose which unmodelled effect causes the gap."""

@@ -1,0 +1,1 @@
+"""Identification: windows from logs, CasADi (IPOPT) and scipy fitters, identifiability."""

@@ -1,0 +1,338 @@
+"""One typed parameter set for fitting, randomisation, comparison and saving.
+
+A ``Parameter`` is a definition: canonical name, SI unit, nominal value, bounds, the effect
+that owns it (``None`` for the rigid body), the value that switches that effect off, and
+how it is written into the MJCF through ``mujoco.MjSpec``. The analytic model reads the
+same names (``s2r_sysid.sim.analytic``). A ``ParameterSet`` is an immutable mapping from
+name to value, validated against those definitions.
+
+Canonical names (contract; later issues, logs and ``s2r-fit/1`` use exactly these):
+
+==================  =========  ======================================================
+name                unit       meaning
+==================  =========  ======================================================
+``mass_cart``       kg         cart mass
+``mass_pole``       kg         pole mass
+``pole_length``     m          full length of a uniform rod pivoted at one end
+                               (centre of mass at L/2, inertia m L^2/12 about it)
+``force_max``       N          motor force at ``|u_eff| = 1``
+``cart_viscous``    N s/m      cart friction force ``-cart_viscous * x_dot``
+``cart_coulomb``    N          dry friction ``-cart_coulomb * sign(x_dot)``
+``pivot_damping``   N m s/rad  pivot torque ``-pivot_damping * theta_dot``
+``latency``         s          dead time from a logged command to the motor
+``deadband``        1          ``u_eff = 0`` if ``|u| <= deadband``, else
+                               ``sign(u) (|u| - deadband) / (1 - deadband)``
+``motor_tau``       s          ``dF/dt = (force_max u_eff - F) / motor_tau``
+``gyro_bias``       rad/s      ``theta_measured = theta + gyro_bias (t - episode start)``
+==================  =========  ======================================================
+
+Conventions: x = 0 at track centre, positive where u > 0 pushes the cart; theta = 0
+upright, positive when the pole's tip leans toward +x, +-pi hanging.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Iterable, Iterator, Mapping
+from dataclasses import dataclass, field
+from types import MappingProxyType
+from typing import Any
+
+from s2r_sysid.errors import S2RError
+
+#: Writes one parameter into a spec: ``writer(spec, value, params)``. ``params`` is the
+#: whole set, for writers that need another value (the pole inertia needs mass and length).
+SpecWriter = Callable[[Any, float, "ParameterSet"], None]
+
+
+@dataclass(frozen=True)
+class Parameter:
+    """Definition of one physical or effect parameter (SI units)."""
+
+    name: str
+    unit: str
+    nominal: float
+    lower: float
+    upper: float
+    description: str
+    #: Owning effect in the catalogue, or ``None`` for the always-on rigid body.
+    effect: str | None = None
+    #: Value that makes the owning effect vanish (used when the effect is switched off);
+    #: ``None`` for rigid-body parameters, which are always on.
+    off_value: float | None = None
+    #: Typical magnitude, used to scale the unknown to order 1 when fitting.
+    scale: float = 1.0
+    #: How the value enters the MJCF through ``mujoco.MjSpec`` (``None``: not in MJCF,
+    #: applied by the simulator, e.g. a command or sensor transform).
+    mjcf: SpecWriter | None = field(default=None, repr=False, compare=False)
+
+    def __post_init__(self):
+        if not self.name.isidentifier():
+            raise S2RError(f"parameter name {self.name!r} must be a Python identifier")
+        if not (self.lower <= self.nominal <= self.upper):
+            raise S2RError(
+                f"parameter {self.name}: nominal {self.nominal:g} outside its bounds "
+                f"[{self.lower:g}, {self.upper:g}] {self.unit}"
+            )
+        if self.effect is not None and self.off_value is None:
+            raise S2RError(f"parameter {self.name}: an effect parameter needs an off value")
+        if self.off_value is not None and not (self.lower <= self.off_value <= self.upper):
+            raise S2RError(
+                f"parameter {self.name}: off value {self.off_value:g} outside its bounds "
+                f"[{self.lower:g}, {self.upper:g}] {self.unit}"
+            )
+
+    def check(self, value: float, *, source: str = "") -> float:
+        """Return ``value`` as float, or raise a one-line error naming it and the range."""
+        where = f"{source}: " if source else ""
+        try:
+            v = float(value)
+        except (TypeError, ValueError):
+            raise S2RError(f"{where}parameter {self.name} = {value!r} is not a number") from None
+        if not math.isfinite(v) or not (self.lower <= v <= self.upper):
+            raise S2RError(
+                f"{where}parameter {self.name} = {v:g} is outside its bounds "
+                f"[{self.lower:g}, {self.upper:g}] {self.unit}"
+            )
+        return v
+
+
+# --- MjSpec writers ---------------------------------------------------------------
+
+
+def _set_numeric(spec, name: str, value: float) -> None:
+    """Store ``value`` as custom numeric ``s2r_<name>`` (added if missing)."""
+    key = f"s2r_{name}"
+    num = spec.numeric(key)
+    if num is None:
+        num = spec.add_numeric()
+        num.name = key
+        num.size = 1
+    num.data = [float(value)]
+
+
+def _element(getter, name: str, kind: str):
+    el = getter(name)
+    if el is None:
+        raise S2RError(f"MJCF model has no {kind} named {name!r}, needed to write parameters")
+    return el
+
+
+def _write_cart_mass(spec, value, params):
+    _element(spec.body, "cart", "body").mass = value
+
+
+def _write_pole(spec, value, params):
+    """Pole body: uniform rod, mass m, length L: com at L/2, inertia m L^2/12 (kg m^2)."""
+    m, length = params["mass_pole"], params["pole_length"]
+    body = _element(spec.body, "pole", "body")
+    body.mass = m
+    body.ipos = [0.0, 0.0, length / 2]
+    i_com = m * length**2 / 12.0
+    body.inertia = [i_com, i_com, max(1e-9, 1e-3 * i_com)]
+    rod = spec.geom("pole_rod")
+    if rod is not None:
+        rod.fromto = [0, 0, 0, 0, 0, length]
+    tip = spec.site("pole_tip")
+    if tip is not None:
+        tip.pos = [0, 0, length]
+
+
+def _write_force_max(spec, value, params):
+    act = _element(spec.actuator, "motor", "actuator")
+    gain = list(act.gainprm)
+    gain[0] = value
+    act.gainprm = gain
+
+
+def _set_damping(joint, value):
+    """Linear joint damping (MuJoCo 4 stores a damping polynomial; higher terms 0)."""
+    joint.damping = [float(value), 0.0, 0.0]
+
+
+def _write_cart_viscous(spec, value, params):
+    _set_damping(_element(spec.joint, "slider", "joint"), value)
+
+
+def _write_cart_coulomb(spec, value, params):
+    _element(spec.joint, "slider", "joint").frictionloss = value
+
+
+def _write_pivot_damping(spec, value, params):
+    _set_damping(_element(spec.joint, "hinge", "joint"), value)
+
+
+def _write_motor_tau(spec, value, params):
+    """First-order actuator dynamics; a zero time constant means no dynamics."""
+    import mujoco
+
+    act = _element(spec.actuator, "motor", "actuator")
+    dyn = list(act.dynprm)
+    if value > 0:
+        act.dyntype = mujoco.mjtDyn.mjDYN_FILTEREXACT
+        dyn[0] = value
+    else:
+        act.dyntype = mujoco.mjtDyn.mjDYN_NONE
+        dyn[0] = 1.0
+    act.dynprm = dyn
+
+
+def _write_latency(spec, value, params):
+    """Native MuJoCo actuator dead time (s), linearly interpolated from the ctrl history."""
+    act = _element(spec.actuator, "motor", "actuator")
+    dt = spec.option.timestep
+    act.delay = value
+    act.nsample = int(math.ceil(value / dt)) + 2 if value > 0 else 0
+
+
+RIGID_PARAMETERS: tuple[Parameter, ...] = (
+    Parameter("mass_cart", "kg", 0.5, 0.01, 20.0, "cart mass", scale=0.5, mjcf=_write_cart_mass),
+    Parameter("mass_pole", "kg", 0.1, 0.005, 5.0, "pole mass", scale=0.1, mjcf=_write_pole),
+    Parameter(
+        "pole_length", "m", 0.5, 0.05, 3.0,
+        "full length of the uniform pole (com at L/2, inertia m L^2/12)",
+        scale=0.5, mjcf=_write_pole,
+    ),
+    Parameter("force_max", "N", 5.0, 0.05, 200.0, "motor force at |u_eff| = 1", scale=5.0,
+              mjcf=_write_force_max),
+)
+
+EFFECT_PARAMETERS: tuple[Parameter, ...] = (
+    Parameter("cart_viscous", "N s/m", 0.5, 0.0, 50.0, "viscous cart friction", effect="cart_viscous", off_value=0.0,
+              scale=1.0, mjcf=_write_cart_viscous),
+    Parameter("cart_coulomb", "N", 0.2, 0.0, 20.0, "dry cart friction", effect="cart_coulomb", off_value=0.0,
+              scale=0.5, mjcf=_write_cart_coulomb),
+    Parameter("pivot_damping", "N m s/rad", 0.001, 0.0, 1.0, "viscous pivot friction",
+              effect="pivot_damping", off_value=0.0, scale=0.005, mjcf=_write_pivot_damping),
+    Parameter("latency", "s", 0.02, 0.0, 1.0, "dead time from logged command to motor",
+              effect="latency", off_value=0.0, scale=0.05, mjcf=_write_latency),
+    Parameter("deadband", "1", 0.05, 0.0, 0.5, "motor-driver deadband on |u|", effect="deadband", off_value=0.0,
+              scale=0.05),
+    Parameter("motor_tau", "s", 0.03, 0.0, 0.5, "first-order motor time constant",
+              effect="motor_lag", off_value=0.0, scale=0.05, mjcf=_write_motor_tau),
+    Parameter("gyro_bias", "rad/s", 0.0, -0.5, 0.5, "integrated-gyro angle drift rate",
+              effect="gyro_bias", off_value=0.0, scale=0.01),
+)
+
+#: The canonical parameters, in their contract order.
+CANONICAL_PARAMETERS: tuple[Parameter, ...] = RIGID_PARAMETERS + EFFECT_PARAMETERS
+CANONICAL_NAMES: tuple[str, ...] = tuple(p.name for p in CANONICAL_PARAMETERS)
+
+
+@dataclass(frozen=True, init=False)
+class ParameterSet(Mapping):
+    """An immutable, validated mapping ``name -> value`` (SI units).
+
+    Build one with ``ParameterSet.nominal()``, ``ParameterSet.from_mapping(...)`` or
+    ``params.replace(name=value, ...)``. Every value is checked against its bounds.
+    """
+
+    definitions: tuple[Parameter, ...]
+    _values: Mapping[str, float]
+
+    def __init__(self, definitions: Iterable[Parameter], values: Mapping[str, float] | None = None,
+                 *, source: str = ""):
+        defs = tuple(definitions)
+        names = [d.name for d in defs]
+        dup = {n for n in names if names.count(n) > 1}
+        if dup:
+            raise S2RError(f"parameter defined twice: {', '.join(sorted(dup))}")
+        given = dict(values or {})
+        by_name = {d.name: d for d in defs}
+        unknown = sorted(set(given) - set(by_name))
+        if unknown:
+            where = f"{source}: " if source else ""
+            raise S2RError(f"{where}unknown parameter {unknown[0]!r}; known: {', '.join(names)}")
+        vals = {d.name: d.check(given.get(d.name, d.nominal), source=source) for d in defs}
+        object.__setattr__(self, "definitions", defs)
+        object.__setattr__(self, "_values", MappingProxyType(vals))
+
+    # Mapping protocol
+    def __getitem__(self, name: str) -> float:
+        try:
+            return self._values[name]
+        except KeyError:
+            raise S2RError(
+                f"unknown parameter {name!r}; known: {', '.join(self._values)}"
+            ) from None
+
+    def __iter__(self) -> Iterator[str]:
+        return iter(self._values)
+
+    def __len__(self) -> int:
+        return len(self._values)
+
+    def __repr__(self) -> str:
+        inner = ", ".join(f"{k}={v:.6g}" for k, v in self._values.items())
+        return f"ParameterSet({inner})"
+
+    def __hash__(self) -> int:
+        return hash(tuple(self._values.items()))
+
+    def __eq__(self, other) -> bool:
+        if isinstance(other, ParameterSet):
+            return dict(self._values) == dict(other._values)
+        return NotImplemented
+
+    @classmethod
+    def nominal(cls, definitions: Iterable[Parameter] = CANONICAL_PARAMETERS) -> ParameterSet:
+        """Every parameter at its nominal value."""
+        return cls(definitions)
+
+    @classmethod
+    def from_mapping(cls, values: Mapping[str, float], *,
+                     definitions: Iterable[Parameter] = CANONICAL_PARAMETERS,
+                     source: str = "") -> ParameterSet:
+        """Values given by name; missing ones take their nominal value."""
+        return cls(definitions, values, source=source)
+
+    def definition(self, name: str) -> Parameter:
+        for d in self.definitions:
+            if d.name == name:
+                return d
+        raise S2RError(f"unknown parameter {name!r}; known: {', '.join(self._values)}")
+
+    def replace(self, values: Mapping[str, float] | None = None, /, *, source: str = "",
+                **kwargs: float) -> ParameterSet:
+        """A copy with some values changed (validated)."""
+        new = dict(self._values)
+        given = dict(values or {})
+        given.update(kwargs)
+        for k in given:
+            self.definition(k)  # raises on unknown
+        new.update(given)
+        return ParameterSet(self.definitions, new, source=source)
+
+    def with_effects(self, active: Iterable[str]) -> ParameterSet:
+        """A copy where parameters of effects not in ``active`` take their off value."""
+        on = set(active)
+        return self.replace({d.name: d.off_value for d in self.definitions
+                             if d.effect is not None and d.effect not in on})
+
+    def to_dict(self) -> dict[str, float]:
+        return dict(self._values)
+
+    def write_spec(self, spec) -> None:
+        """Write every value into ``spec`` (a ``mujoco.MjSpec`` of models/cartpole.xml)."""
+        for d in self.definitions:
+            if d.mjcf is not None:
+                d.mjcf(spec, self._values[d.name], self)
+            _set_numeric(spec, d.name, self._values[d.name])
+
+
+def parse_assignments(items: Iterable[str], *, what: str = "--set") -> dict[str, float]:
+    """Parse ``NAME=VALUE`` strings (comma-separated allowed) into a dict of floats."""
+    out: dict[str, float] = {}
+    for item in items:
+        for part in str(item).split(","):
+            part = part.strip()
+            if not part:
+                continue
+            if "=" not in part:
+                raise S2RError(f"{what} {part!r}: expected NAME=VALUE")
+            k, v = part.split("=", 1)
+            try:
+                out[k.strip()] = float(v)
+            except ValueError:
+                raise S2RError(f"{what} {k.strip()}={v!r}: value is not a number") from None
+    return out

@@ -1,0 +1,1 @@
+"""Domain randomisation around identified values and DQN training (a later issue)."""

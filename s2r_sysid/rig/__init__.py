@@ -1,0 +1,1 @@
+"""The virtual rig: a simulated physical cart-pole that writes contract logs."""

@@ -1,0 +1,150 @@
+"""The analytic cart-pole: rigid body plus catalogue effects, written once over ``ops``.
+
+Equations (uniform rod of mass m, length L, pivot at the cart; l = L/2, J = m L^2/3):
+
+    (M + m) x'' + m l cos(th) th'' - m l sin(th) th'^2 = F + f_cart(x', ...)
+    m l cos(th) x'' + J th''       - m g l sin(th)     = tau_pivot(th', ...)
+
+solved in the operation order of Gymnasium's ``CartPoleEnv`` (so the frictionless case
+reproduces it bit for bit). ``F`` N is the motor force; ``f_cart`` and ``tau_pivot`` are
+the sums of the active effects' ``cart_force`` and ``pivot_torque`` terms.
+
+State: ``(x m, x_dot m/s, theta rad, theta_dot rad/s)``; with ``motor_lag`` active the
+simulators carry the motor force ``F`` N as a fifth state.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+from s2r_sysid.effects.base import Effect
+
+#: Standard gravity for physical rigs, m/s^2. Gymnasium's CartPole uses 9.8.
+GRAVITY = 9.81
+
+
+def generalized_forces(ops, state, p, effects: Sequence[Effect]):
+    """Sum of the effects' cart force (N) and pivot torque (N m) at ``state``."""
+    f_cart = 0.0
+    tau = 0.0
+    for e in effects:
+        if e.cart_force is not None:
+            f_cart = f_cart + e.cart_force(ops, state, p)
+        if e.pivot_torque is not None:
+            tau = tau + e.pivot_torque(ops, state, p)
+    return f_cart, tau
+
+
+def accelerations(ops, state, force, p, effects: Sequence[Effect] = (), gravity: float = GRAVITY):
+    """``(x_ddot m/s^2, theta_ddot rad/s^2)`` for motor force ``force`` N."""
+    _, _, theta, theta_dot = state
+    f_cart, tau = generalized_forces(ops, state, p, effects)
+    masspole = p["mass_pole"]
+    total_mass = masspole + p["mass_cart"]
+    length = p["pole_length"] / 2.0
+    polemass_length = masspole * length
+    sintheta = ops.sin(theta)
+    costheta = ops.cos(theta)
+    temp = (force + f_cart + polemass_length * theta_dot**2 * sintheta) / total_mass
+    thetaacc = (gravity * sintheta - costheta * temp + tau / polemass_length) / (
+        length * (4.0 / 3.0 - masspole * costheta**2 / total_mass)
+    )
+    xacc = temp - polemass_length * thetaacc * costheta / total_mass
+    return xacc, thetaacc
+
+
+def derivative(ops, state, force, p, effects: Sequence[Effect] = (), gravity: float = GRAVITY):
+    """Time derivative of ``(x, x_dot, theta, theta_dot)``."""
+    xacc, thetaacc = accelerations(ops, state, force, p, effects, gravity)
+    return (state[1], xacc, state[3], thetaacc)
+
+
+def rk4_step(ops, state, force, h, p, effects: Sequence[Effect] = (), gravity: float = GRAVITY):
+    """One classical Runge-Kutta step of ``h`` s with constant motor force ``force`` N."""
+    def add(s, k, a):
+        return tuple(si + a * ki for si, ki in zip(s, k))
+
+    k1 = derivative(ops, state, force, p, effects, gravity)
+    k2 = derivative(ops, add(state, k1, h / 2), force, p, effects, gravity)
+    k3 = derivative(ops, add(state, k2, h / 2), force, p, effects, gravity)
+    k4 = derivative(ops, add(state, k3, h), force, p, effects, gravity)
+    return tuple(
+        s + (h / 6.0) * (a + 2.0 * b + 2.0 * c + d)
+        for s, a, b, c, d in zip(state, k1, k2, k3, k4)
+    )
+
+
+def euler_step(ops, state, force, h, p, effects: Sequence[Effect] = (), gravity: float = GRAVITY):
+    """Explicit Euler, as Gymnasium's ``kinematics_integrator="euler"``."""
+    x, x_dot, theta, theta_dot = state
+    xacc, thetaacc = accelerations(ops, state, force, p, effects, gravity)
+    return (x + h * x_dot, x_dot + h * xacc, theta + h * theta_dot, theta_dot + h * thetaacc)
+
+
+def command_map(ops, u, p, effects: Sequence[Effect]):
+    """Apply the active effects' command transforms (e.g. deadband) to ``u``."""
+    for e in effects:
+        if e.command is not None:
+            u = e.command(ops, u, p)
+    return u
+
+
+def measure(ops, x, theta, t, p, effects: Sequence[Effect]):
+    """What the sensors report for true ``x``, ``theta`` at ``t`` s since episode start."""
+    for e in effects:
+        if e.measure is not None:
+            x, theta = e.measure(ops, x, theta, t, p)
+    return x, theta
+
+
+def motor_step(ops, force, target, h, tau):
+    """Exact first-order lag over ``h`` s toward constant ``target`` N.
+
+    Returns ``(mean force over the step, force at its end)``; stable for any ``tau > 0``.
+    """
+    decay = ops.exp(-h / tau)
+    mean_frac = -ops.expm1(-h / tau) * (tau / h)
+    return target + (force - target) * mean_frac, target + (force - target) * decay
+
+
+def has_motor_state(effects: Sequence[Effect]) -> bool:
+    return any(e.name == "motor_lag" for e in effects)
+
+
+def has_latency(effects: Sequence[Effect]) -> bool:
+    return any(e.name == "latency" for e in effects)
+
+
+def integrate(ops, p, effects: Sequence[Effect], state0, *, n_intervals: int, n_sub: int,
+              h, u_sub, force0=None, gravity: float = GRAVITY):
+    """Integrate one window (casadi) or a batch of windows (numpy arrays over the batch).
+
+    ``h(i)`` is the RK4 substep length (s) in measurement interval ``i``; ``u_sub(i, j)``
+    the mean effective command over substep ``j`` of it (already delayed and mapped);
+    ``force0`` the motor force (N) at the start, used when ``motor_lag`` is active.
+    Returns the list of ``n_intervals + 1`` node states (tuples of 4).
+    """
+    lag = has_motor_state(effects)
+    state = tuple(state0)
+    force = force0
+    nodes = [state]
+    for i in range(n_intervals):
+        hi = h(i)
+        for j in range(n_sub):
+            target = p["force_max"] * u_sub(i, j)
+            if lag:
+                applied, force = motor_step(ops, force, target, hi, p["motor_tau"])
+            else:
+                applied = target
+            state = rk4_step(ops, state, applied, hi, p, effects, gravity)
+        nodes.append(state)
+    return nodes
+
+
+def warmup_force(ops, p, u_warm, h_warm):
+    """Motor force (N) after a warm-up under mean commands ``u_warm[0..W-1]`` of
+    ``h_warm`` s each, starting settled at the first one."""
+    force = p["force_max"] * u_warm[0]
+    for w in range(len(u_warm)):
+        _, force = motor_step(ops, force, p["force_max"] * u_warm[w], h_warm, p["motor_tau"])
+    return force

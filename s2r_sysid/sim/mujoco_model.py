@@ -1,0 +1,213 @@
+"""The MuJoCo realisation: ``models/cartpole.xml`` with any ParameterSet written in.
+
+``build_spec`` loads the MJCF into a ``mujoco.MjSpec`` and writes parameters through each
+``Parameter.mjcf`` writer; ``build_model`` compiles it; ``save_model`` writes an MJCF file
+(``cartpole.identified.xml``); ``load_params`` reads a model file back into a
+ParameterSet (from its ``s2r_<name>`` custom numerics, which every written model has).
+
+Effects are switched on and off through their parameters (an effect that is off has its
+parameters at their off value); deadband and gyro bias have no MJCF field and are applied
+around the simulation (``s2r_sysid.sim.rollout``).
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import mujoco
+import numpy as np
+
+from s2r_sysid.effects import Catalogue, builtin_catalogue
+from s2r_sysid.errors import S2RError
+from s2r_sysid.params import ParameterSet
+
+#: Geometry of models/cartpole.xml (m): cart half width; end-stop inner face beyond the
+#: travel limit; the rangefinders sit on the cart faces.
+CART_HALF_WIDTH = 0.05
+STOP_CLEARANCE = 0.06
+STOP_HALF_THICKNESS = 0.01
+DEFAULT_TRACK_HALF_LENGTH = 0.3
+
+
+def default_model_path() -> Path:
+    """``models/cartpole.xml`` of this checkout (override with ``S2R_MODEL``)."""
+    env = os.environ.get("S2R_MODEL")
+    if env:
+        return Path(env)
+    return Path(__file__).resolve().parents[2] / "models" / "cartpole.xml"
+
+
+def load_spec(path: str | os.PathLike | None = None) -> mujoco.MjSpec:
+    """Parse an MJCF file, with a one-line error naming it if it is malformed."""
+    p = Path(path) if path is not None else default_model_path()
+    if not p.is_file():
+        raise S2RError(f"{p}: MJCF model file not found")
+    if p.suffix.lower() != ".xml":
+        raise S2RError(f"{p}: not an MJCF model (expected a .xml file)")
+    try:
+        spec = mujoco.MjSpec.from_file(str(p))
+    except Exception as exc:  # mujoco raises ValueError with a multi-line message
+        raise S2RError(f"{p}: malformed MJCF: {str(exc).strip().splitlines()[0]}") from None
+    for kind, getter, name in (("body", spec.body, "cart"), ("body", spec.body, "pole"),
+                               ("joint", spec.joint, "slider"), ("joint", spec.joint, "hinge"),
+                               ("actuator", spec.actuator, "motor")):
+        if getter(name) is None:
+            raise S2RError(f"{p}: MJCF model has no {kind} named {name!r} (see models/cartpole.xml)")
+    return spec
+
+
+def set_track_half_length(spec: mujoco.MjSpec, half_length: float) -> None:
+    """Travel limit of the cart centre (m each way); moves the end stops and the rail."""
+    if not (0.02 <= half_length <= 10.0):
+        raise S2RError(f"track_half_length = {half_length:g} m is outside [0.02, 10] m")
+    spec.joint("slider").range = [-half_length, half_length]
+    face = half_length + STOP_CLEARANCE
+    for name, sign in (("stop_neg", -1.0), ("stop_pos", 1.0)):
+        g = spec.geom(name)
+        if g is not None:
+            g.pos = [sign * (face + STOP_HALF_THICKNESS), 0.0, 0.0]
+    rail = spec.geom("rail")
+    if rail is not None:
+        size = list(rail.size)
+        size[0] = face + 2 * STOP_HALF_THICKNESS
+        rail.size = size
+    num = spec.numeric("s2r_track_half_length")
+    if num is None:
+        num = spec.add_numeric()
+        num.name = "s2r_track_half_length"
+        num.size = 1
+    num.data = [float(half_length)]
+
+
+def build_spec(params: ParameterSet | None = None, *, path=None,
+               track_half_length: float | None = None, timestep: float | None = None) -> mujoco.MjSpec:
+    """MjSpec of the model with ``params`` written in (nominal if ``None``)."""
+    spec = load_spec(path)
+    if timestep is not None:
+        if not (1e-5 <= timestep <= 0.05):
+            raise S2RError(f"timestep = {timestep:g} s is outside [1e-05, 0.05] s")
+        spec.option.timestep = timestep
+    if params is None:
+        params = builtin_catalogue().nominal()
+    params.write_spec(spec)
+    if track_half_length is not None:
+        set_track_half_length(spec, track_half_length)
+    return spec
+
+
+def build_model(params: ParameterSet | None = None, *, path=None,
+                track_half_length: float | None = None, timestep: float | None = None) -> mujoco.MjModel:
+    """Compiled ``MjModel`` with ``params`` written in."""
+    spec = build_spec(params, path=path, track_half_length=track_half_length, timestep=timestep)
+    try:
+        return spec.compile()
+    except Exception as exc:
+        raise S2RError(f"model does not compile: {str(exc).strip().splitlines()[0]}") from None
+
+
+def save_model(path: str | os.PathLike, params: ParameterSet, *, track_half_length: float | None = None,
+               source=None) -> Path:
+    """Write the MJCF with ``params`` (e.g. ``cartpole.identified.xml``)."""
+    spec = build_spec(params, path=source, track_half_length=track_half_length)
+    spec.compile()
+    out = Path(path)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(spec.to_xml())
+    return out
+
+
+def read_numeric(model: mujoco.MjModel, name: str) -> float | None:
+    try:
+        num = model.numeric(f"s2r_{name}")
+    except KeyError:
+        return None
+    return float(num.data[0])
+
+
+def load_params(path: str | os.PathLike | None = None, *,
+                catalogue: Catalogue | None = None) -> ParameterSet:
+    """ParameterSet stored in an MJCF file (its ``s2r_<name>`` numerics; parameters a
+    file lacks are read from the model fields they are written to, else nominal)."""
+    cat = catalogue or builtin_catalogue()
+    p = Path(path) if path is not None else default_model_path()
+    model = _compile(load_spec(p), p)
+    values = {}
+    for d in cat.parameters:
+        v = read_numeric(model, d.name)
+        if v is None:
+            v = read_field(model, d.name)
+        if v is not None:
+            values[d.name] = v
+    return cat.params(values, source=str(p))
+
+
+def read_track_half_length(model: mujoco.MjModel) -> float:
+    v = read_numeric(model, "track_half_length")
+    if v is not None:
+        return v
+    return float(model.jnt_range[model.joint("slider").id][1])
+
+
+def read_field(model: mujoco.MjModel, name: str) -> float | None:
+    """A parameter read from the compiled model's own fields (round-trip check)."""
+    cart, pole = model.body("cart").id, model.body("pole").id
+    slider, hinge = model.joint("slider").dofadr[0], model.joint("hinge").dofadr[0]
+    act = model.actuator("motor").id
+    if name == "mass_cart":
+        return float(model.body_mass[cart])
+    if name == "mass_pole":
+        return float(model.body_mass[pole])
+    if name == "pole_length":
+        return float(2.0 * model.body_ipos[pole][2])
+    if name == "force_max":
+        return float(model.actuator_gainprm[act, 0])
+    if name == "cart_viscous":
+        return float(model.dof_damping[slider])
+    if name == "cart_coulomb":
+        return float(model.dof_frictionloss[slider])
+    if name == "pivot_damping":
+        return float(model.dof_damping[hinge])
+    if name == "latency":
+        return float(model.actuator_delay[act])
+    if name == "motor_tau":
+        if model.actuator_dyntype[act] == mujoco.mjtDyn.mjDYN_NONE:
+            return 0.0
+        return float(model.actuator_dynprm[act, 0])
+    return None
+
+
+def _compile(spec, path) -> mujoco.MjModel:
+    try:
+        return spec.compile()
+    except Exception as exc:
+        raise S2RError(f"{path}: model does not compile: {str(exc).strip().splitlines()[0]}") from None
+
+
+def pole_inertia_about_pivot(model: mujoco.MjModel) -> float:
+    """J = I_com + m (L/2)^2 of the compiled pole (kg m^2), for consistency checks."""
+    pole = model.body("pole").id
+    m = model.body_mass[pole]
+    return float(model.body_inertia[pole][1] + m * model.body_ipos[pole][2] ** 2)
+
+
+def sensor_slices(model: mujoco.MjModel) -> dict[str, slice]:
+    """``{sensor name: slice into sensordata}``."""
+    out = {}
+    for i in range(model.nsensor):
+        s = model.sensor(i)
+        adr, dim = int(model.sensor_adr[i]), int(model.sensor_dim[i])
+        out[s.name] = slice(adr, adr + dim)
+    return out
+
+
+def nominal_state(model: mujoco.MjModel, *, x: float = 0.0, theta: float = 0.0,
+                  x_dot: float = 0.0, theta_dot: float = 0.0) -> np.ndarray:
+    """A full-physics state vector for ``mujoco.rollout`` from cart-pole coordinates."""
+    data = mujoco.MjData(model)
+    data.qpos[:] = [x, theta]
+    data.qvel[:] = [x_dot, theta_dot]
+    spec = mujoco.mjtState.mjSTATE_FULLPHYSICS
+    state = np.empty(mujoco.mj_stateSize(model, spec))
+    mujoco.mj_getState(model, data, state, spec)
+    return state

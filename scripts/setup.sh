@@ -1,0 +1,14 @@
+#!/usr/bin/env bash
+# One-time set-up on a fresh machine: a virtual environment with s2r-sysid and its
+# dependencies. torch (only for the optional `train` extra) is pinned to the CPU build
+# through constraints.txt. Idempotent; re-run after changing pyproject.toml.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+VENV=${VENV:-.venv}
+PYTHON=${PYTHON:-python3}
+if [ ! -x "$VENV/bin/python" ]; then
+  "$PYTHON" -m venv "$VENV"
+fi
+"$VENV/bin/python" -m pip install -q --upgrade pip
+"$VENV/bin/python" -m pip install -q -c constraints.txt -e ".[test]"
+"$VENV/bin/python" -c "import s2r_sysid, mujoco, casadi, mcap, gymnasium; print('s2r-sysid set up in', '$VENV')"
