@@ -193,14 +193,14 @@ RIGID_PARAMETERS: tuple[Parameter, ...] = (
         "full length of the uniform pole (com at L/2, inertia m L^2/12)",
         scale=0.5, mjcf=_write_pole,
     ),
-    Parameter("force_max", "N", 5.0, 0.05, 200.0, "motor force at |u_eff| = 1", scale=5.0,
+    Parameter("force_max", "N", 5.0, 0.05, 500.0, "motor force at |u_eff| = 1", scale=5.0,
               mjcf=_write_force_max),
 )
 
 EFFECT_PARAMETERS: tuple[Parameter, ...] = (
-    Parameter("cart_viscous", "N s/m", 0.5, 0.0, 50.0, "viscous cart friction", effect="cart_viscous", off_value=0.0,
+    Parameter("cart_viscous", "N s/m", 0.5, 0.0, 200.0, "viscous cart friction", effect="cart_viscous", off_value=0.0,
               scale=1.0, mjcf=_write_cart_viscous),
-    Parameter("cart_coulomb", "N", 0.2, 0.0, 20.0, "dry cart friction", effect="cart_coulomb", off_value=0.0,
+    Parameter("cart_coulomb", "N", 0.2, 0.0, 50.0, "dry cart friction", effect="cart_coulomb", off_value=0.0,
               scale=0.5, mjcf=_write_cart_coulomb),
     Parameter("pivot_damping", "N m s/rad", 0.001, 0.0, 1.0, "viscous pivot friction",
               effect="pivot_damping", off_value=0.0, scale=0.005, mjcf=_write_pivot_damping),

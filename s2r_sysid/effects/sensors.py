@@ -155,7 +155,7 @@ class FrameClock:
     def times(self, duration: float, rng: np.random.Generator, *, start: float = 0.0) -> np.ndarray:
         """Frame times in ``[start, start + duration]`` s."""
         n = int(np.ceil(duration / max(self.period - self.jitter, 1e-9))) + 2
-        steps = self.period + (rng.uniform(-self.jitter, self.jitter, size=n) if self.jitter > 0 else 0.0)
+        steps = self.period + (rng.uniform(-self.jitter, self.jitter, size=n) if self.jitter > 0 else np.zeros(n))
         t = start + np.concatenate([[0.0], np.cumsum(steps)])
         return t[t <= start + duration + 1e-12]
 

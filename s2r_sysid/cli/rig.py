@@ -1,0 +1,62 @@
+"""``s2r-sysid rig run``: the virtual rig."""
+
+from __future__ import annotations
+
+from collections import Counter
+from pathlib import Path
+
+from s2r_sysid.cli.common import write_config
+from s2r_sysid.errors import S2RError
+from s2r_sysid.params import parse_assignments
+from s2r_sysid.rig.engine import ENGINES
+from s2r_sysid.rig.experiments import EXPERIMENTS
+from s2r_sysid.rig.presets import PRESET_NAMES
+from s2r_sysid.rig.run import DEFAULT_START_NS, RigConfig, simulate
+
+
+def config_path(out: Path) -> Path:
+    """``OUT.config.json`` beside ``OUT.mcap``."""
+    return out.with_name(out.stem + ".config.json")
+
+
+def _run(args) -> int:
+    out = Path(args.out)
+    if out.suffix.lower() != ".mcap":
+        raise S2RError(f"--out {args.out}: the log must be a .mcap file")
+    config = RigConfig(
+        out=out, preset=args.preset, experiment=args.experiment, duration=args.duration,
+        seed=args.seed, overrides=parse_assignments(args.set or (), what="--set"),
+        effects=args.effects, engine=args.engine, start_time_ns=args.start_time, raw=args.raw,
+    )
+    result = simulate(config)
+    write_config(config_path(out), config, command="rig run")
+    reasons = Counter(f"{a}->{b}" for a, b, _ in result.episodes)
+    print(f"wrote {result.path}: {len(result.episodes)} episodes "
+          f"({', '.join(f'{k} x{v}' for k, v in sorted(reasons.items()))}), "
+          f"{result.measurements} frames, {result.commands} commands, "
+          f"effects: {', '.join(result.active_effects) or 'none'}; {result.wall_s:.2f} s")
+    return 0
+
+
+def register(subparsers) -> None:
+    p = subparsers.add_parser("rig", help="the virtual rig: simulate a physical cart-pole, write logs",
+                              description="A simulated physical rig that writes s2r-log/1 logs.")
+    sub = p.add_subparsers(dest="rig_command", metavar="SUBCOMMAND")
+    sub.required = True
+    r = sub.add_parser("run", help="simulate an experiment on a preset rig",
+                       description="Simulate a physical rig (truth parameters, active effects, sensors) "
+                                   "under an experiment and write a contract log. Presets: study "
+                                   "(the reference study's rig), bench (a well-built 50 Hz rig), ideal.")
+    r.add_argument("--preset", required=True, choices=PRESET_NAMES, help="the rig")
+    r.add_argument("--set", action="append", metavar="PARAM=VALUE",
+                   help="override a truth parameter (repeatable, comma-separated allowed)")
+    r.add_argument("--effects", metavar="all|none|a,b", help="active effects instead of the preset's")
+    r.add_argument("--experiment", default="mixed", choices=EXPERIMENTS, help="what the controller does")
+    r.add_argument("--duration", type=float, default=60.0, metavar="S", help="seconds of log time")
+    r.add_argument("--seed", type=int, default=0, metavar="N", help="random seed (same seed, same file)")
+    r.add_argument("--engine", default="mujoco", choices=ENGINES, help="physics engine")
+    r.add_argument("--start-time", type=int, default=DEFAULT_START_NS, metavar="NS",
+                   help="log_time of the first message, ns")
+    r.add_argument("--raw", action="store_true", help="also log /cartpole/raw serial lines")
+    r.add_argument("--out", required=True, metavar="FILE.mcap", help="output log")
+    r.set_defaults(func=_run)

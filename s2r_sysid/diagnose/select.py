@@ -1,0 +1,361 @@
+"""Which unmodelled effect causes the gap: greedy forward selection on held-out data.
+
+1. Base model: the rigid body with masses, length and force fitted, no effects
+   (``base="rigid"``), or the Gymnasium equations with the rig metadata's values
+   (``base="gymnasium_rig"``, not fitted).
+2. For every catalogue effect not yet selected, refit with it added (warm-started from
+   the current model) and score on held-out windows.
+3. Add the best effect if its improvement is significant, and repeat.
+
+Held-out data: the ``heldout`` episodes if given, else k-fold by episode (long episodes
+are cut into pieces first); each fold's model is fitted without that fold, and every
+held-out window is scored once, by the model that never saw it.
+
+The error is the held-out NRMSE at ``horizon`` s: for each channel the RMSE over all
+nodes of the open-loop windows (initial state estimated from the window's first
+frames: ``identify.score``), divided by the standard deviation of the measured channel,
+averaged over x and theta. An effect is **significant** when it lowers that error by at
+least ``min_improvement`` (relative, default 5%) *and* a one-sided Wilcoxon signed-rank
+test over the paired per-window errors gives ``p < alpha`` (default 0.01).
+"""
+
+from __future__ import annotations
+
+import multiprocessing as mp
+import sys
+from collections.abc import Mapping, Sequence
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+from scipy.stats import wilcoxon
+
+from s2r_sysid.effects import Catalogue, default_catalogue
+from s2r_sysid.errors import S2RError
+from s2r_sysid.identify.score import window_errors
+from s2r_sysid.identify.windows import WindowSet, frame_statistics, make_windows
+from s2r_sysid.logio.episode import Episode
+
+BASES = ("rigid", "gymnasium_rig")
+
+
+@dataclass(frozen=True)
+class SelectionCriterion:
+    """When an added effect counts: relative improvement and paired-test level."""
+
+    min_improvement: float = 0.05
+    alpha: float = 0.01
+
+    def to_json(self) -> dict:
+        return {"min_improvement": self.min_improvement, "alpha": self.alpha,
+                "test": "one-sided Wilcoxon signed-rank over paired held-out windows",
+                "rule": f"improvement >= {self.min_improvement:.0%} of the held-out NRMSE and p < {self.alpha:g}"}
+
+
+@dataclass(frozen=True)
+class Fold:
+    train: tuple[Episode, ...]
+    test: WindowSet
+
+
+@dataclass(frozen=True)
+class Evaluation:
+    """A model (effects) fitted on every fold and scored on the held-out windows."""
+
+    effects: tuple[str, ...]
+    values: tuple[dict, ...]  # per fold
+    stds: tuple[dict, ...]  # per fold: name -> std or None
+    sq: np.ndarray  # (W, 2) per held-out window: sum of squared errors x, theta
+    count: np.ndarray  # (W, 2) nodes per window and channel
+    error: float  # pooled held-out NRMSE
+    seconds: float = 0.0
+    errors: tuple = field(default=(), repr=False, compare=False)  # per-fold WindowErrors
+
+    def window_nrmse(self, scale: np.ndarray) -> np.ndarray:
+        """(W,) per-window NRMSE averaged over the two channels."""
+        rms = np.sqrt(self.sq / np.maximum(self.count, 1))
+        return 0.5 * (rms[:, 0] / scale[0] + rms[:, 1] / scale[1])
+
+    def mean_values(self) -> dict:
+        keys = self.values[0].keys()
+        return {k: float(np.mean([v[k] for v in self.values])) for k in keys}
+
+    def spread(self) -> dict:
+        """Per parameter: the larger of the fold-to-fold std and the mean fit std."""
+        out = {}
+        for k in self.values[0]:
+            vals = [v[k] for v in self.values]
+            stds = [s.get(k) for s in self.stds]
+            fit_sd = float(np.mean([s for s in stds if s is not None])) if any(s is not None for s in stds) else None
+            fold_sd = float(np.std(vals, ddof=1)) if len(vals) > 1 else 0.0
+            out[k] = None if fit_sd is None and len(vals) < 2 else max(fold_sd, fit_sd or 0.0)
+        return out
+
+
+@dataclass(frozen=True)
+class Step:
+    """One round of the forward selection."""
+
+    current: tuple[str, ...]
+    error_before: float
+    candidates: dict  # effect -> (error_with, improvement, p_value)
+    chosen: str | None
+    significant: bool
+
+
+@dataclass(frozen=True)
+class Selection:
+    base: Evaluation
+    final: Evaluation
+    steps: tuple[Step, ...]
+    evaluations: dict  # effects tuple -> Evaluation (every model fitted)
+    scale: np.ndarray  # (2,) channel standard deviations (m, rad)
+    folds: tuple[Fold, ...]
+    criterion: SelectionCriterion
+    horizon: float
+    heldout_given: bool
+
+    @property
+    def selected(self) -> tuple[str, ...]:
+        return self.final.effects
+
+
+# --- held-out splits ---------------------------------------------------------------
+
+
+def split_episode(ep: Episode, pieces: int) -> list[Episode]:
+    """Cut an episode's measurements into contiguous pieces (commands kept whole, times
+    unchanged, so latency, motor warm-up and gyro drift see the real history)."""
+    n = ep.t_meas.size
+    edges = np.linspace(0, n, pieces + 1).astype(int)
+    out = []
+    for k in range(pieces):
+        sl = slice(edges[k], edges[k + 1])
+        fields = {key: np.asarray(v)[sl] for key, v in ep.fields.items()}
+        out.append(replace(ep, t_meas=ep.t_meas[sl], x=ep.x[sl], theta=ep.theta[sl], fields=fields,
+                           index=ep.index * 1000 + k))
+    return out
+
+
+def make_folds(episodes: Sequence[Episode], heldout: Sequence[Episode], *, k: int, horizon: float,
+               min_windows: int = 8) -> tuple[Fold, ...]:
+    """Train/test splits; one fold when ``heldout`` is given, else ``k`` folds by episode."""
+    if heldout:
+        test = make_windows(list(heldout), window_s=horizon)
+        _check_enough(test, min_windows, "the --heldout logs")
+        return (Fold(tuple(episodes), test),)
+    if k < 2:
+        raise S2RError(f"--folds {k}: k-fold held-out scoring needs at least 2 folds")
+    eps = sorted(episodes, key=lambda e: (e.source, e.index))
+    pieces = list(eps)
+    if len(pieces) < 2 * k:
+        # too few episodes: cut the longest ones until every fold gets at least two pieces
+        per = int(np.ceil(2 * k / max(1, len(eps))))
+        pieces = [p for e in eps for p in split_episode(e, per)]
+    groups = [[p for i, p in enumerate(pieces) if i % k == f] for f in range(k)]
+    folds = []
+    for f in range(k):
+        test_eps = groups[f]
+        train_eps = [p for g in range(k) if g != f for p in groups[g]]
+        try:
+            test = make_windows(test_eps, window_s=horizon)
+        except S2RError:
+            raise S2RError(f"held-out fold {f + 1}/{k} holds no window of {horizon:g} s: too little data "
+                           "for k-fold diagnosis (give longer logs or --heldout)") from None
+        _check_enough(test, min_windows, f"held-out fold {f + 1}/{k}")
+        folds.append(Fold(tuple(train_eps), test))
+    return tuple(folds)
+
+
+def _check_enough(test: WindowSet, min_windows: int, what: str) -> None:
+    if test.n < min_windows:
+        raise S2RError(f"{what} holds only {test.n} windows of {test.n_intervals} frames; at least "
+                       f"{min_windows} are needed for a meaningful held-out test")
+
+
+# --- fitting and scoring ---------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class _Task:
+    fold: int
+    train: tuple[Episode, ...]
+    test: WindowSet
+    effects: tuple[str, ...]
+    start: dict | None
+    fixed: dict
+    window_s: float
+    solver: str
+    max_windows: int | None
+    seed: int
+    fit: bool = True
+
+
+def _run_task(task: _Task):
+    """Fit on a fold's training episodes (or take ``start`` as is) and score on its test."""
+    import time
+
+    from s2r_sysid.identify.fit import fit_episodes
+
+    t0 = time.perf_counter()
+    cat = default_catalogue()
+    if task.fit:
+        outcome = fit_episodes(list(task.train), effects=list(task.effects), fixed=task.fixed, catalogue=cat,
+                               solver=task.solver, window_s=task.window_s, threads=1, progress=None,
+                               start=task.start, max_windows=task.max_windows, seed=task.seed, max_iter=60)
+        values = outcome.values
+        stds = {p.name: p.std for p in outcome.result.params if not p.fixed}
+    else:
+        values, stds = dict(task.start), {}
+    err = window_errors(task.test, values, cat.active(task.effects))
+    e = err.error
+    sq = np.nansum(e**2, axis=1)
+    count = np.sum(np.isfinite(e), axis=1)
+    return task.fold, values, stds, sq, count, time.perf_counter() - t0, err
+
+
+def _pool(workers: int):
+    if workers <= 1:
+        return None
+    return ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("fork"))
+
+
+def _warm_start(cat: Catalogue, effects: Sequence[str], current: Mapping[str, float], new: str,
+                train: Sequence[Episode]) -> dict:
+    """Start values for adding effect ``new``: the current fit, plus a regression start
+    (actuator effects) or the nominal value for the new effect's parameters."""
+    from s2r_sysid.identify.initial import regress
+
+    start = dict(current)
+    names = [p.name for p in cat.effect(new).parameters]
+    nominal = cat.nominal()
+    for n in names:
+        start[n] = nominal[n]
+    if new in ("latency", "motor_lag", "deadband"):
+        period = frame_statistics(train)[0]
+        lat = cat.parameter("latency")
+        est = regress(train, effects=list(effects), start={**nominal.to_dict(), **start},
+                      fixed=tuple(k for k in start if k not in names),
+                      latency_range=(lat.lower, min(lat.upper, max(0.3, 2.5 * period))))
+        for n in names:
+            if n in est.values:
+                start[n] = est.values[n]
+    return start
+
+
+def forward_selection(episodes: Sequence[Episode], *, heldout: Sequence[Episode] = (), base: str = "rigid",
+                      catalogue: Catalogue | None = None, candidates: Sequence[str] | None = None,
+                      horizon: float = 0.5, window_s: float = 0.5, folds: int = 2,
+                      criterion: SelectionCriterion | None = None, solver: str = "casadi",
+                      workers: int = 2, max_windows: int | None = 160, fixed: Mapping[str, float] | None = None,
+                      seed: int = 0, progress=sys.stderr) -> Selection:
+    """Run the selection (see module doc); every fit and score is recorded."""
+    if base not in BASES:
+        raise S2RError(f"--base {base!r}: expected one of {', '.join(BASES)}")
+    cat = catalogue or default_catalogue()
+    crit = criterion or SelectionCriterion()
+    # plain dicts, so episodes travel to worker processes
+    episodes = [replace(e, rig=dict(e.rig), fields=dict(e.fields)) for e in episodes]
+    heldout = [replace(e, rig=dict(e.rig), fields=dict(e.fields)) for e in heldout]
+    cands = tuple(cat.resolve(list(candidates))) if candidates is not None else cat.names
+    period = frame_statistics(list(episodes) + list(heldout))[0]
+    horizon = max(horizon, 4 * period)
+    window_s = max(window_s, 3 * period)
+    fold_list = make_folds(episodes, heldout, k=folds, horizon=horizon)
+    all_test = [f.test for f in fold_list]
+    y = np.concatenate([np.where(w.mask[..., None], w.y, np.nan).reshape(-1, 2) for w in all_test])
+    scale = np.nanstd(y, axis=0)
+    scale = np.where(scale > 0, scale, 1.0)
+    fixed = dict(fixed or {})
+    evaluations: dict = {}
+    pool = _pool(workers)
+
+    def say(msg):
+        if progress is not None:
+            progress.write(msg + "\n")
+            progress.flush()
+
+    def evaluate_many(jobs):
+        """jobs: list of (effects, per-fold start dicts | None, fit flag) -> Evaluations."""
+        tasks = []
+        for j, (effects, starts, fit) in enumerate(jobs):
+            for f, fold in enumerate(fold_list):
+                tasks.append((j, _Task(f, fold.train, fold.test, tuple(effects),
+                                       None if starts is None else starts[f], fixed, window_s, solver,
+                                       max_windows, seed, fit)))
+        if pool is None:
+            results = [(j, _run_task(t)) for j, t in tasks]
+        else:
+            futures = [(j, pool.submit(_run_task, t)) for j, t in tasks]
+            results = [(j, fu.result()) for j, fu in futures]
+        out = []
+        for j, (effects, _, _) in enumerate(jobs):
+            rs = sorted((r for jj, r in results if jj == j), key=lambda r: r[0])
+            sq = np.concatenate([r[3] for r in rs])
+            cnt = np.concatenate([r[4] for r in rs])
+            rmse = np.sqrt(sq.sum(axis=0) / np.maximum(cnt.sum(axis=0), 1))
+            err = float(0.5 * (rmse[0] / scale[0] + rmse[1] / scale[1]))
+            ev = Evaluation(tuple(effects), tuple(r[1] for r in rs), tuple(r[2] for r in rs), sq, cnt, err,
+                            float(sum(r[5] for r in rs)), tuple(r[6] for r in rs))
+            evaluations[tuple(effects)] = ev
+            out.append(ev)
+        return out
+
+    try:
+        if base == "rigid":
+            say("diagnose: fitting the base model (rigid body, no effects)")
+            current = evaluate_many([((), None, True)])[0]
+        else:
+            from s2r_sysid.diagnose.models import gymnasium_rig_model
+
+            spec = gymnasium_rig_model(list(episodes) + list(heldout))
+            vals = {**cat.nominal().with_effects(()).to_dict(), **spec.values}
+            current = evaluate_many([((), [vals] * len(fold_list), False)])[0]
+        base_eval = current
+        steps = []
+        selected: tuple[str, ...] = ()
+        while True:
+            remaining = [c for c in cands if c not in selected]
+            if not remaining:
+                break
+            jobs = []
+            for c in remaining:
+                effects = tuple(n for n in cat.names if n in selected + (c,))
+                starts = [_warm_start(cat, effects, current.values[f], c, fold_list[f].train)
+                          for f in range(len(fold_list))]
+                jobs.append((effects, starts, True))
+            say(f"diagnose: step {len(steps) + 1}: trying {', '.join(remaining)} "
+                f"({len(jobs) * len(fold_list)} fits)")
+            evs = evaluate_many(jobs)
+            before = current.window_nrmse(scale)
+            table = {}
+            for c, ev in zip(remaining, evs):
+                imp = (current.error - ev.error) / current.error if current.error > 0 else 0.0
+                diff = before - ev.window_nrmse(scale)
+                p = _paired_p(diff)
+                table[c] = (ev.error, imp, p)
+            best = min(remaining, key=lambda c: table[c][0])
+            err_b, imp_b, p_b = table[best]
+            significant = imp_b >= crit.min_improvement and p_b < crit.alpha
+            steps.append(Step(selected, current.error, table, best, significant))
+            say(f"diagnose: best {best}: held-out NRMSE {current.error:.4f} -> {err_b:.4f} "
+                f"({100 * imp_b:.1f}%, p={p_b:.2g}) {'selected' if significant else 'not significant: stop'}")
+            if not significant:
+                break
+            selected = tuple(n for n in cat.names if n in selected + (best,))
+            current = evaluations[selected]
+    finally:
+        if pool is not None:
+            pool.shutdown()
+    return Selection(base_eval, current, tuple(steps), evaluations, scale, fold_list, crit, horizon, bool(heldout))
+
+
+def _paired_p(diff: np.ndarray) -> float:
+    """One-sided p that the paired differences (without - with) are centred above 0."""
+    d = diff[np.isfinite(diff)]
+    if d.size < 5 or np.all(d == 0):
+        return 1.0
+    try:
+        return float(wilcoxon(d, alternative="greater").pvalue)
+    except ValueError:
+        return 1.0

@@ -1,0 +1,333 @@
+"""CasADi multiple-shooting fit with IPOPT.
+
+Every window is one shooting interval whose initial state is a decision variable; inside
+it the analytic model (the same ``s2r_sysid.sim.analytic`` code, run on casadi symbols)
+takes RK4 substeps under the logged commands. The window residual function is built once
+in SX and mapped over all windows. Latency is continuous: each substep's mean delayed
+command is a sum over the commands that can reach it, weighted by their overlap with the
+delayed substep (piecewise linear in the latency), inside a latency bracket.
+
+IPOPT gets the Gauss-Newton Hessian of the soft-L1 objective through ``hess_lag`` (the
+exact Hessian of a 600-window problem costs several times more per iteration and buys
+little for a least-squares fit).
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from s2r_sysid.identify.problem import STATE_SCALE, FitProblem, measured_to_true
+from s2r_sysid.identify.windows import WARMUP_STEP, WindowSet
+from s2r_sysid.sim import analytic
+from s2r_sysid.sim.ops import casadi_ops
+
+
+@dataclass(frozen=True)
+class SolverOutput:
+    """What a solver returns: the optimum in scaled coordinates."""
+
+    xi: np.ndarray  # (P,) scaled free parameters
+    zeta: np.ndarray  # (N, 4) scaled window initial states
+    iterations: int
+    converged: bool
+    message: str
+    objective: float
+
+
+def command_segments(windows: WindowSet, bracket: tuple[float, float]):
+    """Raw command segments for every substep and warm-up step of every window.
+
+    Returns ``(sub, warm)``; each is ``(values, s0, s1)`` of shapes ``(N, M*S, K)`` and
+    ``(N, W, Kw)`` (times relative to the step start, s).
+    """
+    d_lo, d_hi = bracket
+    a = windows.substep_starts
+    b = a + windows.h[..., None]
+    aw = windows.warmup_starts()
+    n, m, s = a.shape
+    parts, wparts = [], []
+    for e, ep in enumerate(windows.episodes):
+        sel = np.flatnonzero(windows.episode == e)
+        if sel.size == 0:
+            continue
+        sig = ep.commands
+        parts.append((sel, sig.segments(a[sel].reshape(sel.size, m * s), b[sel].reshape(sel.size, m * s), d_lo, d_hi)))
+        wparts.append((sel, sig.segments(aw[sel], aw[sel] + WARMUP_STEP, d_lo, d_hi)))
+
+    def assemble(chunks, width):
+        k = max(c[1][0].shape[-1] for c in chunks)
+        out = [np.zeros((n, width, k)) for _ in range(3)]
+        for sel, arrs in chunks:
+            kk = arrs[0].shape[-1]
+            for o, arr in zip(out, arrs):
+                o[sel, :, :kk] = arr
+        return tuple(out)
+
+    return assemble(parts, m * s), assemble(wparts, aw.shape[1])
+
+
+def build_window_function(problem: FitProblem, k_sub: int, k_warm: int):
+    """SX function ``(zeta, pfull, guess, h, seg..., warm..., y, mask, t, sigma) -> r``."""
+    import casadi as ca
+
+    ops = casadi_ops()
+    w = problem.windows
+    m, s = w.n_intervals, w.n_sub
+    n_w = w.warmup_starts().shape[1]
+    effects = problem.active
+    names = problem.names
+    pfull = ca.SX.sym("p", len(names))
+    p = {n: pfull[i] for i, n in enumerate(names)}
+    zeta = ca.SX.sym("zeta", 4)
+    guess = ca.SX.sym("guess", 4)
+    h = ca.SX.sym("h", m)
+    su, s0, s1 = (ca.SX.sym(nm, m * s * k_sub) for nm in ("su", "s0", "s1"))
+    wu, w0, w1 = (ca.SX.sym(nm, n_w * k_warm) for nm in ("wu", "w0", "w1"))
+    y = ca.SX.sym("y", 2 * (m + 1))
+    mask = ca.SX.sym("mask", m + 1)
+    t = ca.SX.sym("t", m + 1)
+    sigma = ca.SX.sym("sigma", 2)
+    latency = p["latency"] if analytic.has_latency(effects) else 0.0
+
+    def mean_cmd(vals, a0, a1, base, k, length):
+        acc = 0.0
+        for q in range(k):
+            idx = base * k + q
+            ue = analytic.command_map(ops, vals[idx], p, effects)
+            overlap = ca.fmax(0.0, ca.fmin(length - latency, a1[idx]) - ca.fmax(-latency, a0[idx]))
+            acc = acc + ue * overlap
+        return acc / length
+
+    force0 = None
+    if analytic.has_motor_state(effects):
+        u_warm = [mean_cmd(wu, w0, w1, q, k_warm, WARMUP_STEP) for q in range(n_w)]
+        force0 = analytic.warmup_force(ops, p, u_warm, WARMUP_STEP)
+    state0 = measured_to_true(ops, [guess[i] + STATE_SCALE[i] * zeta[i] for i in range(4)], t[0], p, effects)
+    nodes = analytic.integrate(
+        ops, p, effects, state0, n_intervals=m, n_sub=s, h=lambda i: h[i],
+        u_sub=lambda i, j: mean_cmd(su, s0, s1, i * s + j, k_sub, h[i]), force0=force0,
+    )
+    res = []
+    for j, st in enumerate(nodes):
+        xm, thm = analytic.measure(ops, st[0], st[2], t[j], p, effects)
+        res.append(mask[j] * (xm - y[2 * j]) / sigma[0])
+        res.append(mask[j] * (thm - y[2 * j + 1]) / sigma[1])
+    r = ca.vertcat(*res)
+    inputs = [zeta, pfull, guess, h, su, s0, s1, wu, w0, w1, y, mask, t, sigma]
+    return ca.Function("window", inputs, [r]), inputs
+
+
+def _data_matrices(problem: FitProblem):
+    """Numeric per-window inputs as (rows, N) matrices, in build_window_function order."""
+    w = problem.windows
+    (su, s0, s1), (wu, w0, w1) = command_segments(w, problem.latency_bracket)
+    n = w.n
+    cols = lambda a: np.ascontiguousarray(a.reshape(n, -1).T)  # noqa: E731
+    data = [cols(problem.guess), cols(w.h), cols(su), cols(s0), cols(s1), cols(wu), cols(w0), cols(w1),
+            cols(w.y), cols(w.mask.astype(float)), cols(w.t), np.tile(problem.sigma[:, None], (1, n))]
+    return data, su.shape[-1], wu.shape[-1]
+
+
+class _Progress:
+    """IPOPT iteration callback: one progress line per iteration on stderr."""
+
+    def __init__(self, nx: int, label: str, stream):
+        import casadi as ca
+
+        outer = self
+
+        class Cb(ca.Callback):
+            def __init__(self):
+                ca.Callback.__init__(self)
+                self.construct("s2r_progress", {})
+
+            def get_n_in(self):
+                return ca.nlpsol_n_out()
+
+            def get_n_out(self):
+                return 1
+
+            def get_name_in(self, i):
+                return ca.nlpsol_out(i)
+
+            def get_name_out(self, i):
+                return "ret"
+
+            def get_sparsity_in(self, i):
+                name = ca.nlpsol_out(i)
+                if name == "f":
+                    return ca.Sparsity.dense(1, 1)
+                if name in ("x", "lam_x"):
+                    return ca.Sparsity.dense(nx, 1)
+                return ca.Sparsity(0, 0)
+
+            def eval(self, arg):
+                outer.iterations += 1
+                if outer.stream is not None:
+                    f = float(arg[ca.nlpsol_out().index("f")])
+                    outer.stream.write(f"\r  {outer.label}: IPOPT iteration {outer.iterations:3d}  "
+                                       f"objective {f:.6g}   ")
+                    outer.stream.flush()
+                return [0]
+
+        self.label = label
+        self.stream = stream
+        self.iterations = 0
+        self.callback = Cb()
+
+    def done(self):
+        if self.stream is not None:
+            self.stream.write("\n")
+            self.stream.flush()
+
+
+@dataclass(frozen=True)
+class _Nlp:
+    x: object
+    obj: object
+    hess: object
+    fjac: object
+    data: list
+    start: np.ndarray
+    sel_scale: np.ndarray
+
+
+def build_nlp(problem: FitProblem, *, threads: int = 2) -> _Nlp:
+    """The NLP over ``x = [xi; vec(zeta)]``: objective and Gauss-Newton ``hess_lag``."""
+    import casadi as ca
+
+    w = problem.windows
+    n, npar = w.n, problem.n_free
+    data, k_sub, k_warm = _data_matrices(problem)
+    fwin, _ = build_window_function(problem, k_sub, k_warm)
+    names = problem.names
+    free_idx = [names.index(f) for f in problem.free]
+
+    # per-window Jacobian and Gauss-Newton blocks, built in SX then mapped
+    z_s = ca.SX.sym("z", 4)
+    p_s = ca.SX.sym("pf", len(names))
+    d_s = [ca.SX.sym(f"d{i}", dm.shape[0]) for i, dm in enumerate(data)]
+    r_s = fwin(z_s, p_s, *d_s)
+    free_scale = ca.DM([problem.scales[f] for f in problem.free])
+    # d r / d xi: chain rule through p = start + scale * xi
+    jp = ca.jacobian(r_s, p_s)[:, free_idx] * ca.repmat(free_scale.T, r_s.shape[0], 1)
+    jz = ca.jacobian(r_s, z_s)
+    c = problem.loss_scale
+    jw = ca.horzcat(jp, jz)
+    if c is not None:
+        # curvature of the soft-L1 loss along each residual (rho''), not rho'/r: the
+        # Gauss-Newton matrix then matches the true Hessian up to the residuals' own curvature
+        wts = (1.0 + (r_s / c) ** 2) ** -1.5
+        jw = jw * ca.repmat(ca.sqrt(wts), 1, npar + 4)
+    hw = ca.mtimes(jw.T, jw)  # (P+4) x (P+4)
+    # nonzeros of this window's part of the upper-triangular global Hessian, column-major:
+    pp = [hw[i, j] for j in range(npar) for i in range(j + 1)]
+    ps = []
+    for cz in range(4):
+        ps += [hw[i, npar + cz] for i in range(npar)]
+        ps += [hw[npar + i, npar + cz] for i in range(cz + 1)]
+    fblocks = ca.Function("blocks", [z_s, p_s] + d_s, [ca.vertcat(*pp), ca.vertcat(*ps)])
+    fjac = ca.Function("window_jacobian", [z_s, p_s] + d_s, [r_s, jp, jz])
+
+    xi = ca.MX.sym("xi", npar)
+    zeta = ca.MX.sym("zeta", 4, n)
+    x = ca.vertcat(xi, ca.vec(zeta))
+    start = np.array([problem.start[nm] for nm in names])
+    sel_scale = np.zeros((len(names), npar))
+    for col, (k, nm) in enumerate(zip(free_idx, problem.free)):
+        sel_scale[k, col] = problem.scales[nm]
+    pfull = ca.DM(start) + ca.mtimes(ca.DM(sel_scale), xi)
+    dms = [ca.DM(dm) for dm in data]
+    r_all = fwin.map(n, "thread", threads)(zeta, ca.repmat(pfull, 1, n), *dms)
+    rv = ca.vec(r_all)
+    loss = ca.sumsqr(rv) if c is None else ca.sum1(2 * c**2 * (ca.sqrt(1 + (rv / c) ** 2) - 1))
+    obj = loss + problem.prior_weight * ca.sumsqr(xi)
+
+    pp_all, ps_all = fblocks.map(n, "thread", threads)(zeta, ca.repmat(pfull, 1, n), *dms)
+    prior_diag = [problem.prior_weight if i == j else 0.0 for j in range(npar) for i in range(j + 1)]
+    nz = ca.vertcat(2 * (ca.sum2(pp_all) + ca.DM(prior_diag)), 2 * ca.vec(ps_all))
+    lam_f = ca.MX.sym("lam_f")
+    hess = ca.Function("hess_lag", [x, ca.MX.sym("p", 0, 1), lam_f, ca.MX.sym("lam_g", 0, 1)],
+                       [lam_f * ca.MX(_hessian_sparsity(npar, n), nz)],
+                       ["x", "p", "lam_f", "lam_g"], ["triu_hess_gamma_x_x"])
+    return _Nlp(x, obj, hess, fjac, data, start, sel_scale)
+
+
+def solve(problem: FitProblem, *, xi0: np.ndarray | None = None, zeta0: np.ndarray | None = None,
+          max_iter: int = 100, tol: float = 1e-7, threads: int = 2, progress=sys.stderr,
+          label: str = "fit", warm: bool = False) -> SolverOutput:
+    """Solve ``problem`` with IPOPT from ``(xi0, zeta0)``; ``warm`` starts the barrier
+    small, for a start that is already near the optimum (a later stage)."""
+    import casadi as ca
+
+    n, npar = problem.windows.n, problem.n_free
+    nlp = build_nlp(problem, threads=threads)
+    prog = _Progress(npar + 4 * n, label, progress)
+    opts = {
+        "ipopt.print_level": int(os.environ.get("S2R_IPOPT_PRINT", "0")), "ipopt.sb": "yes", "print_time": 0, "ipopt.max_iter": max_iter,
+        "ipopt.tol": tol, "ipopt.acceptable_tol": 1e-3, "ipopt.acceptable_iter": 3,
+        "ipopt.acceptable_obj_change_tol": 1e-8,
+        # objective per residual, so the tolerances mean the same for any amount of data
+        "ipopt.obj_scaling_factor": 1.0 / max(1, int(problem.windows.mask.sum()) * 2),
+        "ipopt.mu_strategy": "adaptive", "hess_lag": nlp.hess, "iteration_callback": prog.callback,
+        "ipopt.nlp_scaling_method": "none",
+    }
+    if warm:
+        opts.update({"ipopt.mu_init": 1e-5, "ipopt.bound_push": 1e-6, "ipopt.bound_frac": 1e-6,
+                     "ipopt.warm_start_init_point": "yes"})
+    solver = ca.nlpsol("s2r_fit", "ipopt", {"x": nlp.x, "f": nlp.obj}, opts)
+    lo, hi = problem.xi_bounds()
+    lbx = np.concatenate([lo, np.full(4 * n, -np.inf)])
+    ubx = np.concatenate([hi, np.full(4 * n, np.inf)])
+    x0 = np.concatenate([np.zeros(npar) if xi0 is None else np.clip(xi0, lo, hi),
+                         np.zeros(4 * n) if zeta0 is None else np.asarray(zeta0).reshape(-1)])
+    sol = solver(x0=x0, lbx=lbx, ubx=ubx)
+    prog.done()
+    stats = solver.stats()
+    xs = np.asarray(sol["x"]).ravel()
+    xi_opt, zeta_opt = xs[:npar], xs[npar:].reshape(n, 4)
+    status = str(stats.get("return_status", ""))
+    ok = bool(stats.get("success", False)) or status == "Solved_To_Acceptable_Level"
+    return SolverOutput(xi_opt, zeta_opt, int(stats.get("iter_count", prog.iterations)), ok, status,
+                        float(sol["f"]))
+
+
+def jacobian_blocks(problem: FitProblem, nlp: _Nlp, xi: np.ndarray, zeta: np.ndarray, *, threads: int = 2):
+    """Residuals (N, R) and Jacobian blocks (N, R, P), (N, R, 4) at ``(xi, zeta)``."""
+    n, npar = problem.windows.n, problem.n_free
+    pf = nlp.start + nlp.sel_scale @ np.asarray(xi, float)
+    r, jpv, jzv = nlp.fjac.map(n, "thread", threads)(np.asarray(zeta).T, np.tile(pf[:, None], (1, n)), *nlp.data)
+    r = np.asarray(r).T
+    rr = r.shape[1]
+    jpv = np.asarray(jpv).reshape(rr, n, npar).transpose(1, 0, 2)
+    jzv = np.asarray(jzv).reshape(rr, n, 4).transpose(1, 0, 2)
+    return r, jpv, jzv
+
+
+def _hessian_sparsity(npar: int, n: int):
+    """Upper-triangular sparsity: dense param block, param-state and state-state blocks."""
+    import casadi as ca
+
+    rows, cols = [], []
+    for j in range(npar):
+        for i in range(j + 1):
+            rows.append(i)
+            cols.append(j)
+    for w in range(n):
+        for cz in range(4):
+            col = npar + 4 * w + cz
+            for i in range(npar):
+                rows.append(i)
+                cols.append(col)
+            for i in range(cz + 1):
+                rows.append(npar + 4 * w + i)
+                cols.append(col)
+    nx = npar + 4 * n
+    sp = ca.Sparsity.triplet(nx, nx, rows, cols)
+    # triplet() sorts column-major; our construction is already in that order
+    return sp

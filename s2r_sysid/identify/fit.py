@@ -1,0 +1,399 @@
+"""``s2r-sysid fit``: identify a rig from its logs.
+
+``fit_episodes`` is the library entry point (used by ``diagnose`` too); ``run_fit`` reads
+logs, calls it and writes ``identified.json``, ``cartpole.identified.xml`` and the resolved
+config into the output folder.
+
+Stages: (1) starting values from rig metadata, ``--fix`` and linear regressions
+(``initial``); (2) a least-squares multiple-shooting fit; (3) the residual scale of each
+channel is re-estimated and the fit repeated under the soft-L1 loss (robust to sensor
+spikes). If the latency ends at the edge of its bracket, the bracket moves and the fit
+repeats. Then uncertainties and identifiability from the Jacobian (``identifiability``).
+"""
+
+from __future__ import annotations
+
+import math
+import sys
+import time
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from s2r_sysid.effects import Catalogue, default_catalogue
+from s2r_sysid.errors import S2RError
+from s2r_sysid.identify import casadi_fit, scipy_fit
+from s2r_sysid.identify.identifiability import Identifiability, analyse, delta_std
+from s2r_sysid.identify.initial import SCALE_ANCHORS, regress
+from s2r_sysid.identify.problem import FitProblem, build_problem, noise_sigma
+from s2r_sysid.identify.result import FitResult, FitStatus, ParamEstimate, RatioEstimate, Rmse
+from s2r_sysid.identify.score import window_errors
+from s2r_sysid.identify.windows import WindowSet, make_windows
+from s2r_sysid.logio.episode import Episode
+
+#: Rig metadata keys (s2r-log/1) that are measurements of canonical parameters.
+METADATA_KEYS = {"mass_cart_kg": "mass_cart", "mass_pole_kg": "mass_pole",
+                 "pole_length_m": "pole_length", "force_max_n": "force_max"}
+SOLVERS = ("casadi", "scipy")
+
+
+@dataclass(frozen=True)
+class FitOutcome:
+    """A fit with everything needed to reuse it (diagnosis, plots)."""
+
+    result: FitResult
+    problem: FitProblem
+    xi: np.ndarray
+    states: np.ndarray  # (N, 4) true initial states of the training windows
+    identifiability: Identifiability
+    values: dict = field(default_factory=dict)
+
+
+# --- input checks -------------------------------------------------------------------
+
+
+def check_identifiable_data(episodes: Sequence[Episode]) -> None:
+    """One-line explanations of what cannot be identified from these logs, and why."""
+    if not episodes:
+        raise S2RError("the logs hold no episode with measurements: nothing to identify")
+    sources = sorted({ep.source for ep in episodes})
+    where = sources[0] if len(sources) == 1 else f"{len(sources)} logs"
+    n_cmd = sum(ep.u.size for ep in episodes)
+    if n_cmd == 0:
+        raise S2RError(f"{where}: no /cartpole/command messages: force, friction, motor lag and latency "
+                       "cannot be identified without the commands that drove the cart")
+    total = sum(ep.duration for ep in episodes)
+    if total < 2.0:
+        raise S2RError(f"{where}: only {total:.2f} s of measurements; at least 2 s are needed to identify anything")
+    if all(np.all(np.asarray(ep.u) == 0) for ep in episodes if ep.u.size):
+        raise S2RError(f"{where}: every logged command is 0: the motor never pushed the cart, so force, "
+                       "masses, friction, motor lag and latency cannot be identified")
+    xs = np.concatenate([np.asarray(ep.x, float) for ep in episodes])
+    xs = xs[np.isfinite(xs)]
+    span = float(xs.max() - xs.min()) if xs.size else 0.0
+    if span < 3e-3:
+        raise S2RError(f"{where}: the cart never moves (x spans {span * 1000:.1f} mm): force, masses and "
+                       "cart friction cannot be identified from a cart at rest")
+
+
+def rig_known_values(episodes: Sequence[Episode]) -> tuple[dict[str, float], dict[str, str]]:
+    """Canonical values measured by hand (rig metadata), checked for conflicts."""
+    known: dict[str, float] = {}
+    origin: dict[str, str] = {}
+    for ep in episodes:
+        for key, name in METADATA_KEYS.items():
+            if key not in ep.rig:
+                continue
+            try:
+                v = float(ep.rig[key])
+            except ValueError:
+                raise S2RError(f"{ep.source}: rig metadata {key} = {ep.rig[key]!r} is not a number") from None
+            if name in known and not math.isclose(known[name], v, rel_tol=1e-6):
+                raise S2RError(f"logs from different rigs: {origin[name]} says {key}={known[name]:g}, "
+                               f"{ep.source} says {v:g}; fit them separately")
+            known[name], origin[name] = v, ep.source
+    return known, origin
+
+
+def track_half_length(episodes: Sequence[Episode]) -> float | None:
+    for ep in episodes:
+        v = ep.rig.get("track_half_length_m")
+        if v is not None:
+            try:
+                return float(v)
+            except ValueError:
+                raise S2RError(f"{ep.source}: rig metadata track_half_length_m = {v!r} is not a number") from None
+    return None
+
+
+# --- the fit ------------------------------------------------------------------------
+
+
+def fit_episodes(episodes: Sequence[Episode], *, effects: Sequence[str] | str = "all",
+                 fixed: Mapping[str, float] | None = None, catalogue: Catalogue | None = None,
+                 solver: str = "casadi", window_s: float = 0.5, heldout: Sequence[Episode] = (),
+                 max_iter: int = 100, threads: int = 2, seed: int = 0, progress=sys.stderr,
+                 start: Mapping[str, float] | None = None, use_metadata: bool = True,
+                 robust: bool = True, max_windows: int | None = None,
+                 analyse_fit: bool = True) -> FitOutcome:
+    """Fit the analytic model with ``effects`` to ``episodes`` (see module doc)."""
+    if solver not in SOLVERS:
+        raise S2RError(f"--solver {solver!r}: expected one of {', '.join(SOLVERS)}")
+    t_start = time.perf_counter()
+    cat = catalogue or default_catalogue()
+    eff = cat.resolve(effects) if isinstance(effects, str) else cat.resolve(list(effects))
+    check_identifiable_data(episodes)
+    user_fixed = {}
+    for name, v in dict(fixed or {}).items():
+        d = cat.parameter(name)  # unknown name -> one-line error
+        if d.effect is not None and d.effect not in eff:
+            raise S2RError(f"--fix {name}: it belongs to effect {d.effect}, which is not in --effects "
+                           f"({', '.join(eff) or 'none'})")
+        user_fixed[name] = d.check(v, source="--fix")
+    notes: list[str] = []
+    meta, meta_src = rig_known_values(episodes) if use_metadata else ({}, {})
+    meta_fixed = {n: v for n, v in meta.items() if n in SCALE_ANCHORS and n not in user_fixed}
+    for n, v in meta_fixed.items():
+        notes.append(f"{n} fixed at {v:g} from the rig metadata of {meta_src[n]}")
+    fixed_all = {**meta_fixed, **user_fixed}
+    anchor = None
+    if not any(a in fixed_all for a in SCALE_ANCHORS):
+        anchor = "mass_pole"
+        notes.append("no mass or force is known (rig metadata or --fix): with u normalised, the masses, "
+                     "force_max and the friction coefficients are determined only as ratios (the fit "
+                     "holds mass_pole at its starting value to pin the scale)")
+
+    base = cat.nominal().with_effects(eff).to_dict()
+    if "pole_length" in meta and "pole_length" not in fixed_all:
+        base["pole_length"] = meta["pole_length"]
+    base.update(fixed_all)
+    free_all = tuple(d.name for d in cat.parameters
+                     if d.name not in fixed_all and (d.effect is None or d.effect in eff))
+    free = tuple(n for n in free_all if n != anchor)
+    windows = make_windows(episodes, window_s=window_s)
+    if max_windows is not None and windows.n > max_windows:
+        # an even, seeded subsample (same seed, same windows)
+        rng = np.random.default_rng(seed)
+        windows = windows.subset(np.sort(rng.choice(windows.n, size=max_windows, replace=False)))
+    guess = windows.initial_guess()
+    period = float(np.median(np.diff(windows.t, axis=1)))
+    lat_def = cat.parameter("latency")
+    if start is None:
+        init = regress(episodes, effects=eff, start=base, fixed=tuple(fixed_all),
+                       latency_range=(lat_def.lower, min(lat_def.upper, max(0.3, 2.5 * period))))
+        start_vals = {**base, **{k: v for k, v in init.values.items() if k in free}}
+        notes.extend(init.notes)
+    else:
+        start_vals = {**base, **{k: float(v) for k, v in start.items() if k in free}}
+    start_vals = {k: float(np.clip(v, cat.parameter(k).lower, cat.parameter(k).upper))
+                  for k, v in start_vals.items()}
+    start_set = cat.params(start_vals)
+
+    def bracket_around(d0):
+        if "latency" not in free:
+            return None
+        half = max(2.0 * period, 0.02)
+        return (max(lat_def.lower, d0 - half), min(lat_def.upper, d0 + half))
+
+    sigma = noise_sigma(windows)
+    solve = casadi_fit.solve if solver == "casadi" else scipy_fit.solve
+    bracket = bracket_around(start_set["latency"])
+    stages = [None] + ([3.0] if robust else [])
+    xi = zeta = None
+    values = start_set.to_dict()
+    iterations = 0
+    out = problem = None
+    ok = True
+    message = ""
+    for stage, loss in enumerate(stages):
+        for _attempt in range(4):
+            problem = build_problem(cat, windows, effects=eff, start=cat.params(values), free=free, guess=guess,
+                                    sigma=sigma, latency_bracket=bracket, loss_scale=loss)
+            xi0 = problem.xi_of(values)
+            label = f"stage {stage + 1}/{len(stages)} ({'least squares' if loss is None else 'soft-L1'})"
+            out = solve(problem, xi0=xi0, zeta0=zeta, max_iter=max_iter, threads=threads,
+                        progress=progress, label=label, warm=zeta is not None)
+            iterations += out.iterations
+            xi, zeta = out.xi, out.zeta
+            values = problem.values(xi)
+            ok, message = out.converged, out.message
+            if bracket is None:
+                break
+            lo, hi = problem.lower["latency"], problem.upper["latency"]
+            edge = 0.02 * (hi - lo)
+            at_lo = values["latency"] - lo < edge and lo > lat_def.lower
+            at_hi = hi - values["latency"] < edge and hi < lat_def.upper
+            if not (at_lo or at_hi):
+                break
+            bracket = bracket_around(values["latency"])
+        if loss is None and robust:
+            r = scipy_fit.residuals(problem, xi, zeta).reshape(windows.n, -1, 2) * sigma
+            m = np.repeat(windows.mask[..., None], 2, axis=-1)
+            sigma = np.array([max(1.4826 * np.median(np.abs(r[..., c][m[..., c]])), 1e-5) for c in range(2)])
+
+    # uncertainty and identifiability over every unknown (the scale anchor included), from
+    # the numpy realisation's Jacobian at the optimum, whichever solver found it
+    states = problem.states(zeta, values)
+    if not analyse_fit:
+        ident = Identifiability({n: None for n in free_all}, {n: True for n in free_all}, np.zeros(0), (),
+                                np.zeros((0, 0)), float("nan"), 0)
+        result = FitResult(FitStatus.CONVERGED if ok else FitStatus.FAILED,
+                           _estimates(cat, problem, values, ident, user_fixed, meta_fixed, eff), tuple(eff),
+                           Rmse(math.nan, math.nan), None, tuple(sorted({ep.source for ep in episodes})), solver,
+                           time.perf_counter() - t_start, iterations, notes=tuple(notes), window_s=window_s,
+                           track_half_length=track_half_length(episodes))
+        return FitOutcome(result, problem, xi, states, ident, values)
+    full = build_problem(cat, windows, effects=eff, start=cat.params(values), free=free_all, guess=guess,
+                         sigma=sigma, latency_bracket=bracket, loss_scale=problem.loss_scale)
+    xi_full = full.xi_of(values)
+    zeta_full = full.zeta_of(states, values)
+    resid, jac_p, jac_s = scipy_fit.jacobian_blocks(full, xi_full, zeta_full)
+    ident = analyse(full, resid, jac_p, jac_s, values)
+    problem, xi = full, xi_full
+    active = cat.active(eff)
+    # metrics use the scoring protocol of compare/diagnose (initial state estimated from
+    # each window's first frames, then open loop), so train and held-out compare
+    train_rmse = Rmse(*window_errors(windows, values, active).rmse())
+    heldout_rmse = None
+    if heldout:
+        hw = make_windows(heldout, window_s=window_s, n_sub=windows.n_sub)
+        heldout_rmse = Rmse(*window_errors(hw, values, active).rmse())
+    params = _estimates(cat, problem, values, ident, user_fixed, meta_fixed, eff)
+    if any(not p.identifiable and not p.fixed for p in params):
+        names = [p.name for p in params if not p.identifiable and not p.fixed]
+        notes.append("not identifiable from these logs: " + ", ".join(names))
+    ratios = _ratios(problem, ident, xi, eff)
+    status = FitStatus.CONVERGED if ok and "Acceptable" not in message else (
+        FitStatus.ACCEPTABLE if ok else (FitStatus.MAX_ITERATIONS if "Maximum" in message or "max" in message.lower()
+                                         else FitStatus.FAILED))
+    if not ok:
+        notes.append(f"solver stopped without converging: {message}")
+    result = FitResult(
+        status=status, params=params, effects=tuple(eff), train_rmse=train_rmse, heldout_rmse=heldout_rmse,
+        logs=tuple(sorted({ep.source for ep in episodes})), solver=f"{solver}", seconds=time.perf_counter() - t_start,
+        iterations=iterations, ratios=ratios, notes=tuple(notes),
+        heldout_logs=tuple(sorted({ep.source for ep in heldout})), window_s=window_s,
+        track_half_length=track_half_length(episodes),
+    )
+    return FitOutcome(result, problem, xi, states, ident, values)
+
+
+def _estimates(cat, problem: FitProblem, values, ident: Identifiability, user_fixed, meta_fixed, eff):
+    out = []
+    for d in cat.parameters:
+        v = float(values[d.name])
+        if d.effect is not None and d.effect not in eff:
+            out.append(ParamEstimate(d.name, d.unit, v, None, False, True, False, d.lower, d.upper, "effect off",
+                                     f"effect {d.effect} not modelled"))
+            continue
+        if d.name in user_fixed or d.name in meta_fixed:
+            src = "fixed (--fix)" if d.name in user_fixed else "fixed (rig metadata)"
+            out.append(ParamEstimate(d.name, d.unit, v, None, True, True, False, d.lower, d.upper, src))
+            continue
+        lo, hi = problem.lower[d.name], problem.upper[d.name]
+        span = hi - lo
+        tol = min(1e-3 * span, 1e-3 * max(d.scale, abs(v)))
+        at_bound = bool(span > 0 and (v - lo <= tol or hi - v <= tol))
+        ok = ident.identifiable.get(d.name, False)
+        note = "" if ok else "not identifiable: see ratios and notes"
+        out.append(ParamEstimate(d.name, d.unit, v, ident.std.get(d.name), ok, False, at_bound, d.lower, d.upper,
+                                 "fit", note))
+    return tuple(out)
+
+
+RATIO_DEFS = (
+    ("force_max/mass_total", "m/s^2", lambda v: v["force_max"] / (v["mass_cart"] + v["mass_pole"]), None),
+    ("mass_pole/mass_total", "1", lambda v: v["mass_pole"] / (v["mass_cart"] + v["mass_pole"]), None),
+    ("cart_viscous/mass_total", "1/s", lambda v: v["cart_viscous"] / (v["mass_cart"] + v["mass_pole"]),
+     "cart_viscous"),
+    ("cart_coulomb/mass_total", "m/s^2", lambda v: v["cart_coulomb"] / (v["mass_cart"] + v["mass_pole"]),
+     "cart_coulomb"),
+    ("pivot_damping/mass_pole", "m^2/s", lambda v: v["pivot_damping"] / v["mass_pole"], "pivot_damping"),
+)
+
+
+def _ratios(problem: FitProblem, ident: Identifiability, xi, eff) -> tuple[RatioEstimate, ...]:
+    out = []
+    vals = problem.values(xi)
+    for name, unit, fn, effect in RATIO_DEFS:
+        if effect is not None and effect not in eff:
+            continue
+        out.append(RatioEstimate(name, unit, float(fn(vals)), delta_std(problem, ident, xi, fn)))
+    return tuple(out)
+
+
+# --- the command ----------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class FitConfig:
+    """Resolved options of ``s2r-sysid fit``."""
+
+    logs: tuple[str, ...]
+    effects: str = "all"
+    fix: tuple[tuple[str, float], ...] = ()
+    solver: str = "casadi"
+    heldout: tuple[str, ...] = ()
+    out: str | None = None
+    seed: int = 0
+    window_s: float = 0.5
+    max_iter: int = 100
+    threads: int = 2
+
+
+def read_episodes(paths: Sequence[str]) -> list[Episode]:
+    from s2r_sysid.logio.reader import read_log
+
+    episodes = []
+    for p in paths:
+        log = read_log(p)
+        for w in log.warnings:
+            print(f"s2r-sysid: warning: {w}", file=sys.stderr)
+        episodes.extend(log.episodes)
+    return episodes
+
+
+def run_fit(config: FitConfig, *, progress=sys.stderr, stdout=None) -> FitResult:
+    """Read the logs, fit, write ``identified.json`` + ``cartpole.identified.xml``."""
+    stdout = stdout if stdout is not None else sys.stdout
+    from s2r_sysid.cli.common import default_run_dir, write_config
+    from s2r_sysid.sim.mujoco_model import save_model
+
+    out_dir = Path(config.out) if config.out else default_run_dir("fit")
+    episodes = read_episodes(config.logs)
+    heldout = read_episodes(config.heldout) if config.heldout else []
+    outcome = fit_episodes(episodes, effects=config.effects, fixed=dict(config.fix), solver=config.solver,
+                           window_s=config.window_s, heldout=heldout, max_iter=config.max_iter,
+                           threads=config.threads, seed=config.seed, progress=progress)
+    result = outcome.result
+    cat = default_catalogue()
+    out_dir.mkdir(parents=True, exist_ok=True)
+    save_model(out_dir / "cartpole.identified.xml", result.parameter_set(cat),
+               track_half_length=result.track_half_length)
+    result.write(out_dir / "identified.json")
+    write_config(out_dir / "fit.config.json", config, command="fit")
+    stdout.write(format_table(result) + "\n")
+    stdout.write(f"wrote {out_dir / 'identified.json'} and {out_dir / 'cartpole.identified.xml'}\n")
+    return result
+
+
+def _fmt(v: float) -> str:
+    return f"{v:.4g}"
+
+
+def format_table(result: FitResult) -> str:
+    """The parameter table: value +- std, bounds, flags; then ratios, metrics, notes."""
+    lines = [f"fit: {result.status.value}, solver {result.solver}, {result.iterations} iterations, "
+             f"{result.seconds:.1f} s, effects: {', '.join(result.effects) or 'none'}",
+             f"{'parameter':15s} {'value':>22s}  {'unit':9s} {'bounds':>19s}  flags"]
+    for p in result.params:
+        if p.source == "effect off":
+            continue
+        if not p.identifiable and not p.fixed:
+            val = "not identifiable"
+        elif p.std is not None:
+            val = f"{_fmt(p.value)} +- {p.std:.2g}"
+        else:
+            val = _fmt(p.value)
+        flags = []
+        if p.fixed:
+            flags.append(p.source)
+        if p.at_bound:
+            flags.append("AT BOUND")
+        lines.append(f"{p.name:15s} {val:>22s}  {p.unit:9s} {'[' + _fmt(p.lower) + ', ' + _fmt(p.upper) + ']':>19s}"
+                     f"  {' '.join(flags)}")
+    if result.ratios:
+        lines.append("identifiable combinations:")
+        for r in result.ratios:
+            sd = f" +- {r.std:.2g}" if r.std is not None else ""
+            lines.append(f"  {r.name:25s} {_fmt(r.value)}{sd} {r.unit}")
+    lines.append(f"train RMSE (open loop, {result.window_s:g} s windows): x {result.train_rmse.x * 1000:.2f} mm, "
+                 f"theta {result.train_rmse.theta * 1000:.2f} mrad")
+    if result.heldout_rmse is not None:
+        lines.append(f"held-out RMSE: x {result.heldout_rmse.x * 1000:.2f} mm, "
+                     f"theta {result.heldout_rmse.theta * 1000:.2f} mrad")
+    for n in result.notes:
+        lines.append(f"note: {n}")
+    return "\n".join(lines)

@@ -1,0 +1,232 @@
+"""Open-loop windows cut from episodes: the unit of fitting and of scoring.
+
+A free-running inverted pendulum diverges over long horizons, so every fit and every
+sim-vs-real score works on short windows of ``M`` measurement intervals (about 0.2-1 s):
+each window starts from its own initial state and is simulated open loop under the logged
+commands. Between two measurements the simulators take ``S`` RK4 substeps of equal
+length (at most ``h_max`` s), so the measurement times themselves, jitter included, are
+the nodes where model and data meet.
+
+All arrays are numpy; shapes use ``N`` windows, ``M`` intervals, ``S`` substeps.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from s2r_sysid.effects.base import Effect
+from s2r_sysid.errors import S2RError
+from s2r_sysid.logio.episode import Episode
+from s2r_sysid.sim import analytic
+from s2r_sysid.sim.commands import CommandSignal
+from s2r_sysid.sim.ops import NUMPY
+
+#: Motor warm-up before each window (s) and its step (s): the motor state at a window's
+#: start follows from the commands before it, not from a free variable.
+WARMUP_S = 0.25
+WARMUP_STEP = 0.01
+
+
+@dataclass(frozen=True)
+class WindowSet:
+    """``N`` windows of ``n_intervals`` measurement intervals each."""
+
+    episodes: tuple[Episode, ...]
+    episode: np.ndarray  # (N,) index into episodes
+    start: np.ndarray  # (N,) index of the first node in the episode's measurements
+    n_intervals: int  # M
+    n_sub: int  # S
+    t: np.ndarray  # (N, M+1) node times, s since episode start
+    y: np.ndarray  # (N, M+1, 2) measured x m, theta rad (unwrapped per episode)
+    mask: np.ndarray = field(repr=False)  # (N, M+1) True where a node has a finite measurement
+
+    @property
+    def n(self) -> int:
+        return int(self.episode.size)
+
+    @property
+    def h(self) -> np.ndarray:
+        """(N, M) RK4 substep length in each interval, s."""
+        return np.diff(self.t, axis=1) / self.n_sub
+
+    @property
+    def substep_starts(self) -> np.ndarray:
+        """(N, M, S) start time of every substep, s since episode start."""
+        return self.t[:, :-1, None] + self.h[..., None] * np.arange(self.n_sub)
+
+    @property
+    def duration(self) -> float:
+        """Total time covered by the windows, s."""
+        return float(np.sum(self.t[:, -1] - self.t[:, 0]))
+
+    def subset(self, idx) -> WindowSet:
+        idx = np.asarray(idx)
+        return WindowSet(self.episodes, self.episode[idx], self.start[idx], self.n_intervals,
+                         self.n_sub, self.t[idx], self.y[idx], self.mask[idx])
+
+    @staticmethod
+    def concat(sets: Sequence[WindowSet]) -> WindowSet:
+        """Windows of several sets (same ``n_intervals`` and ``n_sub``) as one set."""
+        sets = list(sets)
+        if not sets:
+            raise S2RError("no window sets to join")
+        m, s = sets[0].n_intervals, sets[0].n_sub
+        for w in sets:
+            if (w.n_intervals, w.n_sub) != (m, s):
+                raise S2RError("window sets of different shapes cannot be joined")
+        episodes, eps = [], []
+        for w in sets:
+            eps.append(w.episode + len(episodes))
+            episodes.extend(w.episodes)
+        return WindowSet(tuple(episodes), np.concatenate(eps), np.concatenate([w.start for w in sets]), m, s,
+                         np.concatenate([w.t for w in sets]), np.concatenate([w.y for w in sets]),
+                         np.concatenate([w.mask for w in sets]))
+
+    def head(self, k: int) -> WindowSet:
+        """The same windows cut to their first ``k`` intervals."""
+        k = int(min(max(1, k), self.n_intervals))
+        return WindowSet(self.episodes, self.episode, self.start, k, self.n_sub,
+                         self.t[:, :k + 1], self.y[:, :k + 1], self.mask[:, :k + 1])
+
+    def signals(self, p, effects: Sequence[Effect]) -> list[CommandSignal]:
+        """Each episode's command signal after the active command maps (deadband...)."""
+        out = []
+        for ep in self.episodes:
+            u = np.asarray(analytic.command_map(NUMPY, np.asarray(ep.u, float), p, effects), float)
+            out.append(CommandSignal(ep.t_cmd, u))
+        return out
+
+    def mean_commands(self, p, effects: Sequence[Effect]) -> np.ndarray:
+        """(N, M, S) mean effective command over every substep (delayed, mapped)."""
+        delay = float(p["latency"]) if analytic.has_latency(effects) else 0.0
+        a = self.substep_starts
+        b = a + self.h[..., None]
+        out = np.empty_like(a)
+        for e, sig in enumerate(self.signals(p, effects)):
+            sel = self.episode == e
+            if np.any(sel):
+                out[sel] = sig.mean_delayed(a[sel], b[sel], delay)
+        return out
+
+    def warmup_starts(self) -> np.ndarray:
+        """(N, W) start times of the motor warm-up steps before each window, s."""
+        n_w = int(round(WARMUP_S / WARMUP_STEP))
+        return self.t[:, :1] - WARMUP_STEP * np.arange(n_w, 0, -1)
+
+    def warmup_force(self, p, effects: Sequence[Effect]) -> np.ndarray | None:
+        """(N,) motor force at each window start, N (``None`` without motor lag)."""
+        if not analytic.has_motor_state(effects):
+            return None
+        delay = float(p["latency"]) if analytic.has_latency(effects) else 0.0
+        a = self.warmup_starts()
+        u = np.empty_like(a)
+        for e, sig in enumerate(self.signals(p, effects)):
+            sel = self.episode == e
+            if np.any(sel):
+                u[sel] = sig.mean_delayed(a[sel], a[sel] + WARMUP_STEP, delay)
+        return analytic.warmup_force(NUMPY, p, [u[:, w] for w in range(u.shape[1])], WARMUP_STEP)
+
+    def initial_guess(self, *, half_width: int = 3) -> np.ndarray:
+        """(N, 4) initial states from a local quadratic fit of the measurements around each
+        window start (x m, x_dot m/s, theta rad, theta_dot rad/s)."""
+        out = np.zeros((self.n, 4))
+        for e, ep in enumerate(self.episodes):
+            sel = np.flatnonzero(self.episode == e)
+            if sel.size == 0:
+                continue
+            tm = np.asarray(ep.t_meas, float)
+            ys = (np.asarray(ep.x, float), ep.theta_unwrapped)
+            for w in sel:
+                k = int(self.start[w])
+                lo, hi = max(0, k - half_width), min(tm.size, k + half_width + 1)
+                tt = tm[lo:hi] - tm[k]
+                for c, (col, dcol) in enumerate(((0, 1), (2, 3))):
+                    v = ys[c][lo:hi]
+                    ok = np.isfinite(v)
+                    if ok.sum() >= 3:
+                        coef = np.polyfit(tt[ok], v[ok], 2)
+                        out[w, col], out[w, dcol] = coef[2], coef[1]
+                    else:
+                        out[w, col], out[w, dcol] = self.y[w, 0, c], 0.0
+        return out
+
+
+def frame_statistics(episodes: Sequence[Episode]) -> tuple[float, float]:
+    """Pooled median and 95th percentile of the measurement intervals, s."""
+    d = np.concatenate([np.diff(np.asarray(ep.t_meas, float)) for ep in episodes if ep.t_meas.size > 1]
+                       or [np.array([])])
+    d = d[d > 0]
+    if d.size == 0:
+        raise S2RError("the logs hold no two measurements in a row: nothing to fit")
+    return float(np.median(d)), float(np.percentile(d, 95))
+
+
+def make_windows(episodes: Sequence[Episode], *, window_s: float = 0.5, stride_s: float | None = None,
+                 h_max: float = 0.01, gap_factor: float = 2.5, n_intervals: int | None = None,
+                 n_sub: int | None = None) -> WindowSet:
+    """Cut episodes into windows of about ``window_s`` s (``n_intervals`` overrides).
+
+    Windows never span a gap longer than ``gap_factor`` median frame periods, and start
+    every ``stride_s`` s (default: back to back, so no sample is in two windows).
+    """
+    if not episodes:
+        raise S2RError("no episodes to cut into windows")
+    if not (0.0 < window_s <= 10.0):
+        raise S2RError(f"window_s = {window_s!r} s is outside (0, 10] s")
+    period, p95 = frame_statistics(episodes)
+    m = int(n_intervals) if n_intervals is not None else max(3, int(round(window_s / period)))
+    s = int(n_sub) if n_sub is not None else max(1, int(np.ceil(min(p95, gap_factor * period) / h_max - 1e-9)))
+    stride = m if stride_s is None else max(1, int(round(stride_s / period)))
+    eps, starts, ts, ys, masks = [], [], [], [], []
+    for e, ep in enumerate(episodes):
+        tm = np.asarray(ep.t_meas, float)
+        if tm.size < m + 1:
+            continue
+        y = np.stack([np.asarray(ep.x, float), ep.theta_unwrapped], axis=-1)
+        d = np.diff(tm)
+        bad = (d <= 0) | (d > gap_factor * period)
+        # cumulative count of bad intervals -> O(1) check per window
+        cbad = np.concatenate([[0], np.cumsum(bad)])
+        k = 0
+        while k + m < tm.size:
+            if cbad[k + m] - cbad[k] > 0:
+                k += 1
+                continue
+            mask = np.all(np.isfinite(y[k:k + m + 1]), axis=-1)
+            if mask[0] and mask.sum() >= max(3, (m + 1) // 2):
+                eps.append(e)
+                starts.append(k)
+                ts.append(tm[k:k + m + 1])
+                ys.append(np.where(np.isfinite(y[k:k + m + 1]), y[k:k + m + 1], 0.0))
+                masks.append(mask)
+            k += stride
+    if not eps:
+        raise S2RError(
+            f"no window of {m} frames (~{m * period:.2f} s) fits in the data: episodes are too short or gappy"
+        )
+    return WindowSet(tuple(episodes), np.array(eps), np.array(starts), m, s, np.array(ts),
+                     np.array(ys), np.array(masks))
+
+
+def simulate(windows: WindowSet, p, effects: Sequence[Effect], states0: np.ndarray, *,
+             gravity: float = analytic.GRAVITY) -> np.ndarray:
+    """(N, M+1, 4) true states at the nodes, open loop from ``states0`` (N, 4)."""
+    u = windows.mean_commands(p, effects)
+    h = windows.h
+    force0 = windows.warmup_force(p, effects)
+    nodes = analytic.integrate(
+        NUMPY, p, effects, tuple(states0.T), n_intervals=windows.n_intervals, n_sub=windows.n_sub,
+        h=lambda i: h[:, i], u_sub=lambda i, j: u[:, i, j], force0=force0, gravity=gravity,
+    )
+    return np.stack([np.stack(s, axis=-1) for s in nodes], axis=1)
+
+
+def predict(windows: WindowSet, p, effects: Sequence[Effect], states0: np.ndarray, *,
+            gravity: float = analytic.GRAVITY) -> np.ndarray:
+    """(N, M+1, 2) what the sensors would report (x m, theta rad) at the nodes."""
+    states = simulate(windows, p, effects, states0, gravity=gravity)
+    xm, thm = analytic.measure(NUMPY, states[..., 0], states[..., 2], windows.t, p, effects)
+    return np.stack([xm, thm], axis=-1)

@@ -1,0 +1,497 @@
+"""``s2r-sysid log import``: CSV recordings to ``s2r-log/1`` logs, one MCAP per CSV.
+
+``--map time=COL,x=COL,theta=COL,u=COL`` names the columns (optional ``x_dot=COL``,
+``theta_dot=COL``; any other ``NAME=COL`` becomes a raw measurement field). Each value
+becomes ``sign * scale * raw + offset`` (``--sign theta=-1``, ``--scale x=0.001``,
+``--offset theta=3.14159``), in SI units and the project's conventions. Each row is one
+frame: the measurement and the command ``u`` (the command computed for that frame) are
+both logged at the row's time. Lines starting with ``#`` are comments.
+
+The importer checks the mapping against physics and reports when the data contradict it
+(``check_signs``):
+
+* cart: the differenced acceleration regressed on ``u`` (and velocity) must have a
+  positive ``u`` coefficient: the cart accelerates the way ``u`` pushes;
+* pole: the angular acceleration regressed on ``sin(theta)``, ``x_ddot cos(theta)`` and
+  ``theta_dot``: for theta = 0 upright and positive toward +x the rigid-body equation
+  ``theta_ddot = (3 / 2L) (g sin(theta) - x_ddot cos(theta))`` needs a negative
+  ``x_ddot cos(theta)`` coefficient (else theta's sign is flipped) and a positive
+  ``sin(theta)`` one (else theta = 0 is hanging, not upright).
+
+``--preset ini`` maps the real INI Zurich recordings (``../shared/data/ini-cartpole``):
+time, position, angle, Q, with ``angle`` (and ``angleD``) sign-flipped, as established
+by that check on the data, and the rig metadata known for that rig.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import math
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from types import MappingProxyType
+
+import numpy as np
+
+from s2r_sysid.errors import S2RError
+from s2r_sysid.logio.writer import LogWriter, check_rig
+
+REQUIRED = ("time", "x", "theta", "u")
+OPTIONAL = ("x_dot", "theta_dot")
+
+#: Verdicts of a sign check.
+OK, CONTRADICTS, INCONCLUSIVE = "ok", "contradicts", "inconclusive"
+#: |t statistic| needed to call a regression coefficient's sign.
+T_SIGNIFICANT = 3.0
+
+
+@dataclass(frozen=True)
+class ImportPreset:
+    """Column mapping, signs, scales, offsets and rig metadata for a known CSV source."""
+
+    name: str
+    description: str
+    mapping: Mapping[str, str]
+    signs: Mapping[str, float] = field(default_factory=dict)
+    scales: Mapping[str, float] = field(default_factory=dict)
+    offsets: Mapping[str, float] = field(default_factory=dict)
+    rig: Mapping[str, str] = field(default_factory=dict)
+
+
+INI = ImportPreset(
+    name="ini",
+    description="INI Zurich physical cart-pole recordings (SensorsINI/CartPoleSimulation, MIT)",
+    mapping=MappingProxyType({
+        "time": "time", "x": "position", "theta": "angle", "u": "Q",
+        "x_dot": "positionD", "theta_dot": "angleD", "target_position": "target_position",
+    }),
+    # positive `angle` leans the pole toward -x when Q > 0 pushes toward +x (sign check)
+    signs=MappingProxyType({"theta": -1.0, "theta_dot": -1.0}),
+    rig=MappingProxyType({
+        "track_half_length_m": "0.22",
+        "control_period_s": "0.02",
+        "rig": "INI Zurich physical cart-pole (Sensors Group, Institute of Neuroinformatics, UZH-ETH Zurich)",
+        "source": "SensorsINI/CartPoleSimulation commit 29631817d188, "
+                  "SI_Toolkit_ApplicationSpecificFiles/Experiments/PhysicalData-1/Recordings V1",
+        "license": "MIT (Copyright (c) 2020 Sensors Group, Inst. of Neuroinformatics, UZH-ETH Zurich)",
+        "sensing": "pole angle by potentiometer; cart position from the belt drive",
+        "usable_track_length_m": "0.44",
+        # the authors' hand-tuned simulator values: not measurements, so not contract keys
+        "ini_hand_tuned_mass_cart_kg": "0.23",
+        "ini_hand_tuned_mass_pole_kg": "0.087",
+        "ini_hand_tuned_pole_length_m": "0.395",
+        "ini_hand_tuned_force_max_n": "6.21",
+        "ini_hand_tuned_cart_viscous_n_s_per_m": "6.34",
+        "ini_hand_tuned_pole_friction": "0.00025",
+        "ini_hand_tuned_note": "values of the authors' simulator config (CartPole_config_savefile.yml), "
+                               "hand-tuned, not measured; pole_length is the full length (their L = 0.395/2)",
+    }),
+)
+
+PRESETS: Mapping[str, ImportPreset] = MappingProxyType({INI.name: INI})
+
+
+def get_import_preset(name: str) -> ImportPreset:
+    try:
+        return PRESETS[name]
+    except KeyError:
+        raise S2RError(f"--preset {name!r}: unknown import preset; known: {', '.join(PRESETS)}") from None
+
+
+@dataclass(frozen=True)
+class ImportConfig:
+    """Options of ``s2r-sysid log import`` (see the module docstring)."""
+
+    csvs: tuple[Path, ...]
+    out: Path
+    mapping: Mapping[str, str] = field(default_factory=dict)
+    signs: Mapping[str, float] = field(default_factory=dict)
+    scales: Mapping[str, float] = field(default_factory=dict)
+    offsets: Mapping[str, float] = field(default_factory=dict)
+    rig: Mapping[str, str] = field(default_factory=dict)
+    preset: str | None = None
+    check_signs: bool = True
+    delimiter: str = ","
+
+    def __post_init__(self):
+        object.__setattr__(self, "csvs", tuple(Path(p) for p in self.csvs))
+        object.__setattr__(self, "out", Path(self.out))
+        for name in ("mapping", "signs", "scales", "offsets", "rig"):
+            object.__setattr__(self, name, dict(getattr(self, name)))
+        if len(self.delimiter) != 1:
+            raise S2RError(f"--delimiter {self.delimiter!r}: must be one character")
+
+    def resolved(self) -> ImportConfig:
+        """This config with the preset's mapping, signs, scales, offsets and rig merged
+        under the explicit options (explicit ones win)."""
+        if self.preset is None:
+            return self
+        p = get_import_preset(self.preset)
+        merge = {}
+        for name in ("mapping", "signs", "scales", "offsets", "rig"):
+            d = dict(getattr(p, name))
+            d.update(getattr(self, name))
+            merge[name] = d
+        return ImportConfig(csvs=self.csvs, out=self.out, preset=self.preset,
+                            check_signs=self.check_signs, delimiter=self.delimiter, **merge)
+
+    def validate(self) -> None:
+        """One-line errors for an incomplete or inconsistent mapping."""
+        missing = [k for k in REQUIRED if k not in self.mapping]
+        if missing:
+            raise S2RError(f"--map needs {', '.join(f'{k}=COLUMN' for k in missing)} "
+                           f"(or --preset {', '.join(PRESETS)})")
+        for k, col in self.mapping.items():
+            if not k.isidentifier():
+                raise S2RError(f"--map {k}={col}: field name {k!r} must be an identifier")
+            if not col:
+                raise S2RError(f"--map {k}=: empty column name")
+        for what, d in (("--sign", self.signs), ("--scale", self.scales), ("--offset", self.offsets)):
+            for k, v in d.items():
+                if k not in self.mapping:
+                    raise S2RError(f"{what} {k}={v:g}: {k!r} is not mapped; mapped: {', '.join(self.mapping)}")
+                if not math.isfinite(v):
+                    raise S2RError(f"{what} {k}={v!r}: must be a finite number")
+        for k, v in self.signs.items():
+            if v not in (-1.0, 1.0):
+                raise S2RError(f"--sign {k}={v:g}: must be 1 or -1")
+            if k == "time":
+                raise S2RError("--sign time=-1: time cannot be reversed")
+        for k, v in self.scales.items():
+            if v == 0 or (k == "time" and v < 0):
+                raise S2RError(f"--scale {k}={v:g}: must be {'> 0' if k == 'time' else 'non-zero'}")
+        check_rig(self.rig, source="--rig")
+
+
+@dataclass(frozen=True)
+class SignCheck:
+    """One physics check of the sign conventions."""
+
+    quantity: str
+    test: str
+    coefficient: float
+    t_stat: float
+    expected: str
+    verdict: str
+    message: str
+
+
+@dataclass(frozen=True)
+class ImportResult:
+    """One converted CSV."""
+
+    source: Path
+    out: Path
+    rows: int
+    duration_s: float
+    checks: tuple[SignCheck, ...]
+    warnings: tuple[str, ...]
+
+    @property
+    def contradicted(self) -> tuple[SignCheck, ...]:
+        return tuple(c for c in self.checks if c.verdict == CONTRADICTS)
+
+
+# --- CSV ----------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Table:
+    """Mapped, converted columns of one CSV (SI units, project conventions)."""
+
+    path: Path
+    columns: Mapping[str, np.ndarray]
+    lines: np.ndarray  # file line number of each row
+
+
+def read_csv(path: Path, config: ImportConfig) -> Table:
+    """Read the mapped columns of ``path``; one-line errors name file, column, row, value."""
+    try:
+        text = path.read_text(encoding="utf-8-sig")
+    except FileNotFoundError:
+        raise S2RError(f"{path}: CSV file not found") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise S2RError(f"{path}: cannot read as UTF-8 text: {exc}") from None
+    numbered = [(i + 1, line) for i, line in enumerate(text.splitlines())
+                if line.strip() and not line.lstrip().startswith("#")]
+    if not numbered:
+        raise S2RError(f"{path}: no header line (only comments or empty)")
+    reader = csv.reader(io.StringIO("\n".join(line for _, line in numbered)), delimiter=config.delimiter)
+    rows = list(reader)
+    header = [h.strip() for h in rows[0]]
+    index = {}
+    for name, col in config.mapping.items():
+        if col not in header:
+            raise S2RError(f"{path}: column {col!r} (for {name}) is not in the header; "
+                           f"columns: {', '.join(header)}")
+        index[name] = header.index(col)
+    data = rows[1:]
+    lines = np.array([n for n, _ in numbered[1:]], dtype=int)
+    n = len(data)
+    if n == 0:
+        raise S2RError(f"{path}: no data rows after the header")
+    cols: dict[str, np.ndarray] = {}
+    for name, j in index.items():
+        col = config.mapping[name]
+        out = np.empty(n)
+        for r, row in enumerate(data):
+            if j >= len(row):
+                raise S2RError(f"{path}: row {r + 1} (line {lines[r]}) has {len(row)} fields, "
+                               f"no column {col!r}")
+            s = row[j].strip()
+            if s == "" and name not in REQUIRED:
+                out[r] = math.nan
+                continue
+            try:
+                v = float(s)
+            except ValueError:
+                raise S2RError(f"{path}: row {r + 1} (line {lines[r]}), column {col!r}: "
+                               f"value {s!r} is not a number") from None
+            if not math.isfinite(v) and name in REQUIRED:
+                raise S2RError(f"{path}: row {r + 1} (line {lines[r]}), column {col!r}: "
+                               f"value {s!r} is not finite")
+            out[r] = v
+        sign = config.signs.get(name, 1.0)
+        scale = config.scales.get(name, 1.0)
+        offset = config.offsets.get(name, 0.0)
+        cols[name] = sign * scale * out + offset
+    t = cols["time"]
+    if np.any(t < 0):
+        r = int(np.argmax(t < 0))
+        raise S2RError(f"{path}: row {r + 1} (line {lines[r]}), column {config.mapping['time']!r}: "
+                       f"time {t[r]:g} s is negative; shift it with --offset time=SECONDS")
+    return Table(path=path, columns=MappingProxyType(cols), lines=lines)
+
+
+# --- physics sign checks -----------------------------------------------------------------
+
+
+def _ols(X: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
+    """Least squares: coefficients, their t statistics, R^2."""
+    ok = np.isfinite(y) & np.all(np.isfinite(X), axis=1)
+    X, y = X[ok], y[ok]
+    n, k = X.shape
+    if n <= k + 2:
+        return np.zeros(k), np.zeros(k), 0.0
+    coef, *_ = np.linalg.lstsq(X, y, rcond=None)
+    r = y - X @ coef
+    dof = max(n - k, 1)
+    s2 = float(r @ r) / dof
+    try:
+        cov = s2 * np.linalg.inv(X.T @ X)
+        se = np.sqrt(np.maximum(np.diag(cov), 1e-300))
+    except np.linalg.LinAlgError:
+        return coef, np.zeros(k), 0.0
+    var = float(np.var(y))
+    r2 = 1.0 - float(np.var(r)) / var if var > 0 else 0.0
+    return coef, coef / se, r2
+
+
+def _derivatives(t, v):
+    """Central first and second differences on a non-uniform grid, at samples 1..n-2."""
+    dt = np.diff(t)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        d1 = np.diff(v) / dt
+        vel = (v[2:] - v[:-2]) / (t[2:] - t[:-2])
+        acc = np.diff(d1) / (0.5 * (dt[1:] + dt[:-1]))
+    return vel, acc
+
+
+def _verdict(coef, tstat, want_positive: bool) -> str:
+    if abs(tstat) < T_SIGNIFICANT:
+        return INCONCLUSIVE
+    return OK if (coef > 0) == want_positive else CONTRADICTS
+
+
+def check_signs(t: np.ndarray, x: np.ndarray, theta: np.ndarray, u: np.ndarray,
+                *, max_lag: int = 3) -> tuple[SignCheck, ...]:
+    """Physics checks of the sign conventions of one recording (see the module docstring).
+
+    Splits on non-increasing time; the command lag (0..``max_lag`` frames) that explains
+    the cart acceleration best is used for the cart check."""
+    t = np.asarray(t, float)
+    order_ok = np.all(np.diff(t) > 0)
+    if not order_ok:
+        keep = np.concatenate([[True], np.diff(t) > 0])
+        t, x, theta, u = t[keep], x[keep], theta[keep], u[keep]
+    th = np.unwrap(theta)
+    n = t.size
+    checks = []
+    if n < 10:
+        msg = f"only {n} frames: too few to check the signs"
+        return (SignCheck("x", "cart accelerates with u", 0.0, 0.0, "> 0", INCONCLUSIVE, msg),)
+    vx, ax = _derivatives(t, x)
+    vth, ath = _derivatives(t, th)
+    best = None
+    for lag in range(0, max_lag + 1):
+        idx = np.arange(1, n - 1)
+        src = idx - lag
+        ok = src >= 0
+        X = np.c_[u[src[ok]], vx[ok], np.ones(ok.sum())]
+        coef, ts, r2 = _ols(X, ax[ok])
+        if best is None or r2 > best[3]:
+            best = (lag, coef[0], ts[0], r2)
+    lag, c, ts, r2 = best
+    v = _verdict(c, ts, True)
+    # pole: theta_ddot = a sin(theta) + b x_ddot cos(theta) + c theta_dot + d
+    s, cth = np.sin(th[1:-1]), np.cos(th[1:-1])
+    X = np.c_[s, ax * cth, vth, np.ones(s.size)]
+    coef, tsv, r2 = _ols(X, ath)
+    g_c, g_t = float(coef[0]), float(tsv[0])
+    k_c, k_t = float(coef[1]), float(tsv[1])
+    vk = _verdict(k_c, k_t, False)
+    # theta's sign is defined relative to +x: a flipped x fails both checks
+    if v == OK:
+        msg = f"cart accelerates the way u pushes (coefficient {c:.3g} m/s^2 per unit u, t = {ts:.1f}, lag {lag} frames)"
+    elif v == CONTRADICTS:
+        fix = ("try --sign x=-1 (and x_dot): theta then agrees too" if vk == CONTRADICTS else
+               "try flipping u (--sign u=-1), or both x and theta")
+        msg = (f"cart accelerates AGAINST u (coefficient {c:.3g} m/s^2 per unit u, t = {ts:.1f}): "
+               f"x or u has the wrong sign; {fix}")
+    else:
+        msg = f"cart acceleration vs u inconclusive (t = {ts:.1f}); u may not vary enough"
+    checks.append(SignCheck("x", "cart acceleration ~ u", float(c), float(ts), "> 0", v, msg))
+    if vk == OK:
+        msg = (f"pole tips against the cart's acceleration, as theta > 0 toward +x requires "
+               f"(x_ddot cos(theta) coefficient {k_c:.3g} 1/m, t = {k_t:.1f})")
+    elif vk == CONTRADICTS:
+        vg0 = _verdict(g_c, g_t, True)
+        if vg0 == CONTRADICTS:
+            fix = "theta = 0 looks like hanging (see the gravity check)"
+        elif v == CONTRADICTS:
+            fix = "flip x (see the x check)"
+        else:
+            fix = "try --sign theta=-1 (and theta_dot)"
+        msg = (f"theta sign contradicts x: the pole tips WITH the cart's acceleration "
+               f"(x_ddot cos(theta) coefficient {k_c:.3g} 1/m, t = {k_t:.1f}); {fix}")
+    else:
+        msg = f"theta vs cart acceleration inconclusive (t = {k_t:.1f})"
+    checks.append(SignCheck("theta", "theta_ddot ~ -x_ddot cos(theta)", k_c, k_t, "< 0", vk, msg))
+    vg = _verdict(g_c, g_t, True)
+    if vg == OK:
+        length = 3 * 9.81 / (2 * g_c) if g_c > 0 else math.nan
+        msg = (f"gravity term has the upright sign (sin(theta) coefficient {g_c:.3g} 1/s^2, t = {g_t:.1f}; "
+               f"a uniform pole of about {length:.3g} m)")
+    elif vg == CONTRADICTS:
+        fix = ("try --offset theta=3.141592653589793" if vk != OK else
+               "try --offset theta=3.141592653589793 and --sign theta=-1 (the coupling term then agrees too)")
+        msg = (f"theta = 0 looks like HANGING, not upright (sin(theta) coefficient {g_c:.3g} 1/s^2, "
+               f"t = {g_t:.1f}); {fix}")
+    else:
+        msg = f"gravity term inconclusive (t = {g_t:.1f}): the pole may not move enough"
+    checks.append(SignCheck("theta", "theta_ddot ~ +g sin(theta)", g_c, g_t, "> 0", vg, msg))
+    return tuple(checks)
+
+
+# --- conversion -------------------------------------------------------------------
+
+
+def convert_csv(path: Path, out: Path, config: ImportConfig) -> ImportResult:
+    """Convert one CSV (``config`` resolved and validated) into ``out``."""
+    table = read_csv(path, config)
+    cols = table.columns
+    t = cols["time"]
+    n = t.size
+    warnings = []
+    back = int(np.count_nonzero(np.diff(t) < 0))
+    if back:
+        warnings.append(f"{path}: time goes backwards {back} times (rows kept in file order)")
+    dup = int(np.count_nonzero(np.diff(t) == 0))
+    if dup:
+        warnings.append(f"{path}: {dup} rows repeat the previous row's time")
+    u = cols["u"]
+    outside = int(np.count_nonzero(np.abs(u) > 1.0 + 1e-9))
+    if outside:
+        warnings.append(f"{path}: {outside} commands outside [-1, 1] (column {config.mapping['u']!r}); "
+                        "use --scale u=... to normalise")
+    checks = check_signs(t, cols["x"], cols["theta"], u) if config.check_signs else ()
+    for c in checks:
+        if c.verdict == CONTRADICTS:
+            warnings.append(f"{path}: sign check: {c.message}")
+    extra_names = [k for k in cols if k not in REQUIRED]
+    rig = dict(config.rig)
+    rig.update({
+        "source_file": path.name,
+        "imported_by": "s2r-sysid log import",
+        "import_map": ",".join(f"{k}={v}" for k, v in config.mapping.items()),
+        "import_sign": ",".join(f"{k}={v:g}" for k, v in config.signs.items()),
+        "import_scale": ",".join(f"{k}={v:g}" for k, v in config.scales.items()),
+        "import_offset": ",".join(f"{k}={v!r}" for k, v in config.offsets.items()),
+    })
+    if config.preset:
+        rig["import_preset"] = config.preset
+    if checks:
+        rig["import_sign_check"] = ";".join(f"{c.quantity}:{c.test}:{c.verdict}" for c in checks)
+    t_ns = np.round(t * 1e9).astype(np.int64)
+    with LogWriter(out, rig=rig) as w:
+        w.start_episode(int(t_ns[0]), "import")
+        xs, ths = cols["x"], cols["theta"]
+        extras = [(k, cols[k]) for k in extra_names]
+        for r in range(n):
+            tn = int(t_ns[r])
+            fields = {k: float(v[r]) for k, v in extras}
+            w.measurement(tn, float(xs[r]), float(ths[r]), **fields)
+            w.command(tn, float(u[r]))
+        w.end_episode(int(t_ns[-1]), "end_of_recording")
+    return ImportResult(source=path, out=out, rows=n, duration_s=float(t[-1] - t[0]),
+                        checks=checks, warnings=tuple(warnings))
+
+
+def run_import(config: ImportConfig) -> tuple[ImportResult, ...]:
+    """Convert every CSV of ``config`` into ``config.out/<stem>.mcap``."""
+    cfg = config.resolved()
+    cfg.validate()
+    if not cfg.csvs:
+        raise S2RError("no CSV files given")
+    stems: dict[str, Path] = {}
+    for p in cfg.csvs:
+        if not p.is_file():
+            raise S2RError(f"{p}: CSV file not found")
+        if p.stem in stems:
+            raise S2RError(f"{p}: same name as {stems[p.stem]}; both would write {p.stem}.mcap")
+        stems[p.stem] = p
+    try:
+        cfg.out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise S2RError(f"--out {cfg.out}: cannot create the folder: {exc.strerror}") from None
+    results = []
+    for p in cfg.csvs:
+        results.append(convert_csv(p, cfg.out / f"{p.stem}.mcap", cfg))
+    return tuple(results)
+
+
+def parse_pairs(items: Sequence[str] | None, *, what: str) -> dict[str, str]:
+    """``KEY=VALUE`` strings (comma-separated allowed) as a dict of strings."""
+    out: dict[str, str] = {}
+    for item in items or ():
+        for part in str(item).split(","):
+            part = part.strip()
+            if not part:
+                continue
+            if "=" not in part:
+                raise S2RError(f"{what} {part!r}: expected KEY=VALUE")
+            k, v = part.split("=", 1)
+            k = k.strip()
+            if not k:
+                raise S2RError(f"{what} {part!r}: empty key")
+            out[k] = v.strip()
+    return out
+
+
+def parse_numbers(items: Sequence[str] | None, *, what: str) -> dict[str, float]:
+    out = {}
+    for k, v in parse_pairs(items, what=what).items():
+        try:
+            out[k] = float(v)
+        except ValueError:
+            raise S2RError(f"{what} {k}={v!r}: value is not a number") from None
+    return out
+
+
+__all__ = [
+    "CONTRADICTS", "INCONCLUSIVE", "INI", "ImportConfig", "ImportPreset", "ImportResult", "OK",
+    "SignCheck", "check_signs", "convert_csv", "get_import_preset", "parse_numbers", "parse_pairs",
+    "read_csv", "run_import",
+]

@@ -1,0 +1,170 @@
+"""Physics engines of the virtual rig: MuJoCo (default) and the analytic model.
+
+Both step in fixed steps of ``dt`` s (the MJCF timestep, 0.002 s) from an episode start
+at time 0, and take the command the rig *sends* at a step boundary (already through the
+command-side effects such as the deadband, see ``command_map``); the motor sees it
+``latency`` s later.
+
+* ``MujocoEngine``: ``models/cartpole.xml`` with the truth written in through
+  ``build_model``: latency is the actuator's native delay, motor lag ``filterexact``,
+  friction joint damping and ``frictionloss``; ``mujoco.mj_step``.
+* ``AnalyticEngine``: ``s2r_sysid.sim.analytic.rk4_step`` with the active effects, the
+  exact first-order ``motor_step``, and the mean of the delayed zero-order-hold command
+  over each step (the semantics of ``CommandSignal.mean_delayed``).
+"""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+from collections.abc import Mapping, Sequence
+from types import SimpleNamespace
+
+import mujoco
+
+from s2r_sysid.effects import Catalogue, builtin_catalogue
+from s2r_sysid.errors import S2RError
+from s2r_sysid.params import ParameterSet
+from s2r_sysid.sim import analytic
+from s2r_sysid.sim.mujoco_model import build_model
+
+ENGINES = ("mujoco", "analytic")
+DEFAULT_DT = 0.002
+
+
+def _sign(v):
+    return (v > 0) - (v < 0)
+
+
+#: Scalar math namespace for the analytic model (faster than numpy on Python floats).
+MATH = SimpleNamespace(
+    name="math", sin=math.sin, cos=math.cos, tanh=math.tanh, exp=math.exp, sqrt=math.sqrt,
+    fabs=abs, sign=_sign, fmax=max, fmin=min, where=lambda c, a, b: a if c else b,
+    expm1=math.expm1,
+)
+
+
+def command_map(u: float, params: Mapping[str, float], effects: Sequence) -> float:
+    """Command-side effects (e.g. deadband) applied to a sent command ``u``."""
+    return float(analytic.command_map(MATH, float(u), params, effects))
+
+
+class MujocoEngine:
+    """The MJCF cart-pole stepped with ``mujoco.mj_step``."""
+
+    name = "mujoco"
+
+    def __init__(self, params: ParameterSet, active: Sequence[str], *, track_half_length: float,
+                 catalogue: Catalogue | None = None):
+        self.model = build_model(params, track_half_length=track_half_length)
+        self.data = mujoco.MjData(self.model)
+        self.dt = float(self.model.opt.timestep)
+        cat = catalogue or builtin_catalogue()
+        self.effects = cat.active(active)
+        self.params = dict(params)
+        self._qpos = self.data.qpos
+        self._qvel = self.data.qvel
+
+    def reset(self, x: float, theta: float, x_dot: float = 0.0, theta_dot: float = 0.0) -> None:
+        """New episode at time 0: state set, motor at rest, command history 0."""
+        mujoco.mj_resetData(self.model, self.data)
+        self.data.qpos[:] = (x, theta)
+        self.data.qvel[:] = (x_dot, theta_dot)
+        self.data.ctrl[:] = 0.0
+        mujoco.mj_forward(self.model, self.data)
+        self.k = 0
+
+    @property
+    def time(self) -> float:
+        return self.k * self.dt
+
+    def state(self) -> tuple[float, float, float, float]:
+        q, v = self._qpos, self._qvel
+        return float(q[0]), float(v[0]), float(q[1]), float(v[1])
+
+    def send(self, u_motor: float) -> None:
+        """Command (after ``command_map``) sent now; the actuator delay adds the latency."""
+        self.data.ctrl[0] = u_motor
+
+    def step(self) -> None:
+        mujoco.mj_step(self.model, self.data)
+        self.k += 1
+
+
+class AnalyticEngine:
+    """The analytic model: RK4 steps of ``dt`` s with the active effects."""
+
+    name = "analytic"
+
+    def __init__(self, params: ParameterSet, active: Sequence[str], *, track_half_length: float,
+                 catalogue: Catalogue | None = None, dt: float = DEFAULT_DT):
+        if not (0 < dt <= 0.005):
+            raise S2RError(f"analytic engine step dt = {dt!r} s must be in (0, 0.005]")
+        cat = catalogue or builtin_catalogue()
+        self.effects = cat.active(active)
+        self.dyn_effects = tuple(e for e in self.effects if e.cart_force or e.pivot_torque)
+        self.params = dict(params)
+        self.dt = float(dt)
+        self.latency = float(params["latency"])
+        self.lag = analytic.has_motor_state(self.effects)
+        self.tau = float(params["motor_tau"])
+        self.force_max = float(params["force_max"])
+        self.track_half_length = float(track_half_length)
+
+    def reset(self, x: float, theta: float, x_dot: float = 0.0, theta_dot: float = 0.0) -> None:
+        self.s = (float(x), float(x_dot), float(theta), float(theta_dot))
+        self.force = 0.0
+        self.k = 0
+        self.u_now = 0.0  # delayed command the motor sees now
+        self.pending: deque = deque()  # (time the motor sees it, value)
+
+    @property
+    def time(self) -> float:
+        return self.k * self.dt
+
+    def state(self) -> tuple[float, float, float, float]:
+        return self.s
+
+    def send(self, u_motor: float) -> None:
+        self.pending.append((self.time + self.latency, float(u_motor)))
+
+    def _mean_command(self, a: float, b: float) -> float:
+        """Mean over ``[a, b]`` of the delayed zero-order-hold command."""
+        pend = self.pending
+        while pend and pend[0][0] <= a + 1e-12:
+            self.u_now = pend.popleft()[1]
+        if not pend or pend[0][0] >= b - 1e-12:
+            return self.u_now
+        total = 0.0
+        t = a
+        u = self.u_now
+        for t_eff, v in pend:
+            if t_eff >= b:
+                break
+            total += u * (t_eff - t)
+            t, u = t_eff, v
+        total += u * (b - t)
+        return total / (b - a)
+
+    def step(self) -> None:
+        a = self.time
+        b = a + self.dt
+        u = self._mean_command(a, b)
+        target = self.force_max * u
+        if self.lag:
+            applied, self.force = analytic.motor_step(MATH, self.force, target, self.dt, self.tau)
+        else:
+            applied = target
+        self.s = analytic.rk4_step(MATH, self.s, applied, self.dt, self.params, self.dyn_effects,
+                                   analytic.GRAVITY)
+        self.k += 1
+
+
+def make_engine(name: str, params: ParameterSet, active: Sequence[str], *, track_half_length: float,
+                catalogue: Catalogue | None = None):
+    """``MujocoEngine`` or ``AnalyticEngine`` by name (``--engine``)."""
+    if name == "mujoco":
+        return MujocoEngine(params, active, track_half_length=track_half_length, catalogue=catalogue)
+    if name == "analytic":
+        return AnalyticEngine(params, active, track_half_length=track_half_length, catalogue=catalogue)
+    raise S2RError(f"--engine {name!r}: unknown engine; known: {', '.join(ENGINES)}")

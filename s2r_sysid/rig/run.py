@@ -1,0 +1,331 @@
+"""``run_rig``: simulate a physical rig and write an ``s2r-log/1`` log.
+
+The rig is a closed loop, as on real hardware:
+
+1. the physics engine steps every ``dt`` = 0.002 s with the truth parameters and the
+   preset's active effects (``s2r_sysid.rig.engine``);
+2. frames arrive at the host at the preset's ``FrameClock`` times (jitter included);
+   each shows the true state ``sensing_latency`` s earlier, through the sensor chain
+   (catalogue sensor effects such as the gyro drift, then the preset's noise, spikes
+   and quantisation); it is logged on ``/cartpole/measurement`` at its arrival time;
+3. the controller (``s2r_sysid.rig.experiments``) sees only measured frames, with
+   velocities differenced from them; its command is sent at the next step boundary
+   (a compute time of under 2 ms), logged on ``/cartpole/command`` at that time, passed
+   through command-side effects (deadband) and reaches the motor ``latency`` s later;
+4. a limit switch ``LIMIT_SWITCH_MARGIN`` before the travel limit ends an episode
+   (``track_limit``); balance episodes also end at a fall; the rig then resets for
+   ``reset_s`` s of log time (no messages) and a new episode starts.
+
+Every random draw comes from ``numpy.random.default_rng`` streams spawned from the seed,
+and log times start at a fixed epoch (``start_time_ns``), so one seed gives one file,
+byte for byte.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import time
+from collections import deque
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from s2r_sysid.effects import builtin_catalogue
+from s2r_sysid.errors import S2RError
+from s2r_sysid.logio.writer import LogWriter
+from s2r_sysid.rig import experiments as X
+from s2r_sysid.rig.engine import ENGINES, command_map, make_engine
+from s2r_sysid.rig.presets import LIMIT_SWITCH_MARGIN, PRESET_NAMES, RigPreset, get_preset, resolve_truth
+
+#: Default log epoch: 2023-11-14T22:13:20Z, in ns (no wall-clock time enters a file).
+DEFAULT_START_NS = 1_700_000_000 * 10**9
+MAX_DURATION_S = 24 * 3600.0
+TWO_PI = 2.0 * math.pi
+
+
+@dataclass(frozen=True)
+class RigConfig:
+    """Options of ``s2r-sysid rig run`` (SI units).
+
+    ``overrides``: ``--set`` parameter values; ``effects``: ``--effects all|none|a,b``
+    (None: the preset's); ``engine``: ``mujoco`` or ``analytic``; ``start_time_ns``:
+    log_time of the first message; ``raw``: also log ``/cartpole/raw`` frame lines.
+    """
+
+    out: Path
+    preset: str = "bench"
+    experiment: str = "mixed"
+    duration: float = 60.0
+    seed: int = 0
+    overrides: Mapping[str, float] = field(default_factory=dict)
+    effects: str | None = None
+    engine: str = "mujoco"
+    start_time_ns: int = DEFAULT_START_NS
+    raw: bool = False
+
+    def __post_init__(self):
+        object.__setattr__(self, "out", Path(self.out))
+        object.__setattr__(self, "overrides", dict(self.overrides))
+        if self.preset not in PRESET_NAMES:
+            get_preset(self.preset)
+        X.check_experiment(self.experiment)
+        if self.engine not in ENGINES:
+            raise S2RError(f"--engine {self.engine!r}: unknown engine; known: {', '.join(ENGINES)}")
+        d = float(self.duration)
+        if not math.isfinite(d) or not (0 < d <= MAX_DURATION_S):
+            raise S2RError(f"--duration {self.duration!r}: must be in (0, {MAX_DURATION_S:g}] s")
+        if isinstance(self.seed, bool) or not isinstance(self.seed, int) or self.seed < 0:
+            raise S2RError(f"--seed {self.seed!r}: must be an integer >= 0")
+        if not isinstance(self.start_time_ns, int) or not (0 <= self.start_time_ns < 2**63 - 10**18):
+            raise S2RError(f"--start-time {self.start_time_ns!r}: must be integer ns in [0, 2^63 - 1e18)")
+
+
+@dataclass(frozen=True)
+class RigResult:
+    """What a run wrote: the log, its episodes' end reasons, message counts, timing."""
+
+    path: Path
+    episodes: tuple[tuple[str, str, float], ...]  # (start reason, end reason, length s)
+    measurements: int
+    commands: int
+    active_effects: tuple[str, ...]
+    truth: Mapping[str, float]
+    wall_s: float
+
+
+def rig_metadata(config: RigConfig, preset: RigPreset, truth: Mapping[str, float],
+                 active: tuple[str, ...]) -> dict[str, object]:
+    """The ``rig`` metadata: the keys the preset's builder measured, then the truth."""
+    known = {
+        "mass_cart_kg": truth["mass_cart"],
+        "mass_pole_kg": truth["mass_pole"],
+        "pole_length_m": truth["pole_length"],
+        "track_half_length_m": preset.track_half_length,
+        "force_max_n": truth["force_max"],
+        "control_period_s": preset.clock.period,
+    }
+    rig: dict[str, object] = {k: known[k] for k in preset.measured}
+    rig.update({
+        "rig": "s2r-sysid virtual rig",
+        "preset": preset.name,
+        "experiment": config.experiment,
+        "engine": config.engine,
+        "seed": config.seed,
+        "duration_s": float(config.duration),
+        "sensing": preset.sensing,
+        "frame_period_s": preset.clock.period,
+        "frame_jitter_s": preset.clock.jitter,
+        "sensing_latency_s": preset.sensing_latency,
+        "truth_effects": ",".join(active),
+        "truth_track_half_length_m": preset.track_half_length,
+    })
+    for name, value in truth.items():
+        rig[f"truth_{name}"] = float(value)
+    return rig
+
+
+class _Episode:
+    """Runs one episode of the closed loop and writes its messages."""
+
+    def __init__(self, *, engine, writer: LogWriter, preset: RigPreset, truth, active_effects,
+                 chain, rng_init, rng_ctrl, rng_sensor, gain, raw: bool):
+        self.engine = engine
+        self.writer = writer
+        self.preset = preset
+        self.truth = truth
+        self.effects = active_effects
+        self.chain = chain
+        self.rng_init = rng_init
+        self.rng_ctrl = rng_ctrl
+        self.rng_sensor = rng_sensor
+        self.gain = gain
+        self.raw = raw
+        self.h = preset.track_half_length
+        self.gyro_bias = float(truth["gyro_bias"])
+        self.counts = [0, 0]
+        delay = (float(truth["latency"]) + float(truth["motor_tau"]) + 0.5 * preset.clock.period
+                 + preset.sensing_latency)
+        self.hold = X.hold_gains(truth, track_half_length=self.h, amplitude=max(preset.swing_amplitude),
+                                 loop_delay=delay)
+
+    def _initial(self, kind: str):
+        r = self.rng_init
+        if kind == "swing":
+            return (float(r.uniform(-0.02, 0.02)), math.pi + float(r.normal(0.0, 0.05)), 0.0,
+                    float(r.normal(0.0, 0.05)))
+        return (float(r.uniform(-0.1, 0.1)) * self.h, float(r.uniform(-0.08, 0.08)), 0.0,
+                float(r.normal(0.0, 0.05)))
+
+    def _controller(self, kind: str):
+        p = self.preset
+        if kind == "swing":
+            return X.SwingController(self.rng_ctrl, track_half_length=self.h,
+                                     amplitude=p.swing_amplitude, switch_s=p.swing_switch_s,
+                                     gains=self.hold)
+        return X.BalanceController(self.gain, self.rng_ctrl, dither=p.dither)
+
+    def _sense(self, real, j: int, x: float, theta: float, theta_dot: float):
+        """Measured ``(x, theta wrapped, fields)`` of frame ``j`` for the true state."""
+        p = self.preset
+        if p.sensing == "sonar_gyro":
+            c = p.cart_range_offset
+            vals = {"x": x, "theta": theta, "range_neg": x + self.h + c, "range_pos": self.h + c - x,
+                    "gyro": theta_dot + self.gyro_bias}
+            out = real.corrupt(vals, j)
+            rn, rp = float(out["range_neg"]), float(out["range_pos"])
+            fields = {"range_neg": rn, "range_pos": rp, "gyro": float(out["gyro"])}
+            xm = 0.5 * (rn - rp)
+        else:
+            out = real.corrupt({"x": x, "theta": theta}, j)
+            fields = {}
+            xm = float(out["x"])
+        return xm, math.remainder(float(out["theta"]), TWO_PI), fields
+
+    def run(self, kind: str, t_start_ns: int, max_len: float, *, final: bool) -> tuple[str, float]:
+        eng = self.engine
+        w = self.writer
+        p = self.preset
+        x0 = self._initial(kind)
+        eng.reset(*x0)
+        frames = frame_times(p.clock, max_len, self.rng_sensor)
+        real = self.chain.realise(frames, self.rng_sensor)
+        ctrl = self._controller(kind)
+        w.start_episode(t_start_ns, kind)
+        dt = eng.dt
+        n_steps = int(math.floor(max_len / dt + 1e-9))
+        limit = self.h - LIMIT_SWITCH_MARGIN
+        lat = p.sensing_latency
+        keep = int(math.ceil(lat / dt)) + 3  # steps of history a delayed frame can need
+        hx: deque = deque(maxlen=keep)
+        hth: deque = deque(maxlen=keep)
+        hw: deque = deque(maxlen=keep)
+        nf = frames.size
+        frames_l = frames.tolist()
+        j = 0
+        prev = None  # (t, x, theta_continuous, theta_wrapped)
+        fall = p.fall_angle if kind == "balance" else math.inf
+        reason = "end_of_run" if final else "time_limit"
+        end_t = n_steps * dt
+        state = eng.state
+        for k in range(n_steps + 1):
+            t = k * dt
+            x, _xd, th, thd = state()
+            hx.append(x)
+            hth.append(th)
+            hw.append(thd)
+            if abs(x) >= limit:
+                reason, end_t = "track_limit", t
+                break
+            stop = False
+            while j < nf and frames_l[j] <= t + 1e-9:
+                tf = frames_l[j]
+                tau = (tf - lat) / dt
+                i0 = int(math.floor(tau + 1e-9))
+                base = k - len(hx) + 1  # step of hx[0]
+                if i0 >= k:
+                    sx, sth, sw = x, th, thd
+                elif i0 < base:
+                    sx, sth, sw = hx[0], hth[0], hw[0]
+                else:
+                    a = tau - i0
+                    j0 = i0 - base
+                    sx = hx[j0] + a * (hx[j0 + 1] - hx[j0])
+                    sth = hth[j0] + a * (hth[j0 + 1] - hth[j0])
+                    sw = hw[j0] + a * (hw[j0 + 1] - hw[j0])
+                xm, thm, fields = self._sense(real, j, sx, sth, sw)
+                t_meas_ns = t_start_ns + int(round(tf * 1e9))
+                w.measurement(t_meas_ns, xm, thm, **fields)
+                self.counts[0] += 1
+                if self.raw:
+                    w.raw(t_meas_ns, _raw_line(tf, xm, thm, fields))
+                if prev is None:
+                    thc, vx, vth = thm, 0.0, 0.0
+                else:
+                    thc = prev[2] + math.remainder(thm - prev[3], TWO_PI)
+                    dtf = max(tf - prev[0], 1e-6)
+                    vx, vth = (xm - prev[1]) / dtf, (thc - prev[2]) / dtf
+                prev = (tf, xm, thc, thm)
+                j += 1
+                if abs(thc) > fall:
+                    reason, end_t, stop = "fall", tf, True
+                    break
+                u = ctrl(tf, xm, vx, thc, vth)
+                w.command(t_start_ns + int(round(t * 1e9)), u)
+                self.counts[1] += 1
+                eng.send(command_map(u, self.truth, self.effects))
+            if stop or k == n_steps:
+                break
+            eng.step()
+        w.end_episode(t_start_ns + int(round(end_t * 1e9)), reason)
+        return reason, end_t
+
+
+def frame_times(clock, duration: float, rng: np.random.Generator) -> np.ndarray:
+    """Frame arrival times in ``[0, duration]`` s (``FrameClock.times``; exact multiples
+    of the period when the clock has no jitter)."""
+    if clock.jitter > 0:
+        return clock.times(duration, rng)
+    n = int(math.floor(duration / clock.period + 1e-9)) + 1
+    return clock.period * np.arange(n, dtype=float)
+
+
+def _raw_line(t: float, x: float, theta: float, fields: Mapping[str, float]) -> str:
+    """A serial line as a rig would send it (ms, mm, mrad, mrad/s)."""
+    if "range_neg" in fields:
+        return (f"F {t * 1e3:.0f} {fields['range_neg'] * 1e3:.0f} {fields['range_pos'] * 1e3:.0f} "
+                f"{fields['gyro'] * 1e3:.1f}")
+    return f"F {t * 1e3:.0f} {x * 1e3:.3f} {theta * 1e3:.2f}"
+
+
+def simulate(config: RigConfig) -> RigResult:
+    """Run the rig of ``config`` and write ``config.out``; a summary of what was written."""
+    wall0 = time.perf_counter()
+    preset = get_preset(config.preset)
+    cat = builtin_catalogue()
+    truth, active = resolve_truth(preset, overrides=config.overrides, effects=config.effects, catalogue=cat)
+    effects = cat.active(active)
+    engine = make_engine(config.engine, truth, active, track_half_length=preset.track_half_length,
+                         catalogue=cat)
+    chain = preset.sensor_chain(truth, active)
+    seeds = np.random.SeedSequence(config.seed).spawn(4)
+    rng_plan, rng_init, rng_ctrl, rng_sensor = (np.random.default_rng(s) for s in seeds)
+    del rng_plan  # reserved for future schedule randomisation
+    needs_gain = config.experiment in ("balance", "mixed")
+    gain = X.lqr_gain(truth, effects, preset.clock.period) if needs_gain else None
+    rig = rig_metadata(config, preset, truth, active)
+    out = config.out
+    episodes = []
+    min_len = max(1.0, 5 * preset.clock.period)
+    with LogWriter(out, rig=rig) as writer:
+        ep = _Episode(engine=engine, writer=writer, preset=preset, truth=truth, active_effects=effects,
+                      chain=chain, rng_init=rng_init, rng_ctrl=rng_ctrl, rng_sensor=rng_sensor,
+                      gain=gain, raw=config.raw)
+        t_run = 0.0
+        duration = float(config.duration)
+        for block in X.blocks(config.experiment, duration):
+            while block.end_s - t_run >= min(min_len, duration):
+                max_len = block.end_s - t_run
+                if block.kind == "balance":
+                    max_len = min(max_len, preset.max_balance_s)
+                final = t_run + max_len >= duration - 1e-9
+                t_ns = config.start_time_ns + int(round(t_run * 1e9))
+                reason, length = ep.run(block.kind, t_ns, max_len, final=final)
+                episodes.append((block.kind, reason, length))
+                t_run += length + preset.reset_s
+            if t_run >= duration:
+                break
+    return RigResult(path=out, episodes=tuple(episodes), measurements=ep.counts[0],
+                     commands=ep.counts[1], active_effects=active, truth=truth.to_dict(),
+                     wall_s=time.perf_counter() - wall0)
+
+
+def run_rig(config: RigConfig) -> Path:
+    """Simulate the rig of ``config``; returns the written log's path."""
+    return simulate(config).path
+
+
+def default_out(preset: str, experiment: str, seed: int) -> Path:
+    return Path(os.path.join("logs", f"rig-{preset}-{experiment}-{seed}.mcap"))
