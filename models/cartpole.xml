@@ -13,8 +13,12 @@
 -->
 <mujoco model="s2r_cartpole">
   <compiler angle="radian" inertiafromgeom="false" autolimits="true"/>
-  <!-- timestep s; semi-implicit Euler with implicit joint damping -->
-  <option timestep="0.002" gravity="0 0 -9.81" integrator="Euler"/>
+  <!-- timestep s; semi-implicit Euler with implicit joint damping. No geom collides, so
+       contacts are off; the only constraints are the dry friction and the travel limit,
+       which PGS solves exactly in a few sweeps (no warm start needed). -->
+  <option timestep="0.002" gravity="0 0 -9.81" integrator="Euler" solver="PGS" iterations="4" ls_iterations="4">
+    <flag contact="disable" warmstart="disable"/>
+  </option>
   <size memory="1M"/>
 
   <visual>

@@ -9,3 +9,10 @@ running policies), ``cli/`` (the ``s2r-sysid`` command).
 """
 
 __version__ = "0.1.0"
+
+
+# Gymnasium environments (``s2r_sysid/CartPoleMuJoCo-v0``), registered on import;
+# idempotent, and light: MuJoCo loads only when an environment is made.
+from s2r_sysid.sim.env import ENV_ID, register_envs  # noqa: E402
+
+register_envs()

@@ -32,6 +32,7 @@ upright, positive when the pole's tip leans toward +x, +-pi hanging.
 
 from __future__ import annotations
 
+import json
 import math
 from collections.abc import Callable, Iterable, Iterator, Mapping
 from dataclasses import dataclass, field
@@ -39,6 +40,9 @@ from types import MappingProxyType
 from typing import Any
 
 from s2r_sysid.errors import S2RError
+
+#: Name of the MJCF custom text element holding every value at full precision (JSON).
+PARAMS_TEXT = "s2r_params"
 
 #: Writes one parameter into a spec: ``writer(spec, value, params)``. ``params`` is the
 #: whole set, for writers that need another value (the pole inertia needs mass and length).
@@ -312,12 +316,23 @@ class ParameterSet(Mapping):
     def to_dict(self) -> dict[str, float]:
         return dict(self._values)
 
+    def __reduce__(self):
+        """Pickle as definitions + plain values (worker processes, deep copies)."""
+        return (ParameterSet, (self.definitions, dict(self._values)))
+
     def write_spec(self, spec) -> None:
-        """Write every value into ``spec`` (a ``mujoco.MjSpec`` of models/cartpole.xml)."""
+        """Write every value into ``spec`` (a ``mujoco.MjSpec`` of models/cartpole.xml):
+        through each parameter's writer, as custom numerics ``s2r_<name>``, and as a
+        full-precision JSON text element ``s2r_params`` (MJCF numbers keep 6 digits)."""
         for d in self.definitions:
             if d.mjcf is not None:
                 d.mjcf(spec, self._values[d.name], self)
             _set_numeric(spec, d.name, self._values[d.name])
+        text = spec.text(PARAMS_TEXT)
+        if text is None:
+            text = spec.add_text()
+            text.name = PARAMS_TEXT
+        text.data = json.dumps({k: float(v) for k, v in self._values.items()})
 
 
 def parse_assignments(items: Iterable[str], *, what: str = "--set") -> dict[str, float]:

@@ -168,17 +168,27 @@ class _Progress:
 
             def eval(self, arg):
                 outer.iterations += 1
+                f = float(arg[ca.nlpsol_out().index("f")])
+                outer.history.append(f)
                 if outer.stream is not None:
-                    f = float(arg[ca.nlpsol_out().index("f")])
                     outer.stream.write(f"\r  {outer.label}: IPOPT iteration {outer.iterations:3d}  "
                                        f"objective {f:.6g}   ")
                     outer.stream.flush()
-                return [0]
+                return [1 if outer.stalled() else 0]
 
         self.label = label
         self.stream = stream
         self.iterations = 0
+        self.history: list[float] = []
         self.callback = Cb()
+
+    def stalled(self, *, rel: float = 1e-8, span: int = 4) -> bool:
+        """True when the objective changed by less than ``rel`` over ``span`` iterations
+        (the fit has converged in objective even if IPOPT's dual tolerance is not met)."""
+        h = self.history
+        if len(h) <= span:
+            return False
+        return abs(h[-1 - span] - h[-1]) <= rel * max(1.0, abs(h[-1]))
 
     def done(self):
         if self.stream is not None:
@@ -292,7 +302,9 @@ def solve(problem: FitProblem, *, xi0: np.ndarray | None = None, zeta0: np.ndarr
     xs = np.asarray(sol["x"]).ravel()
     xi_opt, zeta_opt = xs[:npar], xs[npar:].reshape(n, 4)
     status = str(stats.get("return_status", ""))
-    ok = bool(stats.get("success", False)) or status == "Solved_To_Acceptable_Level"
+    if status == "User_Requested_Stop" and prog.stalled():
+        status = "Objective_Stalled"
+    ok = bool(stats.get("success", False)) or status in ("Solved_To_Acceptable_Level", "Objective_Stalled")
     return SolverOutput(xi_opt, zeta_opt, int(stats.get("iter_count", prog.iterations)), ok, status,
                         float(sol["f"]))
 

@@ -12,6 +12,7 @@ around the simulation (``s2r_sysid.sim.rollout``).
 
 from __future__ import annotations
 
+import json
 import os
 from pathlib import Path
 
@@ -20,7 +21,7 @@ import numpy as np
 
 from s2r_sysid.effects import Catalogue, builtin_catalogue
 from s2r_sysid.errors import S2RError
-from s2r_sysid.params import ParameterSet
+from s2r_sysid.params import PARAMS_TEXT, ParameterSet
 
 #: Geometry of models/cartpole.xml (m): cart half width; end-stop inner face beyond the
 #: travel limit; the rangefinders sit on the cart faces.
@@ -131,10 +132,20 @@ def load_params(path: str | os.PathLike | None = None, *,
     file lacks are read from the model fields they are written to, else nominal)."""
     cat = catalogue or builtin_catalogue()
     p = Path(path) if path is not None else default_model_path()
-    model = _compile(load_spec(p), p)
+    spec = load_spec(p)
+    model = _compile(spec, p)
+    exact = {}
+    text = spec.text(PARAMS_TEXT)
+    if text is not None:
+        try:
+            exact = {k: float(v) for k, v in json.loads(text.data).items()}
+        except (ValueError, TypeError, AttributeError):
+            raise S2RError(f"{p}: custom text {PARAMS_TEXT!r} is not a JSON object of numbers") from None
     values = {}
     for d in cat.parameters:
-        v = read_numeric(model, d.name)
+        v = exact.get(d.name)
+        if v is None:
+            v = read_numeric(model, d.name)
         if v is None:
             v = read_field(model, d.name)
         if v is not None:

@@ -1,0 +1,80 @@
+"""``s2r-sysid bench sim|fit|diagnose [--json FILE]``: speed benchmarks.
+
+``sim`` runs ``s2r_sysid.sim.bench.run_bench_sim``. ``fit`` and ``diagnose`` dispatch to
+``s2r_sysid.identify.bench.run_bench_fit`` and ``s2r_sysid.diagnose.bench.run_bench_diagnose``
+(imported when asked for). Their config is the module's ``BenchFitConfig`` /
+``BenchDiagnoseConfig``, built from the options it has fields for (``json``, ``quick``,
+``seed``); a result with a ``table()`` method is printed.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import importlib
+from pathlib import Path
+
+from s2r_sysid.errors import S2RError
+
+#: target -> (module, run function, config class)
+LATER_BENCHES = {
+    "fit": ("s2r_sysid.identify.bench", "run_bench_fit", "BenchFitConfig"),
+    "diagnose": ("s2r_sysid.diagnose.bench", "run_bench_diagnose", "BenchDiagnoseConfig"),
+}
+
+
+def register(subparsers) -> None:
+    parser = subparsers.add_parser("bench", help="measure simulation, fitting or diagnosis speed",
+                                   description="Speed benchmarks, measured in one run on this machine.")
+    targets = parser.add_subparsers(dest="bench_target", metavar="TARGET")
+    targets.required = True
+    sim = targets.add_parser("sim", help="steps/s of Gymnasium, analytic, MuJoCo env and batched rollouts")
+    _common(sim)
+    sim.add_argument("--nthread", type=int, default=2, help="rollout threads (default 2)")
+    sim.add_argument("--repeats", type=int, default=3, help="timed runs per figure; the best counts (default 3)")
+    sim.set_defaults(func=_run_sim)
+    for name in LATER_BENCHES:
+        p = targets.add_parser(name, help=f"speed of {name}")
+        _common(p)
+        p.set_defaults(func=_run_later, bench_name=name)
+
+
+def _common(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--json", type=Path, default=None, metavar="FILE", help="write the figures as JSON")
+    parser.add_argument("--quick", action="store_true", help="a tiny configuration (smoke test)")
+    parser.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+
+
+def _run_sim(args) -> int:
+    from s2r_sysid.sim.bench import BenchSimConfig, run_bench_sim
+
+    opts = dict(json=args.json, seed=args.seed, nthread=args.nthread, repeats=args.repeats)
+    config = BenchSimConfig.quick(**opts) if args.quick else BenchSimConfig(**opts)
+    result = run_bench_sim(config)
+    print(result.table())
+    if args.json is not None:
+        print(f"wrote {args.json}")
+    return 0
+
+
+def _run_later(args) -> int:
+    module_name, func_name, config_name = LATER_BENCHES[args.bench_name]
+    try:
+        module = importlib.import_module(module_name)
+    except ModuleNotFoundError as exc:
+        if exc.name in (module_name, module_name.rsplit(".", 1)[0]):
+            raise S2RError(f"bench {args.bench_name} is not available in this version") from None
+        raise
+    run = getattr(module, func_name, None)
+    config_cls = getattr(module, config_name, None)
+    if run is None or config_cls is None:
+        raise S2RError(f"bench {args.bench_name} is not available in this version")
+    fields = {f.name for f in dataclasses.fields(config_cls)} if dataclasses.is_dataclass(config_cls) else set()
+    given = {"json": args.json, "quick": args.quick, "seed": args.seed}
+    config = config_cls(**{k: v for k, v in given.items() if k in fields})
+    result = run(config)
+    if hasattr(result, "table"):
+        print(result.table())
+    if args.json is not None:
+        print(f"wrote {args.json}")
+    return 0

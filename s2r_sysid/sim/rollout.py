@@ -1,0 +1,625 @@
+"""Batched open-loop simulation of command sequences: MuJoCo (``mujoco.rollout``) and the
+analytic model, for many parameter sets and initial states at once.
+
+Both realisations take the same inputs and return the same ``RolloutResult``:
+
+* ``params``: one ``ParameterSet``, or one per batch element (batch size ``B``); a set
+  that lacks some catalogue effect's parameters has that effect off;
+* ``x0``: initial states ``(B, 4)`` (or ``(4,)``): ``(x m, x_dot m/s, theta rad,
+  theta_dot rad/s)`` at the window start ``t = 0``;
+* ``controls``: normalised commands ``(B, T)`` (or ``(T,)``): ``controls[:, k]`` is sent
+  at ``t = k * control_period`` s and held until the next one (zero-order hold);
+* ``u_prior``: optional commands ``(B, P)`` (or ``(P,)``) sent before the window, the last
+  one at ``t = -control_period``; before them the first one is taken to have held for
+  ever. A window that starts mid-log passes the preceding commands here, so the latency
+  buffer and the motor force start right. Without it the motor saw 0 before ``t = 0``.
+* ``force0``: optional motor force (N) at ``t = 0`` when ``motor_lag`` is active; by
+  default the exact first-order response to ``u_prior`` (0 without it).
+
+How the catalogue effects are realised in MuJoCo: ``deadband`` and any user effect's
+``command`` hook map the commands before they become ``ctrl`` (then clipped to
+[-1, 1], the actuator's ``ctrlrange``; the analytic model clips the same way);
+``latency`` is the actuator's native ``delay``: its history buffer is part of the
+``mjSTATE_FULLPHYSICS`` initial state (``mjSTATE_HISTORY``), and is filled from
+``u_prior`` with ``mujoco.mj_initCtrlHistory``; ``motor_lag`` is
+``dyntype=filterexact`` (``act``, set from ``force0``); the frictions and damping are
+joint ``damping``/``frictionloss``; ``gyro_bias`` is the sensor model ``GyroDrift``
+(``s2r_sysid.effects.sensors.chain_from_effects``) on the ``theta`` channel. User
+``measure`` hooks, then user sensor models (``sensors``), follow.
+
+Parameter sets with different latencies would compile to different history sizes: a
+batch uses one common ``nsample`` (the largest needed). Sets whose models still differ
+in size (``motor_tau = 0`` has no ``act``) are rolled out as separate groups.
+
+Sensor readings at node ``k`` are those MuJoCo computes at the start of the physics step
+from node ``k`` (the state at ``t_k``), as ``mj_step`` leaves them; the reading at the last
+node takes one more physics step with the last command held.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+
+import mujoco
+import numpy as np
+from mujoco import rollout as mj_rollout
+
+from s2r_sysid.effects import Catalogue, default_catalogue
+from s2r_sysid.effects.base import Effect
+from s2r_sysid.effects.sensors import GyroDrift, SensorChain, chain_from_effects
+from s2r_sysid.errors import S2RError
+from s2r_sysid.params import ParameterSet
+from s2r_sysid.sim import analytic
+from s2r_sysid.sim import mujoco_model as mjm
+from s2r_sysid.sim.ops import NUMPY
+
+#: Sensor-side effects that ``chain_from_effects`` realises on MuJoCo readings (their
+#: analytic ``measure`` hook is not applied a second time).
+CHAIN_EFFECTS = frozenset({"gyro_bias"})
+
+#: Upper bound on the output arrays of one ``mujoco.rollout`` call, bytes; longer
+#: rollouts are done in chunks of whole control periods.
+CHUNK_BYTES = 32 * 2**20
+
+#: Default substep of the analytic RK4 integration, s.
+ANALYTIC_SUBSTEP = 0.001
+
+#: ``measured`` channels taken from MuJoCo sensors: (channel, sensor name, component).
+MUJOCO_CHANNELS: tuple[tuple[str, str, int], ...] = (
+    ("x", "cart_x", 0),
+    ("theta", "pole_theta", 0),
+    ("x_dot", "cart_x_dot", 0),
+    ("theta_dot", "pole_theta_dot", 0),
+    ("gyro", "imu_gyro", 1),        # rad/s about the hinge axis (site y)
+    ("accel_x", "imu_accel", 0),    # m/s^2 along the pole's x (site frame)
+    ("accel_z", "imu_accel", 2),    # m/s^2 along the pole
+    ("range_neg", "range_neg", 0),  # m, cart face to the -x end stop
+    ("range_pos", "range_pos", 0),  # m, cart face to the +x end stop
+    ("motor_force", "motor_force", 0),  # N on the cart
+)
+
+#: Tolerance when checking that the control period is a whole number of physics steps.
+_PERIOD_TOL = 1e-9
+
+
+@dataclass(frozen=True)
+class RolloutResult:
+    """Simulated trajectories at the control-period nodes ``t = k * control_period``.
+
+    ``states`` ``(B, T+1, 4)``: true ``(x m, x_dot m/s, theta rad, theta_dot rad/s)``.
+    ``measured``: channel name -> ``(B, T+1)``, what the sensors report after the sensor
+    effects and sensor models (``x``, ``theta``, ``x_dot``, ``theta_dot`` always; MuJoCo
+    adds ``gyro`` rad/s, ``accel_x``/``accel_z`` m/s^2, ``range_neg``/``range_pos`` m and
+    ``motor_force`` N). ``commands`` ``(B, T)``: the commands after the command effects
+    (deadband, user hooks) and clipping, as they enter the motor model (before latency).
+    ``sensordata`` ``(B, T+1, nsensordata)``: raw MuJoCo sensor readings (``None`` for
+    the analytic models), laid out as ``sensor_slices``.
+    """
+
+    t: np.ndarray
+    states: np.ndarray
+    measured: Mapping[str, np.ndarray]
+    commands: np.ndarray
+    control_period: float
+    effects: tuple[str, ...]
+    model: str
+    sensordata: np.ndarray | None = None
+    sensor_slices: Mapping[str, slice] = field(default_factory=dict)
+
+    @property
+    def batch_size(self) -> int:
+        return int(self.states.shape[0])
+
+    @property
+    def n_steps(self) -> int:
+        """Number of control periods ``T``."""
+        return int(self.states.shape[1] - 1)
+
+
+@dataclass(frozen=True)
+class ModelBatch:
+    """Compiled MuJoCo models for a batch of parameter sets, reusable across rollouts.
+
+    ``params`` are the effective sets (effects not in ``effects`` at their off value);
+    ``models[b]`` realises ``params[b]`` (equal sets share one model). ``nsample`` is the
+    common length of the actuator's ctrl history (0: no latency in the batch);
+    ``sensordata``: whether MuJoCo's sensors are computed.
+    """
+
+    params: tuple[ParameterSet, ...]
+    models: tuple[mujoco.MjModel, ...] = field(repr=False)
+    effects: tuple[str, ...]
+    catalogue: Catalogue = field(repr=False)
+    timestep: float
+    nsample: int
+    sensordata: bool = True
+
+    def __len__(self) -> int:
+        return len(self.params)
+
+
+# --- input normalisation ------------------------------------------------------------
+
+
+def complete_params(params: ParameterSet | Mapping[str, float], catalogue: Catalogue) -> ParameterSet:
+    """``params`` over all of ``catalogue``'s parameters; missing effect parameters take
+    their off value (that effect is off), missing rigid ones their nominal value."""
+    given = dict(params)
+    names = {d.name for d in catalogue.parameters}
+    if isinstance(params, ParameterSet) and set(given) == names:
+        return params
+    values = {d.name: d.off_value for d in catalogue.parameters
+              if d.name not in given and d.off_value is not None}
+    values.update(given)
+    return catalogue.params(values, source="params")
+
+
+def _params_list(params, catalogue: Catalogue) -> list[ParameterSet]:
+    if isinstance(params, (ParameterSet, Mapping)):
+        return [complete_params(params, catalogue)]
+    try:
+        items = list(params)
+    except TypeError:
+        raise S2RError(f"params must be a ParameterSet or a sequence of them, got {type(params).__name__}") from None
+    if not items:
+        raise S2RError("params is an empty sequence; give at least one ParameterSet")
+    out = []
+    for i, p in enumerate(items):
+        if not isinstance(p, (ParameterSet, Mapping)):
+            raise S2RError(f"params[{i}] must be a ParameterSet or a mapping, got {type(p).__name__}")
+        out.append(complete_params(p, catalogue))
+    return out
+
+
+def stack_params(params: Sequence[ParameterSet]) -> dict[str, np.ndarray]:
+    """``{name: (B,) array}`` over a batch of parameter sets with the same names."""
+    names = list(params[0])
+    return {n: np.array([float(p[n]) for p in params]) for n in names}
+
+
+def _batch_size(what: Mapping[str, int]) -> int:
+    sizes = {n for n in what.values() if n != 1}
+    if len(sizes) > 1:
+        desc = ", ".join(f"{k} {v}" for k, v in what.items())
+        raise S2RError(f"batch sizes do not match ({desc}); each must be 1 or the same B")
+    return sizes.pop() if sizes else 1
+
+
+def _tile(a: np.ndarray, batch: int) -> np.ndarray:
+    return np.broadcast_to(a, (batch,) + a.shape[1:]).copy() if a.shape[0] == 1 else a
+
+
+def _float_array(name: str, value, ndim: int, *, trailing: int | None = None) -> np.ndarray:
+    try:
+        a = np.asarray(value, dtype=float)
+    except (TypeError, ValueError):
+        raise S2RError(f"{name} must be numeric") from None
+    if a.ndim == ndim - 1:
+        a = a[None]
+    if a.ndim != ndim:
+        raise S2RError(f"{name} must have {ndim - 1} or {ndim} dimensions, got shape {a.shape}")
+    if trailing is not None and a.shape[-1] != trailing:
+        raise S2RError(f"{name} must have {trailing} columns (x, x_dot, theta, theta_dot), got shape {a.shape}")
+    if not np.all(np.isfinite(a)):
+        raise S2RError(f"{name} contains NaN or infinite values")
+    return a
+
+
+def _check_period(control_period: float) -> float:
+    try:
+        cp = float(control_period)
+    except (TypeError, ValueError):
+        raise S2RError(f"control_period = {control_period!r} is not a number") from None
+    if not (math.isfinite(cp) and 1e-4 <= cp <= 10.0):
+        raise S2RError(f"control_period = {control_period!r} s is outside [0.0001, 10] s")
+    return cp
+
+
+@dataclass(frozen=True)
+class _Batch:
+    params: tuple[ParameterSet, ...]
+    p: Mapping[str, np.ndarray]  # name -> (B,)
+    x0: np.ndarray  # (B, 4)
+    u_eff: np.ndarray  # (B, T)
+    u_ext: np.ndarray  # (B, P + T): prior then window commands, effective
+    n_prior: int
+    has_prior: bool
+    force0: np.ndarray | None  # (B,) N
+    effects: tuple[str, ...]
+    active: tuple[Effect, ...]
+    control_period: float
+
+    @property
+    def size(self) -> int:
+        return int(self.x0.shape[0])
+
+    @property
+    def n_steps(self) -> int:
+        return int(self.u_eff.shape[1])
+
+    def column(self) -> dict[str, np.ndarray]:
+        """Parameters as ``(B, 1)`` columns, to broadcast against ``(B, T)`` arrays."""
+        return {k: v[:, None] for k, v in self.p.items()}
+
+
+def effective_commands(u: np.ndarray, p_col: Mapping[str, np.ndarray], active: Sequence[Effect]) -> np.ndarray:
+    """Commands after the active effects' ``command`` hooks (deadband ...), clipped to
+    [-1, 1] (the actuator's ``ctrlrange``)."""
+    return np.clip(np.asarray(analytic.command_map(NUMPY, u, p_col, active), dtype=float), -1.0, 1.0)
+
+
+def _prepare(plist: Sequence[ParameterSet], *, x0, controls, control_period, effects: tuple[str, ...],
+             catalogue: Catalogue, u_prior, force0) -> _Batch:
+    cp = _check_period(control_period)
+    x0a = _float_array("x0", x0, 2, trailing=4)
+    ua = _float_array("controls", controls, 2)
+    if ua.shape[1] < 1:
+        raise S2RError("controls must hold at least one command per batch element")
+    prior = None if u_prior is None else _float_array("u_prior", u_prior, 2)
+    if prior is not None and prior.shape[1] < 1:
+        prior = None
+    f0 = None
+    if force0 is not None:
+        f0 = np.atleast_1d(np.asarray(force0, dtype=float))
+        if f0.ndim != 1 or not np.all(np.isfinite(f0)):
+            raise S2RError(f"force0 must be a finite scalar or a (B,) array, got shape {f0.shape}")
+    sizes = {"params": len(plist), "x0": x0a.shape[0], "controls": ua.shape[0]}
+    if prior is not None:
+        sizes["u_prior"] = prior.shape[0]
+    if f0 is not None:
+        sizes["force0"] = f0.shape[0]
+    batch = _batch_size(sizes)
+    plist = tuple(plist) * batch if len(plist) == 1 else tuple(plist)
+    p = stack_params(plist)
+    x0a, ua = _tile(x0a, batch), _tile(ua, batch)
+    active = catalogue.active(effects)
+    p_col = {k: v[:, None] for k, v in p.items()}
+    u_eff = effective_commands(ua, p_col, active)
+    if prior is None:
+        prior_eff = np.zeros((batch, 1))
+    else:
+        prior_eff = effective_commands(_tile(prior, batch), p_col, active)
+    if f0 is not None:
+        f0 = np.broadcast_to(f0, (batch,)).copy()
+    return _Batch(params=plist, p=p, x0=x0a, u_eff=u_eff,
+                  u_ext=np.concatenate([prior_eff, u_eff], axis=1), n_prior=prior_eff.shape[1],
+                  has_prior=prior is not None, force0=f0, effects=effects, active=active,
+                  control_period=cp)
+
+
+# --- command signal on the node grid ------------------------------------------------
+
+
+def _zoh(u_ext: np.ndarray, n_prior: int, period: float, times: np.ndarray) -> np.ndarray:
+    """Zero-order-hold values of ``u_ext`` (``u_ext[:, j]`` sent at ``(j - n_prior) period``,
+    the first held before and the last after) at ``times`` ``(B, S)`` s."""
+    k = np.floor(times / period + n_prior + 1e-9).astype(np.int64)
+    k = np.clip(k, 0, u_ext.shape[1] - 1)
+    return np.take_along_axis(u_ext, k, axis=1)
+
+
+def _mean_delayed(u_ext: np.ndarray, n_prior: int, period: float, a: np.ndarray, b: np.ndarray,
+                  delay: np.ndarray) -> np.ndarray:
+    """Mean of ``u_zoh(t - delay[b])`` over each ``[a[s], b[s]]`` s: ``(B, S)`` (exact for
+    a zero-order hold, continuous and piecewise linear in the delay)."""
+    n = u_ext.shape[1]
+    cum = np.concatenate([np.zeros((u_ext.shape[0], 1)), np.cumsum(u_ext, axis=1)], axis=1) * period
+
+    def integral(t):  # integral of u_zoh from the first command's start to t (B, S)
+        s = t / period + n_prior
+        k = np.clip(np.floor(s), 0, n - 1).astype(np.int64)
+        return (np.take_along_axis(cum, k, axis=1)
+                + np.take_along_axis(u_ext, k, axis=1) * (s - k) * period)
+
+    d = np.asarray(delay, dtype=float)[:, None]
+    return (integral(b[None, :] - d) - integral(a[None, :] - d)) / (b - a)[None, :]
+
+
+def _warmup_force(batch: _Batch, h: float) -> np.ndarray:
+    """Motor force (N) at ``t = 0``: ``force0`` if given; else the exact first-order
+    response to the delayed prior commands over ``h``-s steps, settled at the first
+    (0 without prior commands)."""
+    if batch.force0 is not None:
+        return batch.force0
+    if not batch.has_prior:
+        return np.zeros(batch.size)
+    n = max(1, int(round(batch.n_prior * batch.control_period / h)))
+    edges = np.linspace(-batch.n_prior * batch.control_period, 0.0, n + 1)
+    means = _mean_delayed(batch.u_ext, batch.n_prior, batch.control_period, edges[:-1], edges[1:],
+                          batch.p["latency"])
+    with np.errstate(divide="ignore", invalid="ignore"):
+        force = analytic.warmup_force(NUMPY, batch.p, [means[:, i] for i in range(n)], h)
+    return np.asarray(force, dtype=float)
+
+
+# --- sensor side --------------------------------------------------------------------
+
+
+def _apply_sensor_side(t: np.ndarray, measured: dict[str, np.ndarray], batch: _Batch,
+                       hooks: Sequence[Effect], chains: Sequence[SensorChain | None],
+                       rng: np.random.Generator) -> dict[str, np.ndarray]:
+    if hooks:
+        x, theta = analytic.measure(NUMPY, measured["x"], measured["theta"], t[None, :], batch.column(), hooks)
+        measured["x"] = np.broadcast_to(x, measured["x"].shape).astype(float)
+        measured["theta"] = np.broadcast_to(theta, measured["theta"].shape).astype(float)
+    if any(c is not None and c.models for c in chains):
+        out = {k: v.copy() for k, v in measured.items()}
+        for b, chain in enumerate(chains):
+            if chain is None or not chain.models:
+                continue
+            row = chain.realise(t, rng).corrupt({k: v[b] for k, v in measured.items()})
+            for k, v in row.items():
+                out[k][b] = v
+        measured = out
+    return measured
+
+
+def sensor_chain_for(params: Mapping[str, float], effects: Sequence[str], extra: Sequence = ()) -> SensorChain:
+    """``chain_from_effects(params, effects, extra)`` without the models that do nothing
+    (a ``GyroDrift`` of rate 0)."""
+    chain = chain_from_effects(params, effects, extra)
+    return SensorChain(tuple(m for m in chain.models if not (isinstance(m, GyroDrift) and m.rate == 0)))
+
+
+def _sensor_models(sensors) -> tuple:
+    if sensors is None:
+        return ()
+    if isinstance(sensors, SensorChain):
+        return tuple(sensors.models)
+    return tuple(sensors)
+
+
+def _rng(seed) -> np.random.Generator:
+    try:
+        return np.random.default_rng(seed)
+    except (TypeError, ValueError):
+        raise S2RError(f"seed = {seed!r} must be an integer, None or a numpy Generator") from None
+
+
+# --- MuJoCo ---------------------------------------------------------------------------
+
+
+def _check_mujoco_realisable(active: Sequence[Effect]) -> None:
+    for e in active:
+        if (e.cart_force is not None or e.pivot_torque is not None) and not any(
+                p.mjcf is not None for p in e.parameters):
+            raise S2RError(
+                f"effect {e.name!r} adds a force but none of its parameters has an MJCF writer; "
+                "the MuJoCo rollout cannot realise it (give a parameter an mjcf writer)"
+            )
+
+
+def can_collide(m: mujoco.MjModel) -> bool:
+    """Whether any geom pair of ``m`` can make a contact (else collision detection is
+    skipped: physics-neutral, and about 10% of a step of the cart-pole)."""
+    if m.npair:
+        return True
+    ct, ca = m.geom_contype, m.geom_conaffinity
+    return bool(np.any((ct[:, None] & ca[None, :]) != 0))
+
+
+def compile_models(params, *, effects: str | Sequence[str] | None = "all", catalogue: Catalogue | None = None,
+                   timestep: float | None = None, track_half_length: float | None = None,
+                   model_path=None, sensordata: bool = True) -> ModelBatch:
+    """Compile one MuJoCo model per distinct parameter set of ``params`` (a ParameterSet
+    or a sequence of them), with a common ctrl-history length. ``effects``: ``"all"``
+    (default; each effect as strong as its parameter), ``"none"``, or names; effects left
+    out are switched off. ``timestep`` s overrides the MJCF's 0.002 s;
+    ``track_half_length`` m its travel limit; ``model_path`` its file. ``sensordata=False``
+    skips MuJoCo's sensors (about 20% faster): rollouts then report only
+    ``x, x_dot, theta, theta_dot`` (from the state), with the same sensor side."""
+    cat = catalogue or default_catalogue()
+    names = cat.resolve("all" if effects is None else effects, what="effects")
+    plist = [p.with_effects(names) for p in _params_list(params, cat)]
+    _check_mujoco_realisable(cat.active(names))
+    base = mjm.load_spec(model_path)
+    dt = float(timestep) if timestep is not None else float(base.option.timestep)
+    lat_max = max(p["latency"] for p in plist)
+    nsample = int(math.ceil(lat_max / dt - 1e-9)) + 2 if lat_max > 0 else 0
+    cache: dict[ParameterSet, mujoco.MjModel] = {}
+    models = []
+    for p in plist:
+        if p not in cache:
+            spec = mjm.build_spec(p, path=model_path, track_half_length=track_half_length, timestep=timestep)
+            if nsample:
+                spec.actuator("motor").nsample = nsample
+            try:
+                m = spec.compile()
+            except Exception as exc:
+                raise S2RError(f"model does not compile: {str(exc).strip().splitlines()[0]}") from None
+            if not can_collide(m):
+                m.opt.disableflags |= int(mujoco.mjtDisableBit.mjDSBL_CONTACT)
+            if not sensordata:
+                m.opt.disableflags |= int(mujoco.mjtDisableBit.mjDSBL_SENSOR)
+            cache[p] = m
+        models.append(cache[p])
+    return ModelBatch(params=tuple(plist), models=tuple(models), effects=names, catalogue=cat,
+                      timestep=dt, nsample=nsample, sensordata=bool(sensordata))
+
+
+def _signature(m: mujoco.MjModel) -> tuple[int, ...]:
+    return (mujoco.mj_stateSize(m, mujoco.mjtState.mjSTATE_FULLPHYSICS), m.nu, m.nv, m.nsensordata, m.na,
+            m.nhistory)
+
+
+def _initial_state(m: mujoco.MjModel, d: mujoco.MjData, x0: np.ndarray, act0: float,
+                   hist_times: np.ndarray | None, hist_values: np.ndarray | None) -> np.ndarray:
+    mujoco.mj_resetData(m, d)
+    sl, hi = m.joint("slider"), m.joint("hinge")
+    d.qpos[sl.qposadr[0]] = x0[0]
+    d.qvel[sl.dofadr[0]] = x0[1]
+    d.qpos[hi.qposadr[0]] = x0[2]
+    d.qvel[hi.dofadr[0]] = x0[3]
+    act = m.actuator("motor")
+    if m.na and m.actuator_dyntype[act.id] != mujoco.mjtDyn.mjDYN_NONE:
+        d.act[m.actuator_actadr[act.id]] = act0
+    if hist_times is not None and m.actuator_historyadr[act.id] >= 0:
+        mujoco.mj_initCtrlHistory(m, d, act.id, hist_times, hist_values)
+    spec = mujoco.mjtState.mjSTATE_FULLPHYSICS
+    out = np.empty(mujoco.mj_stateSize(m, spec))
+    mujoco.mj_getState(m, d, out, spec)
+    return out
+
+
+def _run_group(models: Sequence[mujoco.MjModel], states0: np.ndarray, ctrl: np.ndarray, n: int,
+               nthread: int) -> tuple[np.ndarray, np.ndarray]:
+    """Roll out ``ctrl`` ``(G, T)`` (one value per control period of ``n`` physics steps);
+    return full-physics node states ``(G, T+1, nstate)`` and node sensordata."""
+    m0 = models[0]
+    g, t_len = ctrl.shape
+    nstate, nsd = states0.shape[1], m0.nsensordata
+    k_chunk = max(1, min(t_len, CHUNK_BYTES // max(1, 8 * g * n * (nstate + nsd))))
+    node_states = np.empty((g, t_len + 1, nstate))
+    node_sd = np.empty((g, t_len + 1, nsd))
+    node_states[:, 0] = states0
+    datas = [mujoco.MjData(m0) for _ in range(max(1, nthread))]
+    mlist = list(models)
+    cur = np.ascontiguousarray(states0)
+    with mj_rollout.Rollout(nthread=nthread if nthread > 1 else 0) as runner:
+        for k0 in range(0, t_len, k_chunk):
+            k1 = min(t_len, k0 + k_chunk)
+            c = np.ascontiguousarray(np.repeat(ctrl[:, k0:k1], n, axis=1)[:, :, None])
+            st, sd = runner.rollout(mlist, datas, cur, c)
+            node_states[:, k0 + 1:k1 + 1] = st[:, n - 1::n]
+            node_sd[:, k0:k1] = sd[:, ::n]
+            cur = np.ascontiguousarray(st[:, -1])
+        _, sd = runner.rollout(mlist, datas, cur, np.ascontiguousarray(ctrl[:, -1:, None]))
+        node_sd[:, t_len] = sd[:, 0]
+    return node_states, node_sd
+
+
+def rollout_batch(params, *, x0, controls, control_period: float,
+                  effects: str | Sequence[str] | None = None, catalogue: Catalogue | None = None,
+                  u_prior=None, force0=None, sensors=(), seed: int | np.random.Generator | None = 0,
+                  nthread: int = 2, timestep: float | None = None, track_half_length: float | None = None,
+                  model_path=None, sensordata: bool | None = None) -> RolloutResult:
+    """MuJoCo rollouts of ``controls`` for a batch of parameter sets and initial states.
+
+    ``params``: a ParameterSet, a sequence of them (one per batch element) or a
+    ``ModelBatch`` from ``compile_models`` (then ``effects``, ``catalogue``, ``timestep``,
+    ``track_half_length`` and ``model_path`` come from it). ``effects`` ``"all"``
+    (default), ``"none"`` or names; ``sensors``: extra sensor models (or a
+    ``SensorChain``) applied after the sensor effects, with random numbers from ``seed``.
+    ``control_period`` s must be a whole number of physics steps. ``nthread``: rollout
+    threads (0 or 1: the calling thread). ``sensordata=False``: see ``compile_models``.
+    See the module docstring for ``u_prior`` and ``force0``.
+    """
+    if isinstance(params, ModelBatch):
+        if any(v is not None for v in (catalogue, timestep, track_half_length, model_path, sensordata)):
+            raise S2RError("with a ModelBatch, give catalogue/timestep/track_half_length/model_path/"
+                           "sensordata to compile_models instead")
+        mb = params
+        if effects is not None and mb.catalogue.resolve(effects, what="effects") != mb.effects:
+            raise S2RError(f"effects {effects!r} differ from the ModelBatch's {','.join(mb.effects) or 'none'}")
+    else:
+        mb = compile_models(params, effects=effects, catalogue=catalogue, timestep=timestep,
+                            track_half_length=track_half_length, model_path=model_path,
+                            sensordata=True if sensordata is None else sensordata)
+    if isinstance(nthread, bool) or not isinstance(nthread, (int, np.integer)) or nthread < 0:
+        raise S2RError(f"nthread = {nthread!r} must be an integer >= 0")
+    batch = _prepare(mb.params, x0=x0, controls=controls, control_period=control_period,
+                     effects=mb.effects, catalogue=mb.catalogue, u_prior=u_prior, force0=force0)
+    models = list(mb.models) * batch.size if len(mb.models) == 1 else list(mb.models)
+    dt = mb.timestep
+    n = int(round(batch.control_period / dt))
+    if n < 1 or abs(n * dt - batch.control_period) > _PERIOD_TOL * max(1.0, batch.control_period) + 1e-12:
+        raise S2RError(f"control_period = {batch.control_period:g} s is not a whole number of "
+                       f"physics steps (timestep {dt:g} s)")
+    force = _warmup_force(batch, dt)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        act0 = np.where(batch.p["force_max"] > 0, force / batch.p["force_max"], 0.0)
+    if mb.nsample:
+        hist_times = -dt * np.arange(mb.nsample, 0, -1, dtype=float)
+        hist_values = _zoh(batch.u_ext, batch.n_prior, batch.control_period,
+                           np.broadcast_to(hist_times, (batch.size, mb.nsample)))
+    else:
+        hist_times = hist_values = None
+    datas: dict[int, mujoco.MjData] = {}
+    states0 = []
+    for b, m in enumerate(models):
+        d = datas.get(id(m))
+        if d is None:
+            d = datas[id(m)] = mujoco.MjData(m)
+        hv = None if hist_values is None else np.ascontiguousarray(hist_values[b][:, None])
+        states0.append(_initial_state(m, d, batch.x0[b], float(act0[b]), hist_times, hv))
+    groups: dict[tuple, list[int]] = {}
+    for b, m in enumerate(models):
+        groups.setdefault(_signature(m), []).append(b)
+    t_len = batch.n_steps
+    m_ref = models[0]
+    nsd = m_ref.nsensordata
+    states = np.empty((batch.size, t_len + 1, 4))
+    sensordata = np.empty((batch.size, t_len + 1, nsd))
+    for idx in groups.values():
+        gm = [models[b] for b in idx]
+        node_states, node_sd = _run_group(gm, np.stack([states0[b] for b in idx]), batch.u_eff[idx], n, int(nthread))
+        m0 = gm[0]
+        qpos0, qvel0 = 1, 1 + m0.nq  # mjSTATE_FULLPHYSICS: time, qpos, qvel, act, history, ...
+        sl, hi = m0.joint("slider"), m0.joint("hinge")
+        states[idx, :, 0] = node_states[:, :, qpos0 + sl.qposadr[0]]
+        states[idx, :, 1] = node_states[:, :, qvel0 + sl.dofadr[0]]
+        states[idx, :, 2] = node_states[:, :, qpos0 + hi.qposadr[0]]
+        states[idx, :, 3] = node_states[:, :, qvel0 + hi.dofadr[0]]
+        sensordata[idx] = node_sd
+    slices = mjm.sensor_slices(m_ref) if mb.sensordata else {}
+    measured: dict[str, np.ndarray] = {}
+    for channel, sensor, comp in MUJOCO_CHANNELS:
+        s = slices.get(sensor)
+        if s is not None and comp < s.stop - s.start:
+            measured[channel] = sensordata[:, :, s.start + comp].copy()
+    for ch, k in (("x", 0), ("x_dot", 1), ("theta", 2), ("theta_dot", 3)):
+        measured.setdefault(ch, states[:, :, k].copy())
+    t = np.arange(t_len + 1) * batch.control_period
+    hooks = tuple(e for e in batch.active if e.measure is not None and e.name not in CHAIN_EFFECTS)
+    extra = _sensor_models(sensors)
+    chains = [sensor_chain_for(p, batch.effects, extra) for p in batch.params]
+    measured = _apply_sensor_side(t, measured, batch, hooks, chains, _rng(seed))
+    return RolloutResult(t=t, states=states, measured=measured, commands=batch.u_eff,
+                         control_period=batch.control_period, effects=batch.effects, model="mujoco",
+                         sensordata=sensordata if mb.sensordata else None, sensor_slices=dict(slices))
+
+
+# --- analytic ---------------------------------------------------------------------------
+
+
+def rollout_analytic(params, *, x0, controls, control_period: float,
+                     effects: str | Sequence[str] | None = "all", catalogue: Catalogue | None = None,
+                     u_prior=None, force0=None, sensors=(), seed: int | np.random.Generator | None = 0,
+                     substep: float = ANALYTIC_SUBSTEP, gravity: float = analytic.GRAVITY) -> RolloutResult:
+    """The analytic model (rigid body + active effects, RK4 with substeps of at most
+    ``substep`` s, exact first-order motor) under the same inputs as ``rollout_batch``.
+    Latency is exact for a zero-order hold (mean delayed command over each substep)."""
+    cat = catalogue or default_catalogue()
+    names = cat.resolve("all" if effects is None else effects, what="effects")
+    plist = [p.with_effects(names) for p in _params_list(params, cat)]
+    batch = _prepare(plist, x0=x0, controls=controls, control_period=control_period, effects=names,
+                     catalogue=cat, u_prior=u_prior, force0=force0)
+    try:
+        hmax = float(substep)
+    except (TypeError, ValueError):
+        raise S2RError(f"substep = {substep!r} is not a number") from None
+    if not (math.isfinite(hmax) and 1e-6 <= hmax <= batch.control_period):
+        raise S2RError(f"substep = {substep!r} s is outside [1e-06, control_period {batch.control_period:g}] s")
+    n_sub = max(1, int(math.ceil(batch.control_period / hmax - 1e-9)))
+    h = batch.control_period / n_sub
+    t_len = batch.n_steps
+    edges = np.arange(t_len * n_sub + 1) * h
+    means = _mean_delayed(batch.u_ext, batch.n_prior, batch.control_period, edges[:-1], edges[1:],
+                          batch.p["latency"]).reshape(batch.size, t_len, n_sub)
+    force0_arr = _warmup_force(batch, h)
+    state0 = tuple(batch.x0[:, i] for i in range(4))
+    with np.errstate(divide="ignore", invalid="ignore"):
+        nodes = analytic.integrate(NUMPY, batch.p, batch.active, state0, n_intervals=t_len, n_sub=n_sub,
+                                   h=lambda i: h, u_sub=lambda i, j: means[:, i, j], force0=force0_arr,
+                                   gravity=gravity)
+    states = np.stack([np.stack(s, axis=-1) for s in nodes], axis=1)
+    t = np.arange(t_len + 1) * batch.control_period
+    measured = {ch: states[:, :, k].copy() for k, ch in enumerate(("x", "x_dot", "theta", "theta_dot"))}
+    hooks = tuple(e for e in batch.active if e.measure is not None)
+    extra = _sensor_models(sensors)
+    chains = [SensorChain(extra) if extra else None] * batch.size
+    measured = _apply_sensor_side(t, measured, batch, hooks, chains, _rng(seed))
+    return RolloutResult(t=t, states=states, measured=measured, commands=batch.u_eff,
+                         control_period=batch.control_period, effects=batch.effects, model="analytic")

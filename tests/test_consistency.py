@@ -1,0 +1,129 @@
+"""MuJoCo and the analytic model are one model: differences between them are effects.
+
+The analytic reference is RK4 with 0.5 ms substeps (its own error, against 0.25 ms, is
+below 1e-10 here). MuJoCo integrates with semi-implicit Euler, first order: its global
+error is C * dt. Measured over these scenarios (max over the trajectory):
+
+=====================  ==========================  ==========================
+scenario               dt = 0.002 s (shipped)      dt = 0.0002 s
+=====================  ==========================  ==========================
+hanging, free, 2 s     x 0.35 mm, theta 2.9 mrad   x 0.035 mm, theta 0.29 mrad
+hanging, driven, 2 s   x 0.58 mm, theta 2.7 mrad   x 0.058 mm, theta 0.27 mrad
+upright, driven, 0.5 s x 0.42 mm, theta 1.0 mrad   x 0.042 mm, theta 0.10 mrad
+=====================  ==========================  ==========================
+
+Tolerances: at dt = 0.2 ms, 0.2 mm and 1 mrad (about 3x the observed error); at the
+shipped 2 ms, 2 mm and 10 mrad. The decisive check is the ratio: the error shrinks 10x
+when dt does (first-order convergence), which a modelling mismatch (a wrong inertia, a
+sign, a missing term) would not do.
+
+Each effect alone, at a typical strength, moves both realisations the same way: the
+change it makes to x(t) and theta(t) agrees within 1% of its size at dt = 0.2 ms (0.1-0.2%
+observed) and within 5% at 2 ms (up to 2.2% observed) for viscous friction, pivot damping,
+motor lag, latency (also a fraction of a MuJoCo step: MuJoCo interpolates its ctrl history
+linearly, the analytic model averages the delayed zero-order hold) and deadband; gyro drift is the same sensor model in both (exact). Dry
+friction agrees within 15% (4-7% observed, at any dt): the analytic one is regularised
+with tanh(v / 0.01 m/s), MuJoCo's frictionloss is near-ideal stiction.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from s2r_sysid.effects import builtin_catalogue
+from s2r_sysid.sim.rollout import rollout_analytic, rollout_batch
+
+PERIOD = 0.02
+FINE_DT = 0.0002
+SHIPPED_DT = 0.002
+RK4_H = 0.0005
+TRACK = 5.0  # m: the end stops are out of reach in these checks
+
+CAT = builtin_catalogue()
+RIGID = CAT.nominal().with_effects(())
+
+
+def _scenarios():
+    t = np.arange(100) * PERIOD
+    return {
+        "hanging_free": (np.array([0.0, 0.0, np.pi - 0.5, 0.0]), np.zeros(100)),
+        "hanging_driven": (np.array([0.0, 0.0, np.pi - 0.2, 0.0]), 0.5 * np.cos(2 * np.pi * 1.5 * t)),
+        "upright_driven": (np.array([0.0, 0.0, 0.1, 0.0]), 0.3 * np.sin(2 * np.pi * 2.0 * t[:25])),
+    }
+
+
+@pytest.fixture(scope="module")
+def rigid_runs():
+    out = {}
+    for name, (x0, u) in _scenarios().items():
+        an = rollout_analytic(RIGID, x0=x0, controls=u, control_period=PERIOD, effects="none", substep=RK4_H)
+        errs = {}
+        for dt in (SHIPPED_DT, FINE_DT):
+            mj = rollout_batch(RIGID, x0=x0, controls=u, control_period=PERIOD, effects="none", timestep=dt,
+                               track_half_length=TRACK, nthread=0)
+            errs[dt] = np.abs(mj.states[0] - an.states[0]).max(axis=0)  # (x, x_dot, theta, theta_dot)
+        out[name] = errs
+    return out
+
+
+@pytest.mark.parametrize("name", list(_scenarios()))
+def test_rigid_models_agree(rigid_runs, name):
+    fine, shipped = rigid_runs[name][FINE_DT], rigid_runs[name][SHIPPED_DT]
+    assert fine[0] < 2e-4 and fine[2] < 1e-3, f"dt=0.2 ms: x err {fine[0]:.2e} m, theta err {fine[2]:.2e} rad"
+    assert shipped[0] < 2e-3 and shipped[2] < 1e-2, f"dt=2 ms: x err {shipped[0]:.2e}, theta {shipped[2]:.2e}"
+    # first-order convergence: 10x smaller step, about 10x smaller error
+    for k in (0, 2):
+        assert 7.0 < shipped[k] / fine[k] < 13.0, f"component {k}: ratio {shipped[k] / fine[k]:.2f}"
+
+
+def test_analytic_reference_is_converged():
+    x0, u = _scenarios()["hanging_driven"]
+    a = rollout_analytic(RIGID, x0=x0, controls=u, control_period=PERIOD, effects="none", substep=RK4_H)
+    b = rollout_analytic(RIGID, x0=x0, controls=u, control_period=PERIOD, effects="none", substep=RK4_H / 2)
+    assert np.abs(a.states - b.states).max() < 1e-8
+
+
+#: One effect at a time, typical strength: label -> (parameter, value, relative tolerance
+#: at the fine and at the shipped timestep).
+EFFECTS = {
+    "cart_viscous": ("cart_viscous", 2.0, 0.01, 0.05),
+    "pivot_damping": ("pivot_damping", 0.005, 0.01, 0.05),
+    "motor_lag": ("motor_tau", 0.05, 0.01, 0.05),
+    "latency": ("latency", 0.04, 0.01, 0.05),
+    "latency_fractional": ("latency", 0.0473, 0.01, 0.05),  # not a whole number of MuJoCo steps
+    "deadband": ("deadband", 0.2, 0.01, 0.05),
+    "cart_coulomb": ("cart_coulomb", 0.5, 0.15, 0.15),
+    "gyro_bias": ("gyro_bias", 0.02, 1e-9, 1e-9),
+}
+
+
+@pytest.fixture(scope="module", params=[FINE_DT, SHIPPED_DT], ids=["dt0.2ms", "dt2ms"])
+def effect_runs(request):
+    """Element 0: no effect; element i: effect i alone (the rest at their off values)."""
+    x0, u = _scenarios()["hanging_driven"]
+    sets = [RIGID] + [RIGID.replace(**{p: v}) for p, v, _, _ in EFFECTS.values()]
+    mj = rollout_batch(sets, x0=x0, controls=u, control_period=PERIOD, effects="all", timestep=request.param,
+                       track_half_length=TRACK, nthread=2)
+    an = rollout_analytic(sets, x0=x0, controls=u, control_period=PERIOD, effects="all", substep=RK4_H)
+    return request.param, mj, an
+
+
+@pytest.mark.parametrize("index, label", list(enumerate(EFFECTS, start=1)))
+def test_each_effect_moves_both_models_the_same_way(effect_runs, index, label):
+    dt, mj, an = effect_runs
+    effect = label
+    _, _, tol_fine, tol_shipped = EFFECTS[label]
+    tol = tol_fine if dt == FINE_DT else tol_shipped
+    moved = 0.0
+    for ch in ("x", "theta"):
+        d_an = an.measured[ch][index] - an.measured[ch][0]
+        d_mj = mj.measured[ch][index] - mj.measured[ch][0]
+        size = np.abs(d_an).max()
+        moved = max(moved, size)
+        if size == 0:
+            assert np.abs(d_mj).max() == 0, f"{effect} moves MuJoCo's {ch} but not the analytic one"
+            continue
+        rel = np.abs(d_mj - d_an).max() / size
+        assert rel <= tol, f"{effect}: {ch} change differs by {rel:.3f} of its size {size:.3g} (tol {tol})"
+    assert moved > 0.01, f"{effect} hardly moves the model ({moved:.3g}); test scenario too weak"

@@ -1,0 +1,138 @@
+"""Parameter round-trip through MjSpec, bad names and values, user-registered effects."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from s2r_sysid.effects import builtin_catalogue
+from s2r_sysid.effects.base import Effect, EffectKind
+from s2r_sysid.errors import S2RError
+from s2r_sysid.params import CANONICAL_NAMES, CANONICAL_PARAMETERS, Parameter, ParameterSet
+from s2r_sysid.sim import analytic
+from s2r_sysid.sim import mujoco_model as mjm
+from s2r_sysid.sim.ops import NUMPY
+from s2r_sysid.sim.rollout import rollout_analytic, rollout_batch
+
+#: Parameters with a model field that ``read_field`` reads back.
+FIELD_PARAMS = ("mass_cart", "mass_pole", "pole_length", "force_max", "cart_viscous", "cart_coulomb",
+                "pivot_damping", "latency", "motor_tau")
+
+
+def _random_set(rng: np.random.Generator) -> ParameterSet:
+    values = {}
+    for d in CANONICAL_PARAMETERS:
+        hi = min(d.upper, 10 * max(d.nominal, d.scale))  # keep the model well conditioned
+        values[d.name] = float(rng.uniform(d.lower, hi))
+    values["latency"] = float(rng.uniform(0.0, 0.1))
+    return ParameterSet.from_mapping(values)
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_round_trip_through_mjspec(tmp_path, seed):
+    p = _random_set(np.random.default_rng(seed))
+    m = mjm.build_model(p)
+    for name in FIELD_PARAMS:
+        assert math.isclose(mjm.read_field(m, name), p[name], rel_tol=1e-12, abs_tol=1e-15), name
+    # the pole is a uniform rod: inertia about the pivot m L^2 / 3
+    assert math.isclose(mjm.pole_inertia_about_pivot(m), p["mass_pole"] * p["pole_length"] ** 2 / 3,
+                        rel_tol=1e-9)
+    act = m.actuator("motor").id
+    assert m.actuator_history[act, 0] >= math.ceil(p["latency"] / m.opt.timestep)
+    # through a file: MjSpec.to_xml writes 6 significant digits (relative error <= 5e-6)
+    path = mjm.save_model(tmp_path / "cartpole.identified.xml", p)
+    back = mjm.load_params(path)
+    assert set(back) == set(CANONICAL_NAMES)
+    for name in CANONICAL_NAMES:
+        assert math.isclose(back[name], p[name], rel_tol=1e-5, abs_tol=1e-12), name
+    m2 = mjm.build_model(back)
+    for name in FIELD_PARAMS:
+        assert math.isclose(mjm.read_field(m2, name), p[name], rel_tol=1e-5, abs_tol=1e-12), name
+
+
+def test_effects_off_write_off_values():
+    p = builtin_catalogue().nominal().with_effects(())
+    m = mjm.build_model(p)
+    act = m.actuator("motor").id
+    assert mjm.read_field(m, "cart_viscous") == 0 and mjm.read_field(m, "cart_coulomb") == 0
+    assert mjm.read_field(m, "pivot_damping") == 0 and mjm.read_field(m, "latency") == 0
+    assert m.actuator_dyntype[act] == 0 and m.na == 0 and m.nhistory == 0
+
+
+def test_unknown_parameter_names_it():
+    with pytest.raises(S2RError) as exc:
+        ParameterSet.from_mapping({"mass_kart": 1.0})
+    msg = str(exc.value)
+    assert "'mass_kart'" in msg and "mass_cart" in msg and "\n" not in msg
+    with pytest.raises(S2RError, match="'pole_mass'"):
+        ParameterSet.nominal().replace(pole_mass=0.2)
+    with pytest.raises(S2RError, match="'nonsense'"):
+        ParameterSet.nominal()["nonsense"]
+
+
+@pytest.mark.parametrize("name, value", [("mass_cart", -1.0), ("latency", 2.0), ("deadband", 0.9),
+                                         ("gyro_bias", float("nan")), ("force_max", 1e6)])
+def test_out_of_bounds_names_value_and_range(name, value):
+    d = next(p for p in CANONICAL_PARAMETERS if p.name == name)
+    with pytest.raises(S2RError) as exc:
+        ParameterSet.from_mapping({name: value})
+    msg = str(exc.value)
+    assert name in msg and f"[{d.lower:g}, {d.upper:g}]" in msg and d.unit in msg and "\n" not in msg
+
+
+def test_unknown_effect_names_it():
+    cat = builtin_catalogue()
+    with pytest.raises(S2RError) as exc:
+        cat.resolve("cart_viscous,backlash")
+    msg = str(exc.value)
+    assert "'backlash'" in msg and "cart_coulomb" in msg and "\n" not in msg
+    with pytest.raises(S2RError, match="'backlash'"):
+        rollout_batch(cat.nominal(), x0=[0, 0, 0, 0], controls=[0.0], control_period=0.02, effects="backlash")
+    with pytest.raises(S2RError, match="'backlash'"):
+        rollout_analytic(cat.nominal(), x0=[0, 0, 0, 0], controls=[0.0], control_period=0.02,
+                         effects=["backlash"])
+
+
+def test_cli_bad_value_is_one_line(capsys):
+    from s2r_sysid.cli import main
+
+    rc = main(["demo", "--amplitude", "3"])
+    err = capsys.readouterr().err.strip()
+    assert rc == 2 and len(err.splitlines()) == 1 and "--amplitude" in err and "[0, 1]" in err
+
+
+# --- a user-registered effect ---------------------------------------------------------
+
+DRAG = Parameter("cart_drag", "N s^2/m^2", 0.0, 0.0, 10.0, "quadratic air drag on the cart",
+                 effect="cart_drag", off_value=0.0, scale=1.0)
+CART_DRAG = Effect("cart_drag", EffectKind.DYNAMICS, "quadratic drag on the cart", (DRAG,),
+                   cart_force=lambda ops, s, p: -p["cart_drag"] * s[1] * ops.fabs(s[1]))
+
+
+def test_user_effect_in_analytic_model():
+    cat = builtin_catalogue().with_effect(CART_DRAG)
+    assert "cart_drag" in cat.names and "cart_drag" not in builtin_catalogue().names
+    p = cat.params({"cart_drag": 2.0}).with_effects(("cart_drag",))
+    state = (0.0, 1.5, 0.3, -0.2)
+    # the term enters the equations as a cart force: same as adding it to the motor force
+    with_drag = analytic.accelerations(NUMPY, state, 1.0, p, cat.active(["cart_drag"]))
+    as_force = analytic.accelerations(NUMPY, state, 1.0 - 2.0 * 1.5 * 1.5, p, ())
+    assert np.allclose(with_drag, as_force, rtol=1e-14, atol=0)
+    # and slows the cart in a rollout, only when switched on
+    x0 = [0.0, 1.0, math.pi, 0.0]
+    on = rollout_analytic(p, x0=x0, controls=np.zeros(25), control_period=0.02, effects="all", catalogue=cat)
+    off = rollout_analytic(p, x0=x0, controls=np.zeros(25), control_period=0.02, effects="none", catalogue=cat)
+    assert on.states[0, -1, 1] < off.states[0, -1, 1] - 0.2
+    # a ParameterSet without the user parameter has the effect off
+    plain = rollout_analytic(ParameterSet.nominal().with_effects(()), x0=x0, controls=np.zeros(25),
+                             control_period=0.02, effects="all", catalogue=cat)
+    assert np.allclose(plain.states, off.states)
+
+
+def test_user_dynamics_effect_without_mjcf_is_refused_by_mujoco():
+    cat = builtin_catalogue().with_effect(CART_DRAG)
+    with pytest.raises(S2RError, match="cart_drag.*MJCF writer"):
+        rollout_batch(cat.params({"cart_drag": 1.0}), x0=[0, 0, 0, 0], controls=[0.0], control_period=0.02,
+                      catalogue=cat)
