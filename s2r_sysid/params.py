@@ -260,6 +260,12 @@ class ParameterSet(Mapping):
                 f"unknown parameter {name!r}; known: {', '.join(self._values)}"
             ) from None
 
+    def __contains__(self, name) -> bool:
+        return name in self._values
+
+    def get(self, name, default=None):
+        return self._values.get(name, default)
+
     def __iter__(self) -> Iterator[str]:
         return iter(self._values)
 
@@ -335,19 +341,30 @@ class ParameterSet(Mapping):
         text.data = json.dumps({k: float(v) for k, v in self._values.items()})
 
 
-def parse_assignments(items: Iterable[str], *, what: str = "--set") -> dict[str, float]:
-    """Parse ``NAME=VALUE`` strings (comma-separated allowed) into a dict of floats."""
-    out: dict[str, float] = {}
-    for item in items:
+def parse_pairs(items: Iterable[str] | None, *, what: str) -> dict[str, str]:
+    """``KEY=VALUE`` strings (comma-separated allowed) as a dict of strings."""
+    out: dict[str, str] = {}
+    for item in items or ():
         for part in str(item).split(","):
             part = part.strip()
             if not part:
                 continue
             if "=" not in part:
-                raise S2RError(f"{what} {part!r}: expected NAME=VALUE")
+                raise S2RError(f"{what} {part!r}: expected KEY=VALUE")
             k, v = part.split("=", 1)
-            try:
-                out[k.strip()] = float(v)
-            except ValueError:
-                raise S2RError(f"{what} {k.strip()}={v!r}: value is not a number") from None
+            k = k.strip()
+            if not k:
+                raise S2RError(f"{what} {part!r}: empty key")
+            out[k] = v.strip()
+    return out
+
+
+def parse_assignments(items: Iterable[str], *, what: str = "--set") -> dict[str, float]:
+    """Parse ``NAME=VALUE`` strings (comma-separated allowed) into a dict of floats."""
+    out: dict[str, float] = {}
+    for k, v in parse_pairs(items, what=what).items():
+        try:
+            out[k] = float(v)
+        except ValueError:
+            raise S2RError(f"{what} {k}={v!r}: value is not a number") from None
     return out

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 import os
 from datetime import datetime, timezone
 from pathlib import Path
@@ -39,10 +40,22 @@ def write_config(path: str | os.PathLike, config: Any, *, command: str) -> Path:
     return out
 
 
+def finite(obj: Any) -> Any:
+    """JSON has no NaN or infinity: such floats become null."""
+    if isinstance(obj, float) and not math.isfinite(obj):
+        return None
+    if isinstance(obj, dict):
+        return {k: finite(v) for k, v in obj.items()}
+    if isinstance(obj, list):
+        return [finite(v) for v in obj]
+    return obj
+
+
 def write_json(path: str | os.PathLike, doc: Any) -> Path:
+    """Write ``doc`` as JSON (dataclasses, numpy values and paths converted; NaN -> null)."""
     out = Path(path)
     out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps(to_jsonable(doc), indent=2, allow_nan=False) + "\n")
+    out.write_text(json.dumps(finite(to_jsonable(doc)), indent=2, allow_nan=False) + "\n")
     return out
 
 

@@ -5,7 +5,9 @@
    (``base="gymnasium_rig"``, not fitted).
 2. For every catalogue effect not yet selected, refit with it added (warm-started from
    the current model) and score on held-out windows.
-3. Add the best effect if its improvement is significant, and repeat.
+3. Add the best effect if its improvement is significant; then drop any earlier effect
+   that is no longer significant against the model without it (stepwise selection: a
+   long motor lag first looks like latency); repeat.
 
 Held-out data: the ``heldout`` episodes if given, else k-fold by episode (long episodes
 are cut into pieces first); each fold's model is fitted without that fold, and every
@@ -94,13 +96,16 @@ class Evaluation:
 
 @dataclass(frozen=True)
 class Step:
-    """One round of the forward selection."""
+    """One round of the selection: an addition (``action="add"``: every candidate tried,
+    the best kept if significant) or a removal (``"remove"``: ``chosen`` no longer earns
+    its place once a later effect was added; ``candidates`` holds its test)."""
 
     current: tuple[str, ...]
     error_before: float
     candidates: dict  # effect -> (error_with, improvement, p_value)
     chosen: str | None
     significant: bool
+    action: str = "add"
 
 
 @dataclass(frozen=True)
@@ -314,6 +319,7 @@ def forward_selection(episodes: Sequence[Episode], *, heldout: Sequence[Episode]
         base_eval = current
         steps = []
         selected: tuple[str, ...] = ()
+        visited = {selected}
         while True:
             remaining = [c for c in cands if c not in selected]
             if not remaining:
@@ -344,6 +350,30 @@ def forward_selection(episodes: Sequence[Episode], *, heldout: Sequence[Episode]
                 break
             selected = tuple(n for n in cat.names if n in selected + (best,))
             current = evaluations[selected]
+            visited.add(selected)
+            # backward check: an effect chosen earlier may now be redundant (a long motor
+            # lag first looks like latency); drop it while it is not significant
+            while len(selected) > 1:
+                removed = False
+                for e in [n for n in selected if n != best]:
+                    reduced = tuple(n for n in selected if n != e)
+                    if reduced not in evaluations:
+                        off = {q.name: q.off_value for q in cat.effect(e).parameters}
+                        starts = [{**current.values[f], **off} for f in range(len(fold_list))]
+                        evaluate_many([(reduced, starts, True)])
+                    ev_red = evaluations[reduced]
+                    imp = (ev_red.error - current.error) / ev_red.error if ev_red.error > 0 else 0.0
+                    p = _paired_p(ev_red.window_nrmse(scale) - current.window_nrmse(scale))
+                    if (imp >= crit.min_improvement and p < crit.alpha) or reduced in visited:
+                        continue
+                    steps.append(Step(selected, current.error, {e: (ev_red.error, imp, p)}, e, True, "remove"))
+                    say(f"diagnose: {e} no longer earns its place ({100 * imp:.1f}%, p={p:.2g}): removed")
+                    selected, current = reduced, ev_red
+                    visited.add(selected)
+                    removed = True
+                    break
+                if not removed:
+                    break
     finally:
         if pool is not None:
             pool.shutdown()
@@ -359,3 +389,21 @@ def _paired_p(diff: np.ndarray) -> float:
         return float(wilcoxon(d, alternative="greater").pvalue)
     except ValueError:
         return 1.0
+
+
+def score_fixed(selection: Selection, values: Mapping[str, float], effects: Sequence[str], *,
+                catalogue: Catalogue | None = None) -> float:
+    """Held-out NRMSE of a fixed model (e.g. the true one) on a selection's folds, with the
+    selection's channel scales: the error a perfect diagnosis could reach."""
+    cat = catalogue or default_catalogue()
+    active = cat.active(effects)
+    vals = {**cat.nominal().with_effects(effects).to_dict(), **{k: float(v) for k, v in values.items()
+                                                                   if k in cat.nominal()}}
+    sq = np.zeros(2)
+    cnt = np.zeros(2)
+    for fold in selection.folds:
+        e = window_errors(fold.test, vals, active).error
+        sq += np.nansum(e**2, axis=(0, 1))
+        cnt += np.sum(np.isfinite(e), axis=(0, 1))
+    rmse = np.sqrt(sq / np.maximum(cnt, 1))
+    return float(0.5 * (rmse[0] / selection.scale[0] + rmse[1] / selection.scale[1]))

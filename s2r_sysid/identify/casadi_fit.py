@@ -22,7 +22,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from s2r_sysid.identify.problem import STATE_SCALE, FitProblem, measured_to_true
-from s2r_sysid.identify.windows import WARMUP_STEP, WindowSet
+from s2r_sysid.identify.windows import WARMUP_STEPS, WindowSet
 from s2r_sysid.sim import analytic
 from s2r_sysid.sim.ops import casadi_ops
 
@@ -57,7 +57,7 @@ def command_segments(windows: WindowSet, bracket: tuple[float, float]):
             continue
         sig = ep.commands
         parts.append((sel, sig.segments(a[sel].reshape(sel.size, m * s), b[sel].reshape(sel.size, m * s), d_lo, d_hi)))
-        wparts.append((sel, sig.segments(aw[sel], aw[sel] + WARMUP_STEP, d_lo, d_hi)))
+        wparts.append((sel, sig.segments(aw[sel], aw[sel] + np.asarray(WARMUP_STEPS), d_lo, d_hi)))
 
     def assemble(chunks, width):
         k = max(c[1][0].shape[-1] for c in chunks)
@@ -105,8 +105,8 @@ def build_window_function(problem: FitProblem, k_sub: int, k_warm: int):
 
     force0 = None
     if analytic.has_motor_state(effects):
-        u_warm = [mean_cmd(wu, w0, w1, q, k_warm, WARMUP_STEP) for q in range(n_w)]
-        force0 = analytic.warmup_force(ops, p, u_warm, WARMUP_STEP)
+        u_warm = [mean_cmd(wu, w0, w1, q, k_warm, WARMUP_STEPS[q]) for q in range(n_w)]
+        force0 = analytic.warmup_force(ops, p, u_warm, WARMUP_STEPS)
     state0 = measured_to_true(ops, [guess[i] + STATE_SCALE[i] * zeta[i] for i in range(4)], t[0], p, effects)
     nodes = analytic.integrate(
         ops, p, effects, state0, n_intervals=m, n_sub=s, h=lambda i: h[i],
@@ -207,14 +207,21 @@ class _Nlp:
     sel_scale: np.ndarray
 
 
-def build_nlp(problem: FitProblem, *, threads: int = 2) -> _Nlp:
+def build_nlp(problem: FitProblem, *, threads: int = 2, cache: dict | None = None) -> _Nlp:
     """The NLP over ``x = [xi; vec(zeta)]``: objective and Gauss-Newton ``hess_lag``."""
     import casadi as ca
 
     w = problem.windows
     n, npar = w.n, problem.n_free
     data, k_sub, k_warm = _data_matrices(problem)
-    fwin, _ = build_window_function(problem, k_sub, k_warm)
+    w = problem.windows
+    key = (problem.effects, w.n_intervals, w.n_sub, w.warmup_starts().shape[1], k_sub, k_warm)
+    if cache is not None and key in cache:
+        fwin = cache[key]
+    else:
+        fwin, _ = build_window_function(problem, k_sub, k_warm)
+        if cache is not None:
+            cache[key] = fwin
     names = problem.names
     free_idx = [names.index(f) for f in problem.free]
 
@@ -270,13 +277,14 @@ def build_nlp(problem: FitProblem, *, threads: int = 2) -> _Nlp:
 
 def solve(problem: FitProblem, *, xi0: np.ndarray | None = None, zeta0: np.ndarray | None = None,
           max_iter: int = 100, tol: float = 1e-7, threads: int = 2, progress=sys.stderr,
-          label: str = "fit", warm: bool = False) -> SolverOutput:
+          label: str = "fit", warm: bool = False, cache: dict | None = None) -> SolverOutput:
     """Solve ``problem`` with IPOPT from ``(xi0, zeta0)``; ``warm`` starts the barrier
-    small, for a start that is already near the optimum (a later stage)."""
+    small, for a start that is already near the optimum (a later stage); ``cache`` keeps
+    the window function between stages of one fit (same structure, other data)."""
     import casadi as ca
 
     n, npar = problem.windows.n, problem.n_free
-    nlp = build_nlp(problem, threads=threads)
+    nlp = build_nlp(problem, threads=threads, cache=cache)
     prog = _Progress(npar + 4 * n, label, progress)
     opts = {
         "ipopt.print_level": int(os.environ.get("S2R_IPOPT_PRINT", "0")), "ipopt.sb": "yes", "print_time": 0, "ipopt.max_iter": max_iter,

@@ -17,7 +17,7 @@ import math
 import sys
 import time
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -180,7 +180,8 @@ def fit_episodes(episodes: Sequence[Episode], *, effects: Sequence[str] | str = 
     sigma = noise_sigma(windows)
     solve = casadi_fit.solve if solver == "casadi" else scipy_fit.solve
     bracket = bracket_around(start_set["latency"])
-    stages = [None] + ([3.0] if robust else [])
+    stages = [None, 3.0] if robust else [None]
+    cache: dict = {}
     xi = zeta = None
     values = start_set.to_dict()
     iterations = 0
@@ -194,7 +195,7 @@ def fit_episodes(episodes: Sequence[Episode], *, effects: Sequence[str] | str = 
             xi0 = problem.xi_of(values)
             label = f"stage {stage + 1}/{len(stages)} ({'least squares' if loss is None else 'soft-L1'})"
             out = solve(problem, xi0=xi0, zeta0=zeta, max_iter=max_iter, threads=threads,
-                        progress=progress, label=label, warm=zeta is not None)
+                        progress=progress, label=label, warm=zeta is not None, cache=cache)
             iterations += out.iterations
             xi, zeta = out.xi, out.zeta
             values = problem.values(xi)
@@ -212,6 +213,12 @@ def fit_episodes(episodes: Sequence[Episode], *, effects: Sequence[str] | str = 
             r = scipy_fit.residuals(problem, xi, zeta).reshape(windows.n, -1, 2) * sigma
             m = np.repeat(windows.mask[..., None], 2, axis=-1)
             sigma = np.array([max(1.4826 * np.median(np.abs(r[..., c][m[..., c]])), 1e-5) for c in range(2)])
+            # the robust stage matters only when the residuals have outliers: Gaussian
+            # residuals exceed 4 sigma at 6e-5 of the nodes; spikes make it far more
+            z = np.abs(r) / sigma
+            if float(np.mean(z[m] > 4.0)) < 0.005:
+                notes.append("no outliers in the least-squares residuals: the soft-L1 stage was skipped")
+                break
 
     # uncertainty and identifiability over every unknown (the scale anchor included), from
     # the numpy realisation's Jacobian at the optimum, whichever solver found it
@@ -321,6 +328,7 @@ class FitConfig:
     window_s: float = 0.5
     max_iter: int = 100
     threads: int = 2
+    mujoco_check: bool = True
 
 
 def read_episodes(paths: Sequence[str]) -> list[Episode]:
@@ -349,6 +357,12 @@ def run_fit(config: FitConfig, *, progress=sys.stderr, stdout=None) -> FitResult
                            threads=config.threads, seed=config.seed, progress=progress)
     result = outcome.result
     cat = default_catalogue()
+    if config.mujoco_check:
+        from s2r_sysid.identify.mujoco_check import mujoco_check
+
+        check = mujoco_check(outcome.problem.windows, outcome.values, result.effects, outcome.states,
+                             catalogue=cat, track_half_length=result.track_half_length)
+        result = replace(result, mujoco_check=check)
     out_dir.mkdir(parents=True, exist_ok=True)
     save_model(out_dir / "cartpole.identified.xml", result.parameter_set(cat),
                track_half_length=result.track_half_length)
@@ -394,6 +408,12 @@ def format_table(result: FitResult) -> str:
     if result.heldout_rmse is not None:
         lines.append(f"held-out RMSE: x {result.heldout_rmse.x * 1000:.2f} mm, "
                      f"theta {result.heldout_rmse.theta * 1000:.2f} mrad")
+    if result.mujoco_check:
+        c = result.mujoco_check
+        m, a = c["rmse_mujoco_vs_data"], c["rmse_analytic_vs_data"]
+        lines.append(f"MuJoCo check ({c['windows']} windows, cartpole.identified.xml via mujoco.rollout): "
+                     f"x {m['x'] * 1000:.2f} mm, theta {m['theta'] * 1000:.2f} mrad vs the data "
+                     f"(analytic model: {a['x'] * 1000:.2f} mm, {a['theta'] * 1000:.2f} mrad)")
     for n in result.notes:
         lines.append(f"note: {n}")
     return "\n".join(lines)

@@ -26,6 +26,7 @@ from scipy.signal import lfilter, savgol_filter
 from s2r_sysid.effects.builtin import COULOMB_VELOCITY_SCALE, deadband_map
 from s2r_sysid.logio.episode import Episode
 from s2r_sysid.sim.analytic import GRAVITY
+from s2r_sysid.sim.commands import CommandSignal
 from s2r_sysid.sim.ops import NUMPY
 
 #: Parameters whose values fix the otherwise unobservable mass/force scale, in order of
@@ -72,9 +73,8 @@ def derivatives(episodes: Sequence[Episode], *, gyro_bias: float = 0.0, window_s
         thg = np.interp(tg, tm[ok], th_m[ok])
         cut = slice(win // 2, tg.size - win // 2)
         for name, sig in (("x", xg), ("th", thg)):
-            parts[name].append(savgol_filter(sig, win, 3)[cut])
-            parts[name + ("d" if name == "x" else "d")].append(savgol_filter(sig, win, 3, deriv=1, delta=dt)[cut])
-            parts[name + "dd"].append(savgol_filter(sig, win, 3, deriv=2, delta=dt)[cut])
+            for order, suffix in ((0, ""), (1, "d"), (2, "dd")):
+                parts[name + suffix].append(savgol_filter(sig, win, 3, deriv=order, delta=dt)[cut])
         parts["episode"].append(np.full(tg[cut].size, e))
         ts.append(tg[cut])
     if not parts["x"]:
@@ -114,8 +114,6 @@ def filtered_command(episodes: Sequence[Episode], d: Derivatives, *, latency: fl
         sig = ep.commands
         u = np.asarray(deadband_map(NUMPY, sig.u, deadband), float) if deadband > 0 else sig.u
         tf = np.arange(tg[0] - 1.0, tg[-1] + fine, fine)
-        from s2r_sysid.sim.commands import CommandSignal
-
         uf = CommandSignal(sig.t, u).mean_delayed(tf, tf + fine, latency)
         if tau > 0:
             a = np.exp(-fine / tau)

@@ -48,7 +48,7 @@ def jacobian_blocks(problem: FitProblem, xi: np.ndarray, zeta: np.ndarray, *, st
 
 def solve(problem: FitProblem, *, xi0: np.ndarray | None = None, zeta0: np.ndarray | None = None,
           max_iter: int = 100, tol: float = 1e-8, threads: int = 2, progress=sys.stderr,
-          label: str = "fit", warm: bool = False) -> SolverOutput:
+          label: str = "fit", warm: bool = False, cache: dict | None = None) -> SolverOutput:
     """Solve ``problem`` with scipy's trust-region reflective least squares."""
     w = problem.windows
     n, npar = w.n, problem.n_free

@@ -24,10 +24,12 @@ from s2r_sysid.sim import analytic
 from s2r_sysid.sim.commands import CommandSignal
 from s2r_sysid.sim.ops import NUMPY
 
-#: Motor warm-up before each window (s) and its step (s): the motor state at a window's
-#: start follows from the commands before it, not from a free variable.
-WARMUP_S = 0.25
-WARMUP_STEP = 0.01
+#: Motor warm-up before each window: the motor force at a window's start follows from the
+#: commands before it (exact first-order steps under their mean), not from a free
+#: variable. Step lengths (s), earliest first: coarse far back, where the lag has
+#: forgotten the details, 10 ms just before the window. 1.5 s in 26 steps.
+WARMUP_STEPS = (0.2,) * 5 + (0.05,) * 6 + (0.02,) * 5 + (0.01,) * 10
+WARMUP_S = float(sum(WARMUP_STEPS))
 
 
 @dataclass(frozen=True)
@@ -112,9 +114,10 @@ class WindowSet:
         return out
 
     def warmup_starts(self) -> np.ndarray:
-        """(N, W) start times of the motor warm-up steps before each window, s."""
-        n_w = int(round(WARMUP_S / WARMUP_STEP))
-        return self.t[:, :1] - WARMUP_STEP * np.arange(n_w, 0, -1)
+        """(N, W) start times of the motor warm-up steps (``WARMUP_STEPS``) before each
+        window, s."""
+        offsets = WARMUP_S - np.concatenate([[0.0], np.cumsum(WARMUP_STEPS)[:-1]])
+        return self.t[:, :1] - offsets
 
     def warmup_force(self, p, effects: Sequence[Effect]) -> np.ndarray | None:
         """(N,) motor force at each window start, N (``None`` without motor lag)."""
@@ -126,8 +129,8 @@ class WindowSet:
         for e, sig in enumerate(self.signals(p, effects)):
             sel = self.episode == e
             if np.any(sel):
-                u[sel] = sig.mean_delayed(a[sel], a[sel] + WARMUP_STEP, delay)
-        return analytic.warmup_force(NUMPY, p, [u[:, w] for w in range(u.shape[1])], WARMUP_STEP)
+                u[sel] = sig.mean_delayed(a[sel], a[sel] + np.asarray(WARMUP_STEPS), delay)
+        return analytic.warmup_force(NUMPY, p, [u[:, w] for w in range(u.shape[1])], WARMUP_STEPS)
 
     def initial_guess(self, *, half_width: int = 3) -> np.ndarray:
         """(N, 4) initial states from a local quadratic fit of the measurements around each

@@ -37,6 +37,8 @@ import numpy as np
 
 from s2r_sysid.errors import S2RError
 from s2r_sysid.logio.writer import LogWriter, check_rig
+from s2r_sysid.params import parse_assignments as parse_numbers
+from s2r_sysid.params import parse_pairs
 
 REQUIRED = ("time", "x", "theta", "u")
 OPTIONAL = ("x_dot", "theta_dot")
@@ -461,33 +463,6 @@ def run_import(config: ImportConfig) -> tuple[ImportResult, ...]:
         results.append(convert_csv(p, cfg.out / f"{p.stem}.mcap", cfg))
     return tuple(results)
 
-
-def parse_pairs(items: Sequence[str] | None, *, what: str) -> dict[str, str]:
-    """``KEY=VALUE`` strings (comma-separated allowed) as a dict of strings."""
-    out: dict[str, str] = {}
-    for item in items or ():
-        for part in str(item).split(","):
-            part = part.strip()
-            if not part:
-                continue
-            if "=" not in part:
-                raise S2RError(f"{what} {part!r}: expected KEY=VALUE")
-            k, v = part.split("=", 1)
-            k = k.strip()
-            if not k:
-                raise S2RError(f"{what} {part!r}: empty key")
-            out[k] = v.strip()
-    return out
-
-
-def parse_numbers(items: Sequence[str] | None, *, what: str) -> dict[str, float]:
-    out = {}
-    for k, v in parse_pairs(items, what=what).items():
-        try:
-            out[k] = float(v)
-        except ValueError:
-            raise S2RError(f"{what} {k}={v!r}: value is not a number") from None
-    return out
 
 
 __all__ = [

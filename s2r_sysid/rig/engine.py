@@ -30,6 +30,8 @@ from s2r_sysid.sim.mujoco_model import build_model
 
 ENGINES = ("mujoco", "analytic")
 DEFAULT_DT = 0.002
+#: MuJoCo steps per rig step (see ``MujocoEngine``).
+SUBSTEPS = 4
 
 
 def _sign(v):
@@ -50,15 +52,24 @@ def command_map(u: float, params: Mapping[str, float], effects: Sequence) -> flo
 
 
 class MujocoEngine:
-    """The MJCF cart-pole stepped with ``mujoco.mj_step``."""
+    """The MJCF cart-pole stepped with ``mujoco.mj_step``.
+
+    A rig stands in for continuous physics, so each rig step of ``dt`` s (the MJCF
+    timestep) is integrated as ``substeps`` MuJoCo steps (first-order semi-implicit
+    Euler: the integration error falls with the substep; at 4 it is well below the
+    sensor noise of the presets)."""
 
     name = "mujoco"
 
     def __init__(self, params: ParameterSet, active: Sequence[str], *, track_half_length: float,
-                 catalogue: Catalogue | None = None):
-        self.model = build_model(params, track_half_length=track_half_length)
+                 catalogue: Catalogue | None = None, substeps: int = SUBSTEPS):
+        if not (isinstance(substeps, int) and 1 <= substeps <= 100):
+            raise S2RError(f"MuJoCo engine substeps = {substeps!r} must be an integer in [1, 100]")
+        dt = float(build_model(params, track_half_length=track_half_length).opt.timestep)
+        self.model = build_model(params, track_half_length=track_half_length, timestep=dt / substeps)
         self.data = mujoco.MjData(self.model)
-        self.dt = float(self.model.opt.timestep)
+        self.dt = dt
+        self.substeps = substeps
         cat = catalogue or builtin_catalogue()
         self.effects = cat.active(active)
         self.params = dict(params)
@@ -87,7 +98,7 @@ class MujocoEngine:
         self.data.ctrl[0] = u_motor
 
     def step(self) -> None:
-        mujoco.mj_step(self.model, self.data)
+        mujoco.mj_step(self.model, self.data, nstep=self.substeps)
         self.k += 1
 
 

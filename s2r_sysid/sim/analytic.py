@@ -142,9 +142,10 @@ def integrate(ops, p, effects: Sequence[Effect], state0, *, n_intervals: int, n_
 
 
 def warmup_force(ops, p, u_warm, h_warm):
-    """Motor force (N) after a warm-up under mean commands ``u_warm[0..W-1]`` of
-    ``h_warm`` s each, starting settled at the first one."""
+    """Motor force (N) after a warm-up under mean commands ``u_warm[0..W-1]``, step ``w``
+    lasting ``h_warm[w]`` s (or ``h_warm`` s each), starting settled at the first one."""
+    steps = list(h_warm) if isinstance(h_warm, (list, tuple)) else [h_warm] * len(u_warm)
     force = p["force_max"] * u_warm[0]
     for w in range(len(u_warm)):
-        _, force = motor_step(ops, force, p["force_max"] * u_warm[w], h_warm, p["motor_tau"])
+        _, force = motor_step(ops, force, p["force_max"] * u_warm[w], steps[w], p["motor_tau"])
     return force

@@ -1,0 +1,65 @@
+"""``s2r-sysid compare LOGS... [--params identified.json] [--json FILE] [--plots DIR]``"""
+
+from __future__ import annotations
+
+import argparse
+
+from s2r_sysid.cli.common import existing_files
+from s2r_sysid.errors import S2RError
+
+
+def _horizons(text: str) -> tuple[float, ...]:
+    try:
+        out = tuple(float(v) for v in str(text).split(",") if v.strip())
+    except ValueError:
+        raise S2RError(f"--horizons {text!r}: expected comma-separated seconds, e.g. 0.1,0.5,1") from None
+    if not out:
+        raise S2RError(f"--horizons {text!r}: give at least one horizon")
+    return out
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    from s2r_sysid.diagnose.compare import DEFAULT_HORIZONS
+
+    p = sub.add_parser("compare", help="score gymnasium, gymnasium_rig, nominal and identified models on real logs",
+                       description="Simulate every model open loop under the logged commands from each window's "
+                       "estimated initial state, and report RMSE, NRMSE fit % (MATLAB compare) and k-step-ahead "
+                       "error of x and theta for horizons from 0.1 to 2 s.")
+    p.add_argument("logs", nargs="+", metavar="LOGS", help="s2r-log/1 MCAP files (one rig)")
+    p.add_argument("--params", default=None, metavar="FILE", help="identified.json (s2r-fit/1): adds 'identified'")
+    p.add_argument("--model", action="append", default=[], metavar="NAME=FILE",
+                   help="also score the s2r-fit/1 file FILE as model NAME (repeatable)")
+    p.add_argument("--json", default=None, metavar="FILE", help="write the scores as JSON")
+    p.add_argument("--plots", default=None, metavar="DIR", help="write PNG plots into DIR")
+    p.add_argument("--horizons", default=",".join(f"{h:g}" for h in DEFAULT_HORIZONS), metavar="S,S,...",
+                   help="horizons, s (the longest is the window length)")
+    p.add_argument("--stride", type=float, default=0.5, metavar="S",
+                   help="one window every S seconds (0: back to back)")
+    p.set_defaults(func=_run)
+
+
+def _run(args) -> int:
+    from s2r_sysid.diagnose.compare import CompareConfig, run_compare
+
+    params = None
+    if args.params is not None:
+        params = str(existing_files([args.params], what="fit result")[0])
+    extra = []
+    for item in args.model:
+        name, sep, path = str(item).partition("=")
+        if not sep or not name.strip() or not path.strip():
+            raise S2RError(f"--model {item!r}: expected NAME=FILE")
+        if not name.strip().isidentifier():
+            raise S2RError(f"--model {item!r}: NAME must be a plain identifier")
+        extra.append((name.strip(), str(existing_files([path.strip()], what="fit result")[0])))
+    config = CompareConfig(
+        logs=tuple(str(p) for p in existing_files(args.logs)),
+        params=params,
+        models=tuple(extra),
+        json=args.json,
+        plots=args.plots,
+        horizons=_horizons(args.horizons),
+        stride_s=None if args.stride == 0 else float(args.stride),
+    )
+    run_compare(config)
+    return 0

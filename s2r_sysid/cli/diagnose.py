@@ -1,0 +1,68 @@
+"""``s2r-sysid diagnose LOGS... [--heldout LOGS...] [--base rigid|gymnasium_rig] [--json FILE]
+[--report DIR]`` and ``s2r-sysid validate [--effects all] [--trials N] [--seed S] [--json FILE]``."""
+
+from __future__ import annotations
+
+import argparse
+
+from s2r_sysid.cli.common import existing_files
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("diagnose", help="where the sim-to-real gap lies and which unmodelled effect causes it",
+                       description="Break the base model's held-out error down, then add catalogue effects by "
+                       "greedy forward selection while the held-out improvement is significant. Writes "
+                       "s2r-diagnosis/1 JSON (--json) and a Markdown + HTML report with plots (--report).")
+    p.add_argument("logs", nargs="+", metavar="LOGS")
+    p.add_argument("--heldout", nargs="+", default=[], metavar="LOGS",
+                   help="score on these logs (default: k-fold by episode)")
+    p.add_argument("--base", choices=("rigid", "gymnasium_rig"), default="rigid")
+    p.add_argument("--json", default=None, metavar="FILE")
+    p.add_argument("--report", default=None, metavar="DIR")
+    p.add_argument("--effects", default="all", help="candidate effects: all or a comma-separated list")
+    p.add_argument("--horizon", type=float, default=0.5, metavar="S", help="held-out open-loop horizon, s")
+    p.add_argument("--folds", type=int, default=2, help="k for k-fold held-out scoring (default 2)")
+    p.add_argument("--min-improvement", type=float, default=0.05, help="relative held-out gain to add an effect")
+    p.add_argument("--alpha", type=float, default=0.01, help="paired-test significance level")
+    p.add_argument("--solver", choices=("casadi", "scipy"), default="casadi")
+    p.add_argument("--workers", type=int, default=2, help="parallel candidate fits (processes)")
+    p.add_argument("--seed", type=int, default=0)
+    p.set_defaults(func=_diagnose)
+
+    v = sub.add_parser("validate", help="the withheld-effect check: inject effects on the virtual rig, "
+                       "diagnose blind, score the attribution",
+                       description="For each catalogue effect (and pairs, and a clean rig) the virtual rig "
+                       "injects the effect at a random realistic strength; diagnose is run blind; the "
+                       "confusion table, parameter recovery, false-positive rate and shrink are reported.")
+    v.add_argument("--effects", default="all", help="effects to inject: all or a comma-separated list")
+    v.add_argument("--trials", type=int, default=1, help="trials per effect (default 1)")
+    v.add_argument("--pairs", type=int, default=None, help="number of effect pairs (default: as many as effects)")
+    v.add_argument("--clean", type=int, default=None, help="clean-rig trials (default: --trials + 1)")
+    v.add_argument("--duration", type=float, default=60.0, metavar="S", help="log length per trial, s")
+    v.add_argument("--seed", type=int, default=0)
+    v.add_argument("--json", default=None, metavar="FILE")
+    v.add_argument("--workers", type=int, default=2)
+    v.set_defaults(func=_validate)
+
+
+def _diagnose(args) -> int:
+    from s2r_sysid.diagnose.diagnose import DiagnoseConfig, run_diagnose
+
+    config = DiagnoseConfig(
+        logs=tuple(str(p) for p in existing_files(args.logs)),
+        heldout=tuple(str(p) for p in existing_files(args.heldout)) if args.heldout else (),
+        base=args.base, json=args.json, report=args.report, effects=args.effects, horizon=args.horizon,
+        folds=args.folds, min_improvement=args.min_improvement, alpha=args.alpha, solver=args.solver,
+        workers=args.workers, seed=args.seed,
+    )
+    run_diagnose(config)
+    return 0
+
+
+def _validate(args) -> int:
+    from s2r_sysid.diagnose.validate import ValidateConfig, run_validate
+
+    config = ValidateConfig(effects=args.effects, trials=args.trials, pairs=args.pairs, clean=args.clean,
+                            duration=args.duration, seed=args.seed, json=args.json, workers=args.workers)
+    run_validate(config)
+    return 0

@@ -1,0 +1,528 @@
+"""``s2r-sysid compare``: every model's open-loop error on the same real windows.
+
+Protocol (the scoring protocol of ``s2r_sysid.identify.score``): the logs are cut into
+windows as long as the longest horizon (``identify.windows.make_windows``, one every
+``stride_s`` s); for each model, each window's initial state is fitted to its first
+``n_init`` intervals (``estimate_states``; ``n_init`` spans about ``INIT_SPAN_S`` s and at
+least 2 intervals, since frames can be 0.3-0.5 s apart); the model then runs open loop
+under the logged commands, and its errors are scored at every measurement node.
+
+Metrics, for each horizon ``h`` (nodes at most ``h`` s into their window, pooled over
+windows; ``h`` is matched to the node times within half a frame):
+
+* RMSE of x (m) and theta (rad);
+* NRMSE ``||y - y_hat|| / ||y - mean(y)||`` per channel, where ``mean(y)`` is each
+  window's own mean over the nodes scored, and the fit % of MATLAB's ``compare``,
+  ``100 (1 - NRMSE)`` (100: perfect; 0: no better than the window mean; may be negative);
+* k-step-ahead error: RMSE at node ``k`` (k = 1..K frames) with its median time.
+
+Models are ranked by the mean of their x and theta NRMSE at the reference horizon
+(``REFERENCE_HORIZON`` s, or the longest horizon below it that holds a node).
+"""
+
+from __future__ import annotations
+
+import math
+import sys
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from s2r_sysid.diagnose.models import identified_model, ModelSpec, standard_models
+from s2r_sysid.errors import S2RError
+from s2r_sysid.identify.score import WindowErrors, window_errors
+from s2r_sysid.identify.windows import WindowSet, frame_statistics, make_windows
+from s2r_sysid.logio.episode import Episode
+
+FORMAT = "s2r-compare/1"
+DEFAULT_HORIZONS = (0.1, 0.2, 0.3, 0.5, 1.0, 2.0)
+#: Horizon (s) at which models are ranked.
+REFERENCE_HORIZON = 1.0
+#: Time span (s) of a window's initial-state fit.
+INIT_SPAN_S = 0.1
+#: Fewest windows a comparison accepts.
+MIN_WINDOWS = 3
+#: Rig metadata keys that identify a rig: two logs that disagree on one come from
+#: different rigs (keys ``truth_*`` of the virtual rig count too).
+RIG_IDENTITY_KEYS = ("rig", "preset", "mass_cart_kg", "mass_pole_kg", "pole_length_m", "force_max_n",
+                     "track_half_length_m")
+#: Errors beyond this (m or rad) count as a diverged simulation and are clipped.
+DIVERGED = 1e3
+
+
+# --- helpers shared with diagnose ---------------------------------------------------------
+
+
+def check_same_rig(episodes: Sequence[Episode]) -> dict[str, str]:
+    """The rig identity keys the episodes agree on; a one-line error when two logs
+    disagree (logs from different rigs must be analysed separately)."""
+    seen: dict[str, tuple[str, str]] = {}
+    for ep in episodes:
+        for key, value in ep.rig.items():
+            if key not in RIG_IDENTITY_KEYS and not key.startswith("truth_"):
+                continue
+            v = str(value)
+            if key not in seen:
+                seen[key] = (v, ep.source)
+                continue
+            v0, src0 = seen[key]
+            if v == v0:
+                continue
+            try:
+                same = math.isclose(float(v), float(v0), rel_tol=1e-6, abs_tol=1e-12)
+            except ValueError:
+                same = False
+            if not same:
+                raise S2RError(f"logs from different rigs: {src0} has rig metadata {key}={v0}, "
+                               f"{ep.source} has {key}={v}; analyse them separately")
+    return {k: v for k, (v, _) in seen.items()}
+
+
+def init_intervals(period: float, *, span_s: float = INIT_SPAN_S) -> int:
+    """Intervals of the initial-state fit: about ``span_s`` s, at least 2."""
+    return max(2, int(round(span_s / period)))
+
+
+def horizon_mask(windows: WindowSet, horizon: float | None, *, period: float | None = None) -> np.ndarray:
+    """(N, M+1) nodes with a measurement at most ``horizon`` s into their window (within
+    the smaller of half a frame and 10% of the horizon, for frame jitter); every measured
+    node when ``horizon`` is None."""
+    m = windows.mask.copy()
+    if horizon is not None:
+        p = period if period is not None else float(np.median(np.diff(windows.t, axis=1)))
+        m &= (windows.t - windows.t[:, :1]) <= horizon + min(0.5 * p, 0.1 * horizon)
+    return m
+
+
+def channel_rmse(error: np.ndarray, sel: np.ndarray) -> np.ndarray:
+    """(2,) RMSE of x (m) and theta (rad) over the selected nodes (NaN if none)."""
+    n = sel.sum()
+    if n == 0:
+        return np.full(2, np.nan)
+    e = np.where(sel[..., None], error, 0.0)
+    return np.sqrt(np.sum(e**2, axis=(0, 1)) / n)
+
+
+def channel_nrmse(windows: WindowSet, error: np.ndarray, sel: np.ndarray) -> np.ndarray:
+    """(2,) NRMSE per channel over the selected nodes: ``||e|| / ||y - mean_w(y)||``, each
+    window's own mean removed; NaN where the data do not vary or no node is selected."""
+    s = sel[..., None].astype(float)
+    cnt = s.sum(axis=1, keepdims=True)
+    ybar = (windows.y * s).sum(axis=1, keepdims=True) / np.maximum(cnt, 1.0)
+    dev = np.where(sel[..., None], windows.y - ybar, 0.0)
+    num = np.sqrt(np.sum(np.where(sel[..., None], error, 0.0) ** 2, axis=(0, 1)))
+    den = np.sqrt(np.sum(dev**2, axis=(0, 1)))
+    with np.errstate(divide="ignore", invalid="ignore"):
+        out = np.where(den > 1e-12, num / np.maximum(den, 1e-300), np.nan)
+    return np.where(sel.sum() > 0, out, np.nan)
+
+
+def _clean_errors(errors: WindowErrors, windows: WindowSet) -> tuple[WindowErrors, int]:
+    """Errors with diverged nodes clipped to ``DIVERGED``; the count of windows affected."""
+    e = errors.error
+    bad = windows.mask[..., None] & ~np.isfinite(e)
+    big = np.isfinite(e) & (np.abs(e) > DIVERGED)
+    if not (bad.any() or big.any()):
+        return errors, 0
+    e = np.where(bad, DIVERGED, np.clip(e, -DIVERGED, DIVERGED))
+    e = np.where(windows.mask[..., None], e, np.nan)
+    n = int(np.any(bad | big, axis=(1, 2)).sum())
+    return WindowErrors(e, errors.t_rel, errors.states0), n
+
+
+# --- results ------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class ModelScore:
+    """One model's errors on the windows (x in m, theta in rad, times in s)."""
+
+    name: str
+    note: str
+    effects: tuple[str, ...]
+    horizons_s: tuple[float, ...]
+    rmse_x: tuple[float, ...]
+    rmse_theta: tuple[float, ...]
+    nrmse_x: tuple[float, ...]
+    nrmse_theta: tuple[float, ...]
+    kstep_t: tuple[float, ...]
+    kstep_rmse_x: tuple[float, ...]
+    kstep_rmse_theta: tuple[float, ...]
+    diverged_windows: int = 0
+    spec: ModelSpec | None = field(default=None, repr=False, compare=False)
+    errors: WindowErrors | None = field(default=None, repr=False, compare=False)
+
+    @property
+    def fit_x(self) -> tuple[float, ...]:
+        """MATLAB ``compare`` fit % of x at each horizon."""
+        return tuple(100.0 * (1.0 - v) for v in self.nrmse_x)
+
+    @property
+    def fit_theta(self) -> tuple[float, ...]:
+        return tuple(100.0 * (1.0 - v) for v in self.nrmse_theta)
+
+    def at(self, horizon: float) -> dict[str, float]:
+        """The metrics at one of the horizons."""
+        i = _index(self.horizons_s, horizon)
+        return {"rmse_x": self.rmse_x[i], "rmse_theta": self.rmse_theta[i], "nrmse_x": self.nrmse_x[i],
+                "nrmse_theta": self.nrmse_theta[i], "fit_x": self.fit_x[i], "fit_theta": self.fit_theta[i]}
+
+    def to_json(self) -> dict:
+        doc = {
+            "horizons_s": list(self.horizons_s),
+            "rmse_x": list(self.rmse_x),
+            "rmse_theta": list(self.rmse_theta),
+            "fit_percent": {"x": list(self.fit_x), "theta": list(self.fit_theta)},
+            "nrmse": {"x": list(self.nrmse_x), "theta": list(self.nrmse_theta)},
+            "kstep": {"k": list(range(1, len(self.kstep_t) + 1)), "t_s": list(self.kstep_t),
+                      "rmse_x": list(self.kstep_rmse_x), "rmse_theta": list(self.kstep_rmse_theta)},
+            "effects": list(self.effects),
+            "note": self.note,
+            "diverged_windows": self.diverged_windows,
+        }
+        if self.spec is not None:
+            doc["params"] = dict(self.spec.values)
+            doc["gravity"] = self.spec.gravity
+        return doc
+
+
+def _index(horizons: Sequence[float], horizon: float) -> int:
+    for i, h in enumerate(horizons):
+        if math.isclose(h, horizon, rel_tol=1e-9, abs_tol=1e-12):
+            return i
+    raise S2RError(f"horizon {horizon:g} s is not one of the compared horizons "
+                   f"({', '.join(f'{h:g}' for h in horizons)})")
+
+
+@dataclass(frozen=True)
+class CompareResult:
+    """Every model's scores on one window set (``models`` in the order given)."""
+
+    models: tuple[ModelScore, ...]
+    logs: tuple[str, ...]
+    horizons_s: tuple[float, ...]
+    window_s: float
+    stride_s: float | None
+    n_init: int
+    frame_period_s: float
+    reference_horizon_s: float
+    n_windows: int
+    notes: tuple[str, ...] = ()
+    windows: WindowSet | None = field(default=None, repr=False, compare=False)
+    plots: tuple[str, ...] = ()
+
+    def model(self, name: str) -> ModelScore:
+        for m in self.models:
+            if m.name == name:
+                return m
+        raise S2RError(f"no model {name!r} in the comparison; models: {', '.join(m.name for m in self.models)}")
+
+    def score(self, name: str) -> float:
+        """Mean of the x and theta NRMSE at the reference horizon (lower is better)."""
+        m = self.model(name).at(self.reference_horizon_s)
+        v = 0.5 * (m["nrmse_x"] + m["nrmse_theta"])
+        return v if math.isfinite(v) else math.inf
+
+    @property
+    def ranking(self) -> tuple[str, ...]:
+        """Model names, best first."""
+        return tuple(sorted((m.name for m in self.models), key=self.score))
+
+    def to_json(self) -> dict:
+        rank = self.ranking
+        models = {}
+        for m in self.models:
+            d = m.to_json()
+            d["rank"] = rank.index(m.name) + 1
+            models[m.name] = d
+        return _finite({
+            "format": FORMAT,
+            "models": models,
+            "logs": list(self.logs),
+            "windows": self.n_windows,
+            "window_s": self.window_s,
+            "stride_s": self.stride_s,
+            "n_init": self.n_init,
+            "init_span_s": self.n_init * self.frame_period_s,
+            "frame_period_s": self.frame_period_s,
+            "horizons_s": list(self.horizons_s),
+            "reference_horizon_s": self.reference_horizon_s,
+            "ranking": list(rank),
+            "notes": list(self.notes),
+            "plots": list(self.plots),
+        })
+
+    def format_table(self) -> str:
+        """The terminal table: RMSE and fit % per model and horizon, then the ranking."""
+        hs = self.horizons_s
+        head = f"{'':26s}" + "".join(f"{h:>9.3g}s" for h in hs)
+        lines = [f"compare: {len(self.logs)} log(s), {self.n_windows} windows of {self.window_s:g} s"
+                 + (f" every {self.stride_s:g} s" if self.stride_s else " back to back")
+                 + f", initial state from the first {self.n_init} frames ({self.n_init * self.frame_period_s:.2f} s),"
+                 f" frames {self.frame_period_s * 1000:.0f} ms"]
+
+        def block(title, get, scale, fmt):
+            lines.append(title)
+            lines.append(head)
+            for m in self.models:
+                vals = get(m)
+                lines.append(f"  {m.name:24s}" + "".join(
+                    f"{fmt.format(v * scale):>10s}" if math.isfinite(v) else f"{'-':>10s}" for v in vals))
+
+        block("RMSE x (mm), open loop, nodes up to the horizon", lambda m: m.rmse_x, 1000.0, "{:.2f}")
+        block("RMSE theta (mrad)", lambda m: m.rmse_theta, 1000.0, "{:.1f}")
+        block("fit % x (MATLAB compare: 100 (1 - NRMSE))", lambda m: m.fit_x, 1.0, "{:.1f}")
+        block("fit % theta", lambda m: m.fit_theta, 1.0, "{:.1f}")
+        ranked = []
+        for n in self.ranking:
+            a = self.model(n).at(self.reference_horizon_s)
+            ranked.append(f"{n} ({_pct(a['fit_x'])} x, {_pct(a['fit_theta'])} theta)")
+        lines.append(f"ranking at {self.reference_horizon_s:g} s (mean NRMSE of x and theta): " + ", ".join(ranked))
+        for m in self.models:
+            lines.append(f"  {m.name}: {m.note}")
+        for n in self.notes:
+            lines.append(f"note: {n}")
+        return "\n".join(lines)
+
+
+def _pct(v: float) -> str:
+    return f"{v:.1f}%" if math.isfinite(v) else "-"
+
+
+def _finite(obj):
+    """JSON has no NaN/inf: write them as null."""
+    if isinstance(obj, float):
+        return obj if math.isfinite(obj) else None
+    if isinstance(obj, (np.floating, np.integer)):
+        return _finite(obj.item())
+    if isinstance(obj, dict):
+        return {k: _finite(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_finite(v) for v in obj]
+    return obj
+
+
+# --- the comparison -----------------------------------------------------------------------
+
+
+def _subsample(windows: WindowSet, max_windows: int | None) -> WindowSet:
+    if max_windows is None or windows.n <= max_windows:
+        return windows
+    idx = np.unique(np.round(np.linspace(0, windows.n - 1, max_windows)).astype(int))
+    return windows.subset(idx)
+
+
+def score_errors(windows: WindowSet, errors: WindowErrors, horizons: Sequence[float], *,
+                 period: float) -> dict[str, np.ndarray]:
+    """RMSE, NRMSE (per horizon) and k-step RMSE of one model's errors."""
+    rm, nr = [], []
+    longest = max(horizons)
+    for h in horizons:
+        # the longest horizon is the window length: every node, whatever the frame jitter
+        sel = horizon_mask(windows, None if h >= longest else h, period=period)
+        if not np.any(sel & (errors.t_rel > 0)):
+            rm.append(np.full(2, np.nan))
+            nr.append(np.full(2, np.nan))
+            continue
+        rm.append(channel_rmse(errors.error, sel))
+        nr.append(channel_nrmse(windows, errors.error, sel))
+    e2 = np.where(windows.mask[..., None], errors.error, 0.0) ** 2
+    cnt = windows.mask.sum(axis=0)[1:]
+    with np.errstate(invalid="ignore", divide="ignore"):
+        ks = np.sqrt(e2.sum(axis=0)[1:] / cnt[:, None])
+    kt = np.median(errors.t_rel[:, 1:], axis=0)
+    return {"rmse": np.array(rm), "nrmse": np.array(nr), "kstep": ks, "kstep_t": kt}
+
+
+def compare_models(episodes: Sequence[Episode], models: Sequence[ModelSpec], *,
+                   horizons: Sequence[float] = DEFAULT_HORIZONS, stride_s: float | None = 0.5,
+                   n_init: int | None = None, reference_horizon: float = REFERENCE_HORIZON,
+                   max_windows: int | None = 2000, min_windows: int = MIN_WINDOWS) -> CompareResult:
+    """Score every model on the same windows (see module doc). ``stride_s``: one window
+    every so many s (None: back to back); ``max_windows``: evenly spaced subset beyond it."""
+    if not episodes:
+        raise S2RError("no episodes to compare on: the logs hold no measurements")
+    if not models:
+        raise S2RError("no models to compare")
+    names = [m.name for m in models]
+    dup = sorted({n for n in names if names.count(n) > 1})
+    if dup:
+        raise S2RError(f"model {dup[0]!r} given twice")
+    hs = tuple(sorted({float(h) for h in horizons}))
+    if not hs or hs[0] <= 0 or not all(math.isfinite(h) for h in hs) or hs[-1] > 10.0:
+        raise S2RError(f"--horizons {', '.join(f'{h:g}' for h in horizons)}: horizons must be in (0, 10] s")
+    if stride_s is not None and not (stride_s > 0 and math.isfinite(stride_s)):
+        raise S2RError(f"--stride {stride_s!r}: must be a positive number of s")
+    check_same_rig(episodes)
+    sources = tuple(sorted({ep.source for ep in episodes}))
+    period, _ = frame_statistics(episodes)
+    window_s = hs[-1]
+    total = sum(ep.duration for ep in episodes)
+    longest = max(ep.duration for ep in episodes)
+    if longest < window_s:
+        raise S2RError(f"too little data: the longest episode lasts {longest:.2f} s, shorter than the longest "
+                       f"horizon {window_s:g} s; give longer logs or shorter --horizons")
+    n_i = int(n_init) if n_init is not None else init_intervals(period)
+    if n_i < 1:
+        raise S2RError(f"n_init = {n_init!r}: at least 1 interval is needed")
+    try:
+        windows = make_windows(episodes, window_s=window_s, stride_s=stride_s)
+    except S2RError as exc:
+        raise S2RError(f"too little data ({total:.1f} s in {len(episodes)} episodes): {exc}") from None
+    windows = _subsample(windows, max_windows)
+    if windows.n < min_windows:
+        raise S2RError(f"too little data: {total:.1f} s of measurements give {windows.n} window(s) of "
+                       f"{window_s:g} s; at least {min_windows} are needed")
+    n_i = min(n_i, windows.n_intervals)
+    notes = []
+    scores = []
+    for spec in models:
+        with np.errstate(all="ignore"):
+            errs = window_errors(windows, spec.values, spec.active, n_init=n_i, gravity=spec.gravity)
+        errs, n_div = _clean_errors(errs, windows)
+        if n_div:
+            notes.append(f"model {spec.name} diverged in {n_div} window(s) (errors clipped at {DIVERGED:g})")
+        s = score_errors(windows, errs, hs, period=period)
+        scores.append(ModelScore(
+            name=spec.name, note=spec.note, effects=tuple(spec.effects), horizons_s=hs,
+            rmse_x=tuple(float(v) for v in s["rmse"][:, 0]), rmse_theta=tuple(float(v) for v in s["rmse"][:, 1]),
+            nrmse_x=tuple(float(v) for v in s["nrmse"][:, 0]),
+            nrmse_theta=tuple(float(v) for v in s["nrmse"][:, 1]),
+            kstep_t=tuple(float(v) for v in s["kstep_t"]),
+            kstep_rmse_x=tuple(float(v) for v in s["kstep"][:, 0]),
+            kstep_rmse_theta=tuple(float(v) for v in s["kstep"][:, 1]),
+            diverged_windows=n_div, spec=spec, errors=errs,
+        ))
+    empty = [h for i, h in enumerate(hs) if not math.isfinite(scores[0].rmse_x[i])]
+    if empty:
+        notes.append(f"horizon{'s' if len(empty) > 1 else ''} {', '.join(f'{h:g}' for h in empty)} s "
+                     f"{'are' if len(empty) > 1 else 'is'} shorter than one frame ({period:.3g} s): no node to score")
+    ref = [h for h in hs if h <= reference_horizon + 1e-9 and h not in empty]
+    ref_h = ref[-1] if ref else hs[-1]
+    return CompareResult(models=tuple(scores), logs=sources, horizons_s=hs, window_s=window_s,
+                         stride_s=stride_s, n_init=n_i, frame_period_s=period, reference_horizon_s=ref_h,
+                         n_windows=windows.n, notes=tuple(notes), windows=windows)
+
+
+def representative_windows(result: CompareResult, *, count: int = 3) -> list[tuple[int, str]]:
+    """Windows worth plotting, as ``(index, why)``: the median-error window overall, and
+    the median among hanging (cos theta < -0.5) and near-upright (cos theta > 0.9) ones."""
+    w = result.windows
+    if w is None or w.n == 0:
+        return []
+    score = np.zeros(w.n)
+    for m in result.models:
+        e = np.where(w.mask[..., None], m.errors.error, 0.0)
+        per = np.sqrt((e**2).sum(axis=1) / np.maximum(w.mask.sum(axis=1), 1)[:, None])  # (N, 2)
+        ref = np.median(per, axis=0)
+        score += np.mean(per / np.where(ref > 0, ref, 1.0), axis=1)
+
+    def median_of(idx):
+        idx = np.asarray(idx)
+        if idx.size == 0:
+            return None
+        order = idx[np.argsort(score[idx], kind="stable")]
+        return int(order[(order.size - 1) // 2])
+
+    c = np.cos(w.y[:, 0, 1])
+    picks = [(median_of(np.arange(w.n)), "median error")]
+    picks.append((median_of(np.flatnonzero(c < -0.5)), "hanging, median error"))
+    picks.append((median_of(np.flatnonzero(c > 0.9)), "upright, median error"))
+    order = np.argsort(score, kind="stable")
+    picks.append((int(order[int(0.9 * (w.n - 1))]), "90th-percentile error"))
+    out, seen = [], set()
+    for i, why in picks:
+        if i is None or i in seen:
+            continue
+        seen.add(i)
+        out.append((i, why))
+        if len(out) >= count:
+            break
+    return out
+
+
+def write_plots(result: CompareResult, out_dir, *, count: int = 3) -> list[Path]:
+    """PNG overlays of the real trajectory and every model on representative windows,
+    and the error against horizon; returns the paths."""
+    from s2r_sysid.diagnose import plots
+
+    d = Path(out_dir)
+    d.mkdir(parents=True, exist_ok=True)
+    w = result.windows
+    paths = []
+    for j, (i, why) in enumerate(representative_windows(result, count=count)):
+        ep = w.episodes[int(w.episode[i])]
+        t = w.t[i]
+        y = np.where(w.mask[i][:, None], w.y[i], np.nan)
+        preds = {m.name: y + m.errors.error[i] for m in result.models}
+        sel = (ep.t_cmd >= t[0] - 0.2) & (ep.t_cmd <= t[-1])
+        title = f"{ep.label}, t = {t[0]:.2f}-{t[-1]:.2f} s ({why})"
+        paths.append(plots.trajectory_overlay(t - t[0], y, preds, d / f"compare_window_{j + 1}.png",
+                                              u=(ep.t_cmd[sel] - t[0], ep.u[sel]), title=title))
+    paths.append(plots.error_vs_horizon(
+        result.horizons_s, {m.name: (m.rmse_x, m.rmse_theta) for m in result.models},
+        d / "compare_error_vs_horizon.png",
+        kstep={m.name: (m.kstep_t, m.kstep_rmse_x, m.kstep_rmse_theta) for m in result.models}))
+    paths.append(plots.fit_vs_horizon(
+        result.horizons_s, {m.name: (m.fit_x, m.fit_theta) for m in result.models}, d / "compare_fit_percent.png"))
+    return paths
+
+
+# --- the command ----------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class CompareConfig:
+    """Resolved options of ``s2r-sysid compare`` (times in s)."""
+
+    logs: tuple[str, ...]
+    params: str | None = None
+    #: extra ``(name, identified.json)`` models (``--model NAME=FILE``)
+    models: tuple[tuple[str, str], ...] = ()
+    json: str | None = None
+    plots: str | None = None
+    horizons: tuple[float, ...] = DEFAULT_HORIZONS
+    stride_s: float | None = 0.5
+    n_init: int | None = None
+    max_windows: int | None = 2000
+
+
+def run_compare(config: CompareConfig, *, stdout=None) -> CompareResult:
+    """Read the logs, score the standard models (``identified`` with ``--params``), print
+    the table; write the JSON, the plots and the resolved config where asked."""
+    import dataclasses
+
+    from s2r_sysid.cli.common import write_config, write_json
+    from s2r_sysid.identify.fit import read_episodes
+
+    stdout = stdout if stdout is not None else sys.stdout
+    if not config.logs:
+        raise S2RError("no log files given")
+    episodes = read_episodes(config.logs)
+    if not episodes:
+        raise S2RError(f"{config.logs[0]}{' ...' if len(config.logs) > 1 else ''}: the logs hold no episode "
+                       "with measurements")
+    check_same_rig(episodes)
+    models = standard_models(episodes, params=config.params)
+    names = {m.name for m in models}
+    for name, path in config.models:
+        if name in names:
+            raise S2RError(f"--model {name}={path}: a model named {name!r} is already compared")
+        names.add(name)
+        models = models + (identified_model(path, name=name),)
+    result = compare_models(episodes, models, horizons=config.horizons, stride_s=config.stride_s,
+                            n_init=config.n_init, max_windows=config.max_windows)
+    if config.plots:
+        paths = write_plots(result, config.plots)
+        result = dataclasses.replace(result, plots=tuple(str(p) for p in paths))
+    stdout.write(result.format_table() + "\n")
+    if config.json:
+        out = write_json(config.json, result.to_json())
+        write_config(out.with_name(out.stem + ".config.json"), config, command="compare")
+        stdout.write(f"wrote {out}\n")
+    if config.plots:
+        write_config(Path(config.plots) / "compare.config.json", config, command="compare")
+        stdout.write(f"wrote {len(result.plots)} plots into {config.plots}\n")
+    return result

@@ -1,0 +1,253 @@
+"""``s2r-sysid validate``: the withheld-effect check of ``diagnose``.
+
+For each catalogue effect (several trials), for pairs of effects and for clean rigs:
+
+1. the virtual rig (``bench`` preset: 50 Hz frames with jitter, encoder noise, measured
+   masses; every effect off except the injected ones) injects the effect at a strength
+   drawn uniformly from its realistic range (``Effect.typical``);
+2. ``diagnose`` runs blind: the base model has no effect, and nothing says what was
+   injected;
+3. the result is scored: did the selection name exactly the injected effect (singles),
+   both effects (pairs), nothing (clean)? How well were the injected parameters
+   recovered, and how much of the error the true model removes did the diagnosis remove?
+
+Goals (issue 5): at least 95% correct attribution for single effects, both effects found
+in pairs, no false positive on clean rigs.
+"""
+
+from __future__ import annotations
+
+import itertools
+import sys
+import tempfile
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from s2r_sysid.effects import Catalogue, default_catalogue
+from s2r_sysid.errors import S2RError
+
+PRESET = "bench"
+
+
+@dataclass(frozen=True)
+class ValidateConfig:
+    effects: str = "all"
+    trials: int = 1
+    pairs: int | None = None  # default: 3
+    clean: int | None = None  # default: trials + 1
+    duration: float = 60.0
+    seed: int = 0
+    json: str | None = None
+    workers: int = 2
+    experiment: str = "mixed"
+
+
+@dataclass(frozen=True)
+class Trial:
+    kind: str  # single | pair | clean
+    injected: tuple[str, ...]
+    truth: dict  # injected parameter values
+    selected: tuple[str, ...]
+    correct: bool
+    recovery: dict  # param -> relative error (None if its effect was not selected)
+    baseline_error: float
+    final_error: float
+    true_error: float
+    seconds: float
+
+    @property
+    def shrink(self) -> float:
+        return 1 - self.final_error / self.baseline_error if self.baseline_error > 0 else 0.0
+
+    @property
+    def possible_shrink(self) -> float:
+        return 1 - self.true_error / self.baseline_error if self.baseline_error > 0 else 0.0
+
+    def to_json(self) -> dict:
+        return {"kind": self.kind, "injected": list(self.injected), "truth": self.truth,
+                "selected": list(self.selected), "correct": self.correct, "recovery": self.recovery,
+                "heldout_error": {"baseline": self.baseline_error, "final": self.final_error,
+                                  "true_model": self.true_error},
+                "shrink": self.shrink, "possible_shrink": self.possible_shrink, "seconds": self.seconds}
+
+
+@dataclass(frozen=True)
+class ValidateResult:
+    trials: tuple[Trial, ...]
+    effects: tuple[str, ...]
+    seconds: float
+    config: ValidateConfig = field(repr=False, default=None)
+
+    def _rate(self, kind: str) -> float | None:
+        ts = [t for t in self.trials if t.kind == kind]
+        return float(np.mean([t.correct for t in ts])) if ts else None
+
+    @property
+    def single_accuracy(self) -> float | None:
+        return self._rate("single")
+
+    @property
+    def pair_accuracy(self) -> float | None:
+        return self._rate("pair")
+
+    @property
+    def false_positive_rate(self) -> float | None:
+        ts = [t for t in self.trials if t.kind == "clean"]
+        return float(np.mean([bool(t.selected) for t in ts])) if ts else None
+
+    def confusion(self) -> tuple[list[str], list[str], np.ndarray]:
+        """Rows: injected (effect, pair or clean); columns: selected effects and 'none'."""
+        rows = []
+        for t in self.trials:
+            label = "clean" if t.kind == "clean" else "+".join(t.injected)
+            if label not in rows:
+                rows.append(label)
+        cols = list(self.effects) + ["none"]
+        m = np.zeros((len(rows), len(cols)), dtype=int)
+        for t in self.trials:
+            i = rows.index("clean" if t.kind == "clean" else "+".join(t.injected))
+            if not t.selected:
+                m[i, -1] += 1
+            for s in t.selected:
+                if s in cols:
+                    m[i, cols.index(s)] += 1
+        return rows, cols, m
+
+    def table(self) -> str:
+        rows, cols, m = self.confusion()
+        short = [c[:9] for c in cols]
+        w = max(12, max(len(r) for r in rows) + 1)
+        lines = ["validate: injected (rows) against selected (columns), counts over trials",
+                 " " * w + " ".join(f"{c:>9s}" for c in short)]
+        for r, row in zip(rows, m):
+            lines.append(f"{r:<{w}s}" + " ".join(f"{v:9d}" for v in row))
+        lines.append("")
+        lines.append(f"{'trial':24s} {'selected':28s} {'ok':>3s} {'shrink':>7s} {'possible':>8s}  recovery")
+        for t in self.trials:
+            label = "clean" if t.kind == "clean" else "+".join(t.injected)
+            rec = ", ".join(f"{k} {100 * v:+.1f}%" if v is not None else f"{k} -" for k, v in t.recovery.items())
+            lines.append(f"{label:24s} {', '.join(t.selected) or 'none':28s} {'yes' if t.correct else 'NO':>3s} "
+                         f"{100 * t.shrink:6.1f}% {100 * t.possible_shrink:7.1f}%  {rec}")
+        lines.append("")
+
+        def pct(v):
+            return "n/a" if v is None else f"{100 * v:.0f}%"
+
+        lines.append(f"single effects correctly attributed: {pct(self.single_accuracy)} (goal >= 95%)")
+        lines.append(f"pairs with both effects found: {pct(self.pair_accuracy)} (goal 100%)")
+        lines.append(f"false positives on clean rigs: {pct(self.false_positive_rate)} (goal 0%)")
+        recs = [abs(v) for t in self.trials for v in t.recovery.values() if v is not None]
+        if recs:
+            lines.append(f"parameter recovery: median |error| {100 * np.median(recs):.1f}%, "
+                         f"max {100 * np.max(recs):.1f}% over {len(recs)} injected parameters")
+        sh = [(t.shrink, t.possible_shrink) for t in self.trials if t.kind != "clean"]
+        if sh:
+            a, b = np.mean(sh, axis=0)
+            lines.append(f"shrink achieved {100 * a:.1f}% vs possible with the true model {100 * b:.1f}% (mean)")
+        lines.append(f"{len(self.trials)} trials in {self.seconds:.0f} s")
+        return "\n".join(lines)
+
+    def to_json(self) -> dict:
+        rows, cols, m = self.confusion()
+        return {"format": "s2r-validate/1", "trials": [t.to_json() for t in self.trials],
+                "confusion": {"injected": rows, "selected": cols, "counts": m.tolist()},
+                "single_accuracy": self.single_accuracy, "pair_accuracy": self.pair_accuracy,
+                "false_positive_rate": self.false_positive_rate, "seconds": self.seconds}
+
+
+def plan(cat: Catalogue, effects: tuple[str, ...], *, trials: int, pairs: int, clean: int,
+         rng: np.random.Generator) -> list[tuple[str, tuple[str, ...], dict]]:
+    """The trials: (kind, injected effects, injected parameter values)."""
+    def strength(name):
+        e = cat.effect(name)
+        if not e.typical:
+            raise S2RError(f"effect {name} has no realistic range (Effect.typical) to inject")
+        return {p: float(rng.uniform(lo, hi)) for p, (lo, hi) in e.typical.items()}
+
+    out = []
+    for name in effects:
+        for _ in range(trials):
+            out.append(("single", (name,), strength(name)))
+    combos = list(itertools.combinations(effects, 2))
+    if pairs and combos:
+        pick = rng.choice(len(combos), size=min(pairs, len(combos)), replace=False)
+        for i in sorted(pick):
+            a, b = combos[i]
+            out.append(("pair", (a, b), {**strength(a), **strength(b)}))
+    for _ in range(clean):
+        out.append(("clean", (), {}))
+    return out
+
+
+def run_trial(kind, injected, values, *, seed: int, duration: float, experiment: str, workers: int,
+              cat: Catalogue, progress=None) -> Trial:
+    from s2r_sysid.diagnose.diagnose import diagnose_episodes
+    from s2r_sysid.diagnose.select import score_fixed
+    from s2r_sysid.logio.reader import read_log
+    from s2r_sysid.rig.run import RigConfig, simulate
+
+    t0 = time.perf_counter()
+    with tempfile.TemporaryDirectory() as tmp:
+        path = Path(tmp) / "trial.mcap"
+        effects = ",".join(injected) if injected else "none"
+        rig = simulate(RigConfig(out=path, preset=PRESET, experiment=experiment, duration=duration, seed=seed,
+                                 overrides=values, effects=effects))
+        log = read_log(path)
+    d = diagnose_episodes(log.episodes, catalogue=cat, workers=workers, seed=seed, progress=progress)
+    truth = rig.truth
+    true_err = score_fixed(d.selection, truth, rig.active_effects, catalogue=cat)
+    selected = d.selected
+    if kind == "single":
+        correct = tuple(selected) == tuple(injected)
+    elif kind == "pair":
+        correct = set(injected) <= set(selected)
+    else:
+        correct = not selected
+    final = d.selection.final.mean_values()
+    recovery = {}
+    for name in injected:
+        for p in cat.effect(name).parameters:
+            t = truth[p.name]
+            recovery[p.name] = (final[p.name] - t) / t if name in selected and abs(t) > 0 else None
+    return Trial(kind, tuple(injected), {k: float(v) for k, v in values.items()}, tuple(selected), bool(correct),
+                 recovery, d.baseline_error, d.final_error, true_err, time.perf_counter() - t0)
+
+
+def run_validate(config: ValidateConfig, *, progress=sys.stderr, stdout=None) -> ValidateResult:
+    from s2r_sysid.cli.common import write_config, write_json
+
+    stdout = stdout if stdout is not None else sys.stdout
+    if config.trials < 0 or (config.pairs or 0) < 0 or (config.clean or 0) < 0:
+        raise S2RError("--trials, --pairs and --clean must be >= 0")
+    if not (5.0 <= config.duration <= 3600.0):
+        raise S2RError(f"--duration {config.duration:g}: must be in [5, 3600] s")
+    cat = default_catalogue()
+    effects = cat.resolve(config.effects)
+    rng = np.random.default_rng(config.seed)
+    pairs = 3 if config.pairs is None else config.pairs
+    clean = config.trials + 1 if config.clean is None else config.clean
+    trials_plan = plan(cat, effects, trials=config.trials, pairs=pairs, clean=clean, rng=rng)
+    t0 = time.perf_counter()
+    trials = []
+    for i, (kind, injected, values) in enumerate(trials_plan):
+        label = "clean" if kind == "clean" else "+".join(injected)
+        if progress is not None:
+            progress.write(f"validate: trial {i + 1}/{len(trials_plan)}: {label} "
+                           f"{', '.join(f'{k}={v:.3g}' for k, v in values.items())}\n")
+            progress.flush()
+        trials.append(run_trial(kind, injected, values, seed=config.seed * 1000 + i, duration=config.duration,
+                                experiment=config.experiment, workers=config.workers, cat=cat))
+        if progress is not None:
+            t = trials[-1]
+            progress.write(f"validate:   selected {', '.join(t.selected) or 'none'} -> "
+                           f"{'correct' if t.correct else 'WRONG'} ({t.seconds:.0f} s)\n")
+    result = ValidateResult(tuple(trials), effects, time.perf_counter() - t0, config)
+    stdout.write(result.table() + "\n")
+    if config.json:
+        write_json(config.json, result.to_json())
+        write_config(Path(config.json).with_suffix(".config.json"), config, command="validate")
+        stdout.write(f"wrote {config.json}\n")
+    return result

@@ -1,0 +1,66 @@
+"""MuJoCo-side confirmation of a fit: does the identified MJCF reproduce the windows?
+
+The fit runs on the analytic realisation. This check writes the identified values into
+``models/cartpole.xml`` (``mujoco.MjSpec``), rolls the MuJoCo model out with
+``mujoco.rollout`` from every checked window's fitted initial state under the logged
+commands (their mean over each physics step, latency history and motor state filled
+from the commands before the window), and scores it against the measurements and
+against the analytic prediction.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+
+import numpy as np
+
+from s2r_sysid.effects import Catalogue, default_catalogue
+from s2r_sysid.identify.windows import WARMUP_S, WindowSet, predict
+
+
+def mujoco_check(windows: WindowSet, values: Mapping[str, float], effects: Sequence[str], states0: np.ndarray, *,
+                 catalogue: Catalogue | None = None, max_windows: int = 48,
+                 track_half_length: float | None = None, nthread: int = 2) -> dict:
+    """RMSE (x m, theta rad) of MuJoCo vs data, analytic vs data, MuJoCo vs analytic."""
+    from s2r_sysid.sim import mujoco_model as mjm
+    from s2r_sysid.sim.rollout import rollout_batch
+
+    cat = catalogue or default_catalogue()
+    active = cat.active(effects)
+    idx = np.unique(np.linspace(0, windows.n - 1, min(max_windows, windows.n)).astype(int))
+    w = windows.subset(idx)
+    x0 = states0[idx]
+    params = cat.params(values).with_effects(effects)
+    dt = float(mjm.load_spec().option.timestep)
+    t_rel = w.t - w.t[:, :1]
+    n_steps = int(np.ceil(t_rel[:, -1].max() / dt)) + 1
+    latency = float(values["latency"]) if "latency" in effects else 0.0
+    n_prior = int(np.ceil((latency + WARMUP_S) / dt)) + 1
+    controls = np.zeros((w.n, n_steps))
+    prior = np.zeros((w.n, n_prior))
+    for k in range(w.n):
+        sig = w.episodes[w.episode[k]].commands
+        t0 = w.t[k, 0]
+        # the mean command over each physics step: a command sent mid-step delivers the
+        # same impulse as in the analytic model, whatever the phase of the step grid
+        a = t0 + dt * np.arange(n_steps)
+        controls[k] = sig.mean_delayed(a, a + dt)
+        a = t0 - dt * np.arange(n_prior, 0, -1)
+        prior[k] = sig.mean_delayed(a, a + dt)
+    force0 = w.warmup_force(values, active)
+    res = rollout_batch(params, x0=x0, controls=controls, control_period=dt, effects=list(effects), catalogue=cat,
+                        u_prior=prior, force0=force0, nthread=nthread, track_half_length=track_half_length,
+                        sensordata=False)
+    grid = res.t
+    mj = np.stack([np.stack([np.interp(t_rel[k], grid, res.measured[ch][k]) for k in range(w.n)])
+                   for ch in ("x", "theta")], axis=-1)
+    an = predict(w, values, active, x0)
+    mask = w.mask[..., None]
+
+    def rmse(a, b):
+        e = np.where(mask, a - b, np.nan)
+        return {"x": float(np.sqrt(np.nanmean(e[..., 0] ** 2))), "theta": float(np.sqrt(np.nanmean(e[..., 1] ** 2)))}
+
+    return {"windows": int(w.n), "timestep_s": dt,
+            "rmse_mujoco_vs_data": rmse(mj, w.y), "rmse_analytic_vs_data": rmse(an, w.y),
+            "rmse_mujoco_vs_analytic": rmse(mj, an)}

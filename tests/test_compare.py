@@ -1,0 +1,231 @@
+"""compare: the model zoo, metrics on synthetic episodes from a known model, JSON, plots, CLI."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+
+from s2r_sysid.cli import main
+from s2r_sysid.diagnose.compare import (
+    CompareConfig,
+    check_same_rig,
+    compare_models,
+    init_intervals,
+    run_compare,
+)
+from s2r_sysid.diagnose.models import (
+    ModelSpec,
+    gymnasium_model,
+    gymnasium_rig_model,
+    identified_model,
+    nominal_model,
+    standard_models,
+)
+from s2r_sysid.effects import default_catalogue
+from s2r_sysid.errors import S2RError
+from s2r_sysid.identify.result import FitResult, FitStatus, ParamEstimate, Rmse
+from s2r_sysid.logio.episode import Episode
+from s2r_sysid.sim import analytic
+from s2r_sysid.sim.ops import NUMPY
+
+TRUTH = {"mass_cart": 0.6, "mass_pole": 0.1, "pole_length": 0.5, "force_max": 5.0}
+RIG = {"mass_cart_kg": "0.6", "mass_pole_kg": "0.1", "pole_length_m": "0.5", "force_max_n": "5.0",
+       "track_half_length_m": "0.5"}
+
+
+def simulate_episode(values=TRUTH, effects=(), *, duration=20.0, period=0.02, h=0.005, seed=0,
+                     theta0=math.pi, noise=(0.0, 0.0), rig=RIG, source="synthetic", index=0,
+                     amp=(0.3, 0.8), hold=(0.1, 0.4), slack_s=0.0, gravity=analytic.GRAVITY) -> Episode:
+    """An episode of the analytic model under random zero-order-hold commands (one per
+    frame, a random level plus a weak pull to the centre), RK4 at ``h`` s substeps.
+    ``latency`` is honoured in substeps; ``slack_s`` s after each command reversal the
+    motor pushes nothing (a backlash-like effect no catalogue model has)."""
+    cat = default_catalogue()
+    p = cat.params(values).with_effects(effects)
+    active = cat.active(effects)
+    rng = np.random.default_rng(seed)
+    n = int(round(duration / period)) + 1
+    sub = int(round(period / h))
+    lat = int(round(p["latency"] / h)) if "latency" in effects else 0
+    t = np.arange(n) * period
+    level, switch = 0.0, 0.0
+    last_sign, t_rev = 0.0, -1e9
+    state = (0.0, 0.0, float(theta0), 0.0)
+    u, xs, ths = np.zeros(n), np.zeros(n), np.zeros(n)
+    hist: list[float] = []
+    for k in range(n):
+        xs[k], ths[k] = state[0], state[2]
+        if t[k] >= switch:
+            level = rng.choice([-1.0, 1.0]) * rng.uniform(*amp)
+            switch = t[k] + rng.uniform(*hold)
+        u[k] = float(np.clip(level - 1.5 * state[0] - 0.5 * state[1], -1.0, 1.0))
+        if abs(u[k]) > 0.02:
+            if last_sign and np.sign(u[k]) != last_sign:
+                t_rev = t[k]
+            last_sign = np.sign(u[k])
+        um = float(analytic.command_map(NUMPY, np.array(u[k]), p, active))
+        if slack_s and t[k] - t_rev < slack_s:
+            um = 0.0
+        for _ in range(sub):
+            hist.append(um)
+            i = len(hist) - 1 - lat
+            state = analytic.rk4_step(NUMPY, state, p["force_max"] * (hist[i] if i >= 0 else 0.0), h, p, active,
+                                      gravity)
+    xm = xs + noise[0] * rng.standard_normal(n)
+    tm = ths + noise[1] * rng.standard_normal(n)
+    tm = (tm + math.pi) % (2 * math.pi) - math.pi
+    return Episode(source=source, index=index, t0_ns=0, t_cmd=t.copy(), u=u, t_meas=t.copy(), x=xm, theta=tm,
+                   rig=dict(rig))
+
+
+def fit_result(values, effects) -> FitResult:
+    """A minimal ``FitResult`` holding ``values`` (the other parameters nominal)."""
+    cat = default_catalogue()
+    pset = cat.params(values).with_effects(effects)
+    params = tuple(ParamEstimate(d.name, d.unit, pset[d.name], None, True, False, False, d.lower, d.upper, "fit")
+                   for d in cat.parameters)
+    return FitResult(FitStatus.CONVERGED, params, tuple(effects), Rmse(0.0, 0.0), None, ("test",), "test", 0.0, 0)
+
+
+@pytest.fixture(scope="module")
+def clean_episodes():
+    return [simulate_episode(seed=s, index=s, source=f"clean{s}.mcap", duration=12.0) for s in range(2)]
+
+
+@pytest.fixture(scope="module")
+def latency_episodes():
+    vals = dict(TRUTH, latency=0.06)
+    return [simulate_episode(vals, ("latency",), seed=10 + s, index=s, source=f"lat{s}.mcap", duration=12.0,
+                             noise=(2e-4, 1e-3)) for s in range(2)]
+
+
+def test_model_zoo():
+    g = gymnasium_model()
+    assert (g.values["mass_cart"], g.values["mass_pole"], g.values["pole_length"], g.values["force_max"]) == \
+        (1.0, 0.1, 1.0, 10.0)
+    assert g.gravity == 9.8 and g.effects == ()
+    assert g.values["latency"] == 0.0 and g.values["cart_viscous"] == 0.0
+    ep = simulate_episode(duration=1.0, rig={"mass_cart_kg": "0.7"})
+    r = gymnasium_rig_model([ep])
+    assert r.values["mass_cart"] == 0.7 and r.values["force_max"] == 10.0 and r.gravity == 9.81
+    assert "mass_cart_kg" in r.note and "force_max_n" in r.note and "missing" in r.note
+    full = gymnasium_rig_model([simulate_episode(duration=1.0)])
+    assert full.values["force_max"] == 5.0 and "missing" not in full.note
+    n = nominal_model()
+    assert "latency" in n.effects and "motor_lag" in n.effects and "gyro_bias" not in n.effects
+    assert math.isclose(n.values["latency"], 0.02)
+    with pytest.raises(S2RError, match="unknown effect"):
+        ModelSpec("bad", dict(TRUTH), ("backlash",))
+    with pytest.raises(S2RError, match="different rigs"):
+        gymnasium_rig_model([ep, simulate_episode(duration=1.0, rig={"mass_cart_kg": "0.9"})])
+
+
+def test_known_model_ranks_first_with_fit_100(clean_episodes):
+    res = compare_models(clean_episodes, standard_models(clean_episodes))
+    assert res.ranking[0] == "gymnasium_rig"
+    best = res.model("gymnasium_rig")
+    assert all(f > 99.9 for f in best.fit_x + best.fit_theta)
+    assert max(best.rmse_x) < 1e-4 and max(best.rmse_theta) < 1e-3
+    assert all(v < 1e-3 for v in best.kstep_rmse_x)
+    other = res.model("gymnasium")
+    assert other.fit_x[-1] < 90.0 and other.rmse_theta[-1] > 10 * best.rmse_theta[-1]
+    # errors grow with horizon for a wrong model
+    assert other.rmse_x[-1] > other.rmse_x[0]
+    assert res.n_init == init_intervals(0.02) == 5
+    assert len(best.kstep_t) == res.windows.n_intervals and math.isclose(best.kstep_t[0], 0.02, rel_tol=1e-6)
+
+
+def test_model_with_the_effect_beats_one_without(latency_episodes, tmp_path):
+    path = fit_result(dict(TRUTH, latency=0.06), ("latency",)).write(tmp_path / "identified.json")
+    models = (gymnasium_rig_model(latency_episodes), identified_model(path))
+    assert models[1].effects == ("latency",) and math.isclose(models[1].values["latency"], 0.06)
+    res = compare_models(latency_episodes, models, horizons=(0.1, 0.5, 1.0))
+    assert res.ranking == ("identified", "gymnasium_rig")
+    ident, rigid = res.model("identified"), res.model("gymnasium_rig")
+    assert ident.fit_x[-1] > 95 and ident.fit_x[-1] > rigid.fit_x[-1] + 10
+    assert ident.rmse_x[1] < 0.3 * rigid.rmse_x[1]
+
+
+def test_slow_frames_and_short_horizons():
+    # small swings: at 0.4 s frames a pole turning faster than pi per frame aliases theta
+    eps = [simulate_episode(period=0.4, h=0.01, duration=40.0, seed=3, source="slow.mcap", amp=(0.05, 0.15),
+                            hold=(0.4, 1.6))]
+    res = compare_models(eps, (gymnasium_rig_model(eps),))
+    assert res.n_init == 2
+    m = res.model("gymnasium_rig")
+    assert math.isnan(m.rmse_x[0]) and math.isnan(m.rmse_x[1])  # 0.1 and 0.2 s: no node within them
+    assert m.fit_theta[-1] > 99.0
+    doc = res.to_json()
+    assert doc["models"]["gymnasium_rig"]["rmse_x"][0] is None
+    assert any("shorter than one frame" in n for n in doc["notes"])
+    json.dumps(doc, allow_nan=False)
+
+
+def test_bad_input(clean_episodes):
+    other = simulate_episode(duration=3.0, rig=dict(RIG, mass_cart_kg="0.9"), source="other.mcap")
+    with pytest.raises(S2RError, match="different rigs"):
+        check_same_rig([clean_episodes[0], other])
+    with pytest.raises(S2RError, match="different rigs"):
+        compare_models([clean_episodes[0], other], (gymnasium_model(),))
+    short = simulate_episode(duration=1.0, source="short.mcap")
+    with pytest.raises(S2RError, match="too little data"):
+        compare_models([short], (gymnasium_model(),))
+    with pytest.raises(S2RError, match="too little data"):
+        compare_models([simulate_episode(duration=2.5, source="s.mcap")], (gymnasium_model(),), stride_s=None)
+    with pytest.raises(S2RError, match="given twice"):
+        compare_models(clean_episodes, (gymnasium_model(), gymnasium_model()))
+    with pytest.raises(S2RError, match="horizons"):
+        compare_models(clean_episodes, (gymnasium_model(),), horizons=(0.0, 1.0))
+
+
+def _write_log(path, episode: Episode):
+    from s2r_sysid.logio.writer import LogWriter
+
+    t0 = 1_700_000_000 * 10**9
+    with LogWriter(path, rig=dict(episode.rig)) as log:
+        log.start_episode(t0, "test")
+        for tc, uc, tm, x, th in zip(episode.t_cmd, episode.u, episode.t_meas, episode.x, episode.theta):
+            log.measurement(t0 + int(round(tm * 1e9)), float(x), float(th))
+            log.command(t0 + int(round(tc * 1e9)) + 1000, float(uc))
+        log.end_episode(t0 + int(round(episode.t_meas[-1] * 1e9)) + 2000, "end")
+    return path
+
+
+def test_cli_json_keys_plots_and_config(clean_episodes, tmp_path, capsys):
+    logs = [str(_write_log(tmp_path / f"log{i}.mcap", ep)) for i, ep in enumerate(clean_episodes)]
+    fit = str(fit_result(TRUTH, ()).write(tmp_path / "identified.json"))
+    out_json = tmp_path / "out" / "cmp.json"
+    plots = tmp_path / "plots"
+    rc = main(["compare", *logs, "--params", fit, "--json", str(out_json), "--plots", str(plots),
+               "--horizons", "0.1,0.5,1"])
+    assert rc == 0
+    text = capsys.readouterr().out
+    assert "RMSE x (mm)" in text and "ranking at 1 s" in text
+    doc = json.loads(out_json.read_text())
+    assert set(doc["models"]) == {"gymnasium", "gymnasium_rig", "nominal", "identified"}
+    for m in doc["models"].values():
+        assert {"horizons_s", "rmse_x", "rmse_theta", "fit_percent", "note"} <= set(m)
+        assert set(m["fit_percent"]) == {"x", "theta"}
+        assert m["horizons_s"] == [0.1, 0.5, 1.0] and len(m["rmse_x"]) == 3 and len(m["fit_percent"]["theta"]) == 3
+        assert len(m["kstep"]["rmse_x"]) == len(m["kstep"]["t_s"]) > 0
+    assert sorted(doc["logs"]) == sorted(logs) and isinstance(doc["windows"], int) and doc["windows"] > 3
+    assert doc["ranking"][0] in ("gymnasium_rig", "identified")
+    assert doc["models"]["identified"]["fit_percent"]["x"][-1] > 99.9
+    pngs = sorted(plots.glob("*.png"))
+    assert len(pngs) >= 4 and all(p.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" for p in pngs)
+    assert any(p.name.startswith("compare_window_") for p in pngs)
+    assert (plots / "compare.config.json").is_file() and (out_json.parent / "cmp.config.json").is_file()
+    cfg = json.loads((plots / "compare.config.json").read_text())
+    assert cfg["command"] == "compare" and cfg["config"]["params"] == fit
+
+
+def test_cli_errors_are_one_line(tmp_path, capsys):
+    rc = main(["compare", str(tmp_path / "missing.mcap")])
+    assert rc == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("s2r-sysid: error:") and "\n" not in err
+    with pytest.raises(S2RError, match="no log files"):
+        run_compare(CompareConfig(logs=()))

@@ -1,0 +1,91 @@
+"""diagnose and validate on the virtual rig: an injected effect is found, a clean rig gets
+nothing, bad input gets a clear message, the JSON follows s2r-diagnosis/1."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import replace
+
+import pytest
+
+from s2r_sysid.cli import main
+from s2r_sysid.diagnose.diagnose import diagnose_episodes
+from s2r_sysid.diagnose.validate import ValidateConfig, run_validate
+from s2r_sysid.effects import REQUIRED_EFFECTS
+from s2r_sysid.errors import S2RError
+from s2r_sysid.logio.reader import read_log
+from s2r_sysid.rig.run import RigConfig, simulate
+
+
+def rig(tmp_path_factory, name, *, effects, overrides=None, duration=40.0, seed=7):
+    path = tmp_path_factory.mktemp("diag") / f"{name}.mcap"
+    simulate(RigConfig(out=path, preset="bench", experiment="mixed", duration=duration, seed=seed,
+                       effects=effects, overrides=overrides or {}))
+    return path
+
+
+@pytest.fixture(scope="module")
+def latency_log(tmp_path_factory):
+    return rig(tmp_path_factory, "latency", effects="latency", overrides={"latency": 0.05})
+
+
+def test_diagnose_names_the_injected_effect(latency_log, tmp_path, capsys):
+    out_json = tmp_path / "diagnosis.json"
+    report = tmp_path / "report"
+    rc = main(["diagnose", str(latency_log), "--json", str(out_json), "--report", str(report)])
+    assert rc == 0
+    doc = json.loads(out_json.read_text())
+    assert doc["format"] == "s2r-diagnosis/1"
+    assert set(doc) >= {"format", "heldout_error", "effects", "where"}
+    assert set(doc["heldout_error"]) >= {"baseline", "final"}
+    assert doc["selected"] == ["latency"]
+    assert doc["heldout_error"]["final"] < 0.5 * doc["heldout_error"]["baseline"]
+    names = [e["name"] for e in doc["effects"]]
+    assert names[0] == "latency" and sorted(names) == sorted(REQUIRED_EFFECTS)
+    for e in doc["effects"]:
+        assert set(e) >= {"name", "selected", "params", "heldout_error_without", "heldout_error_with"}
+        assert e["selected"] == (e["name"] == "latency")
+    assert abs(doc["effects"][0]["params"]["latency"] - 0.05) < 0.005
+    assert doc["where"]["findings"]
+    assert (report / "report.md").is_file() and (report / "report.html").is_file()
+    assert (report / "shrink.png").is_file()
+    assert "latency" in capsys.readouterr().out
+
+
+def test_clean_rig_gets_no_effect(tmp_path_factory):
+    path = rig(tmp_path_factory, "clean", effects="none", seed=8)
+    d = diagnose_episodes(read_log(path).episodes, progress=None)
+    assert d.selected == ()
+    assert d.final_error == d.baseline_error
+    assert all(not r.selected for r in d.ranking)
+
+
+def test_too_little_heldout_data(latency_log):
+    eps = read_log(latency_log).episodes
+    short = replace(eps[0], t_meas=eps[0].t_meas[:40], x=eps[0].x[:40], theta=eps[0].theta[:40], fields={})
+    with pytest.raises(S2RError, match="held-out"):
+        diagnose_episodes(eps, heldout=[short], progress=None)
+
+
+def test_logs_from_different_rigs(latency_log, tmp_path_factory):
+    other = tmp_path_factory.mktemp("other") / "other.mcap"
+    simulate(RigConfig(out=other, preset="ideal", experiment="swing", duration=10.0, seed=1))
+    eps = read_log(latency_log).episodes + read_log(other).episodes
+    with pytest.raises(S2RError, match="different rigs"):
+        diagnose_episodes(eps, progress=None)
+
+
+def test_validate_fast(tmp_path, capsys):
+    """The fast withheld-effect check: one injected effect, one clean rig."""
+    out = tmp_path / "validate.json"
+    res = run_validate(ValidateConfig(effects="cart_coulomb", trials=1, pairs=0, clean=1, duration=40.0,
+                                      seed=2, json=str(out)), progress=None)
+    assert res.single_accuracy == 1.0
+    assert res.false_positive_rate == 0.0
+    t = res.trials[0]
+    assert abs(t.recovery["cart_coulomb"]) < 0.1
+    assert t.shrink > 0.5 and t.possible_shrink > 0.5
+    doc = json.loads(out.read_text())
+    assert doc["confusion"]["counts"]
+    text = capsys.readouterr().out
+    assert "injected (rows) against selected (columns)" in text

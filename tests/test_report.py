@@ -1,0 +1,108 @@
+"""Report writer (Markdown + self-contained HTML) and the diagnose plots."""
+
+from __future__ import annotations
+
+import json
+import re
+
+import pytest
+
+from s2r_sysid.diagnose import plots
+from s2r_sysid.diagnose.models import gymnasium_rig_model
+from s2r_sysid.diagnose.report import (
+    Section,
+    compare_section,
+    diagnosis_report,
+    ranking_section,
+    shrink_section,
+    where_section,
+    write_report,
+)
+from s2r_sysid.diagnose.where import analyse_where
+from s2r_sysid.errors import S2RError
+from s2r_sysid.identify.score import window_errors
+from s2r_sysid.identify.windows import make_windows
+from tests.test_compare import TRUTH, simulate_episode
+
+PNG = b"\x89PNG\r\n\x1a\n"
+
+
+@pytest.fixture(scope="module")
+def where_result():
+    eps = [simulate_episode(dict(TRUTH, latency=0.04), ("latency",), seed=50 + s, index=s, source=f"r{s}.mcap",
+                            duration=8.0, noise=(2e-4, 1e-3)) for s in range(2)]
+    model = gymnasium_rig_model(eps)
+    w = make_windows(eps, window_s=0.5)
+    err = window_errors(w, model.values, model.active)
+    return analyse_where(w, err, values=model.values, effects=model.effects, label="rigid <base>")
+
+
+def test_write_report_escapes_and_links(tmp_path):
+    fig = plots.shrink_chart([("base", 0.5), ("+ latency", 0.2), ("+ cart_viscous", 0.1)], tmp_path / "f" / "s.png")
+    assert fig.read_bytes()[:8] == PNG
+    sections = [
+        Section("Where <the> gap lies", paragraphs=("x & θ: <script>alert(1)</script>",),
+                table=(("a|b", "c"), [("1", "<b>2</b>")]), figures=[fig], bullets=("one & two",)),
+        Section("Plain", paragraphs=("nothing else",)),
+    ]
+    md, html = write_report(tmp_path / "rep", title="Diagnosis & <test>", summary_rows=[("error", 0.123456)],
+                            sections=sections)
+    h = html.read_text(encoding="utf-8")
+    m = md.read_text(encoding="utf-8")
+    assert "<script>" not in h and "&lt;script&gt;" in h and "&lt;b&gt;2&lt;/b&gt;" in h
+    assert "<title>Diagnosis &amp; &lt;test&gt;</title>" in h
+    assert 'src="../f/s.png"' in h and "(../f/s.png)" in m
+    assert not re.search(r"(href|src)=\"(https?:)?//", h) and "<link" not in h and "<script" not in h
+    assert "<style>" in h and "<table>" in h and "<li>one &amp; two</li>" in h
+    assert "| a\\|b | c |" in m and "| error | 0.123 |" in m
+    assert m.startswith("# Diagnosis & <test>") and "## Where <the> gap lies" in m
+    with pytest.raises(S2RError, match="cells"):
+        Section("bad", table=(("a", "b"), [("1",)]))
+
+
+def test_where_figures_and_sections(where_result, tmp_path):
+    paths = plots.where_figures(where_result, tmp_path, prefix="base")
+    assert len(paths) == 4 and all(p.read_bytes()[:8] == PNG for p in paths)
+    # the JSON form works as well
+    p = plots.regime_bars(json.loads(json.dumps(where_result.to_json())), tmp_path / "r.png")
+    assert p.is_file()
+    sec = where_section(where_result, figures=paths)
+    assert sec.bullets and sec.bullets[0] == where_result.findings[0].text
+    assert sec.table.headers[0] == "regime" and len(sec.table.rows) == len(where_result.regimes)
+    effects = [
+        {"name": "latency", "selected": True, "params": {"latency": 0.041}, "params_std": {"latency": 0.002},
+         "heldout_error_without": 0.5, "heldout_error_with": 0.1},
+        {"name": "deadband", "selected": False, "params": {"deadband": 0.0}, "heldout_error_without": 0.1,
+         "heldout_error_with": 0.099},
+    ]
+    rk = ranking_section(effects)
+    assert rk.table.rows[0][1] == "latency" and rk.table.rows[0][2] == "yes" and "±" in rk.table.rows[0][3]
+    assert rk.table.rows[0][-1] == "-80.0%"
+    sh = shrink_section([("base", 0.5), ("+ latency", 0.1)])
+    assert sh.table.rows[-1][-1] == "80.0%" and "80%" in sh.paragraphs[0]
+
+
+def test_diagnosis_report(where_result, tmp_path):
+    doc = {"format": "s2r-diagnosis/1", "heldout_error": {"baseline": 0.5, "final": 0.1},
+           "effects": [{"name": "latency", "selected": True, "params": {"latency": 0.04},
+                        "heldout_error_without": 0.5, "heldout_error_with": 0.1}],
+           "where": where_result.to_json(), "horizon_s": 0.5}
+    fig = plots.shrink_chart([("base", 0.5), ("+ latency", 0.1)], tmp_path / "shrink.png")
+    md, html = diagnosis_report(tmp_path, doc, remaining=where_result, figures={"shrink": [fig]})
+    m = md.read_text(encoding="utf-8")
+    for title in ("Where the gap lies", "Which effect causes it", "How far it shrinks", "What remains unexplained"):
+        assert f"## {title}" in m
+    assert "effects selected | latency" in m and "![" in m and "(shrink.png)" in m
+    h = html.read_text(encoding="utf-8")
+    assert "rigid &lt;base&gt;" in h and 'src="shrink.png"' in h
+
+
+def test_compare_section(tmp_path):
+    from s2r_sysid.diagnose.compare import compare_models
+
+    eps = [simulate_episode(seed=60, duration=6.0, source="c.mcap")]
+    res = compare_models(eps, (gymnasium_rig_model(eps),), horizons=(0.1, 0.5, 1.0))
+    sec = compare_section(res)
+    assert len(sec.table.rows) == 3 and sec.table.rows[0][0] == "gymnasium_rig"
+    md, _ = write_report(tmp_path, title="compare", sections=[sec], stem="compare")
+    assert md.name == "compare.md" and "gymnasium_rig" in md.read_text(encoding="utf-8")
