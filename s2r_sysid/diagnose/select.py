@@ -24,6 +24,7 @@ test over the paired per-window errors gives ``p < alpha`` (default 0.01).
 from __future__ import annotations
 
 import multiprocessing as mp
+import pickle
 import sys
 from collections.abc import Mapping, Sequence
 from concurrent.futures import ProcessPoolExecutor
@@ -194,6 +195,7 @@ class _Task:
     max_windows: int | None
     seed: int
     fit: bool = True
+    catalogue: Catalogue | None = None
 
 
 def _run_task(task: _Task):
@@ -203,7 +205,7 @@ def _run_task(task: _Task):
     from s2r_sysid.identify.fit import fit_episodes
 
     t0 = time.perf_counter()
-    cat = default_catalogue()
+    cat = task.catalogue or default_catalogue()
     if task.fit:
         outcome = fit_episodes(list(task.train), effects=list(task.effects), fixed=task.fixed, catalogue=cat,
                                solver=task.solver, window_s=task.window_s, threads=1, progress=None,
@@ -273,6 +275,15 @@ def forward_selection(episodes: Sequence[Episode], *, heldout: Sequence[Episode]
     scale = np.where(scale > 0, scale, 1.0)
     fixed = dict(fixed or {})
     evaluations: dict = {}
+    if workers > 1:
+        try:
+            pickle.dumps(cat)
+        except (pickle.PicklingError, AttributeError, TypeError):
+            # a plug-in effect with lambda hooks cannot travel to worker processes
+            if progress is not None:
+                progress.write("diagnose: the effect catalogue does not pickle (lambda hooks?): "
+                               "fitting in this process only\n")
+            workers = 1
     pool = _pool(workers)
 
     def say(msg):
@@ -287,7 +298,7 @@ def forward_selection(episodes: Sequence[Episode], *, heldout: Sequence[Episode]
             for f, fold in enumerate(fold_list):
                 tasks.append((j, _Task(f, fold.train, fold.test, tuple(effects),
                                        None if starts is None else starts[f], fixed, window_s, solver,
-                                       max_windows, seed, fit)))
+                                       max_windows, seed, fit, cat)))
         if pool is None:
             results = [(j, _run_task(t)) for j, t in tasks]
         else:

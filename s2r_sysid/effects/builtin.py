@@ -43,23 +43,46 @@ def deadband_map(ops, u, db):
     return ops.sign(u) * ops.fmax(ops.fabs(u) - db, 0.0) / (1.0 - db)
 
 
+# The hooks are module-level functions (not lambdas) so that a catalogue pickles and can
+# travel to worker processes. state = (x, x_dot, theta, theta_dot).
+
+def _viscous_force(ops, s, p):
+    return -p["cart_viscous"] * s[1]
+
+
+def _coulomb_force(ops, s, p):
+    return -p["cart_coulomb"] * ops.tanh(s[1] / COULOMB_VELOCITY_SCALE)
+
+
+def _pivot_torque(ops, s, p):
+    return -p["pivot_damping"] * s[3]
+
+
+def _deadband_command(ops, u, p):
+    return deadband_map(ops, u, p["deadband"])
+
+
+def _gyro_measure(ops, x, theta, t, p):
+    return x, theta + p["gyro_bias"] * t
+
+
 BUILTIN_EFFECTS: tuple[Effect, ...] = (
     Effect(
         "cart_viscous", EffectKind.DYNAMICS, "viscous friction on the cart",
         (_param("cart_viscous"),),
-        cart_force=lambda ops, s, p: -p["cart_viscous"] * s[1],
+        cart_force=_viscous_force,
         typical={"cart_viscous": (0.8, 3.0)},
     ),
     Effect(
         "cart_coulomb", EffectKind.DYNAMICS, "dry (Coulomb) friction on the cart",
         (_param("cart_coulomb"),),
-        cart_force=lambda ops, s, p: -p["cart_coulomb"] * ops.tanh(s[1] / COULOMB_VELOCITY_SCALE),
+        cart_force=_coulomb_force,
         typical={"cart_coulomb": (0.3, 1.0)},
     ),
     Effect(
         "pivot_damping", EffectKind.DYNAMICS, "viscous friction at the pole pivot",
         (_param("pivot_damping"),),
-        pivot_torque=lambda ops, s, p: -p["pivot_damping"] * s[3],
+        pivot_torque=_pivot_torque,
         typical={"pivot_damping": (0.002, 0.008)},
     ),
     Effect(
@@ -70,7 +93,7 @@ BUILTIN_EFFECTS: tuple[Effect, ...] = (
     Effect(
         "deadband", EffectKind.ACTUATOR, "motor-driver deadband on small commands",
         (_param("deadband"),),
-        command=lambda ops, u, p: deadband_map(ops, u, p["deadband"]),
+        command=_deadband_command,
         typical={"deadband": (0.08, 0.25)},
     ),
     Effect(
@@ -81,7 +104,7 @@ BUILTIN_EFFECTS: tuple[Effect, ...] = (
     Effect(
         "gyro_bias", EffectKind.SENSOR, "drift of an integrated-gyro angle",
         (_param("gyro_bias"),),
-        measure=lambda ops, x, theta, t, p: (x, theta + p["gyro_bias"] * t),
+        measure=_gyro_measure,
         typical={"gyro_bias": (0.01, 0.04)},
     ),
 )

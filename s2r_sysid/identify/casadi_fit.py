@@ -294,6 +294,8 @@ def solve(problem: FitProblem, *, xi0: np.ndarray | None = None, zeta0: np.ndarr
         "ipopt.obj_scaling_factor": 1.0 / max(1, int(problem.windows.mask.sum()) * 2),
         "ipopt.mu_strategy": "adaptive", "hess_lag": nlp.hess, "iteration_callback": prog.callback,
         "ipopt.nlp_scaling_method": "none",
+        # a trial step can overflow the dynamics; IPOPT then cuts the step: no warning
+        "show_eval_warnings": False,
     }
     if warm:
         opts.update({"ipopt.mu_init": 1e-5, "ipopt.bound_push": 1e-6, "ipopt.bound_frac": 1e-6,

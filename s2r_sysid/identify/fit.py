@@ -152,7 +152,10 @@ def fit_episodes(episodes: Sequence[Episode], *, effects: Sequence[str] | str = 
     free_all = tuple(d.name for d in cat.parameters
                      if d.name not in fixed_all and (d.effect is None or d.effect in eff))
     free = tuple(n for n in free_all if n != anchor)
-    windows = make_windows(episodes, window_s=window_s)
+    # RK4 substeps: 20 ms resolve the pendulum and the motor; the regularised dry friction
+    # is stiff (slope cart_coulomb / 0.01 m/s), so with it 10 ms
+    h_max = 0.01 if "cart_coulomb" in eff else 0.02
+    windows = make_windows(episodes, window_s=window_s, h_max=h_max)
     if max_windows is not None and windows.n > max_windows:
         # an even, seeded subsample (same seed, same windows)
         rng = np.random.default_rng(seed)

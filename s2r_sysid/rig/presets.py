@@ -121,8 +121,8 @@ STUDY = RigPreset(
         Quantise("range_neg", 0.001),
         Quantise("range_pos", 0.001),
     ),
-    swing_amplitude=(0.3, 0.5),
-    swing_switch_s=(0.1, 0.4),
+    swing_amplitude=(0.12, 0.25),
+    swing_switch_s=(0.4, 1.2),
 )
 
 BENCH = RigPreset(
