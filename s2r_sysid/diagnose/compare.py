@@ -32,6 +32,7 @@ import numpy as np
 
 from s2r_sysid.diagnose.models import identified_model, ModelSpec, standard_models
 from s2r_sysid.errors import S2RError
+from s2r_sysid.jsonio import finite
 from s2r_sysid.identify.score import WindowErrors, window_errors
 from s2r_sysid.identify.windows import WindowSet, frame_statistics, make_windows
 from s2r_sysid.logio.episode import Episode
@@ -237,7 +238,7 @@ class CompareResult:
             d = m.to_json()
             d["rank"] = rank.index(m.name) + 1
             models[m.name] = d
-        return _finite({
+        return finite({
             "format": FORMAT,
             "models": models,
             "logs": list(self.logs),
@@ -289,19 +290,6 @@ class CompareResult:
 
 def _pct(v: float) -> str:
     return f"{v:.1f}%" if math.isfinite(v) else "-"
-
-
-def _finite(obj):
-    """JSON has no NaN/inf: write them as null."""
-    if isinstance(obj, float):
-        return obj if math.isfinite(obj) else None
-    if isinstance(obj, (np.floating, np.integer)):
-        return _finite(obj.item())
-    if isinstance(obj, dict):
-        return {k: _finite(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [_finite(v) for v in obj]
-    return obj
 
 
 # --- the comparison -----------------------------------------------------------------------

@@ -33,6 +33,7 @@ from types import MappingProxyType
 
 from s2r_sysid.effects import Catalogue, Effect, default_catalogue
 from s2r_sysid.errors import S2RError
+from s2r_sysid.identify.fit import METADATA_KEYS, rig_known_values
 from s2r_sysid.logio.episode import Episode
 from s2r_sysid.params import ParameterSet
 from s2r_sysid.sim.analytic import GRAVITY
@@ -42,10 +43,8 @@ GYMNASIUM_VALUES: Mapping[str, float] = MappingProxyType(
     {"mass_cart": 1.0, "mass_pole": 0.1, "pole_length": 1.0, "force_max": 10.0})
 #: CartPole-v1 gravity, m/s^2.
 GYMNASIUM_GRAVITY = 9.8
-#: Rig metadata keys of ``gymnasium_rig``: contract key -> canonical parameter.
-RIG_KEYS: Mapping[str, str] = MappingProxyType(
-    {"mass_cart_kg": "mass_cart", "mass_pole_kg": "mass_pole", "pole_length_m": "pole_length",
-     "force_max_n": "force_max"})
+#: Rig metadata keys of ``gymnasium_rig``: contract key -> canonical parameter (the fit's table).
+RIG_KEYS: Mapping[str, str] = MappingProxyType(dict(METADATA_KEYS))
 #: The standard model names, in the order compare reports them.
 MODEL_NAMES = ("gymnasium", "gymnasium_rig", "nominal", "identified")
 
@@ -97,21 +96,7 @@ def gymnasium_model(*, catalogue: Catalogue | None = None) -> ModelSpec:
 def rig_metadata_values(episodes: Sequence[Episode]) -> tuple[dict[str, float], dict[str, str]]:
     """``gymnasium_rig`` keys found in the episodes' rig metadata: canonical values and the
     log each came from. Two logs that disagree raise a one-line error."""
-    values: dict[str, float] = {}
-    origin: dict[str, str] = {}
-    for ep in episodes:
-        for key, name in RIG_KEYS.items():
-            if key not in ep.rig:
-                continue
-            try:
-                v = float(ep.rig[key])
-            except (TypeError, ValueError):
-                raise S2RError(f"{ep.source}: rig metadata {key} = {ep.rig[key]!r} is not a number") from None
-            if name in values and not math.isclose(values[name], v, rel_tol=1e-6):
-                raise S2RError(f"logs from different rigs: {origin[name]} says {key}={values[name]:g}, "
-                               f"{ep.source} says {v:g}; compare them separately")
-            values[name], origin[name] = v, ep.source
-    return values, origin
+    return rig_known_values(episodes)
 
 
 def gymnasium_rig_model(episodes: Sequence[Episode], *, catalogue: Catalogue | None = None) -> ModelSpec:

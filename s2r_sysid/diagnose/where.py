@@ -192,9 +192,9 @@ class WhereResult:
         raise S2RError(f"unknown regime {name!r}; known: {', '.join(r.name for r in self.regimes)}")
 
     def to_json(self) -> dict:
-        from s2r_sysid.diagnose.compare import _finite
+        from s2r_sysid.jsonio import finite
 
-        return _finite({
+        return finite({
             "model": self.label,
             "effects": list(self.effects),
             "windows": self.n_windows,

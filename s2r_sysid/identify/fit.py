@@ -88,11 +88,11 @@ def rig_known_values(episodes: Sequence[Episode]) -> tuple[dict[str, float], dic
                 continue
             try:
                 v = float(ep.rig[key])
-            except ValueError:
+            except (TypeError, ValueError):
                 raise S2RError(f"{ep.source}: rig metadata {key} = {ep.rig[key]!r} is not a number") from None
             if name in known and not math.isclose(known[name], v, rel_tol=1e-6):
                 raise S2RError(f"logs from different rigs: {origin[name]} says {key}={known[name]:g}, "
-                               f"{ep.source} says {v:g}; fit them separately")
+                               f"{ep.source} says {v:g}; analyse them separately")
             known[name], origin[name] = v, ep.source
     return known, origin
 

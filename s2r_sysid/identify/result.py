@@ -25,6 +25,7 @@ from pathlib import Path
 
 from s2r_sysid.effects.base import Catalogue
 from s2r_sysid.errors import S2RError
+from s2r_sysid.jsonio import finite
 from s2r_sysid.params import ParameterSet
 
 FORMAT = "s2r-fit/1"
@@ -139,19 +140,8 @@ class FitResult:
     def write(self, path) -> Path:
         out = Path(path)
         out.parent.mkdir(parents=True, exist_ok=True)
-        out.write_text(json.dumps(_finite(self.to_json()), indent=2) + "\n")
+        out.write_text(json.dumps(finite(self.to_json()), indent=2) + "\n")
         return out
-
-
-def _finite(obj):
-    """JSON has no inf/nan: write them as null."""
-    if isinstance(obj, float) and not math.isfinite(obj):
-        return None
-    if isinstance(obj, dict):
-        return {k: _finite(v) for k, v in obj.items()}
-    if isinstance(obj, list):
-        return [_finite(v) for v in obj]
-    return obj
 
 
 def read_fit(path) -> FitResult:

@@ -1,0 +1,51 @@
+"""JSON output helpers shared by every command: plain values, no NaN."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import os
+from pathlib import Path
+from typing import Any
+
+
+def to_jsonable(obj: Any) -> Any:
+    """Dataclasses, paths, tuples, enums and numpy scalars as plain JSON values."""
+    if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
+        return {f.name: to_jsonable(getattr(obj, f.name)) for f in dataclasses.fields(obj)}
+    if isinstance(obj, os.PathLike):
+        return str(obj)
+    if isinstance(obj, dict):
+        return {str(k): to_jsonable(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [to_jsonable(v) for v in obj]
+    if hasattr(obj, "item") and callable(obj.item):
+        return obj.item()
+    if hasattr(obj, "value") and obj.__class__.__module__ != "builtins" and hasattr(obj, "name"):
+        return obj.value  # enums
+    return obj
+
+
+def finite(obj: Any) -> Any:
+    """JSON has no NaN or infinity: such floats become null (numpy scalars included)."""
+    if hasattr(obj, "item") and callable(obj.item) and not isinstance(obj, (list, dict, str)):
+        try:
+            obj = obj.item()
+        except (TypeError, ValueError):
+            pass
+    if isinstance(obj, float):
+        return obj if math.isfinite(obj) else None
+    if isinstance(obj, dict):
+        return {k: finite(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [finite(v) for v in obj]
+    return obj
+
+
+def write_json(path: str | os.PathLike, doc: Any) -> Path:
+    """Write ``doc`` as indented JSON (converted with ``to_jsonable``; NaN -> null)."""
+    out = Path(path)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(finite(to_jsonable(doc)), indent=2, allow_nan=False) + "\n")
+    return out
