@@ -31,7 +31,7 @@ from s2r_sysid.sim.mujoco_model import build_model
 ENGINES = ("mujoco", "analytic")
 DEFAULT_DT = 0.002
 #: MuJoCo steps per rig step (see ``MujocoEngine``).
-SUBSTEPS = 4
+SUBSTEPS = 8
 
 
 def _sign(v):
@@ -56,7 +56,7 @@ class MujocoEngine:
 
     A rig stands in for continuous physics, so each rig step of ``dt`` s (the MJCF
     timestep) is integrated as ``substeps`` MuJoCo steps (first-order semi-implicit
-    Euler: the integration error falls with the substep; at 4 it is well below the
+    Euler: the integration error falls with the substep; at 8 (0.25 ms) it is well below the
     sensor noise of the presets)."""
 
     name = "mujoco"
