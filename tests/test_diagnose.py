@@ -89,3 +89,17 @@ def test_validate_fast(tmp_path, capsys):
     assert doc["confusion"]["counts"]
     text = capsys.readouterr().out
     assert "injected (rows) against selected (columns)" in text
+
+
+@pytest.mark.slow
+def test_study_preset_diagnosis_names_its_effects(tmp_path_factory):
+    """The reference study's rig (0.3-0.5 s frames, one frame of latency, drifting
+    integrated gyro, ultrasonic x in mm with spikes): an identification run (swing)
+    is diagnosed blind, and exactly the preset's effects are named."""
+    path = tmp_path_factory.mktemp("study") / "study.mcap"
+    res = simulate(RigConfig(out=path, preset="study", experiment="swing", duration=150.0, seed=2))
+    d = diagnose_episodes(read_log(path).episodes, progress=None)
+    assert set(d.selected) == set(res.active_effects) == {"cart_viscous", "latency", "gyro_bias"}
+    assert d.final_error < 0.2 * d.baseline_error
+    lat = next(r for r in d.ranking if r.name == "latency").params["latency"]
+    assert abs(lat - 0.4) < 0.03

@@ -229,3 +229,17 @@ def test_fitted_model_reproduces_windows(bench):
     err = np.where(w.mask[..., None], pred - w.y, np.nan)
     assert np.sqrt(np.nanmean(err[..., 0] ** 2)) < 2e-3
     assert np.sqrt(np.nanmean(err[..., 1] ** 2)) < 1e-2
+
+
+def test_mujoco_check_reproduces_the_fit(tmp_path_factory):
+    """The identified MJCF, rolled out with mujoco.rollout, reproduces the fitted windows
+    (gyro drift included: it runs on time since episode start)."""
+    from s2r_sysid.identify.mujoco_check import mujoco_check
+
+    _, log, _ = rig_log(tmp_path_factory, "check", preset="bench", duration=30.0, seed=9,
+                        overrides={"gyro_bias": 0.02})
+    out = fit_episodes(log.episodes, effects="all", progress=None, max_windows=60)
+    c = mujoco_check(out.problem.windows, out.values, out.result.effects, out.states, track_half_length=0.4)
+    assert c["windows"] > 10
+    assert c["rmse_mujoco_vs_analytic"]["x"] < 3e-3 and c["rmse_mujoco_vs_analytic"]["theta"] < 1e-2
+    assert c["rmse_mujoco_vs_data"]["theta"] < 1.5e-2

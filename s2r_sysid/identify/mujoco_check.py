@@ -16,6 +16,8 @@ import numpy as np
 
 from s2r_sysid.effects import Catalogue, default_catalogue
 from s2r_sysid.identify.windows import WARMUP_S, WindowSet, predict
+from s2r_sysid.sim import analytic
+from s2r_sysid.sim.ops import NUMPY
 
 
 def mujoco_check(windows: WindowSet, values: Mapping[str, float], effects: Sequence[str], states0: np.ndarray, *,
@@ -52,8 +54,10 @@ def mujoco_check(windows: WindowSet, values: Mapping[str, float], effects: Seque
                         u_prior=prior, force0=force0, nthread=nthread, track_half_length=track_half_length,
                         sensordata=False)
     grid = res.t
-    mj = np.stack([np.stack([np.interp(t_rel[k], grid, res.measured[ch][k]) for k in range(w.n)])
-                   for ch in ("x", "theta")], axis=-1)
+    # MuJoCo's true states at the measurement times, through the analytic measurement
+    # model (sensor-side effects such as the gyro drift run on time since episode start)
+    xs, ths = (np.stack([np.interp(t_rel[k], grid, res.states[k, :, col]) for k in range(w.n)]) for col in (0, 2))
+    mj = np.stack(analytic.measure(NUMPY, xs, ths, w.t, values, active), axis=-1)
     an = predict(w, values, active, x0)
     mask = w.mask[..., None]
 

@@ -24,14 +24,17 @@ GRAVITY = 9.81
 
 
 def generalized_forces(ops, state, p, effects: Sequence[Effect]):
-    """Sum of the effects' cart force (N) and pivot torque (N m) at ``state``."""
-    f_cart = 0.0
-    tau = 0.0
+    """Sum of the effects' cart force (N) and pivot torque (N m) at ``state``; ``None``
+    for a sum with no term (so the rigid model does no extra arithmetic)."""
+    f_cart = None
+    tau = None
     for e in effects:
         if e.cart_force is not None:
-            f_cart = f_cart + e.cart_force(ops, state, p)
+            term = e.cart_force(ops, state, p)
+            f_cart = term if f_cart is None else f_cart + term
         if e.pivot_torque is not None:
-            tau = tau + e.pivot_torque(ops, state, p)
+            term = e.pivot_torque(ops, state, p)
+            tau = term if tau is None else tau + term
     return f_cart, tau
 
 
@@ -45,10 +48,13 @@ def accelerations(ops, state, force, p, effects: Sequence[Effect] = (), gravity:
     polemass_length = masspole * length
     sintheta = ops.sin(theta)
     costheta = ops.cos(theta)
-    temp = (force + f_cart + polemass_length * theta_dot**2 * sintheta) / total_mass
-    thetaacc = (gravity * sintheta - costheta * temp + tau / polemass_length) / (
-        length * (4.0 / 3.0 - masspole * costheta**2 / total_mass)
-    )
+    if f_cart is not None:
+        force = force + f_cart
+    temp = (force + polemass_length * theta_dot**2 * sintheta) / total_mass
+    num = gravity * sintheta - costheta * temp
+    if tau is not None:
+        num = num + tau / polemass_length
+    thetaacc = num / (length * (4.0 / 3.0 - masspole * costheta**2 / total_mass))
     xacc = temp - polemass_length * thetaacc * costheta / total_mass
     return xacc, thetaacc
 
