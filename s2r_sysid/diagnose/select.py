@@ -145,9 +145,14 @@ def split_episode(ep: Episode, pieces: int) -> list[Episode]:
 
 def make_folds(episodes: Sequence[Episode], heldout: Sequence[Episode], *, k: int, horizon: float,
                min_windows: int = 8) -> tuple[Fold, ...]:
-    """Train/test splits; one fold when ``heldout`` is given, else ``k`` folds by episode."""
+    """Train/test splits; one fold when ``heldout`` is given, else ``k`` folds by episode.
+    Every fold's test windows have the same shape (intervals and substeps from the pooled
+    frame statistics), so the folds' errors can be pooled and analysed together."""
+    period, p95 = frame_statistics(list(episodes) + list(heldout))
+    shape = dict(n_intervals=max(3, int(round(horizon / period))),
+                 n_sub=max(1, int(np.ceil(min(p95, 2.5 * period) / 0.01 - 1e-9))))
     if heldout:
-        test = make_windows(list(heldout), window_s=horizon)
+        test = make_windows(list(heldout), window_s=horizon, **shape)
         _check_enough(test, min_windows, "the --heldout logs")
         return (Fold(tuple(episodes), test),)
     if k < 2:
@@ -164,7 +169,7 @@ def make_folds(episodes: Sequence[Episode], heldout: Sequence[Episode], *, k: in
         test_eps = groups[f]
         train_eps = [p for g in range(k) if g != f for p in groups[g]]
         try:
-            test = make_windows(test_eps, window_s=horizon)
+            test = make_windows(test_eps, window_s=horizon, **shape)
         except S2RError:
             raise S2RError(f"held-out fold {f + 1}/{k} holds no window of {horizon:g} s: too little data "
                            "for k-fold diagnosis (give longer logs or --heldout)") from None
