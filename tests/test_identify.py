@@ -9,7 +9,6 @@ latency within 5 ms.
 from __future__ import annotations
 
 import json
-from pathlib import Path
 
 import numpy as np
 import pytest

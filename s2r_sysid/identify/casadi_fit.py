@@ -14,9 +14,7 @@ little for a least-squares fit).
 
 from __future__ import annotations
 
-import os
 import sys
-import time
 from dataclasses import dataclass
 
 import numpy as np
@@ -287,7 +285,7 @@ def solve(problem: FitProblem, *, xi0: np.ndarray | None = None, zeta0: np.ndarr
     nlp = build_nlp(problem, threads=threads, cache=cache)
     prog = _Progress(npar + 4 * n, label, progress)
     opts = {
-        "ipopt.print_level": int(os.environ.get("S2R_IPOPT_PRINT", "0")), "ipopt.sb": "yes", "print_time": 0, "ipopt.max_iter": max_iter,
+        "ipopt.print_level": 0, "ipopt.sb": "yes", "print_time": 0, "ipopt.max_iter": max_iter,
         "ipopt.tol": tol, "ipopt.acceptable_tol": 1e-3, "ipopt.acceptable_iter": 3,
         "ipopt.acceptable_obj_change_tol": 1e-8,
         # objective per residual, so the tolerances mean the same for any amount of data

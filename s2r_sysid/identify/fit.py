@@ -30,7 +30,7 @@ from s2r_sysid.identify.initial import SCALE_ANCHORS, regress
 from s2r_sysid.identify.problem import FitProblem, build_problem, noise_sigma
 from s2r_sysid.identify.result import FitResult, FitStatus, ParamEstimate, RatioEstimate, Rmse
 from s2r_sysid.identify.score import window_errors
-from s2r_sysid.identify.windows import WindowSet, make_windows
+from s2r_sysid.identify.windows import make_windows
 from s2r_sysid.logio.episode import Episode
 
 #: Rig metadata keys (s2r-log/1) that are measurements of canonical parameters.
