@@ -21,7 +21,6 @@ from s2r_sysid.effects.sensors import (
 )
 from s2r_sysid.errors import S2RError
 from s2r_sysid.rig.presets import get_preset
-from s2r_sysid.rig.run import frame_times
 
 
 def rng(seed: int = 0) -> np.random.Generator:
@@ -108,11 +107,6 @@ def test_frame_clock_with_jitter():
         FrameClock(0.02, 0.03)
     with pytest.raises(S2RError, match="period"):
         FrameClock(0.0)
-
-
-def test_rig_frame_times_without_jitter_are_exact():
-    t = frame_times(FrameClock(0.02, 0.0), 1.0, rng())
-    np.testing.assert_allclose(t, 0.02 * np.arange(51))
 
 
 def test_frame_clock_without_jitter():

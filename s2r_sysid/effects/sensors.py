@@ -153,9 +153,13 @@ class FrameClock:
             raise S2RError(f"frame jitter = {self.jitter!r} s must be in [0, period {self.period:g} s)")
 
     def times(self, duration: float, rng: np.random.Generator, *, start: float = 0.0) -> np.ndarray:
-        """Frame times in ``[start, start + duration]`` s."""
+        """Frame times in ``[start, start + duration]`` s (exact multiples of the period
+        when there is no jitter)."""
+        if self.jitter == 0:
+            n = int(np.floor(duration / self.period + 1e-9)) + 1
+            return start + self.period * np.arange(n, dtype=float)
         n = int(np.ceil(duration / max(self.period - self.jitter, 1e-9))) + 2
-        steps = self.period + (rng.uniform(-self.jitter, self.jitter, size=n) if self.jitter > 0 else np.zeros(n))
+        steps = self.period + rng.uniform(-self.jitter, self.jitter, size=n)
         t = start + np.concatenate([[0.0], np.cumsum(steps)])
         return t[t <= start + duration + 1e-12]
 

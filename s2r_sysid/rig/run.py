@@ -190,7 +190,7 @@ class _Episode:
         p = self.preset
         x0 = self._initial(kind)
         eng.reset(*x0)
-        frames = frame_times(p.clock, max_len, self.rng_sensor)
+        frames = p.clock.times(max_len, self.rng_sensor)
         real = self.chain.realise(frames, self.rng_sensor)
         ctrl = self._controller(kind)
         w.start_episode(t_start_ns, kind)
@@ -261,15 +261,6 @@ class _Episode:
             eng.step()
         w.end_episode(t_start_ns + int(round(end_t * 1e9)), reason)
         return reason, end_t
-
-
-def frame_times(clock, duration: float, rng: np.random.Generator) -> np.ndarray:
-    """Frame arrival times in ``[0, duration]`` s (``FrameClock.times``; exact multiples
-    of the period when the clock has no jitter)."""
-    if clock.jitter > 0:
-        return clock.times(duration, rng)
-    n = int(math.floor(duration / clock.period + 1e-9)) + 1
-    return clock.period * np.arange(n, dtype=float)
 
 
 def _raw_line(t: float, x: float, theta: float, fields: Mapping[str, float]) -> str:
