@@ -37,7 +37,7 @@ def test_std_matches_mujoco_sysid_intervals(log):
     xi = prob.xi_of(out.values)
     zeta = prob.zeta_of(out.states, out.values)
     r, jp, jz = scipy_fit.jacobian_blocks(prob, xi, zeta)
-    ours = analyse(prob, r, jp, jz, out.values)
+    ours = analyse(prob, r, jp, jz, out.values, method="white")
     n, rr = r.shape
     full = np.zeros((n * rr, len(free) + 4 * n))
     for k in range(n):

@@ -77,11 +77,16 @@ def test_clean_rig_recovers_ratios_without_masses(clean):
     assert {"mass_cart", "force_max"} <= set(out.identifiability.null_directions[0])
 
 
-def test_metadata_masses_fix_the_scale(clean):
+def test_metadata_masses_are_priors_that_set_the_scale(clean):
     _, log, truth = clean
     out = fit_episodes(log.episodes, effects="none", progress=None)
     res = out.result
-    assert res.param("mass_cart").fixed and res.param("mass_cart").source == "fixed (rig metadata)"
+    cart = res.param("mass_cart")
+    assert not cart.fixed and cart.source.startswith("fit with prior (rig metadata")
+    assert cart.prior.mean == truth["mass_cart"] and cart.prior.std == pytest.approx(0.05 * truth["mass_cart"])
+    # the scale comes from the priors: no null direction is left, every mass has a std
+    assert not out.identifiability.null_directions
+    assert cart.identifiable and 0 < cart.std <= cart.prior.std
     assert res.param("force_max").identifiable
     assert abs(res.param("force_max").value / truth["force_max"] - 1) < 0.02
 

@@ -1,4 +1,5 @@
 """``s2r-sysid fit LOGS... [--effects all|none|NAME,...] [--fix NAME=VALUE ...]
+[--prior NAME=VALUE+-STD|NAME=VALUE+-PCT% ...] [--rig-metadata FILE] [--std-method cluster|white]
 [--solver casadi|scipy] [--heldout LOGS...] [--out DIR] [--seed N]``"""
 
 from __future__ import annotations
@@ -17,8 +18,17 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("logs", nargs="+", metavar="LOGS", help="s2r-log/1 MCAP files")
     p.add_argument("--effects", default="all", help="all, none, or a comma-separated list of effects")
     p.add_argument("--fix", action="append", default=[], metavar="NAME=VALUE",
-                   help="hold a parameter at a known value (repeatable, or comma-separated)")
-    p.add_argument("--solver", choices=("casadi", "scipy"), default="casadi")
+                   help="hold a parameter at an exact value (repeatable, or comma-separated)")
+    p.add_argument("--prior", action="append", default=[], metavar="NAME=VALUE+-STD",
+                   help="a measured value with its uncertainty, e.g. mass_cart=0.62+-0.03 or mass_cart=0.62+-5%% "
+                        "(repeatable); replaces the rig metadata's prior for that parameter (default priors: "
+                        "metadata masses and force +-5%%, length +-2%%)")
+    p.add_argument("--rig-metadata", default=None, metavar="FILE",
+                   help="a JSON object of rig metadata keys (mass_cart_kg, mass_pole_kg, pole_length_m, "
+                        "force_max_n) that replaces the logs' records")
+    p.add_argument("--std-method", choices=("cluster", "white"), default="cluster",
+                   help="standard deviations: cluster-robust over blocks of windows (default) or white residuals")
+    p.add_argument("--solver", choices=("casadi", "scipy", "mujoco"), default="casadi")
     p.add_argument("--heldout", nargs="+", default=[], metavar="LOGS", help="logs to score the fit on")
     p.add_argument("--out", default=None, metavar="DIR", help="output folder (default runs/fit-<timestamp>/)")
     p.add_argument("--seed", type=int, default=0)
@@ -28,8 +38,13 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def _run(args) -> int:
+    from s2r_sysid.effects import default_catalogue
     from s2r_sysid.identify.fit import FitConfig, run_fit
+    from s2r_sysid.identify.priors import parse_priors, read_rig_metadata
 
+    priors = parse_priors(args.prior, catalogue=default_catalogue())
+    if args.rig_metadata is not None:
+        read_rig_metadata(args.rig_metadata)  # checked before any work
     config = FitConfig(
         logs=tuple(str(p) for p in existing_files(args.logs)),
         effects=args.effects,
@@ -40,6 +55,9 @@ def _run(args) -> int:
         seed=args.seed,
         window_s=args.window,
         max_iter=args.max_iter,
+        priors=tuple((k, v.mean, v.std) for k, v in priors.items()),
+        rig_metadata=args.rig_metadata,
+        std_method=args.std_method,
     )
     run_fit(config)
     return 0

@@ -27,6 +27,7 @@ def _run(args) -> int:
         out=out, preset=args.preset, experiment=args.experiment, duration=args.duration,
         seed=args.seed, overrides=parse_assignments(args.set or (), what="--set"),
         effects=args.effects, engine=args.engine, start_time_ns=args.start_time, raw=args.raw,
+        metadata_error=args.metadata_error,
     )
     result = simulate(config)
     write_config(config_path(out), config, command="rig run")
@@ -58,5 +59,8 @@ def register(subparsers) -> None:
     r.add_argument("--start-time", type=int, default=DEFAULT_START_NS, metavar="NS",
                    help="log_time of the first message, ns")
     r.add_argument("--raw", action="store_true", help="also log /cartpole/raw serial lines")
+    r.add_argument("--metadata-error", type=float, default=0.0, metavar="FRACTION",
+                   help="the builder's relative error on hand-measured metadata (masses, length, force), "
+                        "e.g. 0.03; the truth_* keys stay exact")
     r.add_argument("--out", required=True, metavar="FILE.mcap", help="output log")
     r.set_defaults(func=_run)

@@ -58,11 +58,16 @@ DIVERGED = 1e3
 
 def check_same_rig(episodes: Sequence[Episode]) -> dict[str, str]:
     """The rig identity keys the episodes agree on; a one-line error when two logs
-    disagree (logs from different rigs must be analysed separately)."""
+    disagree (logs from different rigs must be analysed separately). Hand-measured
+    values (masses, length, force) agree when they are within their uncertainty
+    (``identify.priors.metadata_priors``), not only when equal."""
+    from s2r_sysid.identify.priors import METADATA_KEYS, metadata_priors
+
+    metadata_priors(episodes)  # raises when measured values are further apart than their uncertainty
     seen: dict[str, tuple[str, str]] = {}
     for ep in episodes:
         for key, value in ep.rig.items():
-            if key not in RIG_IDENTITY_KEYS and not key.startswith("truth_"):
+            if key in METADATA_KEYS or (key not in RIG_IDENTITY_KEYS and not key.startswith("truth_")):
                 continue
             v = str(value)
             if key not in seen:

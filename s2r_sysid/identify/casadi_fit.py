@@ -261,10 +261,15 @@ def build_nlp(problem: FitProblem, *, threads: int = 2, cache: dict | None = Non
     r_all = fwin.map(n, "thread", threads)(zeta, ca.repmat(pfull, 1, n), *dms)
     rv = ca.vec(r_all)
     loss = ca.sumsqr(rv) if c is None else ca.sum1(2 * c**2 * (ca.sqrt(1 + (rv / c) ** 2) - 1))
-    obj = loss + problem.prior_weight * ca.sumsqr(xi)
+    p_idx, p_a, p_c = problem.prior_rows()
+    prior_res = ca.vertcat(*[float(a) * (xi[int(j)] - float(cc)) for j, a, cc in zip(p_idx, p_a, p_c)]) \
+        if p_idx.size else ca.MX(0, 1)
+    obj = loss + ca.sumsqr(prior_res)
 
     pp_all, ps_all = fblocks.map(n, "thread", threads)(zeta, ca.repmat(pfull, 1, n), *dms)
-    prior_diag = [problem.prior_weight if i == j else 0.0 for j in range(npar) for i in range(j + 1)]
+    p_diag = np.zeros(npar)
+    np.add.at(p_diag, p_idx, p_a**2)
+    prior_diag = [float(p_diag[j]) if i == j else 0.0 for j in range(npar) for i in range(j + 1)]
     nz = ca.vertcat(2 * (ca.sum2(pp_all) + ca.DM(prior_diag)), 2 * ca.vec(ps_all))
     lam_f = ca.MX.sym("lam_f")
     hess = ca.Function("hess_lag", [x, ca.MX.sym("p", 0, 1), lam_f, ca.MX.sym("lam_g", 0, 1)],

@@ -4,8 +4,8 @@
 logs, calls it and writes ``identified.json``, ``cartpole.identified.xml`` and the resolved
 config into the output folder.
 
-Stages: (1) starting values from rig metadata, ``--fix`` and linear regressions
-(``initial``); (2) a least-squares multiple-shooting fit; (3) the residual scale of each
+Stages: (1) starting values from the priors (rig metadata, ``--prior``; see ``priors``),
+``--fix`` and linear regressions (``initial``); (2) a least-squares multiple-shooting fit; (3) the residual scale of each
 channel is re-estimated and the fit repeated under the soft-L1 loss (robust to sensor
 spikes). If the latency ends at the edge of its bracket, the bracket moves and the fit
 repeats. Then uncertainties and identifiability from the Jacobian (``identifiability``).
@@ -24,19 +24,20 @@ import numpy as np
 
 from s2r_sysid.effects import Catalogue, default_catalogue
 from s2r_sysid.errors import S2RError
-from s2r_sysid.identify import casadi_fit, scipy_fit
+from s2r_sysid.identify import casadi_fit, mujoco_fit, scipy_fit
 from s2r_sysid.identify.identifiability import Identifiability, analyse, delta_std
 from s2r_sysid.identify.initial import SCALE_ANCHORS, regress
+from s2r_sysid.identify.priors import METADATA_KEYS, Prior, combined_metadata_values, metadata_priors
 from s2r_sysid.identify.problem import FitProblem, build_problem, noise_sigma
 from s2r_sysid.identify.result import FitResult, FitStatus, ParamEstimate, RatioEstimate, Rmse
 from s2r_sysid.identify.score import window_errors
 from s2r_sysid.identify.windows import make_windows
 from s2r_sysid.logio.episode import Episode
 
-#: Rig metadata keys (s2r-log/1) that are measurements of canonical parameters.
-METADATA_KEYS = {"mass_cart_kg": "mass_cart", "mass_pole_kg": "mass_pole",
-                 "pole_length_m": "pole_length", "force_max_n": "force_max"}
-SOLVERS = ("casadi", "scipy")
+__all__ = ["METADATA_KEYS", "SOLVERS", "FitConfig", "FitOutcome", "fit_episodes", "run_fit", "format_table",
+           "read_episodes", "rig_known_values"]
+
+SOLVERS = ("casadi", "scipy", "mujoco")
 
 
 @dataclass(frozen=True)
@@ -79,22 +80,9 @@ def check_identifiable_data(episodes: Sequence[Episode]) -> None:
 
 
 def rig_known_values(episodes: Sequence[Episode]) -> tuple[dict[str, float], dict[str, str]]:
-    """Canonical values measured by hand (rig metadata), checked for conflicts."""
-    known: dict[str, float] = {}
-    origin: dict[str, str] = {}
-    for ep in episodes:
-        for key, name in METADATA_KEYS.items():
-            if key not in ep.rig:
-                continue
-            try:
-                v = float(ep.rig[key])
-            except (TypeError, ValueError):
-                raise S2RError(f"{ep.source}: rig metadata {key} = {ep.rig[key]!r} is not a number") from None
-            if name in known and not math.isclose(known[name], v, rel_tol=1e-6):
-                raise S2RError(f"logs from different rigs: {origin[name]} says {key}={known[name]:g}, "
-                               f"{ep.source} says {v:g}; analyse them separately")
-            known[name], origin[name] = v, ep.source
-    return known, origin
+    """Canonical values measured by hand (rig metadata, combined over logs that agree
+    within their uncertainty), and where each came from."""
+    return combined_metadata_values(episodes)
 
 
 def track_half_length(episodes: Sequence[Episode]) -> float | None:
@@ -117,8 +105,15 @@ def fit_episodes(episodes: Sequence[Episode], *, effects: Sequence[str] | str = 
                  max_iter: int = 100, threads: int = 2, seed: int = 0, progress=sys.stderr,
                  start: Mapping[str, float] | None = None, use_metadata: bool = True,
                  robust: bool = True, max_windows: int | None = None,
-                 analyse_fit: bool = True) -> FitOutcome:
-    """Fit the analytic model with ``effects`` to ``episodes`` (see module doc)."""
+                 analyse_fit: bool = True, priors: Mapping[str, Prior | tuple[float, float]] | None = None,
+                 rig_metadata: Mapping[str, object] | None = None, std_method: str = "cluster") -> FitOutcome:
+    """Fit the analytic model with ``effects`` to ``episodes`` (see module doc).
+
+    ``fixed``: exact values (``--fix``); ``priors``: ``name -> Prior`` or ``(mean, std)``
+    (``--prior``), which replace the rig metadata's for those names; ``rig_metadata``: a
+    ``rig`` record that replaces the logs' (``--rig-metadata``); ``use_metadata=False``
+    ignores the metadata altogether.
+    """
     if solver not in SOLVERS:
         raise S2RError(f"--solver {solver!r}: expected one of {', '.join(SOLVERS)}")
     t_start = time.perf_counter()
@@ -132,22 +127,38 @@ def fit_episodes(episodes: Sequence[Episode], *, effects: Sequence[str] | str = 
             raise S2RError(f"--fix {name}: it belongs to effect {d.effect}, which is not in --effects "
                            f"({', '.join(eff) or 'none'})")
         user_fixed[name] = d.check(v, source="--fix")
+    user_priors: dict[str, Prior] = {}
+    for name, pr in dict(priors or {}).items():
+        d = cat.parameter(name)
+        pr = pr if isinstance(pr, Prior) else Prior(float(pr[0]), float(pr[1]), "--prior")
+        if name in user_fixed:
+            raise S2RError(f"--prior {name} and --fix {name} conflict: give one of them")
+        if d.effect is not None and d.effect not in eff:
+            raise S2RError(f"--prior {name}: it belongs to effect {d.effect}, which is not in --effects "
+                           f"({', '.join(eff) or 'none'})")
+        if not (math.isfinite(pr.std) and pr.std > 0):
+            raise S2RError(f"--prior {name}: std {pr.std!r} must be a positive number")
+        user_priors[name] = Prior(d.check(pr.mean, source="--prior"), float(pr.std), pr.source)
     notes: list[str] = []
-    meta, meta_src = rig_known_values(episodes) if use_metadata else ({}, {})
-    meta_fixed = {n: v for n, v in meta.items() if n in SCALE_ANCHORS and n not in user_fixed}
-    for n, v in meta_fixed.items():
-        notes.append(f"{n} fixed at {v:g} from the rig metadata of {meta_src[n]}")
-    fixed_all = {**meta_fixed, **user_fixed}
+    if use_metadata:
+        meta_priors, meta_notes = metadata_priors(episodes, override=rig_metadata,
+                                                  skip=set(user_fixed) | set(user_priors))
+        notes.extend(meta_notes)
+    else:
+        meta_priors = {}
+    all_priors = {**meta_priors, **user_priors}
+    for name, pr in all_priors.items():
+        cat.parameter(name).check(pr.mean, source=pr.source)
+    fixed_all = dict(user_fixed)
     anchor = None
-    if not any(a in fixed_all for a in SCALE_ANCHORS):
+    if not any(a in fixed_all or a in all_priors for a in SCALE_ANCHORS):
         anchor = "mass_pole"
-        notes.append("no mass or force is known (rig metadata or --fix): with u normalised, the masses, "
+        notes.append("no mass or force is known (rig metadata, --prior or --fix): with u normalised, the masses, "
                      "force_max and the friction coefficients are determined only as ratios (the fit "
                      "holds mass_pole at its starting value to pin the scale)")
 
     base = cat.nominal().with_effects(eff).to_dict()
-    if "pole_length" in meta and "pole_length" not in fixed_all:
-        base["pole_length"] = meta["pole_length"]
+    base.update({n: pr.mean for n, pr in all_priors.items()})
     base.update(fixed_all)
     free_all = tuple(d.name for d in cat.parameters
                      if d.name not in fixed_all and (d.effect is None or d.effect in eff))
@@ -164,7 +175,9 @@ def fit_episodes(episodes: Sequence[Episode], *, effects: Sequence[str] | str = 
     period = float(np.median(np.diff(windows.t, axis=1)))
     lat_def = cat.parameter("latency")
     if start is None:
-        init = regress(episodes, effects=eff, start=base, fixed=tuple(fixed_all),
+        # the regression takes its mass/force scale from a fixed value or a prior's mean
+        anchors = tuple(fixed_all) + tuple(n for n in all_priors if n in SCALE_ANCHORS)
+        init = regress(episodes, effects=eff, start=base, fixed=anchors,
                        latency_range=(lat_def.lower, min(lat_def.upper, max(0.3, 2.5 * period))))
         start_vals = {**base, **{k: v for k, v in init.values.items() if k in free}}
         notes.extend(init.notes)
@@ -181,7 +194,8 @@ def fit_episodes(episodes: Sequence[Episode], *, effects: Sequence[str] | str = 
         return (max(lat_def.lower, d0 - half), min(lat_def.upper, d0 + half))
 
     sigma = noise_sigma(windows)
-    solve = casadi_fit.solve if solver == "casadi" else scipy_fit.solve
+    prior_ms = {n: (pr.mean, pr.std) for n, pr in all_priors.items()}
+    solve = {"casadi": casadi_fit.solve, "scipy": scipy_fit.solve, "mujoco": mujoco_fit.solve}[solver]
     bracket = bracket_around(start_set["latency"])
     stages = [None, 3.0] if robust else [None]
     cache: dict = {}
@@ -194,7 +208,7 @@ def fit_episodes(episodes: Sequence[Episode], *, effects: Sequence[str] | str = 
     for stage, loss in enumerate(stages):
         for _attempt in range(4):
             problem = build_problem(cat, windows, effects=eff, start=cat.params(values), free=free, guess=guess,
-                                    sigma=sigma, latency_bracket=bracket, loss_scale=loss)
+                                    sigma=sigma, latency_bracket=bracket, loss_scale=loss, priors=prior_ms)
             xi0 = problem.xi_of(values)
             label = f"stage {stage + 1}/{len(stages)} ({'least squares' if loss is None else 'soft-L1'})"
             out = solve(problem, xi0=xi0, zeta0=zeta, max_iter=max_iter, threads=threads,
@@ -230,17 +244,17 @@ def fit_episodes(episodes: Sequence[Episode], *, effects: Sequence[str] | str = 
         ident = Identifiability({n: None for n in free_all}, {n: True for n in free_all}, np.zeros(0), (),
                                 np.zeros((0, 0)), float("nan"), 0)
         result = FitResult(FitStatus.CONVERGED if ok else FitStatus.FAILED,
-                           _estimates(cat, problem, values, ident, user_fixed, meta_fixed, eff), tuple(eff),
+                           _estimates(cat, problem, values, ident, user_fixed, all_priors, eff), tuple(eff),
                            Rmse(math.nan, math.nan), None, tuple(sorted({ep.source for ep in episodes})), solver,
                            time.perf_counter() - t_start, iterations, notes=tuple(notes), window_s=window_s,
                            track_half_length=track_half_length(episodes))
         return FitOutcome(result, problem, xi, states, ident, values)
     full = build_problem(cat, windows, effects=eff, start=cat.params(values), free=free_all, guess=guess,
-                         sigma=sigma, latency_bracket=bracket, loss_scale=problem.loss_scale)
+                         sigma=sigma, latency_bracket=bracket, loss_scale=problem.loss_scale, priors=prior_ms)
     xi_full = full.xi_of(values)
     zeta_full = full.zeta_of(states, values)
     resid, jac_p, jac_s = scipy_fit.jacobian_blocks(full, xi_full, zeta_full)
-    ident = analyse(full, resid, jac_p, jac_s, values)
+    ident = analyse(full, resid, jac_p, jac_s, values, method=std_method)
     problem, xi = full, xi_full
     active = cat.active(eff)
     # metrics use the scoring protocol of compare/diagnose (initial state estimated from
@@ -250,7 +264,7 @@ def fit_episodes(episodes: Sequence[Episode], *, effects: Sequence[str] | str = 
     if heldout:
         hw = make_windows(heldout, window_s=window_s, n_sub=windows.n_sub)
         heldout_rmse = Rmse(*window_errors(hw, values, active).rmse())
-    params = _estimates(cat, problem, values, ident, user_fixed, meta_fixed, eff)
+    params = _estimates(cat, problem, values, ident, user_fixed, all_priors, eff)
     if any(not p.identifiable and not p.fixed for p in params):
         names = [p.name for p in params if not p.identifiable and not p.fixed]
         notes.append("not identifiable from these logs: " + ", ".join(names))
@@ -265,12 +279,12 @@ def fit_episodes(episodes: Sequence[Episode], *, effects: Sequence[str] | str = 
         logs=tuple(sorted({ep.source for ep in episodes})), solver=f"{solver}", seconds=time.perf_counter() - t_start,
         iterations=iterations, ratios=ratios, notes=tuple(notes),
         heldout_logs=tuple(sorted({ep.source for ep in heldout})), window_s=window_s,
-        track_half_length=track_half_length(episodes),
+        track_half_length=track_half_length(episodes), std_method=ident.std_method,
     )
     return FitOutcome(result, problem, xi, states, ident, values)
 
 
-def _estimates(cat, problem: FitProblem, values, ident: Identifiability, user_fixed, meta_fixed, eff):
+def _estimates(cat, problem: FitProblem, values, ident: Identifiability, user_fixed, priors, eff):
     out = []
     for d in cat.parameters:
         v = float(values[d.name])
@@ -278,18 +292,25 @@ def _estimates(cat, problem: FitProblem, values, ident: Identifiability, user_fi
             out.append(ParamEstimate(d.name, d.unit, v, None, False, True, False, d.lower, d.upper, "effect off",
                                      f"effect {d.effect} not modelled"))
             continue
-        if d.name in user_fixed or d.name in meta_fixed:
-            src = "fixed (--fix)" if d.name in user_fixed else "fixed (rig metadata)"
-            out.append(ParamEstimate(d.name, d.unit, v, None, True, True, False, d.lower, d.upper, src))
+        if d.name in user_fixed:
+            out.append(ParamEstimate(d.name, d.unit, v, None, True, True, False, d.lower, d.upper, "fixed (--fix)"))
             continue
         lo, hi = problem.lower[d.name], problem.upper[d.name]
         span = hi - lo
         tol = min(1e-3 * span, 1e-3 * max(d.scale, abs(v)))
         at_bound = bool(span > 0 and (v - lo <= tol or hi - v <= tol))
         ok = ident.identifiable.get(d.name, False)
+        sd = ident.std.get(d.name)
+        pr = priors.get(d.name)
         note = "" if ok else "not identifiable: see ratios and notes"
-        out.append(ParamEstimate(d.name, d.unit, v, ident.std.get(d.name), ok, False, at_bound, d.lower, d.upper,
-                                 "fit", note))
+        src = "fit"
+        if pr is not None:
+            src = f"fit with prior ({pr.source})"
+            if ok and sd is not None and sd > 0.8 * pr.std:
+                note = (f"determined mostly by its prior {pr.mean:.4g} +- {pr.std:.2g}: the data say little "
+                        "about it")
+        out.append(ParamEstimate(d.name, d.unit, v, sd, ok, False, at_bound, d.lower, d.upper, src, note,
+                                 prior=pr))
     return tuple(out)
 
 
@@ -332,6 +353,11 @@ class FitConfig:
     max_iter: int = 100
     threads: int = 2
     mujoco_check: bool = True
+    #: ``--prior``: (name, mean, std), SI units
+    priors: tuple[tuple[str, float, float], ...] = ()
+    #: ``--rig-metadata``: a JSON file of rig keys that replaces the logs' records
+    rig_metadata: str | None = None
+    std_method: str = "cluster"
 
 
 def read_episodes(paths: Sequence[str]) -> list[Episode]:
@@ -355,9 +381,14 @@ def run_fit(config: FitConfig, *, progress=sys.stderr, stdout=None) -> FitResult
     out_dir = Path(config.out) if config.out else default_run_dir("fit")
     episodes = read_episodes(config.logs)
     heldout = read_episodes(config.heldout) if config.heldout else []
+    from s2r_sysid.identify.priors import read_rig_metadata
+
+    rig_meta = read_rig_metadata(config.rig_metadata) if config.rig_metadata else None
+    priors = {n: Prior(m, sd, "--prior") for n, m, sd in config.priors}
     outcome = fit_episodes(episodes, effects=config.effects, fixed=dict(config.fix), solver=config.solver,
                            window_s=config.window_s, heldout=heldout, max_iter=config.max_iter,
-                           threads=config.threads, seed=config.seed, progress=progress)
+                           threads=config.threads, seed=config.seed, progress=progress, priors=priors,
+                           rig_metadata=rig_meta, std_method=config.std_method)
     result = outcome.result
     cat = default_catalogue()
     if config.mujoco_check:
@@ -397,10 +428,15 @@ def format_table(result: FitResult) -> str:
         flags = []
         if p.fixed:
             flags.append(p.source)
+        if p.prior is not None:
+            flags.append(f"prior {_fmt(p.prior.mean)} +- {p.prior.std:.2g}")
         if p.at_bound:
             flags.append("AT BOUND")
         lines.append(f"{p.name:15s} {val:>22s}  {p.unit:9s} {'[' + _fmt(p.lower) + ', ' + _fmt(p.upper) + ']':>19s}"
                      f"  {' '.join(flags)}")
+    lines.append("standard deviations: " + ("cluster-robust (sandwich over blocks of windows, never below the "
+                                            "white-residual value)" if result.std_method == "cluster"
+                                            else "white residuals"))
     if result.ratios:
         lines.append("identifiable combinations:")
         for r in result.ratios:

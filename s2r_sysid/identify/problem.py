@@ -9,9 +9,15 @@ Unknowns, both scaled to order 1:
 
 Residuals are ``(model - measured) / sigma`` for x and theta at every node of every
 window, under a soft-L1 loss of scale ``loss_scale`` (in sigma units: sensor spikes cost
-linearly, not quadratically). A weak quadratic prior ``prior_weight * |xi|^2`` keeps
-directions the data cannot see (the mass/force scale when u is normalised) at the start
-values; ``identifiability`` reports them.
+linearly, not quadratically). Two quadratic priors are added to the objective:
+
+* a weak one, ``prior_weight * |xi|^2``, keeps directions nothing determines at the start
+  values (``identifiability`` reports them);
+* Gaussian priors ``((value - mean) / std)^2`` for measured values (rig metadata,
+  ``--prior``): the same units as the residuals, so a prior of 5% weighs as much as the
+  data say about that parameter and no more.
+
+``prior_residuals(xi)`` gives both as least-squares rows (``a * (xi - c)``), for any solver.
 """
 
 from __future__ import annotations
@@ -29,7 +35,7 @@ from s2r_sysid.params import ParameterSet
 #: Scales of the window initial-state corrections (m, m/s, rad, rad/s).
 STATE_SCALE = np.array([0.01, 0.1, 0.02, 0.5])
 #: Smallest motor time constant when motor lag is fitted, s (keeps exp(-h/tau) finite).
-MIN_MOTOR_TAU = 1e-3
+MIN_MOTOR_TAU = 1e-4
 
 
 @dataclass(frozen=True)
@@ -49,6 +55,8 @@ class FitProblem:
     scales: Mapping[str, float] = field(default_factory=dict)
     lower: Mapping[str, float] = field(default_factory=dict)
     upper: Mapping[str, float] = field(default_factory=dict)
+    #: Gaussian priors on free parameters: name -> (mean, std), SI units.
+    priors: Mapping[str, tuple[float, float]] = field(default_factory=dict)
 
     @property
     def active(self) -> tuple[Effect, ...]:
@@ -67,6 +75,35 @@ class FitProblem:
         lo = np.array([(self.lower[n] - self.start[n]) / self.scales[n] for n in self.free])
         hi = np.array([(self.upper[n] - self.start[n]) / self.scales[n] for n in self.free])
         return lo, hi
+
+    def prior_rows(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The priors as least-squares rows ``a * (xi[index] - c)``: ``(index, a, c)``.
+
+        First the weak prior on every free parameter (``a = sqrt(prior_weight)``, ``c = 0``),
+        then one row per Gaussian prior (``a = scale / std``, ``c = (mean - start) / scale``).
+        """
+        idx = list(range(self.n_free))
+        a = [np.sqrt(self.prior_weight)] * self.n_free
+        c = [0.0] * self.n_free
+        for n, (mean, std) in self.priors.items():
+            j = self.free.index(n)
+            idx.append(j)
+            a.append(self.scales[n] / std)
+            c.append((mean - self.start[n]) / self.scales[n])
+        return np.array(idx, dtype=int), np.array(a, float), np.array(c, float)
+
+    def prior_residuals(self, xi: np.ndarray) -> np.ndarray:
+        """The prior rows at ``xi`` (their squares add to the objective)."""
+        idx, a, c = self.prior_rows()
+        return a * (np.asarray(xi, float)[idx] - c)
+
+    def prior_information(self) -> np.ndarray:
+        """(P, P) information of the Gaussian priors alone, in ``xi`` coordinates."""
+        info = np.zeros((self.n_free, self.n_free))
+        for n, (_mean, std) in self.priors.items():
+            j = self.free.index(n)
+            info[j, j] += (self.scales[n] / std) ** 2
+        return info
 
     def values(self, xi: np.ndarray) -> dict[str, float]:
         """All parameter values for scaled free values ``xi``."""
@@ -119,8 +156,10 @@ def measured_to_true(ops, state, t0, p, effects):
 def build_problem(catalogue: Catalogue, windows: WindowSet, *, effects: tuple[str, ...],
                   start: ParameterSet, free: tuple[str, ...], guess: np.ndarray, sigma: np.ndarray,
                   latency_bracket: tuple[float, float] | None = None, loss_scale: float | None = 3.0,
-                  prior_weight: float = 1e-3) -> FitProblem:
-    """Scales and effective bounds for the free parameters, checked."""
+                  prior_weight: float = 1e-3,
+                  priors: Mapping[str, tuple[float, float]] | None = None) -> FitProblem:
+    """Scales and effective bounds for the free parameters, checked. ``priors`` on
+    parameters that are not free are dropped (they are fixed or switched off)."""
     scales, lower, upper = {}, {}, {}
     for n in free:
         d = catalogue.parameter(n)
@@ -138,8 +177,15 @@ def build_problem(catalogue: Catalogue, windows: WindowSet, *, effects: tuple[st
         st[n] = float(np.clip(st[n], lower[n], upper[n]))
     start = start.replace(st)
     bracket = latency_bracket if latency_bracket is not None else (start["latency"], start["latency"])
+    pri = {}
+    for n, (mean, std) in dict(priors or {}).items():
+        if n in free:
+            if not (np.isfinite(mean) and np.isfinite(std) and std > 0):
+                raise S2RError(f"prior {n} = {mean!r} +- {std!r}: the std must be a positive number")
+            pri[n] = (float(mean), float(std))
     return FitProblem(catalogue, tuple(effects), start, tuple(free), windows, np.asarray(guess, float),
-                      np.asarray(sigma, float), loss_scale, prior_weight, tuple(bracket), scales, lower, upper)
+                      np.asarray(sigma, float), loss_scale, prior_weight, tuple(bracket), scales, lower, upper,
+                      pri)
 
 
 def noise_sigma(windows: WindowSet, *, floor=(1e-4, 5e-4)) -> np.ndarray:

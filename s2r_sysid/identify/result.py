@@ -12,7 +12,10 @@
 Extensions: every parameter also carries ``unit``, ``lower``, ``upper``, ``source`` and
 ``note``; the document carries ``status``, ``iterations``, ``ratios`` (the combinations
 the data determine even when the mass/force scale is unknown), ``notes``,
-``window_s``, ``heldout_logs``, ``mujoco_check`` and ``track_half_length``.
+``window_s``, ``heldout_logs``, ``mujoco_check``, ``track_half_length`` and
+``std_method`` (``white``: white residuals; ``cluster``: the cluster-robust sandwich over
+blocks of windows, see ``identify.identifiability``). A parameter fitted with a prior
+(rig metadata or ``--prior``) carries ``prior: {mean, std, source}``.
 """
 
 from __future__ import annotations
@@ -25,6 +28,7 @@ from pathlib import Path
 
 from s2r_sysid.effects.base import Catalogue
 from s2r_sysid.errors import S2RError
+from s2r_sysid.identify.priors import Prior
 from s2r_sysid.jsonio import finite
 from s2r_sysid.params import ParameterSet
 
@@ -51,13 +55,16 @@ class ParamEstimate:
     at_bound: bool
     lower: float
     upper: float
-    source: str  # "fit", "fixed (--fix)", "fixed (rig metadata)", "effect off"
+    source: str  # "fit", "fit with prior (...)", "fixed (--fix)", "effect off"
     note: str = ""
+    #: The Gaussian prior the fit used (rig metadata or --prior), if any.
+    prior: Prior | None = None
 
     def to_json(self) -> dict:
         return {"value": self.value, "std": self.std, "identifiable": self.identifiable,
                 "fixed": self.fixed, "at_bound": self.at_bound, "unit": self.unit,
-                "lower": self.lower, "upper": self.upper, "source": self.source, "note": self.note}
+                "lower": self.lower, "upper": self.upper, "source": self.source, "note": self.note,
+                "prior": self.prior.to_json() if self.prior is not None else None}
 
 
 @dataclass(frozen=True)
@@ -101,6 +108,8 @@ class FitResult:
     window_s: float = 0.5
     track_half_length: float | None = None
     mujoco_check: dict | None = field(default=None, compare=False)
+    #: how the standard deviations were computed (``identifiability.STD_METHODS``)
+    std_method: str = "white"
 
     def param(self, name: str) -> ParamEstimate:
         for p in self.params:
@@ -135,6 +144,7 @@ class FitResult:
             "window_s": self.window_s,
             "track_half_length": self.track_half_length,
             "mujoco_check": self.mujoco_check,
+            "std_method": self.std_method,
         }
 
     def write(self, path) -> Path:
@@ -142,6 +152,14 @@ class FitResult:
         out.parent.mkdir(parents=True, exist_ok=True)
         out.write_text(json.dumps(finite(self.to_json()), indent=2) + "\n")
         return out
+
+
+def _read_prior(path, name: str, doc) -> Prior | None:
+    if doc is None:
+        return None
+    if not isinstance(doc, dict) or not all(isinstance(doc.get(k), (int, float)) for k in ("mean", "std")):
+        raise S2RError(f"{path}: field 'params.{name}.prior' must be {{mean, std, source}}, got {doc!r}")
+    return Prior(float(doc["mean"]), float(doc["std"]), str(doc.get("source", "")))
 
 
 def read_fit(path) -> FitResult:
@@ -168,7 +186,7 @@ def read_fit(path) -> FitResult:
             None if v.get("std") is None else float(v["std"]), bool(v.get("identifiable", True)),
             bool(v.get("fixed", False)), bool(v.get("at_bound", False)),
             float(v.get("lower", -math.inf)), float(v.get("upper", math.inf)),
-            str(v.get("source", "fit")), str(v.get("note", "")),
+            str(v.get("source", "fit")), str(v.get("note", "")), _read_prior(p, name, v.get("prior")),
         ))
     effects = doc.get("effects", [])
     if not isinstance(effects, list) or not all(isinstance(e, str) for e in effects):
@@ -194,4 +212,5 @@ def read_fit(path) -> FitResult:
                      rmse("heldout_rmse"), tuple(doc.get("logs", [])), str(doc.get("solver", "")),
                      float(doc.get("seconds", 0.0)), int(doc.get("iterations", 0)), ratios,
                      tuple(doc.get("notes", [])), tuple(doc.get("heldout_logs", [])),
-                     float(doc.get("window_s", 0.5)), doc.get("track_half_length"), doc.get("mujoco_check"))
+                     float(doc.get("window_s", 0.5)), doc.get("track_half_length"), doc.get("mujoco_check"),
+                     str(doc.get("std_method", "white")))

@@ -56,18 +56,18 @@ def solve(problem: FitProblem, *, xi0: np.ndarray | None = None, zeta0: np.ndarr
     lo, hi = problem.xi_bounds()
     x0 = np.concatenate([np.zeros(npar) if xi0 is None else np.clip(xi0, lo, hi),
                          np.zeros(4 * n) if zeta0 is None else np.asarray(zeta0).reshape(-1)])
-    sqrt_prior = np.sqrt(problem.prior_weight)
+    prior_idx, _, _ = problem.prior_rows()
 
     def fun(x):
         r = residuals(problem, x[:npar], x[npar:].reshape(n, 4)).reshape(-1)
-        return np.concatenate([r, sqrt_prior * x[:npar]])
+        return np.concatenate([r, problem.prior_residuals(x[:npar])])
 
-    sparsity = lil_matrix((n * rr + npar, npar + 4 * n), dtype=int)
-    sparsity[:, :npar] = 1
+    sparsity = lil_matrix((n * rr + prior_idx.size, npar + 4 * n), dtype=int)
+    sparsity[:n * rr, :npar] = 1
     for k in range(n):
         sparsity[k * rr:(k + 1) * rr, npar + 4 * k:npar + 4 * k + 4] = 1
-    for j in range(npar):
-        sparsity[n * rr + j, j] = 1
+    for row, j in enumerate(prior_idx):
+        sparsity[n * rr + row, j] = 1
 
     loss = "linear" if problem.loss_scale is None else "soft_l1"
     fscale = 1.0 if problem.loss_scale is None else problem.loss_scale

@@ -52,7 +52,10 @@ class RigConfig:
 
     ``overrides``: ``--set`` parameter values; ``effects``: ``--effects all|none|a,b``
     (None: the preset's); ``engine``: ``mujoco`` or ``analytic``; ``start_time_ns``:
-    log_time of the first message; ``raw``: also log ``/cartpole/raw`` frame lines.
+    log_time of the first message; ``raw``: also log ``/cartpole/raw`` frame lines;
+    ``metadata_error``: the builder's relative measurement error, so each hand-measured
+    ``rig`` value (masses, pole length, force) is off by a factor ``1 + e``,
+    ``e ~ N(0, metadata_error)`` (its own seeded stream; the ``truth_*`` keys stay exact).
     """
 
     out: Path
@@ -65,6 +68,7 @@ class RigConfig:
     engine: str = "mujoco"
     start_time_ns: int = DEFAULT_START_NS
     raw: bool = False
+    metadata_error: float = 0.0
 
     def __post_init__(self):
         object.__setattr__(self, "out", Path(self.out))
@@ -77,6 +81,9 @@ class RigConfig:
         d = float(self.duration)
         if not math.isfinite(d) or not (0 < d <= MAX_DURATION_S):
             raise S2RError(f"--duration {self.duration!r}: must be in (0, {MAX_DURATION_S:g}] s")
+        me = float(self.metadata_error)
+        if not math.isfinite(me) or not (0.0 <= me <= 0.5):
+            raise S2RError(f"--metadata-error {self.metadata_error!r}: must be a fraction in [0, 0.5]")
         if isinstance(self.seed, bool) or not isinstance(self.seed, int) or self.seed < 0:
             raise S2RError(f"--seed {self.seed!r}: must be an integer >= 0")
         if not isinstance(self.start_time_ns, int) or not (0 <= self.start_time_ns < 2**63 - 10**18):
@@ -96,9 +103,14 @@ class RigResult:
     wall_s: float
 
 
+#: Metadata keys a builder measures by hand (scale, ruler, datasheet): ``metadata_error`` applies.
+HAND_MEASURED = ("mass_cart_kg", "mass_pole_kg", "pole_length_m", "force_max_n")
+
+
 def rig_metadata(config: RigConfig, preset: RigPreset, truth: Mapping[str, float],
-                 active: tuple[str, ...]) -> dict[str, object]:
-    """The ``rig`` metadata: the keys the preset's builder measured, then the truth."""
+                 active: tuple[str, ...], *, rng: np.random.Generator | None = None) -> dict[str, object]:
+    """The ``rig`` metadata: the keys the preset's builder measured (hand-measured ones off
+    by ``config.metadata_error``, drawn from ``rng``), then the truth."""
     known = {
         "mass_cart_kg": truth["mass_cart"],
         "mass_pole_kg": truth["mass_pole"],
@@ -108,6 +120,14 @@ def rig_metadata(config: RigConfig, preset: RigPreset, truth: Mapping[str, float
         "control_period_s": preset.clock.period,
     }
     rig: dict[str, object] = {k: known[k] for k in preset.measured}
+    if config.metadata_error > 0:
+        if rng is None:
+            raise S2RError("rig_metadata: metadata_error needs a random generator")
+        for k in HAND_MEASURED:  # one draw per key, in a fixed order, measured or not
+            e = float(rng.normal(0.0, config.metadata_error))
+            if k in rig:
+                rig[k] = float(rig[k]) * max(0.5, 1.0 + e)
+        rig["metadata_error"] = float(config.metadata_error)
     rig.update({
         "rig": "s2r-sysid virtual rig",
         "preset": preset.name,
@@ -281,12 +301,13 @@ def simulate(config: RigConfig) -> RigResult:
     engine = make_engine(config.engine, truth, active, track_half_length=preset.track_half_length,
                          catalogue=cat)
     chain = preset.sensor_chain(truth, active)
-    seeds = np.random.SeedSequence(config.seed).spawn(4)
-    rng_plan, rng_init, rng_ctrl, rng_sensor = (np.random.default_rng(s) for s in seeds)
+    # spawn(5) keeps the first four streams of spawn(4): old seeds give the same files
+    seeds = np.random.SeedSequence(config.seed).spawn(5)
+    rng_plan, rng_init, rng_ctrl, rng_sensor, rng_meta = (np.random.default_rng(s) for s in seeds)
     del rng_plan  # reserved for future schedule randomisation
     needs_gain = config.experiment in ("balance", "mixed")
     gain = X.lqr_gain(truth, effects, preset.clock.period) if needs_gain else None
-    rig = rig_metadata(config, preset, truth, active)
+    rig = rig_metadata(config, preset, truth, active, rng=rng_meta)
     out = config.out
     episodes = []
     min_len = max(1.0, 5 * preset.clock.period)
