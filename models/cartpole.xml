@@ -13,8 +13,10 @@
 -->
 <mujoco model="s2r_cartpole">
   <compiler angle="radian" inertiafromgeom="false" autolimits="true"/>
-  <!-- timestep s; semi-implicit Euler with implicit joint damping. No geom collides, so
-       contacts are off; the only constraints are the dry friction and the travel limit,
+  <!-- timestep s; semi-implicit Euler with implicit joint damping, which is leapfrog (second
+       order in qpos) when qvel is read as the velocity half a step earlier and the actuator
+       carries the extra half step (see the motor below). No geom collides, so
+       contacts are off; the only constraints are the dry friction (two pieces) and the travel limit,
        which PGS solves exactly in a few sweeps (no warm start needed). -->
   <option timestep="0.002" gravity="0 0 -9.81" integrator="Euler" solver="PGS" iterations="4" ls_iterations="4">
     <flag contact="disable" warmstart="disable"/>
@@ -66,9 +68,15 @@
     <geom name="stop_pos" type="box" size="0.01 0.06 0.06" pos="0.37 0 0" material="mat_stop" contype="0" conaffinity="0"/>
 
     <body name="cart" pos="0 0 0">
-      <!-- x: m; damping: cart_viscous N s/m; frictionloss: cart_coulomb N; range: track limits m -->
+      <!-- x: m; range: track limits m. damping: half of cart_viscous N s/m (implicit in the
+           Euler step), the other half on the tendon slider_passive (explicit): together the
+           midpoint damping. frictionloss: the first of two clipped-linear pieces of the
+           regularised dry friction cart_coulomb * tanh(v / 0.01) N, the second on
+           slider_passive; solref/solimpfriction set the piece's slope as an implicit
+           midpoint (s2r_sysid.params._write_cart_coulomb). -->
       <joint name="slider" type="slide" axis="1 0 0" range="-0.3 0.3" limited="true"
-             damping="0.5" frictionloss="0.2" solreflimit="0.005 1"/>
+             damping="0.25" frictionloss="0.106499" solreffriction="-1 -24.2032"
+             solimpfriction="0.0242032 0.0242032 0.001 0.5 2" solreflimit="0.005 1"/>
       <!-- mass_cart kg (the pole's hinge adds no mass) -->
       <inertial pos="0 0 0" mass="0.5" diaginertia="0.001 0.001 0.001"/>
       <geom name="cart_body" type="box" size="0.05 0.04 0.025" material="mat_cart" contype="0" conaffinity="0"/>
@@ -77,8 +85,9 @@
       <site name="sonar_pos" pos="0.05 0 0" zaxis="1 0 0" size="0.006" material="mat_sensor"/>
 
       <body name="pole" pos="0 0 0">
-        <!-- theta: rad, 0 upright, + toward +x; damping: pivot_damping N m s/rad -->
-        <joint name="hinge" type="hinge" axis="0 1 0" damping="0.001"/>
+        <!-- theta: rad, 0 upright, + toward +x; damping: half of pivot_damping N m s/rad
+             (the other half on the tendon hinge_passive, as for the slider) -->
+        <joint name="hinge" type="hinge" axis="0 1 0" damping="0.0005"/>
         <!-- uniform rod of mass_pole kg and full length pole_length m pivoted at one end:
              centre of mass at L/2, inertia m L^2/12 about it (kg m^2) -->
         <inertial pos="0 0 0.25" mass="0.1" diaginertia="0.00208333 0.00208333 1e-6"/>
@@ -90,13 +99,33 @@
     </body>
   </worldbody>
 
+  <tendon>
+    <!-- passive tendons of coefficient 1 on each joint: MuJoCo's Euler step treats tendon
+         damping explicitly (velocity half a step early in the leapfrog reading) and joint
+         damping implicitly (half a step late); half of each damping on either side is
+         second order. slider_passive also carries the second dry-friction piece. -->
+    <fixed name="slider_passive" damping="0.25" frictionloss="0.093501" solreffriction="-1 -8.92416"
+           solimpfriction="0.00892416 0.00892416 0.001 0.5 2">
+      <joint joint="slider" coef="1"/>
+    </fixed>
+    <fixed name="hinge_passive" damping="0.0005">
+      <joint joint="hinge" coef="1"/>
+    </fixed>
+  </tendon>
+
   <actuator>
     <!-- DC motor and driver: normalised command u in [-1, 1]; force N = force_max * act;
-         first-order lag dact/dt = (ctrl - act)/motor_tau (dynprm[0] s, exact integration);
-         delay: latency s (native MuJoCo dead time, linear interpolation of the history) -->
+         first-order filter dact/dt = (ctrl - act)/dynprm[0] (exact integration, actearly:
+         a step's force uses the activation at its end); delay s: native MuJoCo dead time,
+         linear interpolation of the ctrl history. The semi-implicit Euler step is read as
+         leapfrog, so the two together carry latency + motor_tau + timestep/2 of group
+         delay (s2r_sysid.sim.mujoco_model.actuator_timing): for the nominal latency 0.02 s
+         and motor_tau 0.03 s, delay = 0.02 + 0.001 + (0.03 - filter group delay) s and
+         dynprm = motor_tau; without motor lag the filter (timestep / ln 3) stands for the
+         half step and delay = latency. -->
     <general name="motor" joint="slider" ctrlrange="-1 1" ctrllimited="true"
-             gainprm="5" biastype="none" dyntype="filterexact" dynprm="0.03"
-             delay="0.02" nsample="12" interp="linear"/>
+             gainprm="5" biastype="none" dyntype="filterexact" dynprm="0.03" actearly="true"
+             delay="0.021988889711847075" nsample="13" interp="linear"/>
   </actuator>
 
   <sensor>

@@ -154,39 +154,127 @@ def _set_damping(joint, value):
     joint.damping = [float(value), 0.0, 0.0]
 
 
+#: Fixed tendons carrying the explicit half of each joint's viscous damping (see
+#: ``_write_split_damping``): joint name -> tendon name.
+DAMPER_TENDONS = {"slider": "slider_passive", "hinge": "hinge_passive"}
+
+
+def _write_split_damping(spec, joint_name: str, value: float) -> None:
+    """Viscous damping ``value`` on ``joint_name``, half implicit and half explicit.
+
+    Spec. MuJoCo's Euler step treats joint ``damping`` implicitly: the force uses the
+    velocity at the step's end, ``v(t_k + h/2)`` in the leapfrog reading
+    (``s2r_sysid.sim.mujoco_model.actuator_timing``), half a step late; tendon damping
+    is explicit (start velocity ``v(t_k - h/2)``), half a step early. Half of ``value``
+    on the joint and half on a fixed tendon of coefficient 1 on it (created if the
+    model lacks it) give the trapezoidal ``value * v(t_k)`` to second order; all
+    implicit, the 2 ms MJCF's x error on viscous logs was 1.3x the analytic model's."""
+    joint = _element(spec.joint, joint_name, "joint")
+    _set_damping(joint, 0.5 * value)
+    _passive_tendon(spec, joint_name).damping = [0.5 * float(value), 0.0, 0.0]
+
+
+def _passive_tendon(spec, joint_name: str):
+    """The fixed tendon ``DAMPER_TENDONS[joint_name]`` (coefficient 1 on the joint),
+    added to ``spec`` if it lacks it (models written before it existed)."""
+    name = DAMPER_TENDONS[joint_name]
+    tendon = spec.tendon(name)
+    if tendon is None:
+        tendon = spec.add_tendon()
+        tendon.name = name
+        tendon.wrap_joint(joint_name, 1.0)
+    return tendon
+
+
 def _write_cart_viscous(spec, value, params):
-    _set_damping(_element(spec.joint, "slider", "joint"), value)
+    _write_split_damping(spec, "slider", value)
+
+
+#: Dry friction in MuJoCo: ``(share of cart_coulomb, slope factor)`` of each clipped-linear
+#: friction-loss piece (slider joint, then its passive tendon); ``sum share_i *
+#: clip(factor_i * v / v_s, +-1)`` is the least-squares fit of ``tanh(v / v_s)`` over
+#: ``|v| <= 5 v_s`` by two pieces (RMS 0.015 of the force; one piece: 0.044).
+COULOMB_PIECES = ((0.53249486, 1.22271872), (0.46750514, 0.50559578))
+
+
+def slider_inverse_mass(params) -> float:
+    """``(M^-1)_xx`` (1/kg) of the cart-pole at the upright reference pose: MuJoCo's
+    ``dof_invweight0`` of the slider for the uniform rod of ``_write_pole``."""
+    m, length = params["mass_pole"], params["pole_length"]
+    pivot = m * length**2 / 3.0
+    return pivot / ((params["mass_cart"] + m) * pivot - (m * length / 2.0) ** 2)
 
 
 def _write_cart_coulomb(spec, value, params):
-    _element(spec.joint, "slider", "joint").frictionloss = value
+    """Dry friction ``cart_coulomb`` N: ``frictionloss`` on the slider and on its passive
+    tendon, regularised like the analytic ``-cart_coulomb tanh(v / v_s)``.
+
+    Spec. MuJoCo solves a friction-loss force as ``f = -(d a0 + B v) / (d A + (1 - d)
+    A0)`` clipped to ``+-frictionloss`` (``a0``: the acceleration without it, other
+    constraints included; ``A``, ``A0``: the slider's inverse mass now and at the
+    reference pose, ``slider_inverse_mass``; ``d``: the impedance ``solimp[0:2]``;
+    ``solref = (-1, -B)``, the direct form; the position term is 0 for friction loss).
+    Piece ``i`` of ``COULOMB_PIECES`` takes ``share_i * cart_coulomb`` and the linear slope
+    ``c_i = share_i * factor_i * cart_coulomb / v_s`` N s/m (``v_s =
+    COULOMB_VELOCITY_SCALE``): with ``l = c_i A0``, ``k = l h / 2`` (``h`` the spec's
+    timestep), ``d = k / (1 + k)`` and ``B = l / (1 + k)`` its unclipped force is the
+    implicit midpoint ``-c_i v(t_k)`` with ``v(t_k) = v + h/2 (a0 + A f)``, where MuJoCo's
+    ``qvel`` is ``v(t_k - h/2)`` (the leapfrog reading, ``mujoco_model.actuator_timing``);
+    stable at any slope. MuJoCo's default (``solref`` 0.02 s, ``d`` 0.9) made the stiction
+    range about 50 N s/m whatever the force and let 10% of the other forces through: 3x
+    the analytic model's x error on dry-friction logs."""
+    from s2r_sysid.effects.builtin import COULOMB_VELOCITY_SCALE
+
+    inv_mass = slider_inverse_mass(params)
+    h = float(spec.option.timestep)
+    elements = (_element(spec.joint, "slider", "joint"), _passive_tendon(spec, "slider"))
+    for el, (share, factor) in zip(elements, COULOMB_PIECES):
+        el.frictionloss = share * float(value)
+        lam = max(share * factor * float(value) / COULOMB_VELOCITY_SCALE * inv_mass, 1e-9)
+        k = 0.5 * lam * h
+        d = min(max(k / (1.0 + k), 1e-4), 0.9999)  # MuJoCo's impedance range
+        el.solref_friction = [-1.0, -lam / (1.0 + k)]
+        el.solimp_friction = [d, d, 0.001, 0.5, 2.0]
 
 
 def _write_pivot_damping(spec, value, params):
-    _set_damping(_element(spec.joint, "hinge", "joint"), value)
+    _write_split_damping(spec, "hinge", value)
 
 
-def _write_motor_tau(spec, value, params):
-    """First-order actuator dynamics; a zero time constant means no dynamics."""
+def _write_actuator_timing(spec, params):
+    """The motor's dead time and lag, written together (``latency`` and ``motor_tau``
+    share the actuator; either writer writes both, so their order does not matter):
+    ``delay``/``nsample`` and an ``actearly`` ``filterexact`` filter from
+    ``s2r_sysid.sim.mujoco_model.actuator_timing`` at the spec's timestep (set the
+    timestep first). Either parameter missing from ``params`` counts as 0."""
     import mujoco
 
+    from s2r_sysid.sim.mujoco_model import actuator_timing
+
     act = _element(spec.actuator, "motor", "actuator")
+    dt = float(spec.option.timestep)
+    delay, tau = actuator_timing(float(params.get("latency", 0.0)), float(params.get("motor_tau", 0.0)), dt)
+    act.delay = delay
+    act.nsample = int(math.ceil(delay / dt - 1e-9)) + 2 if delay > 0 else 0
     dyn = list(act.dynprm)
-    if value > 0:
+    if tau > 0:
         act.dyntype = mujoco.mjtDyn.mjDYN_FILTEREXACT
-        dyn[0] = value
+        dyn[0] = tau
     else:
         act.dyntype = mujoco.mjtDyn.mjDYN_NONE
         dyn[0] = 1.0
     act.dynprm = dyn
+    act.actearly = True
+
+
+def _write_motor_tau(spec, value, params):
+    """First-order motor lag (s): see ``_write_actuator_timing``."""
+    _write_actuator_timing(spec, params)
 
 
 def _write_latency(spec, value, params):
-    """Native MuJoCo actuator dead time (s), linearly interpolated from the ctrl history."""
-    act = _element(spec.actuator, "motor", "actuator")
-    dt = spec.option.timestep
-    act.delay = value
-    act.nsample = int(math.ceil(value / dt)) + 2 if value > 0 else 0
+    """Command dead time (s), the actuator's native delay: see ``_write_actuator_timing``."""
+    _write_actuator_timing(spec, params)
 
 
 RIGID_PARAMETERS: tuple[Parameter, ...] = (

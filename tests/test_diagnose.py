@@ -78,12 +78,15 @@ def test_logs_from_different_rigs(latency_log, tmp_path_factory):
 def test_validate_fast(tmp_path, capsys):
     """The fast withheld-effect check: one injected effect, one clean rig."""
     out = tmp_path / "validate.json"
-    res = run_validate(ValidateConfig(effects="cart_coulomb", trials=1, pairs=0, clean=1, duration=40.0,
+    res = run_validate(ValidateConfig(effects="cart_coulomb", trials=1, pairs=0, clean=1, slow=0, duration=40.0,
                                       seed=2, json=str(out)), progress=None)
     assert res.single_accuracy == 1.0
     assert res.false_positive_rate == 0.0
     t = res.trials[0]
     assert abs(t.recovery["cart_coulomb"]) < 0.1
+    # the logs' metadata were 3% off, and the fits' std still cover the injected truth
+    cal = res.calibration()
+    assert cal["count"] == 2 and cal["max"] <= 5.0, t.z
     assert t.shrink > 0.5 and t.possible_shrink > 0.5
     doc = json.loads(out.read_text())
     assert doc["confusion"]["counts"]

@@ -205,7 +205,10 @@ def test_identified_values_and_effects():
     env = make(params={"mass_cart": 0.8, "cart_viscous": 2.0}, effects="cart_viscous").unwrapped
     assert env.params["mass_cart"] == 0.8 and env.params["cart_viscous"] == 2.0
     assert env.params["cart_coulomb"] == 0.0 and env.effects == ("cart_viscous",)
-    assert env.model.dof_damping[0] == 2.0
+    from s2r_sysid.sim.mujoco_model import read_field
+
+    # half on the slider joint (implicit), half on its passive tendon (explicit)
+    assert env.model.dof_damping[0] == 1.0 and read_field(env.model, "cart_viscous") == 2.0
     off = make(params={"cart_viscous": 2.0}, effects="none").unwrapped
     assert off.params["cart_viscous"] == 0.0
 

@@ -41,8 +41,10 @@ def test_every_xml_element_is_named():
             for child in block:
                 if not child.get("name"):
                     unnamed.append(f"<{parent_tag}><{child.tag}>")
+    # the <tendon> section and a fixed tendon's <joint> path entries take no name in MJCF
+    pathless = {id(c) for f in root.iter("fixed") for c in f} | {id(t) for t in root.findall("tendon")}
     for el in root.iter():
-        if el.tag in NAMEABLE and not el.get("name"):
+        if el.tag in NAMEABLE and not el.get("name") and id(el) not in pathless:
             unnamed.append(f"<{el.tag}> {dict(el.attrib)}")
     assert not unnamed, f"unnamed MJCF elements: {unnamed}"
 

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 
+import mujoco
 import numpy as np
 import pytest
 
@@ -58,7 +59,10 @@ def test_effects_off_write_off_values():
     act = m.actuator("motor").id
     assert mjm.read_field(m, "cart_viscous") == 0 and mjm.read_field(m, "cart_coulomb") == 0
     assert mjm.read_field(m, "pivot_damping") == 0 and mjm.read_field(m, "latency") == 0
-    assert m.actuator_dyntype[act] == 0 and m.na == 0 and m.nhistory == 0
+    # no motor lag and no dead time: no delay history; the one filter state left is the
+    # half-step stand-in of the leapfrog reading (sim.mujoco_model.actuator_timing)
+    assert mjm.read_field(m, "motor_tau") == 0 and m.nhistory == 0 and m.na <= 1
+    assert int(m.actuator_dyntype[act]) in (int(mujoco.mjtDyn.mjDYN_NONE), int(mujoco.mjtDyn.mjDYN_FILTEREXACT))
 
 
 def test_unknown_parameter_names_it():

@@ -42,7 +42,7 @@ def study_mixed(tmp_path_factory) -> Path:
 
 
 def test_presets_are_documented_and_consistent():
-    assert set(PRESET_NAMES) == {"study", "bench", "ideal"}
+    assert set(PRESET_NAMES) == {"study", "bench", "ideal", "slow"}
     cat = builtin_catalogue()
     for p in PRESETS.values():
         assert p.description
@@ -55,6 +55,10 @@ def test_presets_are_documented_and_consistent():
     assert study.track_half_length == 0.6 and "gyro_bias" in study.effects
     assert set(study.measured) == {"pole_length_m", "track_half_length_m"}
     assert get_preset("ideal").effects == ()
+    slow = get_preset("slow")
+    assert slow.clock.period == 0.3 and slow.clock.jitter == 0.1 and slow.track_half_length == 0.3
+    assert set(slow.effects) == {"latency", "cart_coulomb", "gyro_bias"}
+    assert 0.05 <= slow.truth["latency"] <= 0.1
     with pytest.raises(S2RError, match="unknown rig preset"):
         get_preset("garage")
 

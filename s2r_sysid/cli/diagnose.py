@@ -39,6 +39,11 @@ def register(sub: argparse._SubParsersAction) -> None:
     v.add_argument("--pairs", type=int, default=None, help="number of effect pairs (default: as many as effects)")
     v.add_argument("--clean", type=int, default=None, help="clean-rig trials (default: --trials + 1)")
     v.add_argument("--duration", type=float, default=60.0, metavar="S", help="log length per trial, s")
+    v.add_argument("--slow", type=int, default=None,
+                   help="slow, noisy rig trials like the reference study's (default: --trials + 1)")
+    v.add_argument("--slow-duration", type=float, default=120.0, metavar="S", help="log length per slow trial, s")
+    v.add_argument("--metadata-error", type=float, default=0.03, metavar="FRACTION",
+                   help="relative error of every log's hand-measured metadata (default 0.03)")
     v.add_argument("--seed", type=int, default=0)
     v.add_argument("--json", default=None, metavar="FILE")
     v.add_argument("--workers", type=int, default=2)
@@ -63,6 +68,7 @@ def _validate(args) -> int:
     from s2r_sysid.diagnose.validate import ValidateConfig, run_validate
 
     config = ValidateConfig(effects=args.effects, trials=args.trials, pairs=args.pairs, clean=args.clean,
-                            duration=args.duration, seed=args.seed, json=args.json, workers=args.workers)
+                            duration=args.duration, seed=args.seed, json=args.json, workers=args.workers,
+                            slow=args.slow, slow_duration=args.slow_duration, metadata_error=args.metadata_error)
     run_validate(config)
     return 0

@@ -33,7 +33,7 @@ import numpy as np
 from s2r_sysid.diagnose.models import identified_model, ModelSpec, standard_models
 from s2r_sysid.errors import S2RError
 from s2r_sysid.jsonio import finite
-from s2r_sysid.identify.score import WindowErrors, window_errors
+from s2r_sysid.identify.score import INIT_SPAN_S, WindowErrors, init_intervals, window_errors  # noqa: F401
 from s2r_sysid.identify.windows import WindowSet, frame_statistics, make_windows
 from s2r_sysid.logio.episode import Episode
 
@@ -42,7 +42,6 @@ DEFAULT_HORIZONS = (0.1, 0.2, 0.3, 0.5, 1.0, 2.0)
 #: Horizon (s) at which models are ranked.
 REFERENCE_HORIZON = 1.0
 #: Time span (s) of a window's initial-state fit.
-INIT_SPAN_S = 0.1
 #: Fewest windows a comparison accepts.
 MIN_WINDOWS = 3
 #: Rig metadata keys that identify a rig: two logs that disagree on one come from
@@ -84,11 +83,6 @@ def check_same_rig(episodes: Sequence[Episode]) -> dict[str, str]:
                 raise S2RError(f"logs from different rigs: {src0} has rig metadata {key}={v0}, "
                                f"{ep.source} has {key}={v}; analyse them separately")
     return {k: v for k, (v, _) in seen.items()}
-
-
-def init_intervals(period: float, *, span_s: float = INIT_SPAN_S) -> int:
-    """Intervals of the initial-state fit: about ``span_s`` s, at least 2."""
-    return max(2, int(round(span_s / period)))
 
 
 def horizon_mask(windows: WindowSet, horizon: float | None, *, period: float | None = None) -> np.ndarray:

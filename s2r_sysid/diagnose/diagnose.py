@@ -38,9 +38,9 @@ from s2r_sysid.identify.windows import WindowSet
 from s2r_sysid.logio.episode import Episode
 
 FORMAT = "s2r-diagnosis/1"
-METRIC = ("held-out NRMSE: per channel, the RMSE of the open-loop prediction over every node of the "
-          "held-out windows (initial state estimated from each window's first frames) divided by the "
-          "standard deviation of the measured channel; the mean over x and theta")
+METRIC = ("held-out NRMSE: per held-out window and channel, the RMSE of the open-loop prediction over the "
+          "window's nodes (initial state estimated from its first frames) divided by the standard deviation "
+          "of the measured channel; the mean over x and theta, then over the windows")
 
 
 @dataclass(frozen=True)
@@ -119,15 +119,19 @@ def _ranking(sel, cat: Catalogue) -> tuple[EffectRank, ...]:
     """Selected effects in the order they were (last) added, then the others by the
     improvement they gave when last tried as an addition."""
     final = set(sel.selected)
-    added: dict[str, int] = {}
+    added: dict[str, tuple[int, str]] = {}  # effect -> (step, candidate key: the effect or "a+b")
     for k, st in enumerate(sel.steps):
         if st.action == "add" and st.significant and st.chosen in final:
-            added[st.chosen] = k
+            added[st.chosen] = (k, st.chosen)
+        elif st.action == "add_pair" and st.significant:
+            for c in st.chosen.split("+"):
+                if c in final:
+                    added[c] = (k, st.chosen)
     ranks = []
-    for c, k in sorted(added.items(), key=lambda kv: kv[1]):
+    for c, (k, key) in sorted(added.items(), key=lambda kv: kv[1][0]):
         st = sel.steps[k]
-        err_with, imp, p = st.candidates[c]
-        ev = sel.evaluations[tuple(n for n in cat.names if n in st.current + (c,))]
+        err_with, imp, p = st.candidates[key]
+        ev = sel.evaluations[tuple(n for n in cat.names if n in st.current + tuple(key.split("+")))]
         ranks.append(_rank(cat, c, True, k + 1, ev, st.error_before, err_with, imp, p))
     rest = []
     for c in cat.names:
@@ -246,7 +250,7 @@ def write_diagnosis_report(d: Diagnosis, out_dir) -> tuple[Path, Path]:
     steps = [("base" + ("" if d.base == "rigid" else f" ({d.base})"), d.baseline_error)]
     for st in sel.steps:
         if st.significant:
-            sign = "+" if st.action == "add" else "-"
+            sign = "-" if st.action == "remove" else "+"
             steps.append((f"{sign} {st.chosen}", st.candidates[st.chosen][0]))
     shrink_png = plots.shrink_chart(steps, out / "shrink.png")
     where_pngs = plots.where_figures(d.where, out, prefix="where_base")

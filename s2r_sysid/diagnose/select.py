@@ -8,15 +8,24 @@
 3. Add the best effect if its improvement is significant; then drop any earlier effect
    that is no longer significant against the model without it (stepwise selection: a
    long motor lag first looks like latency); repeat.
+4. When no single effect is significant, look one step further: try every pair of the
+   remaining effects (``pairs=True``). Effects that act together can each look useless
+   alone: on a slow rig with a dead time and dry friction, the dead time fitted without
+   the friction comes out at a fifth of its value. A pair counts when it is significant
+   at ``alpha`` divided by the number of pairs tried (Bonferroni), so the look-ahead adds
+   no false positives on a clean rig; then the backward check runs as after step 3.
 
 Held-out data: the ``heldout`` episodes if given, else k-fold by episode (long episodes
 are cut into pieces first); each fold's model is fitted without that fold, and every
 held-out window is scored once, by the model that never saw it.
 
-The error is the held-out NRMSE at ``horizon`` s: for each channel the RMSE over all
-nodes of the open-loop windows (initial state estimated from the window's first
-frames: ``identify.score``), divided by the standard deviation of the measured channel,
-averaged over x and theta. An effect is **significant** when it lowers that error by at
+The error is the held-out NRMSE at ``horizon`` s: for each window and channel the RMSE
+over the window's nodes of the open-loop prediction (initial state estimated from the
+window's first frames: ``identify.score``), divided by the standard deviation of the
+measured channel, averaged over x and theta, and then over the windows. Every window
+counts once: a few windows that diverge (an upright pole predicted open loop over many
+of its time constants, a sensor spike at a window's start) cannot outweigh the rest, as
+they do in an RMSE pooled over all nodes. The paired test uses the same per-window errors. An effect is **significant** when it lowers that error by at
 least ``min_improvement`` (relative, default 5%) *and* a one-sided Wilcoxon signed-rank
 test over the paired per-window errors gives ``p < alpha`` (default 0.01).
 """
@@ -70,7 +79,7 @@ class Evaluation:
     stds: tuple[dict, ...]  # per fold: name -> std or None
     sq: np.ndarray  # (W, 2) per held-out window: sum of squared errors x, theta
     count: np.ndarray  # (W, 2) nodes per window and channel
-    error: float  # pooled held-out NRMSE
+    error: float  # held-out NRMSE: the mean over windows of window_nrmse
     seconds: float = 0.0
     errors: tuple = field(default=(), repr=False, compare=False)  # per-fold WindowErrors
 
@@ -98,7 +107,8 @@ class Evaluation:
 @dataclass(frozen=True)
 class Step:
     """One round of the selection: an addition (``action="add"``: every candidate tried,
-    the best kept if significant) or a removal (``"remove"``: ``chosen`` no longer earns
+    the best kept if significant), a pair look-ahead (``"add_pair"``: candidates and
+    ``chosen`` are ``"a+b"``) or a removal (``"remove"``: ``chosen`` no longer earns
     its place once a later effect was added; ``candidates`` holds its test)."""
 
     current: tuple[str, ...]
@@ -260,7 +270,7 @@ def forward_selection(episodes: Sequence[Episode], *, heldout: Sequence[Episode]
                       horizon: float = 0.5, window_s: float = 0.5, folds: int = 2,
                       criterion: SelectionCriterion | None = None, solver: str = "casadi",
                       workers: int = 2, max_windows: int | None = 160, fixed: Mapping[str, float] | None = None,
-                      seed: int = 0, progress=sys.stderr) -> Selection:
+                      seed: int = 0, progress=sys.stderr, pairs: bool = True) -> Selection:
     """Run the selection (see module doc); every fit and score is recorded."""
     if base not in BASES:
         raise S2RError(f"--base {base!r}: expected one of {', '.join(BASES)}")
@@ -314,8 +324,7 @@ def forward_selection(episodes: Sequence[Episode], *, heldout: Sequence[Episode]
             rs = sorted((r for jj, r in results if jj == j), key=lambda r: r[0])
             sq = np.concatenate([r[3] for r in rs])
             cnt = np.concatenate([r[4] for r in rs])
-            rmse = np.sqrt(sq.sum(axis=0) / np.maximum(cnt.sum(axis=0), 1))
-            err = float(0.5 * (rmse[0] / scale[0] + rmse[1] / scale[1]))
+            err = window_mean_nrmse(sq, cnt, scale)
             ev = Evaluation(tuple(effects), tuple(r[1] for r in rs), tuple(r[2] for r in rs), sq, cnt, err,
                             float(sum(r[5] for r in rs)), tuple(r[6] for r in rs))
             evaluations[tuple(effects)] = ev
@@ -361,17 +370,44 @@ def forward_selection(episodes: Sequence[Episode], *, heldout: Sequence[Episode]
             significant = imp_b >= crit.min_improvement and p_b < crit.alpha
             steps.append(Step(selected, current.error, table, best, significant))
             say(f"diagnose: best {best}: held-out NRMSE {current.error:.4f} -> {err_b:.4f} "
-                f"({100 * imp_b:.1f}%, p={p_b:.2g}) {'selected' if significant else 'not significant: stop'}")
+                f"({100 * imp_b:.1f}%, p={p_b:.2g}) {'selected' if significant else 'not significant'}")
+            added = (best,)
+            if not significant and pairs and len(remaining) >= 2:
+                combos = [(a, b) for i, a in enumerate(remaining) for b in remaining[i + 1:]]
+                jobs = []
+                for a, b in combos:
+                    effects = tuple(n for n in cat.names if n in selected + (a, b))
+                    with_a = tuple(n for n in cat.names if n in selected + (a,))
+                    starts = [_warm_start(cat, effects, evaluations[with_a].values[f], b, fold_list[f].train)
+                              for f in range(len(fold_list))]
+                    jobs.append((effects, starts, True))
+                say(f"diagnose: step {len(steps) + 1}: no single effect is significant; trying {len(combos)} "
+                    f"pairs ({len(jobs) * len(fold_list)} fits)")
+                evs = evaluate_many(jobs)
+                ptable = {}
+                for (a, b), ev in zip(combos, evs):
+                    imp = (current.error - ev.error) / current.error if current.error > 0 else 0.0
+                    ptable[f"{a}+{b}"] = (ev.error, imp, _paired_p(before - ev.window_nrmse(scale)))
+                label = min(ptable, key=lambda k: ptable[k][0])
+                err_b, imp_b, p_b = ptable[label]
+                level = crit.alpha / len(combos)
+                significant = imp_b >= crit.min_improvement and p_b < level
+                steps.append(Step(selected, current.error, ptable, label, significant, "add_pair"))
+                say(f"diagnose: best pair {label}: held-out NRMSE {current.error:.4f} -> {err_b:.4f} "
+                    f"({100 * imp_b:.1f}%, p={p_b:.2g}, level {level:.2g}) "
+                    f"{'selected' if significant else 'not significant'}")
+                added = tuple(label.split("+"))
             if not significant:
+                say("diagnose: nothing more is significant: stop")
                 break
-            selected = tuple(n for n in cat.names if n in selected + (best,))
+            selected = tuple(n for n in cat.names if n in selected + added)
             current = evaluations[selected]
             visited.add(selected)
             # backward check: an effect chosen earlier may now be redundant (a long motor
             # lag first looks like latency); drop it while it is not significant
             while len(selected) > 1:
                 removed = False
-                for e in [n for n in selected if n != best]:
+                for e in [n for n in selected if n not in added]:
                     reduced = tuple(n for n in selected if n != e)
                     if reduced not in evaluations:
                         off = {q.name: q.off_value for q in cat.effect(e).parameters}
@@ -396,6 +432,15 @@ def forward_selection(episodes: Sequence[Episode], *, heldout: Sequence[Episode]
     return Selection(base_eval, current, tuple(steps), evaluations, scale, fold_list, crit, horizon, bool(heldout))
 
 
+def window_mean_nrmse(sq: np.ndarray, count: np.ndarray, scale: np.ndarray) -> float:
+    """The held-out NRMSE: per window the channels' RMSE over the scales, averaged over the
+    two channels, then the mean over windows (``sq``, ``count``: (W, 2))."""
+    rms = np.sqrt(sq / np.maximum(count, 1))
+    per = 0.5 * (rms[:, 0] / scale[0] + rms[:, 1] / scale[1])
+    per = per[np.all(count > 0, axis=1)]
+    return float(np.mean(per)) if per.size else float("nan")
+
+
 def _paired_p(diff: np.ndarray) -> float:
     """One-sided p that the paired differences (without - with) are centred above 0."""
     d = diff[np.isfinite(diff)]
@@ -415,11 +460,9 @@ def score_fixed(selection: Selection, values: Mapping[str, float], effects: Sequ
     active = cat.active(effects)
     vals = {**cat.nominal().with_effects(effects).to_dict(), **{k: float(v) for k, v in values.items()
                                                                    if k in cat.nominal()}}
-    sq = np.zeros(2)
-    cnt = np.zeros(2)
+    sq, cnt = [], []
     for fold in selection.folds:
         e = window_errors(fold.test, vals, active).error
-        sq += np.nansum(e**2, axis=(0, 1))
-        cnt += np.sum(np.isfinite(e), axis=(0, 1))
-    rmse = np.sqrt(sq / np.maximum(cnt, 1))
-    return float(0.5 * (rmse[0] / selection.scale[0] + rmse[1] / selection.scale[1]))
+        sq.append(np.nansum(e**2, axis=1))
+        cnt.append(np.sum(np.isfinite(e), axis=1))
+    return window_mean_nrmse(np.concatenate(sq), np.concatenate(cnt), selection.scale)

@@ -1,18 +1,26 @@
 """``s2r-sysid validate``: the withheld-effect check of ``diagnose``.
 
-For each catalogue effect (several trials), for pairs of effects and for clean rigs:
+For each catalogue effect (several trials), for pairs of effects, for clean rigs and for
+slow, noisy rigs like the reference study's:
 
 1. the virtual rig (``bench`` preset: 50 Hz frames with jitter, encoder noise, measured
    masses; every effect off except the injected ones) injects the effect at a strength
-   drawn uniformly from its realistic range (``Effect.typical``);
+   drawn uniformly from its realistic range (``Effect.typical``). The metadata written
+   into every log are off by ``metadata_error`` (3% by default), as a builder's scale and
+   ruler would be. A ``slow`` trial uses the ``slow`` preset instead (300 +- 100 ms
+   frames, ultrasonic spikes, 0.02 rad angle noise, short episodes) with a dead time of
+   50-100 ms, dry friction and gyro drift;
 2. ``diagnose`` runs blind: the base model has no effect, and nothing says what was
    injected;
 3. the result is scored: did the selection name exactly the injected effect (singles),
-   both effects (pairs), nothing (clean)? How well were the injected parameters
-   recovered, and how much of the error the true model removes did the diagnosis remove?
+   both effects (pairs), nothing (clean), the latency (slow)? How well were the injected
+   parameters recovered, and how much of the error the true model removes did the
+   diagnosis remove? Calibration: over every injected parameter that was selected, and
+   every fold's fit, ``|error| / std`` (the fit's reported std).
 
-Goals (issue 5): at least 95% correct attribution for single effects, both effects found
-in pairs, no false positive on clean rigs.
+Goals (issues 5 and 8): at least 95% correct attribution for single effects, both effects
+found in pairs, no false positive on clean rigs, the latency named in at least 90% of slow
+trials; at least 90% of ``|error| / std`` within 2 and none above 5.
 """
 
 from __future__ import annotations
@@ -30,6 +38,9 @@ from s2r_sysid.effects import Catalogue, default_catalogue
 from s2r_sysid.errors import S2RError
 
 PRESET = "bench"
+SLOW_PRESET = "slow"
+#: The slow rig's injected effects and their ranges (the reference study's conditions).
+SLOW_EFFECTS = {"latency": (0.05, 0.10), "cart_coulomb": (0.2, 0.5), "gyro_bias": (0.01, 0.04)}
 
 
 @dataclass(frozen=True)
@@ -43,11 +54,15 @@ class ValidateConfig:
     json: str | None = None
     workers: int = 2
     experiment: str = "mixed"
+    #: the builder's relative error on every log's hand-measured metadata
+    metadata_error: float = 0.03
+    slow: int | None = None  # default: trials + 1
+    slow_duration: float = 120.0
 
 
 @dataclass(frozen=True)
 class Trial:
-    kind: str  # single | pair | clean
+    kind: str  # single | pair | clean | slow
     injected: tuple[str, ...]
     truth: dict  # injected parameter values
     selected: tuple[str, ...]
@@ -57,6 +72,8 @@ class Trial:
     final_error: float
     true_error: float
     seconds: float
+    #: |error| / std of every injected parameter that was selected, per fold fit
+    z: dict = field(default_factory=dict)
 
     @property
     def shrink(self) -> float:
@@ -71,7 +88,8 @@ class Trial:
                 "selected": list(self.selected), "correct": self.correct, "recovery": self.recovery,
                 "heldout_error": {"baseline": self.baseline_error, "final": self.final_error,
                                   "true_model": self.true_error},
-                "shrink": self.shrink, "possible_shrink": self.possible_shrink, "seconds": self.seconds}
+                "shrink": self.shrink, "possible_shrink": self.possible_shrink, "seconds": self.seconds,
+                "z": self.z}
 
 
 @dataclass(frozen=True)
@@ -94,6 +112,19 @@ class ValidateResult:
         return self._rate("pair")
 
     @property
+    def slow_accuracy(self) -> float | None:
+        return self._rate("slow")
+
+    def calibration(self) -> dict | None:
+        """Over every injected, selected parameter and fold: the share of |error|/std <= 2,
+        the largest |error|/std, and how many there were."""
+        z = [v for t in self.trials for vs in t.z.values() for v in vs if v is not None]
+        if not z:
+            return None
+        z = np.asarray(z, float)
+        return {"within_2": float(np.mean(z <= 2.0)), "max": float(np.max(z)), "count": int(z.size)}
+
+    @property
     def false_positive_rate(self) -> float | None:
         ts = [t for t in self.trials if t.kind == "clean"]
         return float(np.mean([bool(t.selected) for t in ts])) if ts else None
@@ -102,13 +133,13 @@ class ValidateResult:
         """Rows: injected (effect, pair or clean); columns: selected effects and 'none'."""
         rows = []
         for t in self.trials:
-            label = "clean" if t.kind == "clean" else "+".join(t.injected)
+            label = _label(t)
             if label not in rows:
                 rows.append(label)
         cols = list(self.effects) + ["none"]
         m = np.zeros((len(rows), len(cols)), dtype=int)
         for t in self.trials:
-            i = rows.index("clean" if t.kind == "clean" else "+".join(t.injected))
+            i = rows.index(_label(t))
             if not t.selected:
                 m[i, -1] += 1
             for s in t.selected:
@@ -127,7 +158,7 @@ class ValidateResult:
         lines.append("")
         lines.append(f"{'trial':24s} {'selected':28s} {'ok':>3s} {'shrink':>7s} {'possible':>8s}  recovery")
         for t in self.trials:
-            label = "clean" if t.kind == "clean" else "+".join(t.injected)
+            label = _label(t)
             rec = ", ".join(f"{k} {100 * v:+.1f}%" if v is not None else f"{k} -" for k, v in t.recovery.items())
             lines.append(f"{label:24s} {', '.join(t.selected) or 'none':28s} {'yes' if t.correct else 'NO':>3s} "
                          f"{100 * t.shrink:6.1f}% {100 * t.possible_shrink:7.1f}%  {rec}")
@@ -139,6 +170,11 @@ class ValidateResult:
         lines.append(f"single effects correctly attributed: {pct(self.single_accuracy)} (goal >= 95%)")
         lines.append(f"pairs with both effects found: {pct(self.pair_accuracy)} (goal 100%)")
         lines.append(f"false positives on clean rigs: {pct(self.false_positive_rate)} (goal 0%)")
+        lines.append(f"slow rigs with the latency named: {pct(self.slow_accuracy)} (goal >= 90%)")
+        cal = self.calibration()
+        if cal is not None:
+            lines.append(f"calibration: |error|/std <= 2 for {pct(cal['within_2'])} of {cal['count']} injected "
+                         f"parameter fits (goal >= 90%), largest {cal['max']:.1f} (goal <= 5)")
         recs = [abs(v) for t in self.trials for v in t.recovery.values() if v is not None]
         if recs:
             lines.append(f"parameter recovery: median |error| {100 * np.median(recs):.1f}%, "
@@ -155,11 +191,18 @@ class ValidateResult:
         return {"format": "s2r-validate/1", "trials": [t.to_json() for t in self.trials],
                 "confusion": {"injected": rows, "selected": cols, "counts": m.tolist()},
                 "single_accuracy": self.single_accuracy, "pair_accuracy": self.pair_accuracy,
-                "false_positive_rate": self.false_positive_rate, "seconds": self.seconds}
+                "false_positive_rate": self.false_positive_rate, "slow_accuracy": self.slow_accuracy,
+                "calibration": self.calibration(), "seconds": self.seconds}
+
+
+def _label(t: Trial) -> str:
+    if t.kind in ("clean", "slow"):
+        return t.kind
+    return "+".join(t.injected)
 
 
 def plan(cat: Catalogue, effects: tuple[str, ...], *, trials: int, pairs: int, clean: int,
-         rng: np.random.Generator) -> list[tuple[str, tuple[str, ...], dict]]:
+         rng: np.random.Generator, slow: int = 0) -> list[tuple[str, tuple[str, ...], dict]]:
     """The trials: (kind, injected effects, injected parameter values)."""
     def strength(name):
         e = cat.effect(name)
@@ -179,11 +222,13 @@ def plan(cat: Catalogue, effects: tuple[str, ...], *, trials: int, pairs: int, c
             out.append(("pair", (a, b), {**strength(a), **strength(b)}))
     for _ in range(clean):
         out.append(("clean", (), {}))
+    for _ in range(slow):
+        out.append(("slow", tuple(SLOW_EFFECTS), {p: float(rng.uniform(lo, hi)) for p, (lo, hi) in SLOW_EFFECTS.items()}))
     return out
 
 
 def run_trial(kind, injected, values, *, seed: int, duration: float, experiment: str, workers: int,
-              cat: Catalogue, progress=None) -> Trial:
+              cat: Catalogue, progress=None, metadata_error: float = 0.0) -> Trial:
     from s2r_sysid.diagnose.diagnose import diagnose_episodes
     from s2r_sysid.diagnose.select import score_fixed
     from s2r_sysid.logio.reader import read_log
@@ -193,8 +238,9 @@ def run_trial(kind, injected, values, *, seed: int, duration: float, experiment:
     with tempfile.TemporaryDirectory() as tmp:
         path = Path(tmp) / "trial.mcap"
         effects = ",".join(injected) if injected else "none"
-        rig = simulate(RigConfig(out=path, preset=PRESET, experiment=experiment, duration=duration, seed=seed,
-                                 overrides=values, effects=effects))
+        rig = simulate(RigConfig(out=path, preset=SLOW_PRESET if kind == "slow" else PRESET, experiment=experiment,
+                                 duration=duration, seed=seed, overrides=values, effects=effects,
+                                 metadata_error=metadata_error))
         log = read_log(path)
     d = diagnose_episodes(log.episodes, catalogue=cat, workers=workers, seed=seed, progress=progress)
     truth = rig.truth
@@ -204,16 +250,22 @@ def run_trial(kind, injected, values, *, seed: int, duration: float, experiment:
         correct = tuple(selected) == tuple(injected)
     elif kind == "pair":
         correct = set(injected) <= set(selected)
+    elif kind == "slow":
+        correct = "latency" in selected
     else:
         correct = not selected
     final = d.selection.final.mean_values()
-    recovery = {}
+    recovery, z = {}, {}
+    ev = d.selection.final
     for name in injected:
         for p in cat.effect(name).parameters:
             t = truth[p.name]
             recovery[p.name] = (final[p.name] - t) / t if name in selected and abs(t) > 0 else None
+            if name in selected:
+                z[p.name] = [abs(v[p.name] - t) / s[p.name] if s.get(p.name) else None
+                             for v, s in zip(ev.values, ev.stds)]
     return Trial(kind, tuple(injected), {k: float(v) for k, v in values.items()}, tuple(selected), bool(correct),
-                 recovery, d.baseline_error, d.final_error, true_err, time.perf_counter() - t0)
+                 recovery, d.baseline_error, d.final_error, true_err, time.perf_counter() - t0, z)
 
 
 def run_validate(config: ValidateConfig, *, progress=sys.stderr, stdout=None) -> ValidateResult:
@@ -229,17 +281,24 @@ def run_validate(config: ValidateConfig, *, progress=sys.stderr, stdout=None) ->
     rng = np.random.default_rng(config.seed)
     pairs = 3 if config.pairs is None else config.pairs
     clean = config.trials + 1 if config.clean is None else config.clean
-    trials_plan = plan(cat, effects, trials=config.trials, pairs=pairs, clean=clean, rng=rng)
+    slow = config.trials + 1 if config.slow is None else config.slow
+    if slow < 0:
+        raise S2RError(f"--slow {slow}: must be >= 0")
+    if not (0.0 <= config.metadata_error <= 0.5):
+        raise S2RError(f"--metadata-error {config.metadata_error:g}: must be a fraction in [0, 0.5]")
+    trials_plan = plan(cat, effects, trials=config.trials, pairs=pairs, clean=clean, rng=rng, slow=slow)
     t0 = time.perf_counter()
     trials = []
     for i, (kind, injected, values) in enumerate(trials_plan):
-        label = "clean" if kind == "clean" else "+".join(injected)
+        label = kind if kind in ("clean", "slow") else "+".join(injected)
         if progress is not None:
             progress.write(f"validate: trial {i + 1}/{len(trials_plan)}: {label} "
                            f"{', '.join(f'{k}={v:.3g}' for k, v in values.items())}\n")
             progress.flush()
-        trials.append(run_trial(kind, injected, values, seed=config.seed * 1000 + i, duration=config.duration,
-                                experiment=config.experiment, workers=config.workers, cat=cat))
+        duration = config.slow_duration if kind == "slow" else config.duration
+        trials.append(run_trial(kind, injected, values, seed=config.seed * 1000 + i, duration=duration,
+                                experiment=config.experiment, workers=config.workers, cat=cat,
+                                metadata_error=config.metadata_error))
         if progress is not None:
             t = trials[-1]
             progress.write(f"validate:   selected {', '.join(t.selected) or 'none'} -> "

@@ -3,9 +3,11 @@
 ==================  ========  ====================================================
 effect              kind      term (analytic model; MuJoCo realisation)
 ==================  ========  ====================================================
-``cart_viscous``    dynamics  ``-cart_viscous * x_dot`` on the cart (slide damping)
+``cart_viscous``    dynamics  ``-cart_viscous * x_dot`` on the cart (slide damping,
+                              half on the joint, half on its passive tendon)
 ``cart_coulomb``    dynamics  ``-cart_coulomb * tanh(x_dot / v_s)``, v_s = 0.01 m/s
-                              (slide ``frictionloss``, near-ideal stiction)
+                              (``frictionloss`` on the slider and its passive
+                              tendon: two clipped-linear pieces fitting the tanh)
 ``pivot_damping``   dynamics  ``-pivot_damping * theta_dot`` (hinge damping)
 ``motor_lag``       actuator  ``dF/dt = (force_max u_eff - F) / motor_tau``
                               (actuator ``dyntype=filterexact``)

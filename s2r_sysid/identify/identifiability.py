@@ -133,7 +133,11 @@ def analyse(problem: FitProblem, residuals, jac_params, jac_states, values: Mapp
     info = data / s2 + prior
     lam, vec = np.linalg.eigh(info)
     lam_max = max(float(lam.max()), 1e-300)
-    null = lam < null_tol * lam_max
+    # a direction is null when the data see (almost) nothing along it and no prior does:
+    # a 5% prior on the masses is many orders below what the data say about the ratios,
+    # yet it is exactly what pins the scale
+    prior_along = np.einsum("pi,pq,qi->i", vec, prior, vec)
+    null = (lam < null_tol * lam_max) & (prior_along <= 1e-12 * max(float(np.max(np.diag(prior), initial=0.0)), 1e-300))
     inv = np.zeros_like(info)
     for i in np.flatnonzero(~null):
         inv += np.outer(vec[:, i], vec[:, i]) / lam[i]

@@ -6,6 +6,12 @@ The fit runs on the analytic realisation. This check writes the identified value
 commands (their mean over each physics step, latency history and motor state filled
 from the commands before the window), and scores it against the measurements and
 against the analytic prediction.
+
+The rollout reads MuJoCo's semi-implicit Euler as leapfrog (``rollout_batch(...,
+leapfrog=True)``; the MJCF's actuator timing is written for it, see
+``s2r_sysid.sim.mujoco_model.actuator_timing``): positions at the nodes are second-order
+accurate, so at the shipped 2 ms step the MJCF predicts the windows as well as the
+analytic model (RK4) does.
 """
 
 from __future__ import annotations
@@ -49,10 +55,11 @@ def mujoco_check(windows: WindowSet, values: Mapping[str, float], effects: Seque
         controls[k] = sig.mean_delayed(a, a + dt)
         a = t0 - dt * np.arange(n_prior, 0, -1)
         prior[k] = sig.mean_delayed(a, a + dt)
-    force0 = w.warmup_force(values, active)
+    # the motor filter starts where MuJoCo's own actuator would be after the prior commands
+    # (no force0); leapfrog: the fitted states are continuous-time (see rollout_batch)
     res = rollout_batch(params, x0=x0, controls=controls, control_period=dt, effects=list(effects), catalogue=cat,
-                        u_prior=prior, force0=force0, nthread=nthread, track_half_length=track_half_length,
-                        sensordata=False)
+                        u_prior=prior, nthread=nthread, track_half_length=track_half_length,
+                        sensordata=False, leapfrog=True)
     grid = res.t
     # MuJoCo's true states at the measurement times, through the analytic measurement
     # model (sensor-side effects such as the gyro drift run on time since episode start)

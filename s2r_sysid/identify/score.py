@@ -20,14 +20,29 @@ from s2r_sysid.identify.windows import WindowSet, predict
 from s2r_sysid.sim.analytic import GRAVITY
 from s2r_sysid.sim.ops import NUMPY
 
-#: Default initial-state fitting span, in measurement intervals (0.1 s at 50 Hz).
+#: Initial-state fitting span, s: ``init_intervals`` turns it into measurement intervals.
+INIT_SPAN_S = 0.1
+#: The span in intervals at 50 Hz.
 N_INIT = 5
 
 
+def init_intervals(period: float, *, span_s: float = INIT_SPAN_S) -> int:
+    """Intervals of the initial-state fit: about ``span_s`` s, at least 2."""
+    return max(2, int(round(span_s / period)))
+
+
+def windows_init_intervals(windows: WindowSet) -> int:
+    """``init_intervals`` for the windows' median frame period."""
+    return init_intervals(float(np.median(np.diff(windows.t, axis=1))))
+
+
 def estimate_states(windows: WindowSet, p: Mapping[str, float], effects: Sequence[Effect], *,
-                    n_init: int = N_INIT, iterations: int = 6, gravity: float = GRAVITY,
+                    n_init: int | None = None, iterations: int = 6, gravity: float = GRAVITY,
                     sigma=(1e-3, 1e-2)) -> np.ndarray:
-    """(N, 4) true initial states fitted to the first ``n_init`` intervals of each window."""
+    """(N, 4) true initial states fitted to the first ``n_init`` intervals of each window
+    (default: about 0.1 s, at least 2 intervals: ``windows_init_intervals``)."""
+    if n_init is None:
+        n_init = windows_init_intervals(windows)
     head = windows.head(n_init)
     guess = windows.initial_guess()
     z = np.zeros((windows.n, 4))
@@ -80,9 +95,10 @@ class WindowErrors:
 
 
 def window_errors(windows: WindowSet, p: Mapping[str, float], effects: Sequence[Effect], *,
-                  states0: np.ndarray | None = None, n_init: int = N_INIT,
+                  states0: np.ndarray | None = None, n_init: int | None = None,
                   gravity: float = GRAVITY) -> WindowErrors:
-    """Open-loop errors from estimated (or given) initial states."""
+    """Open-loop errors from estimated (or given) initial states (``n_init``: see
+    ``estimate_states``; at 300 ms frames a fixed 5 intervals would be the whole window)."""
     if states0 is None:
         states0 = estimate_states(windows, p, effects, n_init=n_init, gravity=gravity)
     pred = predict(windows, p, effects, states0, gravity=gravity)

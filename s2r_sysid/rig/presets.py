@@ -22,6 +22,12 @@ bench    A well-built 50 Hz rig (``FrameClock(0.02, 0.001)``): encoders with sma
          pivot_damping, motor_lag, latency. Measured: mass_cart_kg,
          mass_pole_kg, pole_length_m, track_half_length_m, control_period_s.
 ideal    No effects, no noise, exact 50 Hz frames; measured as bench.
+slow     The reference study's conditions as ``validate`` meets them: 300 +- 100 ms
+         frames, 0.02 rad angle noise, ultrasonic x (whole mm) with about 5% spikes
+         of 5-30 cm, 75 ms of dead time, dry friction, gyro drift, a 0.6 m track
+         that ends most episodes within a few seconds. Effects: cart_coulomb,
+         latency, gyro_bias. Measured: mass_cart_kg, mass_pole_kg, pole_length_m,
+         track_half_length_m.
 =======  =====================================================================
 """
 
@@ -152,8 +158,33 @@ IDEAL = RigPreset(
     dither=0.05,
 )
 
+SLOW = RigPreset(
+    name="slow",
+    description="the reference study's conditions: 300 +- 100 ms frames, 0.02 rad angle noise, ultrasonic x "
+                "with 5% spikes of 5-30 cm, 75 ms dead time, dry friction, gyro drift, a 0.6 m track",
+    truth=_frozen({"mass_cart": 0.5, "mass_pole": 0.08, "pole_length": 0.6, "force_max": 4.0,
+                   "cart_coulomb": 0.3, "latency": 0.075, "gyro_bias": 0.02}),
+    effects=("cart_coulomb", "latency", "gyro_bias"),
+    clock=FrameClock(0.3, 0.1),
+    track_half_length=0.3,
+    measured=("mass_cart_kg", "mass_pole_kg", "pole_length_m", "track_half_length_m"),
+    sensing="sonar_gyro",
+    sensor_models=(
+        GaussianNoise("theta", 0.02),
+        GaussianNoise("gyro", 0.01),
+        # a spike of +-0.175 m x U(0.5, 1.5) in one range moves x by 4-13 cm; 2.5% per sensor
+        Outliers("range_neg", 0.025, 0.175),
+        Outliers("range_pos", 0.025, 0.175),
+        Quantise("range_neg", 0.001),
+        Quantise("range_pos", 0.001),
+    ),
+    swing_amplitude=(0.06, 0.12),
+    swing_switch_s=(0.6, 1.5),
+    max_balance_s=5.0,
+)
+
 #: The presets by name (read-only).
-PRESETS: Mapping[str, RigPreset] = MappingProxyType({p.name: p for p in (STUDY, BENCH, IDEAL)})
+PRESETS: Mapping[str, RigPreset] = MappingProxyType({p.name: p for p in (STUDY, BENCH, IDEAL, SLOW)})
 PRESET_NAMES: tuple[str, ...] = tuple(PRESETS)
 
 

@@ -13,6 +13,7 @@ around the simulation (``s2r_sysid.sim.rollout``).
 from __future__ import annotations
 
 import json
+import math
 import os
 from pathlib import Path
 
@@ -29,6 +30,83 @@ CART_HALF_WIDTH = 0.05
 STOP_CLEARANCE = 0.06
 STOP_HALF_THICKNESS = 0.01
 DEFAULT_TRACK_HALF_LENGTH = 0.3
+
+
+def filter_group_delay(tau: float, timestep: float) -> float:
+    """Low-frequency group delay (s) of the MJCF motor's discrete first-order filter.
+
+    The actuator is ``dyntype="filterexact"`` with ``actearly``: over a step of ``h`` s
+    its force is ``gain * act'`` with ``act' = c + (act - c) exp(-h / tau)`` (the
+    activation at the *end* of the step). As a filter of the per-step ctrl sequence
+    ``c_k`` its group delay at low frequency is ``h / (exp(h / tau) - 1)`` (0 for
+    ``tau = 0``: no dynamics), which rises from 0 (``tau << h``) to ``tau - h/2``."""
+    if tau <= 0.0:
+        return 0.0
+    x = timestep / tau
+    return 0.0 if x > 700.0 else timestep / math.expm1(x)
+
+
+def _filter_tau(group_delay: float, timestep: float) -> float:
+    """Time constant (s) of the filter of ``filter_group_delay`` ``group_delay`` s (0: none)."""
+    if group_delay <= 1e-9 * timestep:
+        return 0.0
+    return timestep / math.log1p(timestep / group_delay)
+
+
+def actuator_timing(latency: float, motor_tau: float, timestep: float) -> tuple[float, float]:
+    """``(delay s, filter tau s)`` of the MJCF motor realising dead time ``latency`` s and
+    a first-order lag ``motor_tau`` s at physics step ``timestep`` = ``h`` s.
+
+    Spec. MuJoCo's Euler (semi-implicit) integrator is leapfrog: ``qpos`` at step ``k``
+    is ``x(t_k)`` to second order when ``qvel`` stands for ``v(t_k - h/2)`` and the force
+    of step ``k`` is the continuous model's mean force over ``[t_k - h/2, t_k + h/2]``.
+    For ctrl ``c_k`` held over ``[t_k, t_k + h)`` that mean lags ``c`` by
+    ``latency + motor_tau + h/2`` (low-frequency group delay) whatever the effects; the
+    first-order reading (mean over ``[t_k, t_k + h]``) misses the ``h/2`` and makes the
+    bare model's theta error about 30x larger at ``h`` = 2 ms.
+
+    Two native means realise that delay: the actuator ``delay`` (linear interpolation of
+    the ctrl history: exact for a zero-order hold at 0 or from one step up; inside
+    ``(0, h]`` MuJoCo uses the previous step's ctrl, a whole step) and an ``actearly``
+    ``filterexact`` filter (group delay ``filter_group_delay``).
+
+    * No motor lag: ``delay = latency`` (0, or at least ``h``; a fraction of a step
+      becomes 0 or ``h``, whichever leaves a non-negative remainder nearest the target)
+      and a filter taking the remaining ``h/2`` (``tau = h / ln 3`` for the remainder
+      ``h/2``): the filter then stands for the half-step average.
+    * Motor lag: the filter keeps ``tau = motor_tau`` (its impulse response then has the
+      lag's shape, to ``O(h^2)``) and ``delay = latency + h/2 + motor_tau -
+      filter_group_delay(motor_tau, h)`` (the latency plus less than one step); if that
+      falls inside ``(0, h)``, ``delay`` is 0 or ``h`` and the filter takes the rest.
+
+    A remainder of 0 means no dynamics (``tau`` 0). ``read_field`` inverts the map
+    exactly except where a fraction of a step was moved between delay and filter."""
+    h = float(timestep)
+    lat, tau = max(0.0, float(latency)), max(0.0, float(motor_tau))
+    total = lat + tau + 0.5 * h
+    if tau > 0.0:
+        want = total - filter_group_delay(tau, h)
+        if want >= h:
+            return want, tau
+    else:
+        want = lat
+        if want == 0.0 or want >= h:
+            return want, _filter_tau(0.5 * h, h)
+    delay = h if (want >= 0.5 * h and total >= h) else 0.0
+    return delay, _filter_tau(total - delay, h)
+
+
+def timing_from_actuator(delay: float, filter_tau: float, timestep: float) -> tuple[float, float]:
+    """``(latency s, motor_tau s)`` that ``actuator_timing`` maps to ``(delay, filter_tau)``
+    (exact unless a fraction of a step was moved between the two)."""
+    h = float(timestep)
+    g = filter_group_delay(filter_tau, h)
+    if filter_tau > 0.0 and abs(g - 0.5 * h) <= 1e-9 * h and (delay == 0.0 or delay >= h):
+        return float(delay), 0.0  # the half-step filter alone: no motor lag
+    if filter_tau <= 0.0:
+        return max(0.0, delay - 0.5 * h), 0.0
+    lat = delay - 0.5 * h - (filter_tau - g)
+    return (lat if lat > 1e-12 * h else 0.0), float(filter_tau)
 
 
 def default_model_path() -> Path:
@@ -174,18 +252,29 @@ def read_field(model: mujoco.MjModel, name: str) -> float | None:
     if name == "force_max":
         return float(model.actuator_gainprm[act, 0])
     if name == "cart_viscous":
-        return float(model.dof_damping[slider])
+        return float(model.dof_damping[slider]) + _tendon_field(model, "slider", model.tendon_damping)
     if name == "cart_coulomb":
-        return float(model.dof_frictionloss[slider])
+        return float(model.dof_frictionloss[slider]) + _tendon_field(model, "slider", model.tendon_frictionloss)
     if name == "pivot_damping":
-        return float(model.dof_damping[hinge])
-    if name == "latency":
-        return float(model.actuator_delay[act])
-    if name == "motor_tau":
-        if model.actuator_dyntype[act] == mujoco.mjtDyn.mjDYN_NONE:
-            return 0.0
-        return float(model.actuator_dynprm[act, 0])
+        return float(model.dof_damping[hinge]) + _tendon_field(model, "hinge", model.tendon_damping)
+    if name in ("latency", "motor_tau"):
+        delay = float(model.actuator_delay[act])
+        tau = 0.0 if model.actuator_dyntype[act] == mujoco.mjtDyn.mjDYN_NONE else float(model.actuator_dynprm[act, 0])
+        if model.actuator_actearly[act]:  # written by actuator_timing
+            delay, tau = timing_from_actuator(delay, tau, float(model.opt.timestep))
+        return delay if name == "latency" else tau
     return None
+
+
+def _tendon_field(model: mujoco.MjModel, joint: str, field) -> float:
+    """``field`` (e.g. ``model.tendon_damping``) of ``joint``'s passive tendon (0 if none)."""
+    from s2r_sysid.params import DAMPER_TENDONS
+
+    try:
+        tid = model.tendon(DAMPER_TENDONS[joint]).id
+    except KeyError:
+        return 0.0
+    return float(np.ravel(field[tid])[0])
 
 
 def _compile(spec, path) -> mujoco.MjModel:

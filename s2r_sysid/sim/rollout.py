@@ -416,8 +416,8 @@ def compile_models(params, *, effects: str | Sequence[str] | None = "all", catal
     _check_mujoco_realisable(cat.active(names))
     base = mjm.load_spec(model_path)
     dt = float(timestep) if timestep is not None else float(base.option.timestep)
-    lat_max = max(p["latency"] for p in plist)
-    nsample = int(math.ceil(lat_max / dt - 1e-9)) + 2 if lat_max > 0 else 0
+    delay_max = max(mjm.actuator_timing(p["latency"], p["motor_tau"], dt)[0] for p in plist)
+    nsample = int(math.ceil(delay_max / dt - 1e-9)) + 2 if delay_max > 0 else 0
     cache: dict[ParameterSet, mujoco.MjModel] = {}
     models = []
     for p in plist:
@@ -444,16 +444,47 @@ def _signature(m: mujoco.MjModel) -> tuple[int, ...]:
             m.nhistory)
 
 
-def _initial_state(m: mujoco.MjModel, d: mujoco.MjData, x0: np.ndarray, act0: float,
-                   hist_times: np.ndarray | None, hist_values: np.ndarray | None) -> np.ndarray:
+def _prior_ctrl(batch: _Batch, dt: float) -> np.ndarray:
+    """``(B, P)`` ctrl of the physics steps before ``t = 0`` (``P = n_prior`` control
+    periods of steps), earliest first: the effective prior commands, zero-order hold."""
+    n = int(round(batch.control_period / dt))
+    return np.repeat(batch.u_ext[:, :batch.n_prior], n, axis=1)
+
+
+def _actuator_act0(m: mujoco.MjModel, prior: np.ndarray, dt: float) -> float:
+    """The motor filter's ``act`` at ``t = 0`` after the ctrl ``prior`` (one per physics
+    step, earliest first, settled at the first): MuJoCo's own recursion (native delay
+    with linear interpolation of the history, ``filterexact``) run over the prior."""
+    a = m.actuator("motor").id
+    tau, delay = float(m.actuator_dynprm[a, 0]), float(m.actuator_delay[a])
+    p_len = prior.size
+    if delay > 0:
+        steps = np.arange(p_len, dtype=float)
+        c = np.interp(steps - delay / dt, steps, prior)  # clamped at the first sample
+    else:
+        c = prior
+    decay = math.exp(-dt / tau)
+    act = float(prior[0])
+    for v in c:
+        act = v + (act - v) * decay
+    return act
+
+
+def _initial_state(m: mujoco.MjModel, d: mujoco.MjData, x0: np.ndarray, act0: float | None,
+                   force_half: float | None, hist_times: np.ndarray | None,
+                   hist_values: np.ndarray | None) -> np.ndarray:
+    """Full-physics state at ``t = 0`` for the state ``x0``: ``qpos`` = positions; ``qvel``
+    = its velocities, or with ``force_half`` N (leapfrog, see ``rollout_batch``) the
+    velocities half a step earlier, ``v0 - h/2 a`` with ``a`` the acceleration under that
+    motor force (the mean over ``[-h/2, 0]``); ``act``; ctrl history."""
     mujoco.mj_resetData(m, d)
     sl, hi = m.joint("slider"), m.joint("hinge")
-    d.qpos[sl.qposadr[0]] = x0[0]
-    d.qvel[sl.dofadr[0]] = x0[1]
-    d.qpos[hi.qposadr[0]] = x0[2]
-    d.qvel[hi.dofadr[0]] = x0[3]
+    qs, qh, vs, vh = sl.qposadr[0], hi.qposadr[0], sl.dofadr[0], hi.dofadr[0]
+    d.qpos[qs], d.qvel[vs], d.qpos[qh], d.qvel[vh] = x0[0], x0[1], x0[2], x0[3]
+    if force_half is not None:
+        _half_step_back(m, d, x0, force_half, vs, vh)
     act = m.actuator("motor")
-    if m.na and m.actuator_dyntype[act.id] != mujoco.mjtDyn.mjDYN_NONE:
+    if act0 is not None and m.na and m.actuator_dyntype[act.id] != mujoco.mjtDyn.mjDYN_NONE:
         d.act[m.actuator_actadr[act.id]] = act0
     if hist_times is not None and m.actuator_historyadr[act.id] >= 0:
         mujoco.mj_initCtrlHistory(m, d, act.id, hist_times, hist_values)
@@ -463,15 +494,34 @@ def _initial_state(m: mujoco.MjModel, d: mujoco.MjData, x0: np.ndarray, act0: fl
     return out
 
 
+def _half_step_back(m: mujoco.MjModel, d: mujoco.MjData, x0: np.ndarray, force: float, vs: int, vh: int) -> None:
+    """``qvel`` = ``v0 - h/2 a``, ``a`` from ``mj_forward`` at ``qpos``/``v0`` with the
+    motor force ``force`` N applied directly (actuation off for that call)."""
+    flags = m.opt.disableflags
+    m.opt.disableflags = flags | int(mujoco.mjtDisableBit.mjDSBL_ACTUATION)
+    try:
+        d.qfrc_applied[vs] = force
+        mujoco.mj_forward(m, d)
+        qacc = d.qacc.copy()
+    finally:
+        m.opt.disableflags = flags
+        d.qfrc_applied[:] = 0.0
+    h = float(m.opt.timestep)
+    d.qvel[vs] = x0[1] - 0.5 * h * qacc[vs]
+    d.qvel[vh] = x0[3] - 0.5 * h * qacc[vh]
+
+
 def _run_group(models: Sequence[mujoco.MjModel], states0: np.ndarray, ctrl: np.ndarray, n: int,
-               nthread: int) -> tuple[np.ndarray, np.ndarray]:
+               nthread: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Roll out ``ctrl`` ``(G, T)`` (one value per control period of ``n`` physics steps);
-    return full-physics node states ``(G, T+1, nstate)`` and node sensordata."""
+    return full-physics node states ``(G, T+1, nstate)``, the states one physics step
+    after each node (same shape) and node sensordata."""
     m0 = models[0]
     g, t_len = ctrl.shape
     nstate, nsd = states0.shape[1], m0.nsensordata
     k_chunk = max(1, min(t_len, CHUNK_BYTES // max(1, 8 * g * n * (nstate + nsd))))
     node_states = np.empty((g, t_len + 1, nstate))
+    next_states = np.empty((g, t_len + 1, nstate))
     node_sd = np.empty((g, t_len + 1, nsd))
     node_states[:, 0] = states0
     datas = [mujoco.MjData(m0) for _ in range(max(1, nthread))]
@@ -483,18 +533,20 @@ def _run_group(models: Sequence[mujoco.MjModel], states0: np.ndarray, ctrl: np.n
             c = np.ascontiguousarray(np.repeat(ctrl[:, k0:k1], n, axis=1)[:, :, None])
             st, sd = runner.rollout(mlist, datas, cur, c)
             node_states[:, k0 + 1:k1 + 1] = st[:, n - 1::n]
+            next_states[:, k0:k1] = st[:, ::n]
             node_sd[:, k0:k1] = sd[:, ::n]
             cur = np.ascontiguousarray(st[:, -1])
-        _, sd = runner.rollout(mlist, datas, cur, np.ascontiguousarray(ctrl[:, -1:, None]))
+        st, sd = runner.rollout(mlist, datas, cur, np.ascontiguousarray(ctrl[:, -1:, None]))
+        next_states[:, t_len] = st[:, 0]
         node_sd[:, t_len] = sd[:, 0]
-    return node_states, node_sd
+    return node_states, next_states, node_sd
 
 
 def rollout_batch(params, *, x0, controls, control_period: float,
                   effects: str | Sequence[str] | None = None, catalogue: Catalogue | None = None,
                   u_prior=None, force0=None, sensors=(), seed: int | np.random.Generator | None = 0,
                   nthread: int = 2, timestep: float | None = None, track_half_length: float | None = None,
-                  model_path=None, sensordata: bool | None = None) -> RolloutResult:
+                  model_path=None, sensordata: bool | None = None, leapfrog: bool = False) -> RolloutResult:
     """MuJoCo rollouts of ``controls`` for a batch of parameter sets and initial states.
 
     ``params``: a ParameterSet, a sequence of them (one per batch element) or a
@@ -505,6 +557,17 @@ def rollout_batch(params, *, x0, controls, control_period: float,
     ``control_period`` s must be a whole number of physics steps. ``nthread``: rollout
     threads (0 or 1: the calling thread). ``sensordata=False``: see ``compile_models``.
     See the module docstring for ``u_prior`` and ``force0``.
+
+    ``leapfrog``: how MuJoCo's velocities are read. ``False`` (default, as ``mj_step``
+    and the gymnasium env use the model): ``x0`` velocities are ``qvel`` at ``t = 0`` and
+    ``states`` report ``qvel``. ``True``: the second-order reading of MuJoCo's
+    semi-implicit Euler (see ``mujoco_model.actuator_timing``), for comparisons with the
+    continuous model: ``qvel`` stands for the velocity half a step earlier, so ``x0``'s
+    velocities (at ``t = 0``) start as ``v0 - h/2 a`` (``a`` under the mean motor force
+    over ``[-h/2, 0]``) and ``states`` report the mean of ``qvel`` at each node and one
+    step later (``states[:, 0]`` is ``x0``); ``measured`` ``x_dot``/``theta_dot`` follow
+    ``states``. Positions are the same reading either way. At the shipped 2 ms it makes
+    the MuJoCo model agree with the analytic one about 30x more closely in theta.
     """
     if isinstance(params, ModelBatch):
         if any(v is not None for v in (catalogue, timestep, track_half_length, model_path, sensordata)):
@@ -528,8 +591,17 @@ def rollout_batch(params, *, x0, controls, control_period: float,
         raise S2RError(f"control_period = {batch.control_period:g} s is not a whole number of "
                        f"physics steps (timestep {dt:g} s)")
     force = _warmup_force(batch, dt)
+    fmax = batch.p["force_max"]
+    if not leapfrog:
+        force_half = None
+    elif analytic.has_motor_state(batch.active):
+        force_half = force  # continuous: its value at t = 0 is the mean over [-h/2, 0] to O(h^2)
+    else:
+        force_half = fmax * _mean_delayed(batch.u_ext, batch.n_prior, batch.control_period, np.array([-0.5 * dt]),
+                                          np.array([0.0]), batch.p["latency"])[:, 0]
     with np.errstate(divide="ignore", invalid="ignore"):
-        act0 = np.where(batch.p["force_max"] > 0, force / batch.p["force_max"], 0.0)
+        act_given = None if batch.force0 is None else np.where(fmax > 0, batch.force0 / fmax, 0.0)
+    prior_ctrl = _prior_ctrl(batch, dt) if act_given is None else None
     if mb.nsample:
         hist_times = -dt * np.arange(mb.nsample, 0, -1, dtype=float)
         hist_values = _zoh(batch.u_ext, batch.n_prior, batch.control_period,
@@ -543,7 +615,14 @@ def rollout_batch(params, *, x0, controls, control_period: float,
         if d is None:
             d = datas[id(m)] = mujoco.MjData(m)
         hv = None if hist_values is None else np.ascontiguousarray(hist_values[b][:, None])
-        states0.append(_initial_state(m, d, batch.x0[b], float(act0[b]), hist_times, hv))
+        if act_given is not None:
+            act0 = float(act_given[b])
+        elif m.na:
+            act0 = _actuator_act0(m, prior_ctrl[b], dt)
+        else:
+            act0 = None
+        fh = None if force_half is None else float(force_half[b])
+        states0.append(_initial_state(m, d, batch.x0[b], act0, fh, hist_times, hv))
     groups: dict[tuple, list[int]] = {}
     for b, m in enumerate(models):
         groups.setdefault(_signature(m), []).append(b)
@@ -554,14 +633,20 @@ def rollout_batch(params, *, x0, controls, control_period: float,
     sensordata = np.empty((batch.size, t_len + 1, nsd))
     for idx in groups.values():
         gm = [models[b] for b in idx]
-        node_states, node_sd = _run_group(gm, np.stack([states0[b] for b in idx]), batch.u_eff[idx], n, int(nthread))
+        node_states, next_states, node_sd = _run_group(gm, np.stack([states0[b] for b in idx]), batch.u_eff[idx], n,
+                                                       int(nthread))
         m0 = gm[0]
         qpos0, qvel0 = 1, 1 + m0.nq  # mjSTATE_FULLPHYSICS: time, qpos, qvel, act, history, ...
         sl, hi = m0.joint("slider"), m0.joint("hinge")
         states[idx, :, 0] = node_states[:, :, qpos0 + sl.qposadr[0]]
-        states[idx, :, 1] = node_states[:, :, qvel0 + sl.dofadr[0]]
         states[idx, :, 2] = node_states[:, :, qpos0 + hi.qposadr[0]]
-        states[idx, :, 3] = node_states[:, :, qvel0 + hi.dofadr[0]]
+        for col, dof in ((1, sl.dofadr[0]), (3, hi.dofadr[0])):
+            v = node_states[:, :, qvel0 + dof]
+            if leapfrog:  # v(t_k): the mean of qvel at t_k (v(t_k - h/2)) and one step later
+                v = 0.5 * (v + next_states[:, :, qvel0 + dof])
+            states[idx, :, col] = v
+        if leapfrog:
+            states[idx, 0] = batch.x0[idx]
         sensordata[idx] = node_sd
     slices = mjm.sensor_slices(m_ref) if mb.sensordata else {}
     measured: dict[str, np.ndarray] = {}
@@ -570,7 +655,10 @@ def rollout_batch(params, *, x0, controls, control_period: float,
         if s is not None and comp < s.stop - s.start:
             measured[channel] = sensordata[:, :, s.start + comp].copy()
     for ch, k in (("x", 0), ("x_dot", 1), ("theta", 2), ("theta_dot", 3)):
-        measured.setdefault(ch, states[:, :, k].copy())
+        if leapfrog and k in (1, 3):  # the rates at t_k, not MuJoCo's half-step qvel
+            measured[ch] = states[:, :, k].copy()
+        else:
+            measured.setdefault(ch, states[:, :, k].copy())
     t = np.arange(t_len + 1) * batch.control_period
     hooks = tuple(e for e in batch.active if e.measure is not None and e.name not in CHAIN_EFFECTS)
     extra = _sensor_models(sensors)
