@@ -106,3 +106,21 @@ def test_study_preset_diagnosis_names_its_effects(tmp_path_factory):
     assert d.final_error < 0.2 * d.baseline_error
     lat = next(r for r in d.ranking if r.name == "latency").params["latency"]
     assert abs(lat - 0.4) < 0.03
+
+
+@pytest.mark.slow
+def test_slow_spiky_rig_diagnosis_names_the_latency(tmp_path_factory):
+    """The reference study's conditions (issue 8): 300 +- 100 ms frames, ultrasonic x with
+    5% spikes, 0.02 rad angle noise, episodes of a few seconds, metadata 3% off, a 75 ms
+    dead time with dry friction and gyro drift. Two minutes of logs. With the held-out
+    error pooled over all nodes, a 5-interval initial-state span and no pair look-ahead,
+    diagnose chose deadband and gyro_bias and missed the latency."""
+    path = tmp_path_factory.mktemp("slow") / "slow.mcap"
+    res = simulate(RigConfig(out=path, preset="slow", experiment="mixed", duration=120.0, seed=3,
+                             metadata_error=0.03))
+    d = diagnose_episodes(read_log(path).episodes, progress=None)
+    assert set(res.active_effects) == {"latency", "cart_coulomb", "gyro_bias"}
+    assert "latency" in d.selected and "cart_coulomb" in d.selected, d.selected
+    lat = next(r for r in d.ranking if r.name == "latency").params["latency"]
+    assert abs(lat - res.truth["latency"]) < 0.02
+    assert d.final_error < 0.5 * d.baseline_error

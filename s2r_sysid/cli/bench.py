@@ -4,7 +4,8 @@
 ``s2r_sysid.identify.bench.run_bench_fit`` and ``s2r_sysid.diagnose.bench.run_bench_diagnose``
 (imported when asked for). Their config is the module's ``BenchFitConfig`` /
 ``BenchDiagnoseConfig``, built from the options it has fields for (``json``, ``quick``,
-``seed``); a result with a ``table()`` method is printed.
+``seed``; ``fit`` also ``--solver casadi|scipy|mujoco|A,B|all`` and ``--duration S``);
+a result with a ``table()`` method is printed.
 """
 
 from __future__ import annotations
@@ -36,6 +37,12 @@ def register(subparsers) -> None:
     for name in LATER_BENCHES:
         p = targets.add_parser(name, help=f"speed of {name}")
         _common(p)
+        if name == "fit":
+            p.add_argument("--solver", default="casadi", metavar="NAME[,NAME...]|all",
+                           help="casadi (default), scipy, mujoco, a comma-separated list or all: several "
+                                "solvers fit the same logs in one run, wall time also as a ratio to casadi's")
+            p.add_argument("--duration", type=float, default=300.0, metavar="S",
+                           help="seconds of virtual-rig data (default 300; --quick: 40)")
         p.set_defaults(func=_run_later, bench_name=name)
 
 
@@ -71,6 +78,7 @@ def _run_later(args) -> int:
         raise S2RError(f"bench {args.bench_name} is not available in this version")
     fields = {f.name for f in dataclasses.fields(config_cls)} if dataclasses.is_dataclass(config_cls) else set()
     given = {"json": args.json, "quick": args.quick, "seed": args.seed}
+    given.update({k: getattr(args, k) for k in ("solver", "duration") if hasattr(args, k)})
     config = config_cls(**{k: v for k, v in given.items() if k in fields})
     result = run(config)
     if hasattr(result, "table"):

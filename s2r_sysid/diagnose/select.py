@@ -9,7 +9,7 @@
    that is no longer significant against the model without it (stepwise selection: a
    long motor lag first looks like latency); repeat.
 4. When no single effect is significant, look one step further: try every pair of the
-   remaining effects (``pairs=True``). Effects that act together can each look useless
+   remaining effects that each lowered the error a little alone (``pairs=True``). Effects that act together can each look useless
    alone: on a slow rig with a dead time and dry friction, the dead time fitted without
    the friction comes out at a fifth of its value. A pair counts when it is significant
    at ``alpha`` divided by the number of pairs tried (Bonferroni), so the look-ahead adds
@@ -365,15 +365,20 @@ def forward_selection(episodes: Sequence[Episode], *, heldout: Sequence[Episode]
                 diff = before - ev.window_nrmse(scale)
                 p = _paired_p(diff)
                 table[c] = (ev.error, imp, p)
-            best = min(remaining, key=lambda c: table[c][0])
+            # the best significant candidate; the lowest error alone may fail the paired test
+            # while a runner-up passes it
+            passing = [c for c in remaining if table[c][1] >= crit.min_improvement and table[c][2] < crit.alpha]
+            best = min(passing or remaining, key=lambda c: table[c][0])
             err_b, imp_b, p_b = table[best]
-            significant = imp_b >= crit.min_improvement and p_b < crit.alpha
+            significant = bool(passing)
             steps.append(Step(selected, current.error, table, best, significant))
             say(f"diagnose: best {best}: held-out NRMSE {current.error:.4f} -> {err_b:.4f} "
                 f"({100 * imp_b:.1f}%, p={p_b:.2g}) {'selected' if significant else 'not significant'}")
             added = (best,)
-            if not significant and pairs and len(remaining) >= 2:
-                combos = [(a, b) for i, a in enumerate(remaining) for b in remaining[i + 1:]]
+            # pairs of effects that each help a little alone (interacting effects)
+            helpful = [c for c in remaining if table[c][1] > 0]
+            if not significant and pairs and len(helpful) >= 2:
+                combos = [(a, b) for i, a in enumerate(helpful) for b in helpful[i + 1:]]
                 jobs = []
                 for a, b in combos:
                     effects = tuple(n for n in cat.names if n in selected + (a, b))

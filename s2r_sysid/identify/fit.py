@@ -227,7 +227,9 @@ def fit_episodes(episodes: Sequence[Episode], *, effects: Sequence[str] | str = 
                 break
             bracket = bracket_around(values["latency"])
         if loss is None and robust:
-            r = scipy_fit.residuals(problem, xi, zeta).reshape(windows.n, -1, 2) * sigma
+            # the residuals of the model the solver fitted (the MJCF for --solver mujoco)
+            resid_fn = mujoco_fit.residuals if solver == "mujoco" else scipy_fit.residuals
+            r = resid_fn(problem, xi, zeta).reshape(windows.n, -1, 2) * sigma
             m = np.repeat(windows.mask[..., None], 2, axis=-1)
             sigma = np.array([max(1.4826 * np.median(np.abs(r[..., c][m[..., c]])), 1e-5) for c in range(2)])
             # the robust stage matters only when the residuals have outliers: Gaussian

@@ -11,16 +11,18 @@ The model is not the analytic one: every evaluation writes the parameters into
 ``models/cartpole.xml`` (``ParameterSet.write_spec`` via ``rollout.compile_models``) and
 rolls the compiled MJCF out with ``mujoco.rollout`` (``rollout.rollout_batch``), one
 rollout per window from its initial state, at the MJCF's timestep. As in
-``mujoco_check``: the controls are the mean command over each physics step, latency is
-the actuator's native delay with its ctrl history filled from the commands before the
-window, the motor force at the window start comes from the commands before it
-(``WindowSet.warmup_force``); MuJoCo's states at the physics steps are interpolated to
-the measurement times. Parameters the MJCF does not hold are applied around the
-simulation as the analytic model applies them: command-side effects (``deadband``, any
-``command`` hook) map the logged commands before they are averaged, sensor-side ones
-(``gyro_bias``, any ``measure`` hook) map MuJoCo's states into measurements on episode
-time (``analytic.measure``). An effect that adds a force but has no MJCF writer, or a
-structural effect other than latency and motor lag, is refused with an S2RError.
+``mujoco_check``: the controls are the mean command over each physics step; latency and
+motor lag are the actuator's native delay and filter (``mujoco_model.actuator_timing``),
+their history and state filled by the rollout from the commands of the latency plus a
+motor warm-up (12 time constants, at most ``WARMUP_S``) before the window; MuJoCo's semi-implicit Euler is read as leapfrog
+(``rollout_batch(leapfrog=True)``), and its positions at the physics steps are
+interpolated to the measurement times (cubic Hermite with the rates). Parameters the
+MJCF does not hold are applied around the simulation as the analytic model applies
+them: command-side effects (``deadband``, any ``command`` hook) map the logged commands
+before they are averaged, sensor-side ones (``gyro_bias``, any ``measure`` hook) map
+MuJoCo's states into measurements on episode time (``analytic.measure``). An effect
+that adds a force but has no MJCF writer, or a structural effect other than latency
+and motor lag, is refused with an S2RError.
 
 How ``mujoco.sysid`` is used. The free parameters are a ``mujoco.sysid.ParameterDict``
 (in ``xi`` units, with the problem's bounds; a parameter whose bounds coincide is
@@ -37,8 +39,10 @@ finite-difference Jacobians, all windows in one batched rollout, warm-started fr
 last solution moved along its sensitivity ``d zeta / d xi``); the Jacobian handed to the
 optimizer is the projected one ``J_xi - J_zeta (J_zeta' W J_zeta)^-1 J_zeta' W J_xi``
 (Kaufman), so MuJoCo's dense optimizer only sees the P parameters. Both Jacobians are
-forward differences (one batched rollout for all ``P + 4`` columns over all windows).
-So ``zeta`` is estimated, not held at ``zeta0`` (``zeta0`` is the starting point).
+forward differences: ``J_zeta`` from the inner solve, ``J_xi`` one batched rollout of
+``P`` perturbed models over all windows. So ``zeta`` is estimated, not held at
+``zeta0`` (``zeta0`` is the starting point). ``threads``: ``mujoco.rollout`` threads.
+``residuals`` gives this model's residuals in ``scipy_fit.residuals``'s layout.
 
 Stops when ``mujoco.minimize`` meets its step / gradient tolerance (``tol``), when the
 objective's relative reduction stays below ``tol`` for two iterations (``Objective_Stalled``),
@@ -60,7 +64,7 @@ import numpy as np
 from s2r_sysid.errors import S2RError
 from s2r_sysid.identify.casadi_fit import SolverOutput
 from s2r_sysid.identify.problem import STATE_SCALE, FitProblem, measured_to_true
-from s2r_sysid.identify.windows import WindowSet
+from s2r_sysid.identify.windows import WARMUP_S, WindowSet
 from s2r_sysid.sim import analytic
 from s2r_sysid.sim.ops import NUMPY
 
@@ -144,10 +148,32 @@ class WindowRollout:
         w = self.windows
         self.t_rel = w.t - w.t[:, :1]
         self.n_steps = int(np.ceil(self.t_rel[:, -1].max() / self.dt - 1e-9)) + 1
-        lat_hi = max(float(problem.upper.get("latency", 0.0)), float(problem.start["latency"]))
-        lat_hi = lat_hi if analytic.has_latency(self.active) else 0.0
-        self.n_prior = int(np.ceil(lat_hi / self.dt)) + 4
+        self.n_prior = self.prior_steps(problem, self.dt)
         self._commands: dict[tuple, tuple[np.ndarray, np.ndarray]] = {}
+
+    @staticmethod
+    def prior_steps(problem: FitProblem, dt: float) -> int:
+        """Physics steps of commands needed before a window: the largest latency the
+        problem allows plus the motor warm-up (the rollout starts the MJCF's motor filter
+        and ctrl history where they would be after them), and a few steps of margin."""
+        lat_hi = max(float(problem.upper.get("latency", 0.0)), float(problem.start["latency"]))
+        lat_hi = lat_hi if analytic.has_latency(problem.active) else 0.0
+        return int(np.ceil((lat_hi + WARMUP_S) / dt)) + 4
+
+    def serves(self, problem: FitProblem) -> bool:
+        """Whether these tables can be reused for ``problem`` (a later stage of one fit)."""
+        return (problem.windows is self.windows and problem.catalogue is self.catalogue
+                and problem.active == self.active and self.prior_steps(problem, self.dt) <= self.n_prior)
+
+    def _prior_needed(self, values_list) -> int:
+        """Prior steps a batch needs: its largest latency plus a warm-up of 12 motor time
+        constants (the filter forgets its start as exp(-12)), at most ``WARMUP_S``; the
+        rollout's motor warm-up is a Python loop over these steps, so fewer is faster."""
+        lag, lat = analytic.has_motor_state(self.active), analytic.has_latency(self.active)
+        tau = max((float(v["motor_tau"]) for v in values_list), default=0.0) if lag else 0.0
+        latency = max((float(v["latency"]) for v in values_list), default=0.0) if lat else 0.0
+        warm = min(WARMUP_S, 12.0 * tau) + 10 * self.dt
+        return int(min(self.n_prior, np.ceil((latency + warm) / self.dt) + 4))
 
     def commands(self, values: Mapping[str, float]) -> tuple[np.ndarray, np.ndarray]:
         """(N, T) mean command over each physics step of every window after the command
@@ -177,9 +203,9 @@ class WindowRollout:
         from s2r_sysid.sim.rollout import compile_models, rollout_batch
 
         jobs = [(v, np.asarray(i, int), np.asarray(s, float)) for v, i, s in jobs]
+        k_prior = self._prior_needed([v for v, _, _ in jobs])
         sets, key_of = [], {}
-        elem_model, x0, ctrl, prior, force0, win = [], [], [], [], [], []
-        lag = analytic.has_motor_state(self.active)
+        elem_model, x0, ctrl, prior, win = [], [], [], [], []
         for values, idx, states in jobs:
             ps = self.catalogue.params(values)
             if ps not in key_of:
@@ -189,30 +215,34 @@ class WindowRollout:
             elem_model.append(np.full(idx.size, key_of[ps]))
             x0.append(states)
             ctrl.append(c[idx])
-            prior.append(pr[idx])
+            prior.append(pr[idx, -k_prior:])
             win.append(idx)
-            if lag:
-                force0.append(self.windows.subset(idx).warmup_force(values, self.active))
         mb = compile_models(sets, effects=self.mj_effects, catalogue=self.catalogue,
                             track_half_length=self.track_half_length, sensordata=False)
         elem_model = np.concatenate(elem_model)
         x0, ctrl, prior, win = (np.concatenate(a) for a in (x0, ctrl, prior, win))
-        f0 = np.concatenate(force0) if lag else None
         states = np.empty((elem_model.size, self.n_steps + 1, 4))
         for lo in range(0, elem_model.size, CHUNK_WINDOWS):
             sl = slice(lo, min(elem_model.size, lo + CHUNK_WINDOWS))
             ks = elem_model[sl]
             chunk = dataclasses.replace(mb, params=tuple(mb.params[k] for k in ks),
                                         models=tuple(mb.models[k] for k in ks))
+            # leapfrog: the second-order reading of MuJoCo's semi-implicit Euler, as in
+            # mujoco_check (states continuous-time at the physics steps)
             res = rollout_batch(chunk, x0=x0[sl], controls=ctrl[sl], control_period=self.dt, u_prior=prior[sl],
-                                force0=None if f0 is None else f0[sl], nthread=self.threads)
+                                nthread=self.threads, leapfrog=True)
             states[sl] = res.states
-        # linear interpolation of the physics-step states at the measurement times
+        # cubic Hermite interpolation (positions and their rates) at the measurement times
         pos = self.t_rel[win] / self.dt
         i0 = np.clip(np.floor(pos).astype(int), 0, self.n_steps - 1)
-        frac = (pos - i0)[..., None]
+        s = (pos - i0)[..., None]
         rows = np.arange(win.size)[:, None]
-        at = states[rows, i0] * (1.0 - frac) + states[rows, i0 + 1] * frac
+        a, b = states[rows, i0], states[rows, i0 + 1]
+        h00, h10, h01, h11 = 2 * s**3 - 3 * s**2 + 1, s**3 - 2 * s**2 + s, -2 * s**3 + 3 * s**2, s**3 - s**2
+        at = np.zeros(a.shape[:2] + (4,))
+        for q, v in ((0, 1), (2, 3)):
+            at[..., q] = (h00[..., 0] * a[..., q] + h10[..., 0] * self.dt * a[..., v]
+                          + h01[..., 0] * b[..., q] + h11[..., 0] * self.dt * b[..., v])
         out, lo = [], 0
         for values, idx, _ in jobs:
             s = at[lo:lo + idx.size]
@@ -405,9 +435,10 @@ class _Projected:
             self.last = (xi.copy(), z, r, jz)
         return np.concatenate([self.last[2].reshape(-1), self.problem.prior_residuals(xi)])
 
-    def jacobian(self, xi: np.ndarray) -> np.ndarray:
-        """Projected Jacobian (rows of ``residual``, P columns) at ``xi``; it also moves the
-        warm-start point and sensitivity there."""
+    def jacobian(self, xi: np.ndarray, cols: np.ndarray | None = None) -> np.ndarray:
+        """Projected Jacobian (rows of ``residual``, P columns; only the columns ``cols``
+        are differenced, the others are 0) at ``xi``; it also moves the warm-start point
+        and sensitivity there."""
         p = self.problem
         xi = np.asarray(xi, float)
         if self.last_jac is not None and np.array_equal(self.last_jac[0], xi):
@@ -416,15 +447,17 @@ class _Projected:
         _, z, r0, jz = self.last
         npar = xi.size
         _, hi = p.xi_bounds()
+        cols = np.arange(npar) if cols is None else np.asarray(cols, int)
         jobs, steps = [], []
-        for j in range(npar):
+        for j in cols:
             e = np.zeros(npar)
             e[j] = FD_XI if xi[j] + FD_XI <= hi[j] else -FD_XI
             steps.append(e[j])
             jobs.append((xi + e, self.idx, z))
         rs = self.window_residuals(jobs) if jobs else []
-        jp = np.stack([(rs[j] - r0) / steps[j] for j in range(npar)], axis=-1) if npar else \
-            np.zeros(r0.shape + (0,))
+        jp = np.zeros(r0.shape + (npar,))
+        for k, j in enumerate(cols):
+            jp[..., j] = (rs[k] - r0) / steps[k]
         _, h = self._weights(r0)
         A = np.einsum("nri,nr,nrj->nij", jz, h, jz) + 1e-12 * np.eye(4)
         B = np.einsum("nri,nr,nrj->nij", jz, h, jp)
@@ -460,6 +493,14 @@ def _termination(text: str) -> tuple[str, bool]:
     return "Unknown_Termination", False
 
 
+def residuals(problem: FitProblem, xi: np.ndarray, zeta: np.ndarray, *, threads: int = 2) -> np.ndarray:
+    """(N, R) weighted residuals of the MJCF at ``(xi, zeta)``, in the layout of
+    ``scipy_fit.residuals`` (for the fit's residual-scale stage on this solver's model)."""
+    check_realisable(problem)
+    proj = _Projected(problem, WindowRollout(problem, threads=threads), np.asarray(zeta, float))
+    return proj.window_residuals([(np.asarray(xi, float), proj.idx, proj.z)])[0]
+
+
 def solve(problem: FitProblem, *, xi0: np.ndarray | None = None, zeta0: np.ndarray | None = None,
           max_iter: int = 100, tol: float = 1e-7, threads: int = 2, progress=sys.stderr,
           label: str = "fit", warm: bool = False, cache: dict | None = None) -> SolverOutput:
@@ -484,9 +525,9 @@ def solve(problem: FitProblem, *, xi0: np.ndarray | None = None, zeta0: np.ndarr
     xi_start = np.zeros(npar) if xi0 is None else np.clip(np.asarray(xi0, float), lo, hi)
     z_start = np.zeros((n, 4)) if zeta0 is None else np.asarray(zeta0, float).reshape(n, 4)
 
-    key = ("mujoco_fit", id(w), tuple(e.name for e in problem.active), int(threads))
+    key = ("mujoco_fit", int(threads))
     sim = cache.get(key) if cache is not None else None
-    if sim is None or sim.windows is not w:
+    if sim is None or not sim.serves(problem):
         sim = WindowRollout(problem, threads=int(threads))
         if cache is not None:
             cache[key] = sim
@@ -511,7 +552,7 @@ def solve(problem: FitProblem, *, xi0: np.ndarray | None = None, zeta0: np.ndarr
         return [np.stack(out, axis=1)], None, None
 
     def jacobian_fn(x, r):
-        return proj.jacobian(xi_of(x))[:, movable]
+        return proj.jacobian(xi_of(x), movable)[:, movable]
 
     trace_info = {"iterations": 0}
 
