@@ -1,4 +1,4 @@
-"""JSON output helpers shared by every command: plain values, no NaN."""
+"""JSON helpers shared by every command: plain values, no NaN; one-line read errors."""
 
 from __future__ import annotations
 
@@ -41,6 +41,20 @@ def finite(obj: Any) -> Any:
     if isinstance(obj, (list, tuple)):
         return [finite(v) for v in obj]
     return obj
+
+
+def read_json(path: str | os.PathLike, *, what: str) -> Any:
+    """The JSON document at ``path``, or a one-line error naming the file (``what``: e.g.
+    "fit result") when it is missing or not JSON."""
+    from s2r_sysid.errors import S2RError
+
+    p = Path(path)
+    if not p.is_file():
+        raise S2RError(f"{p}: {what} file not found")
+    try:
+        return json.loads(p.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise S2RError(f"{p}: not JSON ({getattr(exc, 'msg', exc)})") from None
 
 
 def write_json(path: str | os.PathLike, doc: Any) -> Path:

@@ -86,7 +86,10 @@ def test_validate_fast(tmp_path, capsys):
     assert abs(t.recovery["cart_coulomb"]) < 0.1
     # the logs' metadata were 3% off, and the fits' std still cover the injected truth
     cal = res.calibration()
-    assert cal["count"] == 2 and cal["max"] <= 5.0, t.z
+    assert cal["count"] == 1 and cal["max"] <= 5.0, t.z
+    # the whole-log fit's MJCF predicts about as well as the analytic model
+    fid = res.mujoco_fidelity()
+    assert fid["count"] == 2 and fid["worst_x"] <= 1.5 and fid["worst_theta"] <= 1.5, fid
     assert t.shrink > 0.5 and t.possible_shrink > 0.5
     doc = json.loads(out.read_text())
     assert doc["confusion"]["counts"]

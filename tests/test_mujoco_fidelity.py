@@ -42,36 +42,24 @@ def test_near_zero_effect_changes_nothing(effect, param, tiny):
     assert d_near < 0.02 * d_step, (d_near, d_step)
 
 
-@pytest.mark.parametrize("values, effects", [
-    ({}, "none"), ({"latency": 0.0006}, ["latency"]), ({"latency": 0.051}, ["latency"]),
-    ({"latency": 0.0505, "motor_tau": 0.001}, ["latency", "motor_lag"]), ({"motor_tau": 0.03}, ["motor_lag"]),
+@pytest.mark.parametrize("values, effects, batch, tol_x, tol_th", [
+    ({}, "none", 16, 1e-4, 3e-4), ({"latency": 0.0006}, ["latency"], 16, 1e-4, 3e-4),
+    ({"latency": 0.051}, ["latency"], 16, 1e-4, 3e-4),
+    ({"latency": 0.0505, "motor_tau": 0.001}, ["latency", "motor_lag"], 16, 1e-4, 3e-4),
+    ({"motor_tau": 0.03}, ["motor_lag"], 16, 1e-4, 3e-4),
+    ({"cart_viscous": 1.5}, ["cart_viscous"], 24, 1e-5, 3e-5),
+    ({"cart_viscous": 1.5, "pivot_damping": 0.005}, ["cart_viscous", "pivot_damping"], 24, 1e-5, 3e-5),
+    ({"cart_coulomb": 0.25}, ["cart_coulomb"], 24, 5e-5, 1e-4),
+    ({"cart_coulomb": 1.0}, ["cart_coulomb"], 24, 1e-4, 2.5e-4),
 ])
-def test_mjcf_tracks_the_analytic_model(values, effects):
-    """Same inputs, 0.5 s windows: MuJoCo (2 ms Euler) within 0.1 mm / 0.3 mrad RMS of the
-    analytic model (RK4); the first-order reading was 0.3-1.4 mm / 1.6-7 mrad."""
-    x0, u, prior = _inputs(seed=1)
-    p = RIGID.replace(values)
-    kw = dict(x0=x0, controls=u, control_period=PERIOD, u_prior=prior, effects=effects)
-    mj = rollout_batch(p, track_half_length=5, leapfrog=True, **kw)
-    an = rollout_analytic(p, substep=5e-4, **kw)
-    e = mj.states - an.states
-    rx, rth = np.sqrt(np.mean(e[..., 0] ** 2)), np.sqrt(np.mean(e[..., 2] ** 2))
-    assert rx < 1e-4 and rth < 3e-4, (rx, rth)
-
-
-@pytest.mark.parametrize("values, effects, tol_x, tol_th", [
-    ({"cart_viscous": 1.5}, ["cart_viscous"], 1e-5, 3e-5),
-    ({"cart_viscous": 1.5, "pivot_damping": 0.005}, ["cart_viscous", "pivot_damping"], 1e-5, 3e-5),
-    ({"cart_coulomb": 0.25}, ["cart_coulomb"], 5e-5, 1e-4),
-    ({"cart_coulomb": 1.0}, ["cart_coulomb"], 1e-4, 2.5e-4),
-])
-def test_mjcf_friction_tracks_the_analytic_model(values, effects, tol_x, tol_th):
-    """Viscous and dry friction, same inputs over 24 windows of 0.5 s: MuJoCo (2 ms) near
-    the analytic model (RK4). Half the damping on the joint (implicit) and half on its
-    passive tendon (explicit) measured 0.004 mm / 0.011 mrad at 1.5 N s/m (all implicit:
-    0.067 / 0.134); the two-piece midpoint dry friction 0.034 / 0.068 at 0.25 N and
-    0.079 / 0.165 at 1 N (MuJoCo's default regularisation: several times more)."""
-    x0, u, prior = _inputs(seed=1, batch=24)
+def test_mjcf_tracks_the_analytic_model(values, effects, batch, tol_x, tol_th):
+    """Same inputs, 0.5 s windows: MuJoCo (2 ms Euler, leapfrog reading) near the analytic
+    model (RK4). Timing: within 0.1 mm / 0.3 mrad RMS (the first-order reading was
+    0.3-1.4 mm / 1.6-7 mrad). Friction: half the damping on the joint (implicit) and half
+    on its passive tendon (explicit) measured 0.004 mm / 0.011 mrad at 1.5 N s/m (all
+    implicit: 0.067 / 0.134); the two-piece midpoint dry friction 0.034 / 0.068 at 0.25 N
+    and 0.079 / 0.165 at 1 N (MuJoCo's default regularisation: several times more)."""
+    x0, u, prior = _inputs(seed=1, batch=batch)
     p = RIGID.replace(values)
     kw = dict(x0=x0, controls=u, control_period=PERIOD, u_prior=prior, effects=effects)
     mj = rollout_batch(p, track_half_length=5, leapfrog=True, **kw)

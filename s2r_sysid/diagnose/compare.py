@@ -33,7 +33,7 @@ import numpy as np
 from s2r_sysid.diagnose.models import identified_model, ModelSpec, standard_models
 from s2r_sysid.errors import S2RError
 from s2r_sysid.jsonio import finite
-from s2r_sysid.identify.score import INIT_SPAN_S, WindowErrors, init_intervals, window_errors  # noqa: F401
+from s2r_sysid.identify.score import WindowErrors, init_intervals, window_errors
 from s2r_sysid.identify.windows import WindowSet, frame_statistics, make_windows
 from s2r_sysid.logio.episode import Episode
 

@@ -112,6 +112,8 @@ class Diagnosis:
             "heldout_logs": list(self.heldout_logs),
             "seconds": self.seconds,
             "final_params": self.selection.final.mean_values(),
+            "alternatives": {e: {f: {"heldout_error": err, "p_value": p} for f, (err, p) in alts.items()}
+                             for e, alts in sel.alternatives.items()},
         }
 
 
@@ -227,8 +229,11 @@ def summary_text(d: Diagnosis) -> str:
              f"horizon {sel.horizon:g} s, {d.seconds:.0f} s",
              f"held-out NRMSE: baseline {d.baseline_error:.4f} -> final {d.final_error:.4f} "
              f"({100 * (1 - d.final_error / d.baseline_error) if d.baseline_error > 0 else 0:.1f}% smaller)",
-             f"selected effects: {', '.join(d.selected) or 'none'}",
-             "where the gap lies (base model):"]
+             f"selected effects: {', '.join(d.selected) or 'none'}"]
+    for e, alts in d.selection.alternatives.items():
+        alt = ", ".join(f"{f} (held-out {err:.4f}, p={p:.2g})" for f, (err, p) in alts.items())
+        lines.append(f"  {e} is not distinguishable from {alt} on these data: either fits as well")
+    lines.append("where the gap lies (base model):")
     lines += [f"  - {f.text}" for f in d.where.findings[:6]]
     lines.append(f"{'effect':15s} {'selected':>8s} {'without':>9s} {'with':>9s} {'gain':>7s} {'p':>8s}  params")
     for r in d.ranking:

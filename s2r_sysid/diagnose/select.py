@@ -14,6 +14,11 @@
    the friction comes out at a fifth of its value. A pair counts when it is significant
    at ``alpha`` divided by the number of pairs tried (Bonferroni), so the look-ahead adds
    no false positives on a clean rig; then the backward check runs as after step 3.
+5. Alternatives: for each selected effect, every unselected effect that came within
+   ``min_improvement`` of it when it was chosen is swapped in and refitted; if the paired
+   test cannot tell the two models apart (two-sided ``p >= alpha``), the data do not say
+   which of the two the rig has, and ``Selection.alternatives`` says so (at 300 ms frames
+   a 90 ms dead time and a 90 ms motor lag look alike).
 
 Held-out data: the ``heldout`` episodes if given, else k-fold by episode (long episodes
 are cut into pieces first); each fold's model is fitted without that fold, and every
@@ -130,6 +135,9 @@ class Selection:
     criterion: SelectionCriterion
     horizon: float
     heldout_given: bool
+    #: selected effect -> unselected effects the held-out data cannot tell from it, each
+    #: with (held-out error of the swapped model, two-sided paired p)
+    alternatives: dict = field(default_factory=dict)
 
     @property
     def selected(self) -> tuple[str, ...]:
@@ -431,10 +439,41 @@ def forward_selection(episodes: Sequence[Episode], *, heldout: Sequence[Episode]
                     break
                 if not removed:
                     break
+        alternatives = _alternatives(selected, current, steps, evaluations, cat, fold_list, scale, crit,
+                                     evaluate_many)
     finally:
         if pool is not None:
             pool.shutdown()
-    return Selection(base_eval, current, tuple(steps), evaluations, scale, fold_list, crit, horizon, bool(heldout))
+    return Selection(base_eval, current, tuple(steps), evaluations, scale, fold_list, crit, horizon, bool(heldout),
+                     alternatives)
+
+
+def _alternatives(selected, current, steps, evaluations, cat, fold_list, scale, crit, evaluate_many) -> dict:
+    """Step 5 of the module doc: unselected effects the held-out data cannot tell from a
+    selected one."""
+    out: dict = {}
+    for e in selected:
+        step = next((st for st in reversed(steps) if st.action == "add" and st.chosen == e), None)
+        if step is None:
+            continue
+        err_e = step.candidates[e][0]
+        close = [f for f, v in step.candidates.items()
+                 if f != e and f not in selected and "+" not in f
+                 and v[0] - err_e <= crit.min_improvement * step.error_before]
+        for f in close:
+            swapped = tuple(n for n in cat.names if n in selected and n != e or n == f)
+            if swapped not in evaluations:
+                off = {q.name: q.off_value for q in cat.effect(e).parameters}
+                nominal = cat.nominal()
+                starts = [{**current.values[k], **off, **{q.name: nominal[q.name] for q in cat.effect(f).parameters}}
+                          for k in range(len(fold_list))]
+                evaluate_many([(swapped, starts, True)])
+            ev = evaluations[swapped]
+            diff = ev.window_nrmse(scale) - current.window_nrmse(scale)
+            p = min(1.0, 2.0 * min(_paired_p(diff), _paired_p(-diff)))
+            if p >= crit.alpha:
+                out.setdefault(e, {})[f] = (float(ev.error), float(p))
+    return out
 
 
 def window_mean_nrmse(sq: np.ndarray, count: np.ndarray, scale: np.ndarray) -> float:

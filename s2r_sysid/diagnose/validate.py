@@ -15,12 +15,15 @@ slow, noisy rigs like the reference study's:
 3. the result is scored: did the selection name exactly the injected effect (singles),
    both effects (pairs), nothing (clean), the latency (slow)? How well were the injected
    parameters recovered, and how much of the error the true model removes did the
-   diagnosis remove? Calibration: over every injected parameter that was selected, and
-   every fold's fit, ``|error| / std`` (the fit's reported std).
+   diagnosis remove? The selected model is then fitted to the whole log, as ``fit``
+   would: calibration is ``|error| / std`` (the fit's reported std) of every injected
+   parameter that was selected, and the fit's MuJoCo check (the identified MJCF against
+   the analytic model, issue 8) is recorded.
 
 Goals (issues 5 and 8): at least 95% correct attribution for single effects, both effects
 found in pairs, no false positive on clean rigs, the latency named in at least 90% of slow
-trials; at least 90% of ``|error| / std`` within 2 and none above 5.
+trials; at least 90% of ``|error| / std`` within 2 and none above 5; the MuJoCo check
+within 1.25x of the analytic RMSE in x and theta.
 """
 
 from __future__ import annotations
@@ -72,8 +75,12 @@ class Trial:
     final_error: float
     true_error: float
     seconds: float
-    #: |error| / std of every injected parameter that was selected, per fold fit
+    #: |error| / std of every injected parameter that was selected (whole-log fit)
     z: dict = field(default_factory=dict)
+    #: MuJoCo check of the whole-log fit: MJCF RMSE / analytic RMSE, {"x", "theta"}
+    mujoco_ratio: dict | None = None
+    #: selected effect -> effects the held-out data could not tell from it (diagnose)
+    alternatives: dict = field(default_factory=dict)
 
     @property
     def shrink(self) -> float:
@@ -89,7 +96,8 @@ class Trial:
                 "heldout_error": {"baseline": self.baseline_error, "final": self.final_error,
                                   "true_model": self.true_error},
                 "shrink": self.shrink, "possible_shrink": self.possible_shrink, "seconds": self.seconds,
-                "z": self.z}
+                "z": self.z, "mujoco_ratio": self.mujoco_ratio,
+                "alternatives": {k: list(v) for k, v in self.alternatives.items()}}
 
 
 @dataclass(frozen=True)
@@ -115,14 +123,33 @@ class ValidateResult:
     def slow_accuracy(self) -> float | None:
         return self._rate("slow")
 
+    @property
+    def slow_named_or_ambiguous(self) -> float | None:
+        """Slow trials where the latency was selected or reported as indistinguishable
+        from a selected effect (``diagnose``'s alternatives)."""
+        ts = [t for t in self.trials if t.kind == "slow"]
+        if not ts:
+            return None
+        return float(np.mean([t.correct or any("latency" in v for v in t.alternatives.values()) for t in ts]))
+
     def calibration(self) -> dict | None:
         """Over every injected, selected parameter and fold: the share of |error|/std <= 2,
         the largest |error|/std, and how many there were."""
-        z = [v for t in self.trials for vs in t.z.values() for v in vs if v is not None]
+        z = [v for t in self.trials for v in t.z.values() if v is not None]
         if not z:
             return None
         z = np.asarray(z, float)
         return {"within_2": float(np.mean(z <= 2.0)), "max": float(np.max(z)), "count": int(z.size)}
+
+    def mujoco_fidelity(self, *, limit: float = 1.25) -> dict | None:
+        """Trials whose MuJoCo check is within ``limit`` of the analytic RMSE in both
+        channels, and the worst ratios."""
+        rs = [t.mujoco_ratio for t in self.trials if t.mujoco_ratio]
+        if not rs:
+            return None
+        ok = [r["x"] <= limit and r["theta"] <= limit for r in rs]
+        return {"within": float(np.mean(ok)), "count": len(rs), "limit": limit,
+                "worst_x": float(max(r["x"] for r in rs)), "worst_theta": float(max(r["theta"] for r in rs))}
 
     @property
     def false_positive_rate(self) -> float | None:
@@ -170,7 +197,12 @@ class ValidateResult:
         lines.append(f"single effects correctly attributed: {pct(self.single_accuracy)} (goal >= 95%)")
         lines.append(f"pairs with both effects found: {pct(self.pair_accuracy)} (goal 100%)")
         lines.append(f"false positives on clean rigs: {pct(self.false_positive_rate)} (goal 0%)")
-        lines.append(f"slow rigs with the latency named: {pct(self.slow_accuracy)} (goal >= 90%)")
+        lines.append(f"slow rigs with the latency named: {pct(self.slow_accuracy)} (goal >= 90%); named or "
+                     f"reported as indistinguishable from a selected effect: {pct(self.slow_named_or_ambiguous)}")
+        fid = self.mujoco_fidelity()
+        if fid is not None:
+            lines.append(f"MuJoCo check within {fid['limit']:g}x of the analytic model: {pct(fid['within'])} of "
+                         f"{fid['count']} trials (worst x {fid['worst_x']:.2f}x, theta {fid['worst_theta']:.2f}x)")
         cal = self.calibration()
         if cal is not None:
             lines.append(f"calibration: |error|/std <= 2 for {pct(cal['within_2'])} of {cal['count']} injected "
@@ -192,7 +224,9 @@ class ValidateResult:
                 "confusion": {"injected": rows, "selected": cols, "counts": m.tolist()},
                 "single_accuracy": self.single_accuracy, "pair_accuracy": self.pair_accuracy,
                 "false_positive_rate": self.false_positive_rate, "slow_accuracy": self.slow_accuracy,
-                "calibration": self.calibration(), "seconds": self.seconds}
+                "slow_named_or_ambiguous": self.slow_named_or_ambiguous,
+                "calibration": self.calibration(), "mujoco_fidelity": self.mujoco_fidelity(),
+                "seconds": self.seconds}
 
 
 def _label(t: Trial) -> str:
@@ -231,6 +265,8 @@ def run_trial(kind, injected, values, *, seed: int, duration: float, experiment:
               cat: Catalogue, progress=None, metadata_error: float = 0.0) -> Trial:
     from s2r_sysid.diagnose.diagnose import diagnose_episodes
     from s2r_sysid.diagnose.select import score_fixed
+    from s2r_sysid.identify.fit import fit_episodes
+    from s2r_sysid.identify.mujoco_check import mujoco_check
     from s2r_sysid.logio.reader import read_log
     from s2r_sysid.rig.run import RigConfig, simulate
 
@@ -256,16 +292,22 @@ def run_trial(kind, injected, values, *, seed: int, duration: float, experiment:
         correct = not selected
     final = d.selection.final.mean_values()
     recovery, z = {}, {}
-    ev = d.selection.final
+    # the selected model fitted to the whole log, as `fit` would, and its MuJoCo check
+    out = fit_episodes(log.episodes, effects=list(selected), catalogue=cat, progress=None, seed=seed)
+    check = mujoco_check(out.problem.windows, out.values, out.result.effects, out.states, catalogue=cat,
+                         track_half_length=out.result.track_half_length)
+    an, mj = check["rmse_analytic_vs_data"], check["rmse_mujoco_vs_data"]
+    ratio = {c: mj[c] / an[c] if an[c] > 0 else float("nan") for c in ("x", "theta")}
     for name in injected:
         for p in cat.effect(name).parameters:
             t = truth[p.name]
             recovery[p.name] = (final[p.name] - t) / t if name in selected and abs(t) > 0 else None
             if name in selected:
-                z[p.name] = [abs(v[p.name] - t) / s[p.name] if s.get(p.name) else None
-                             for v, s in zip(ev.values, ev.stds)]
+                est = out.result.param(p.name)
+                z[p.name] = abs(est.value - t) / est.std if est.std else None
     return Trial(kind, tuple(injected), {k: float(v) for k, v in values.items()}, tuple(selected), bool(correct),
-                 recovery, d.baseline_error, d.final_error, true_err, time.perf_counter() - t0, z)
+                 recovery, d.baseline_error, d.final_error, true_err, time.perf_counter() - t0, z, ratio,
+                 {e: tuple(v) for e, v in d.selection.alternatives.items()})
 
 
 def run_validate(config: ValidateConfig, *, progress=sys.stderr, stdout=None) -> ValidateResult:

@@ -18,7 +18,6 @@ scale the data cannot see, each pulled only as far as its uncertainty allows.
 
 from __future__ import annotations
 
-import json
 import math
 import re
 from collections.abc import Iterable, Mapping, Sequence
@@ -27,6 +26,7 @@ from typing import NamedTuple
 
 from s2r_sysid.effects.base import Catalogue
 from s2r_sysid.errors import S2RError
+from s2r_sysid.jsonio import read_json
 from s2r_sysid.logio.episode import Episode
 
 #: Rig metadata keys (s2r-log/1) that are measurements of canonical parameters.
@@ -86,12 +86,7 @@ def parse_priors(items: Iterable[str], *, catalogue: Catalogue, what: str = "--p
 def read_rig_metadata(path) -> dict[str, object]:
     """A ``--rig-metadata`` file: a JSON object of ``rig`` keys (or ``{"rig": {...}}``)."""
     p = Path(path)
-    if not p.is_file():
-        raise S2RError(f"{p}: rig metadata file not found")
-    try:
-        doc = json.loads(p.read_text())
-    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-        raise S2RError(f"{p}: not JSON ({getattr(exc, 'msg', exc)})") from None
+    doc = read_json(p, what="rig metadata")
     if isinstance(doc, dict) and isinstance(doc.get("rig"), dict):
         doc = doc["rig"]
     if not isinstance(doc, dict):

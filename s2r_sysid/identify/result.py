@@ -29,7 +29,7 @@ from pathlib import Path
 from s2r_sysid.effects.base import Catalogue
 from s2r_sysid.errors import S2RError
 from s2r_sysid.identify.priors import Prior
-from s2r_sysid.jsonio import finite
+from s2r_sysid.jsonio import finite, read_json
 from s2r_sysid.params import ParameterSet
 
 FORMAT = "s2r-fit/1"
@@ -165,12 +165,7 @@ def _read_prior(path, name: str, doc) -> Prior | None:
 def read_fit(path) -> FitResult:
     """Load an ``identified.json`` (s2r-fit/1), with one-line errors naming the field."""
     p = Path(path)
-    if not p.is_file():
-        raise S2RError(f"{p}: fit result file not found")
-    try:
-        doc = json.loads(p.read_text())
-    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-        raise S2RError(f"{p}: not JSON ({exc.msg if hasattr(exc, 'msg') else exc})") from None
+    doc = read_json(p, what="fit result")
     if not isinstance(doc, dict) or doc.get("format") != FORMAT:
         got = doc.get("format") if isinstance(doc, dict) else type(doc).__name__
         raise S2RError(f"{p}: field 'format' is {got!r}, expected {FORMAT!r}")
