@@ -117,9 +117,10 @@ def test_slow_spiky_rig_diagnosis_names_the_latency(tmp_path_factory):
     5% spikes, 0.02 rad angle noise, episodes of a few seconds, metadata 3% off, a 75 ms
     dead time with dry friction and gyro drift. Two minutes of logs. With the held-out
     error pooled over all nodes, a 5-interval initial-state span and no pair look-ahead,
-    diagnose chose deadband and gyro_bias and missed the latency."""
+    diagnose chose deadband and gyro_bias and missed the latency; without the training-fit
+    tie-break it often named a motor lag of the same size instead."""
     path = tmp_path_factory.mktemp("slow") / "slow.mcap"
-    res = simulate(RigConfig(out=path, preset="slow", experiment="mixed", duration=120.0, seed=3,
+    res = simulate(RigConfig(out=path, preset="slow", experiment="swing", duration=120.0, seed=3,
                              metadata_error=0.03))
     d = diagnose_episodes(read_log(path).episodes, progress=None)
     assert set(res.active_effects) == {"latency", "cart_coulomb", "gyro_bias"}

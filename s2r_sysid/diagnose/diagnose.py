@@ -123,7 +123,7 @@ def _ranking(sel, cat: Catalogue) -> tuple[EffectRank, ...]:
     final = set(sel.selected)
     added: dict[str, tuple[int, str]] = {}  # effect -> (step, candidate key: the effect or "a+b")
     for k, st in enumerate(sel.steps):
-        if st.action == "add" and st.significant and st.chosen in final:
+        if st.action in ("add", "swap") and st.significant and st.chosen in final:
             added[st.chosen] = (k, st.chosen)
         elif st.action == "add_pair" and st.significant:
             for c in st.chosen.split("+"):
@@ -232,7 +232,7 @@ def summary_text(d: Diagnosis) -> str:
              f"selected effects: {', '.join(d.selected) or 'none'}"]
     for e, alts in d.selection.alternatives.items():
         alt = ", ".join(f"{f} (held-out {err:.4f}, p={p:.2g})" for f, (err, p) in alts.items())
-        lines.append(f"  {e} is not distinguishable from {alt} on these data: either fits as well")
+        lines.append(f"  {e} is not distinguishable from {alt} on held-out data; the training fit prefers {e}")
     lines.append("where the gap lies (base model):")
     lines += [f"  - {f.text}" for f in d.where.findings[:6]]
     lines.append(f"{'effect':15s} {'selected':>8s} {'without':>9s} {'with':>9s} {'gain':>7s} {'p':>8s}  params")

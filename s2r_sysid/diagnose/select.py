@@ -16,9 +16,14 @@
    no false positives on a clean rig; then the backward check runs as after step 3.
 5. Alternatives: for each selected effect, every unselected effect that came within
    ``min_improvement`` of it when it was chosen is swapped in and refitted; if the paired
-   test cannot tell the two models apart (two-sided ``p >= alpha``), the data do not say
-   which of the two the rig has, and ``Selection.alternatives`` says so (at 300 ms frames
-   a 90 ms dead time and a 90 ms motor lag look alike).
+   test cannot tell the two models apart (two-sided ``p >= alpha``), the held-out data do
+   not say which of the two the rig has, and ``Selection.alternatives`` says so (at 300 ms
+   frames a 90 ms dead time and a 90 ms motor lag look alike open loop). The training fit
+   then decides: the model with the lower robust (soft-L1) training objective, both
+   measured with the finer of their two residual scales (the same number of parameters,
+   so this is the likelihood comparison of AIC), is kept. The multiple-shooting fit sees every frame
+   of the training logs with per-window states, so it separates the two where a few
+   seconds of open-loop prediction from three noisy frames cannot.
 
 Held-out data: the ``heldout`` episodes if given, else k-fold by episode (long episodes
 are cut into pieces first); each fold's model is fitted without that fold, and every
@@ -49,6 +54,7 @@ from scipy.stats import wilcoxon
 
 from s2r_sysid.effects import Catalogue, default_catalogue
 from s2r_sysid.errors import S2RError
+from s2r_sysid.identify.problem import soft_l1
 from s2r_sysid.identify.score import window_errors
 from s2r_sysid.identify.windows import WindowSet, frame_statistics, make_windows
 from s2r_sysid.logio.episode import Episode
@@ -87,6 +93,21 @@ class Evaluation:
     error: float  # held-out NRMSE: the mean over windows of window_nrmse
     seconds: float = 0.0
     errors: tuple = field(default=(), repr=False, compare=False)  # per-fold WindowErrors
+    #: per fold: the fit's training residuals, SI units ((N, M+1, 2); None when not fitted)
+    train_residuals: tuple = field(default=(), repr=False, compare=False)
+    #: per fold: the fit's own residual scale (x m, theta rad), None when not fitted
+    sigma: tuple = ()
+
+    def train_objective(self, sigma: Sequence) -> float:
+        """Mean soft-L1 training objective per residual, summed over folds, with the
+        residual scale ``sigma[fold]`` (x m, theta rad); inf when a fold was not fitted."""
+        total = 0.0
+        for r, s in zip(self.train_residuals, sigma):
+            if r is None or s is None:
+                return float("inf")
+            z = r / np.asarray(s, float)
+            total += float(np.sum(soft_l1(z, 3.0))) / max(1, z.size)
+        return total if np.isfinite(total) and self.train_residuals else float("inf")
 
     def window_nrmse(self, scale: np.ndarray) -> np.ndarray:
         """(W,) per-window NRMSE averaged over the two channels."""
@@ -113,7 +134,9 @@ class Evaluation:
 class Step:
     """One round of the selection: an addition (``action="add"``: every candidate tried,
     the best kept if significant), a pair look-ahead (``"add_pair"``: candidates and
-    ``chosen`` are ``"a+b"``) or a removal (``"remove"``: ``chosen`` no longer earns
+    ``chosen`` are ``"a+b"``), a swap (``"swap"``: ``chosen`` replaced an effect the
+    held-out data could not tell from it, ``current`` is the model without that effect)
+    or a removal (``"remove"``: ``chosen`` no longer earns
     its place once a later effect was added; ``candidates`` holds its test)."""
 
     current: tuple[str, ...]
@@ -221,6 +244,18 @@ class _Task:
     catalogue: Catalogue | None = None
 
 
+def _train_residuals(outcome) -> tuple[np.ndarray, tuple[float, float]]:
+    """The fit's training residuals in SI units (model - measured, x m and theta rad;
+    (N, M+1, 2), 0 where masked) and its own residual scale (x m, theta rad)."""
+    from s2r_sysid.identify import scipy_fit
+
+    pr = outcome.problem
+    with np.errstate(all="ignore"):
+        r = scipy_fit.residuals(pr, outcome.xi, pr.zeta_of(outcome.states, outcome.values))
+    raw = r.reshape(pr.windows.n, -1, 2) * pr.sigma
+    return raw, (float(pr.sigma[0]), float(pr.sigma[1]))
+
+
 def _run_task(task: _Task):
     """Fit on a fold's training episodes (or take ``start`` as is) and score on its test."""
     import time
@@ -235,13 +270,15 @@ def _run_task(task: _Task):
                                start=task.start, max_windows=task.max_windows, seed=task.seed, max_iter=60)
         values = outcome.values
         stds = {p.name: p.std for p in outcome.result.params if not p.fixed}
+        train_res, own_sigma = _train_residuals(outcome)
     else:
         values, stds = dict(task.start), {}
+        train_res, own_sigma = None, None
     err = window_errors(task.test, values, cat.active(task.effects))
     e = err.error
     sq = np.nansum(e**2, axis=1)
     count = np.sum(np.isfinite(e), axis=1)
-    return task.fold, values, stds, sq, count, time.perf_counter() - t0, err
+    return task.fold, values, stds, sq, count, time.perf_counter() - t0, err, train_res, own_sigma
 
 
 def _pool(workers: int):
@@ -334,7 +371,8 @@ def forward_selection(episodes: Sequence[Episode], *, heldout: Sequence[Episode]
             cnt = np.concatenate([r[4] for r in rs])
             err = window_mean_nrmse(sq, cnt, scale)
             ev = Evaluation(tuple(effects), tuple(r[1] for r in rs), tuple(r[2] for r in rs), sq, cnt, err,
-                            float(sum(r[5] for r in rs)), tuple(r[6] for r in rs))
+                            float(sum(r[5] for r in rs)), tuple(r[6] for r in rs), tuple(r[7] for r in rs),
+                            tuple(r[8] for r in rs))
             evaluations[tuple(effects)] = ev
             out.append(ev)
         return out
@@ -439,8 +477,8 @@ def forward_selection(episodes: Sequence[Episode], *, heldout: Sequence[Episode]
                     break
                 if not removed:
                     break
-        alternatives = _alternatives(selected, current, steps, evaluations, cat, fold_list, scale, crit,
-                                     evaluate_many)
+        selected, current, alternatives = _alternatives(selected, current, steps, evaluations, cat, fold_list,
+                                                        scale, crit, evaluate_many, say)
     finally:
         if pool is not None:
             pool.shutdown()
@@ -448,11 +486,14 @@ def forward_selection(episodes: Sequence[Episode], *, heldout: Sequence[Episode]
                      alternatives)
 
 
-def _alternatives(selected, current, steps, evaluations, cat, fold_list, scale, crit, evaluate_many) -> dict:
+def _alternatives(selected, current, steps, evaluations, cat, fold_list, scale, crit, evaluate_many, say):
     """Step 5 of the module doc: unselected effects the held-out data cannot tell from a
-    selected one."""
+    selected one; the training objective keeps the better of two such models. Returns
+    ``(selected, current, alternatives)``."""
     out: dict = {}
-    for e in selected:
+    for e in tuple(selected):
+        if e not in selected:
+            continue
         step = next((st for st in reversed(steps) if st.action == "add" and st.chosen == e), None)
         if step is None:
             continue
@@ -471,9 +512,24 @@ def _alternatives(selected, current, steps, evaluations, cat, fold_list, scale, 
             ev = evaluations[swapped]
             diff = ev.window_nrmse(scale) - current.window_nrmse(scale)
             p = min(1.0, 2.0 * min(_paired_p(diff), _paired_p(-diff)))
-            if p >= crit.alpha:
-                out.setdefault(e, {})[f] = (float(ev.error), float(p))
-    return out
+            if p < crit.alpha:
+                continue
+            # both at the finer of their two residual scales, fold by fold
+            common = [None if a is None or b is None else np.minimum(a, b) for a, b in zip(current.sigma, ev.sigma)]
+            j_cur, j_alt = current.train_objective(common), ev.train_objective(common)
+            if j_alt < j_cur:
+                say(f"diagnose: {e} and {f} are indistinguishable on held-out data (p={p:.2g}); the training "
+                    f"fit prefers {f} (objective {j_alt:.4g} against {j_cur:.4g}): {f} replaces {e}")
+                out.pop(e, None)
+                out[f] = {e: (float(current.error), float(p))}
+                without = tuple(n for n in selected if n != e)
+                before = evaluations[without].error if without in evaluations else float("nan")
+                imp = (before - ev.error) / before if np.isfinite(before) and before > 0 else float("nan")
+                steps.append(Step(without, before, {f: (float(ev.error), float(imp), float(p))}, f, True, "swap"))
+                selected, current = swapped, ev
+                break
+            out.setdefault(e, {})[f] = (float(ev.error), float(p))
+    return selected, current, out
 
 
 def window_mean_nrmse(sq: np.ndarray, count: np.ndarray, scale: np.ndarray) -> float:

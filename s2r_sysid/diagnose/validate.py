@@ -8,8 +8,10 @@ slow, noisy rigs like the reference study's:
    drawn uniformly from its realistic range (``Effect.typical``). The metadata written
    into every log are off by ``metadata_error`` (3% by default), as a builder's scale and
    ruler would be. A ``slow`` trial uses the ``slow`` preset instead (300 +- 100 ms
-   frames, ultrasonic spikes, 0.02 rad angle noise, short episodes) with a dead time of
-   50-100 ms, dry friction and gyro drift;
+   frames, ultrasonic spikes, 0.02 rad angle noise) under its swing experiment (episodes
+   of a few seconds that end at the track) with a dead time of 50-100 ms, dry friction
+   and gyro drift. A trial whose diagnosis fails (e.g. too little held-out data) counts
+   as wrong, with the reason, and the run goes on;
 2. ``diagnose`` runs blind: the base model has no effect, and nothing says what was
    injected;
 3. the result is scored: did the selection name exactly the injected effect (singles),
@@ -42,6 +44,9 @@ from s2r_sysid.errors import S2RError
 
 PRESET = "bench"
 SLOW_PRESET = "slow"
+#: A rig that cannot balance at 300 ms frames is identified from swing-up runs: episodes
+#: of a few seconds that end at the track.
+SLOW_EXPERIMENT = "swing"
 #: The slow rig's injected effects and their ranges (the reference study's conditions).
 SLOW_EFFECTS = {"latency": (0.05, 0.10), "cart_coulomb": (0.2, 0.5), "gyro_bias": (0.01, 0.04)}
 
@@ -81,6 +86,8 @@ class Trial:
     mujoco_ratio: dict | None = None
     #: selected effect -> effects the held-out data could not tell from it (diagnose)
     alternatives: dict = field(default_factory=dict)
+    #: why the diagnosis failed (the trial then counts as wrong), else ""
+    error: str = ""
 
     @property
     def shrink(self) -> float:
@@ -97,7 +104,7 @@ class Trial:
                                   "true_model": self.true_error},
                 "shrink": self.shrink, "possible_shrink": self.possible_shrink, "seconds": self.seconds,
                 "z": self.z, "mujoco_ratio": self.mujoco_ratio,
-                "alternatives": {k: list(v) for k, v in self.alternatives.items()}}
+                "alternatives": {k: list(v) for k, v in self.alternatives.items()}, "error": self.error}
 
 
 @dataclass(frozen=True)
@@ -211,7 +218,7 @@ class ValidateResult:
         if recs:
             lines.append(f"parameter recovery: median |error| {100 * np.median(recs):.1f}%, "
                          f"max {100 * np.max(recs):.1f}% over {len(recs)} injected parameters")
-        sh = [(t.shrink, t.possible_shrink) for t in self.trials if t.kind != "clean"]
+        sh = [(t.shrink, t.possible_shrink) for t in self.trials if t.kind != "clean" and not t.error]
         if sh:
             a, b = np.mean(sh, axis=0)
             lines.append(f"shrink achieved {100 * a:.1f}% vs possible with the true model {100 * b:.1f}% (mean)")
@@ -274,7 +281,8 @@ def run_trial(kind, injected, values, *, seed: int, duration: float, experiment:
     with tempfile.TemporaryDirectory() as tmp:
         path = Path(tmp) / "trial.mcap"
         effects = ",".join(injected) if injected else "none"
-        rig = simulate(RigConfig(out=path, preset=SLOW_PRESET if kind == "slow" else PRESET, experiment=experiment,
+        rig = simulate(RigConfig(out=path, preset=SLOW_PRESET if kind == "slow" else PRESET,
+                                 experiment=SLOW_EXPERIMENT if kind == "slow" else experiment,
                                  duration=duration, seed=seed, overrides=values, effects=effects,
                                  metadata_error=metadata_error))
         log = read_log(path)
@@ -338,13 +346,19 @@ def run_validate(config: ValidateConfig, *, progress=sys.stderr, stdout=None) ->
                            f"{', '.join(f'{k}={v:.3g}' for k, v in values.items())}\n")
             progress.flush()
         duration = config.slow_duration if kind == "slow" else config.duration
-        trials.append(run_trial(kind, injected, values, seed=config.seed * 1000 + i, duration=duration,
-                                experiment=config.experiment, workers=config.workers, cat=cat,
-                                metadata_error=config.metadata_error))
+        t_trial = time.perf_counter()
+        try:
+            trials.append(run_trial(kind, injected, values, seed=config.seed * 1000 + i, duration=duration,
+                                    experiment=config.experiment, workers=config.workers, cat=cat,
+                                    metadata_error=config.metadata_error))
+        except S2RError as exc:  # a diagnosis that cannot answer is a wrong answer, not the end
+            trials.append(Trial(kind, tuple(injected), {k: float(v) for k, v in values.items()}, (), False, {},
+                                float("nan"), float("nan"), float("nan"), time.perf_counter() - t_trial,
+                                error=str(exc)))
         if progress is not None:
             t = trials[-1]
-            progress.write(f"validate:   selected {', '.join(t.selected) or 'none'} -> "
-                           f"{'correct' if t.correct else 'WRONG'} ({t.seconds:.0f} s)\n")
+            what = f"failed: {t.error}" if t.error else f"selected {', '.join(t.selected) or 'none'}"
+            progress.write(f"validate:   {what} -> {'correct' if t.correct else 'WRONG'} ({t.seconds:.0f} s)\n")
     result = ValidateResult(tuple(trials), effects, time.perf_counter() - t0, config)
     stdout.write(result.table() + "\n")
     if config.json:

@@ -178,7 +178,7 @@ SLOW = RigPreset(
         Quantise("range_neg", 0.001),
         Quantise("range_pos", 0.001),
     ),
-    swing_amplitude=(0.06, 0.12),
+    swing_amplitude=(0.12, 0.2),
     swing_switch_s=(0.6, 1.5),
     max_balance_s=5.0,
 )
