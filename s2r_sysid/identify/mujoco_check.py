@@ -5,7 +5,8 @@ The fit runs on the analytic realisation. This check writes the identified value
 ``mujoco.rollout`` from every checked window's fitted initial state under the logged
 commands (their mean over each physics step, latency history and motor state filled
 from the commands before the window), and scores it against the measurements and
-against the analytic prediction.
+against the analytic prediction. The end stops are moved ``END_STOP_MARGIN`` out: the
+analytic model has none, and the check measures the dynamics, not an impact.
 
 The rollout reads MuJoCo's semi-implicit Euler as leapfrog (``rollout_batch(...,
 leapfrog=True)``; the MJCF's actuator timing is written for it, see
@@ -58,7 +59,7 @@ def mujoco_check(windows: WindowSet, values: Mapping[str, float], effects: Seque
     # the motor filter starts where MuJoCo's own actuator would be after the prior commands
     # (no force0); leapfrog: the fitted states are continuous-time (see rollout_batch)
     res = rollout_batch(params, x0=x0, controls=controls, control_period=dt, effects=list(effects), catalogue=cat,
-                        u_prior=prior, nthread=nthread, track_half_length=track_half_length,
+                        u_prior=prior, nthread=nthread, track_half_length=_wide(track_half_length),
                         sensordata=False, leapfrog=True)
     grid = res.t
     # MuJoCo's true states at the measurement times, through the analytic measurement
@@ -75,3 +76,15 @@ def mujoco_check(windows: WindowSet, values: Mapping[str, float], effects: Seque
     return {"windows": int(w.n), "timestep_s": dt,
             "rmse_mujoco_vs_data": rmse(mj, w.y), "rmse_analytic_vs_data": rmse(an, w.y),
             "rmse_mujoco_vs_analytic": rmse(mj, an)}
+
+
+#: The end stops are moved this far out for the check (m).
+END_STOP_MARGIN = 1.0
+
+
+def _wide(track_half_length: float | None) -> float | None:
+    """The track for the check: the analytic model has no end stops, and the data never
+    touch them (a limit switch ends each episode first), but an open-loop prediction
+    near a track end may cross the limit; in the MJCF it would then hit the stop and
+    the check would measure an impact instead of the dynamics (seen: theta 80x)."""
+    return None if track_half_length is None else float(track_half_length) + END_STOP_MARGIN
