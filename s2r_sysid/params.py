@@ -156,7 +156,7 @@ def _set_damping(joint, value):
 
 #: Fixed tendons carrying the explicit half of each joint's viscous damping (see
 #: ``_write_split_damping``): joint name -> tendon name.
-DAMPER_TENDONS = {"slider": "slider_passive", "hinge": "hinge_passive"}
+DAMPER_TENDONS: Mapping[str, str] = MappingProxyType({"slider": "slider_passive", "hinge": "hinge_passive"})
 
 
 def _write_split_damping(spec, joint_name: str, value: float) -> None:

@@ -34,8 +34,10 @@ import itertools
 import sys
 import tempfile
 import time
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
+from types import MappingProxyType
 
 import numpy as np
 
@@ -48,7 +50,8 @@ SLOW_PRESET = "slow"
 #: of a few seconds that end at the track.
 SLOW_EXPERIMENT = "swing"
 #: The slow rig's injected effects and their ranges (the reference study's conditions).
-SLOW_EFFECTS = {"latency": (0.05, 0.10), "cart_coulomb": (0.2, 0.5), "gyro_bias": (0.01, 0.04)}
+SLOW_EFFECTS: Mapping[str, tuple[float, float]] = MappingProxyType(
+    {"latency": (0.05, 0.10), "cart_coulomb": (0.2, 0.5), "gyro_bias": (0.01, 0.04)})
 
 
 @dataclass(frozen=True)

@@ -22,6 +22,7 @@ import math
 import re
 from collections.abc import Iterable, Mapping, Sequence
 from pathlib import Path
+from types import MappingProxyType
 from typing import NamedTuple
 
 from s2r_sysid.effects.base import Catalogue
@@ -30,10 +31,12 @@ from s2r_sysid.jsonio import read_json
 from s2r_sysid.logio.episode import Episode
 
 #: Rig metadata keys (s2r-log/1) that are measurements of canonical parameters.
-METADATA_KEYS = {"mass_cart_kg": "mass_cart", "mass_pole_kg": "mass_pole",
-                 "pole_length_m": "pole_length", "force_max_n": "force_max"}
+METADATA_KEYS: Mapping[str, str] = MappingProxyType({
+    "mass_cart_kg": "mass_cart", "mass_pole_kg": "mass_pole", "pole_length_m": "pole_length",
+    "force_max_n": "force_max"})
 #: Relative uncertainty of a hand-measured value: a kitchen scale, a ruler, a motor datasheet.
-DEFAULT_REL_STD = {"mass_cart": 0.05, "mass_pole": 0.05, "force_max": 0.05, "pole_length": 0.02}
+DEFAULT_REL_STD: Mapping[str, float] = MappingProxyType(
+    {"mass_cart": 0.05, "mass_pole": 0.05, "force_max": 0.05, "pole_length": 0.02})
 #: Two measurements of one value agree when they differ by at most this many standard
 #: deviations of their difference (each has the relative std above).
 AGREE_SIGMAS = 2.0
