@@ -118,3 +118,23 @@ def test_mujoco_check_matches_the_analytic_fit(dead_time_log, effects):
     m, a = c["rmse_mujoco_vs_data"], c["rmse_analytic_vs_data"]
     assert m["theta"] <= 1.25 * a["theta"], (m, a)
     assert m["x"] <= 1.25 * a["x"], (m, a)
+
+
+def test_mujoco_check_maps_commands_before_averaging(tmp_path):
+    """Deadband is a command-side effect: the check maps the logged commands before
+    averaging them over each physics step, as the analytic model does. Averaging first
+    and mapping the mean (what rollout_batch does with raw per-step means) measured
+    2.9x / 2.6x the analytic RMSE on a 0.22 deadband; mapped first, 1.21x / 1.01x."""
+    from s2r_sysid.identify.fit import fit_episodes, read_episodes
+    from s2r_sysid.identify.mujoco_check import mujoco_check
+    from s2r_sysid.rig.run import RigConfig, simulate
+
+    path = tmp_path / "deadband.mcap"
+    simulate(RigConfig(out=path, preset="bench", experiment="mixed", duration=20, seed=4, effects="deadband",
+                       overrides={"deadband": 0.22}))
+    out = fit_episodes(read_episodes([str(path)]), effects="deadband", progress=io.StringIO(), max_windows=60,
+                       analyse_fit=False)
+    c = mujoco_check(out.problem.windows, out.values, out.result.effects, out.states, max_windows=24,
+                     track_half_length=out.result.track_half_length)
+    m, a = c["rmse_mujoco_vs_data"], c["rmse_analytic_vs_data"]
+    assert m["x"] <= 1.25 * a["x"] and m["theta"] <= 1.25 * a["theta"], (m, a)

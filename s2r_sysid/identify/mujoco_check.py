@@ -47,8 +47,11 @@ def mujoco_check(windows: WindowSet, values: Mapping[str, float], effects: Seque
     n_prior = int(np.ceil((latency + WARMUP_S) / dt)) + 1
     controls = np.zeros((w.n, n_steps))
     prior = np.zeros((w.n, n_prior))
+    # command-side effects (deadband ...) map the logged commands first, as in the analytic
+    # model; the mean over a step of mapped commands is not the map of their mean
+    signals = w.signals(values, active)
     for k in range(w.n):
-        sig = w.episodes[w.episode[k]].commands
+        sig = signals[w.episode[k]]
         t0 = w.t[k, 0]
         # the mean command over each physics step: a command sent mid-step delivers the
         # same impulse as in the analytic model, whatever the phase of the step grid
@@ -56,9 +59,11 @@ def mujoco_check(windows: WindowSet, values: Mapping[str, float], effects: Seque
         controls[k] = sig.mean_delayed(a, a + dt)
         a = t0 - dt * np.arange(n_prior, 0, -1)
         prior[k] = sig.mean_delayed(a, a + dt)
+    mujoco_effects = [e.name for e in active if e.command is None]
     # the motor filter starts where MuJoCo's own actuator would be after the prior commands
     # (no force0); leapfrog: the fitted states are continuous-time (see rollout_batch)
-    res = rollout_batch(params, x0=x0, controls=controls, control_period=dt, effects=list(effects), catalogue=cat,
+    res = rollout_batch(params.with_effects(mujoco_effects), x0=x0, controls=controls, control_period=dt,
+                        effects=mujoco_effects, catalogue=cat,
                         u_prior=prior, nthread=nthread, track_half_length=_wide(track_half_length),
                         sensordata=False, leapfrog=True)
     grid = res.t
