@@ -15,7 +15,7 @@
    at ``alpha`` divided by the number of pairs tried (Bonferroni), so the look-ahead adds
    no false positives on a clean rig; then the backward check runs as after step 3.
 5. Alternatives: for each selected effect, every unselected effect that came within
-   ``min_improvement`` of it when it was chosen is swapped in and refitted; if the paired
+   twice ``min_improvement`` of it when it was chosen is swapped in and refitted; if the paired
    test cannot tell the two models apart (two-sided ``p >= alpha``), the held-out data do
    not say which of the two the rig has, and ``Selection.alternatives`` says so (at 300 ms
    frames a 90 ms dead time and a 90 ms motor lag look alike open loop). The training fit
@@ -500,7 +500,7 @@ def _alternatives(selected, current, steps, evaluations, cat, fold_list, scale, 
         err_e = step.candidates[e][0]
         close = [f for f, v in step.candidates.items()
                  if f != e and f not in selected and "+" not in f
-                 and v[0] - err_e <= crit.min_improvement * step.error_before]
+                 and v[0] - err_e <= 2.0 * crit.min_improvement * step.error_before]
         for f in close:
             swapped = tuple(n for n in cat.names if n in selected and n != e or n == f)
             if swapped not in evaluations:
