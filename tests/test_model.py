@@ -167,3 +167,24 @@ def test_cli_reports_bad_model_in_one_line(tmp_path, capsys, monkeypatch):
     err = capsys.readouterr().err.strip()
     assert rc == 2
     assert err.startswith("s2r-sysid: error:") and "malformed MJCF" in err and len(err.splitlines()) == 1
+
+
+def test_shipped_model_is_package_data():
+    """An installed (non-editable) wheel must carry the model: it lives in the package
+    (``s2r_sysid/data``, matched by pyproject's package-data) and ``models/cartpole.xml``
+    of a checkout is the same file."""
+    import fnmatch
+    from pathlib import Path
+
+    tomllib = pytest.importorskip("tomllib", reason="tomllib needs Python 3.11")
+    import s2r_sysid
+
+    pkg = Path(s2r_sysid.__file__).resolve().parent
+    path = mjm.default_model_path().resolve()
+    assert path.is_file() and pkg in path.parents
+    patterns = tomllib.loads((pkg.parent / "pyproject.toml").read_text())["tool"]["setuptools"]["package-data"]
+    rel = path.relative_to(pkg).as_posix()
+    assert any(fnmatch.fnmatch(rel, pat) for pat in patterns["s2r_sysid"]), rel
+    checkout = pkg.parent / "models" / "cartpole.xml"
+    if checkout.exists():
+        assert checkout.resolve() == path

@@ -110,11 +110,13 @@ def timing_from_actuator(delay: float, filter_tau: float, timestep: float) -> tu
 
 
 def default_model_path() -> Path:
-    """``models/cartpole.xml`` of this checkout (override with ``S2R_MODEL``)."""
+    """The shipped model, read from package data (``s2r_sysid/data/cartpole.xml``, so an
+    installed wheel has it; ``models/cartpole.xml`` in a checkout links to it); override
+    with ``S2R_MODEL``."""
     env = os.environ.get("S2R_MODEL")
     if env:
         return Path(env)
-    return Path(__file__).resolve().parents[2] / "models" / "cartpole.xml"
+    return Path(__file__).resolve().parents[1] / "data" / "cartpole.xml"
 
 
 def load_spec(path: str | os.PathLike | None = None) -> mujoco.MjSpec:
