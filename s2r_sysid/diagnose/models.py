@@ -33,7 +33,7 @@ from types import MappingProxyType
 
 from s2r_sysid.effects import Catalogue, Effect, default_catalogue
 from s2r_sysid.errors import S2RError
-from s2r_sysid.identify.fit import METADATA_KEYS, rig_known_values
+from s2r_sysid.identify.priors import METADATA_KEYS, combined_metadata_values
 from s2r_sysid.logio.episode import Episode
 from s2r_sysid.params import ParameterSet
 from s2r_sysid.sim.analytic import GRAVITY
@@ -96,7 +96,7 @@ def gymnasium_model(*, catalogue: Catalogue | None = None) -> ModelSpec:
 def rig_metadata_values(episodes: Sequence[Episode]) -> tuple[dict[str, float], dict[str, str]]:
     """``gymnasium_rig`` keys found in the episodes' rig metadata: canonical values and the
     log each came from. Two logs that disagree raise a one-line error."""
-    return rig_known_values(episodes)
+    return combined_metadata_values(episodes)
 
 
 def gymnasium_rig_model(episodes: Sequence[Episode], *, catalogue: Catalogue | None = None) -> ModelSpec:

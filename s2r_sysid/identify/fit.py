@@ -27,7 +27,7 @@ from s2r_sysid.errors import S2RError
 from s2r_sysid.identify import casadi_fit, mujoco_fit, scipy_fit
 from s2r_sysid.identify.identifiability import Identifiability, analyse, delta_std
 from s2r_sysid.identify.initial import SCALE_ANCHORS, regress
-from s2r_sysid.identify.priors import METADATA_KEYS, Prior, combined_metadata_values, metadata_priors
+from s2r_sysid.identify.priors import METADATA_KEYS, Prior, metadata_priors, read_rig_metadata
 from s2r_sysid.identify.problem import FitProblem, build_problem, noise_sigma
 from s2r_sysid.identify.result import FitResult, FitStatus, ParamEstimate, RatioEstimate, Rmse
 from s2r_sysid.identify.score import window_errors
@@ -35,7 +35,7 @@ from s2r_sysid.identify.windows import make_windows
 from s2r_sysid.logio.episode import Episode
 
 __all__ = ["METADATA_KEYS", "SOLVERS", "FitConfig", "FitOutcome", "fit_episodes", "run_fit", "format_table",
-           "read_episodes", "rig_known_values"]
+           "read_episodes"]
 
 SOLVERS = ("casadi", "scipy", "mujoco")
 
@@ -77,12 +77,6 @@ def check_identifiable_data(episodes: Sequence[Episode]) -> None:
     if span < 3e-3:
         raise S2RError(f"{where}: the cart never moves (x spans {span * 1000:.1f} mm): force, masses and "
                        "cart friction cannot be identified from a cart at rest")
-
-
-def rig_known_values(episodes: Sequence[Episode]) -> tuple[dict[str, float], dict[str, str]]:
-    """Canonical values measured by hand (rig metadata, combined over logs that agree
-    within their uncertainty), and where each came from."""
-    return combined_metadata_values(episodes)
 
 
 def track_half_length(episodes: Sequence[Episode]) -> float | None:
@@ -383,8 +377,6 @@ def run_fit(config: FitConfig, *, progress=sys.stderr, stdout=None) -> FitResult
     out_dir = Path(config.out) if config.out else default_run_dir("fit")
     episodes = read_episodes(config.logs)
     heldout = read_episodes(config.heldout) if config.heldout else []
-    from s2r_sysid.identify.priors import read_rig_metadata
-
     rig_meta = read_rig_metadata(config.rig_metadata) if config.rig_metadata else None
     priors = {n: Prior(m, sd, "--prior") for n, m, sd in config.priors}
     outcome = fit_episodes(episodes, effects=config.effects, fixed=dict(config.fix), solver=config.solver,
