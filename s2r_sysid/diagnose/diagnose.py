@@ -33,6 +33,7 @@ import numpy as np
 
 from s2r_sysid.effects import Catalogue, default_catalogue
 from s2r_sysid.errors import S2RError
+from s2r_sysid.identify.options import FitOptions
 from s2r_sysid.identify.score import WindowErrors
 from s2r_sysid.identify.windows import WindowSet
 from s2r_sysid.logio.episode import Episode
@@ -169,11 +170,12 @@ def diagnose_episodes(episodes: Sequence[Episode], *, heldout: Sequence[Episode]
                       catalogue: Catalogue | None = None, candidates: Sequence[str] | None = None,
                       horizon: float = 0.5, folds: int = 2, min_improvement: float = 0.05, alpha: float = 0.01,
                       solver: str = "casadi", workers: int = 2, max_windows: int | None = 160, seed: int = 0,
-                      progress=sys.stderr) -> Diagnosis:
+                      progress=sys.stderr, fit_options: FitOptions | None = None) -> Diagnosis:
     """Forward selection (``diagnose.select``) plus the where-breakdowns of the base and
-    the final model on the held-out windows."""
+    the final model on the held-out windows. ``fit_options``: the options of every fit
+    (replaces ``solver``, ``max_windows`` and ``seed``; see ``forward_selection``)."""
     from s2r_sysid.diagnose.compare import check_same_rig
-    from s2r_sysid.diagnose.select import SelectionCriterion, forward_selection
+    from s2r_sysid.diagnose.select import SelectionCriterion, forward_selection, selection_fit_options
     from s2r_sysid.diagnose.where import analyse_where
 
     t0 = time.perf_counter()
@@ -183,7 +185,9 @@ def diagnose_episodes(episodes: Sequence[Episode], *, heldout: Sequence[Episode]
     check_same_rig(list(episodes) + list(heldout))
     sel = forward_selection(episodes, heldout=heldout, base=base, catalogue=cat, candidates=candidates,
                             horizon=horizon, folds=folds, criterion=SelectionCriterion(min_improvement, alpha),
-                            solver=solver, workers=workers, max_windows=max_windows, seed=seed, progress=progress)
+                            workers=workers, progress=progress,
+                            fit_options=fit_options or selection_fit_options(solver=solver, max_windows=max_windows,
+                                                                             seed=seed))
     thl = None
     for ep in list(episodes) + list(heldout):
         if "track_half_length_m" in ep.rig:

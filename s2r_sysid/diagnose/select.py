@@ -54,6 +54,7 @@ from scipy.stats import wilcoxon
 
 from s2r_sysid.effects import Catalogue, default_catalogue
 from s2r_sysid.errors import S2RError
+from s2r_sysid.identify.options import FitOptions
 from s2r_sysid.identify.problem import soft_l1
 from s2r_sysid.identify.score import window_errors
 from s2r_sysid.identify.windows import WindowSet, frame_statistics, make_windows
@@ -235,13 +236,17 @@ class _Task:
     test: WindowSet
     effects: tuple[str, ...]
     start: dict | None
-    fixed: dict
-    window_s: float
-    solver: str
-    max_windows: int | None
-    seed: int
+    options: FitOptions  # of every fit; effects and start are the task's
     fit: bool = True
-    catalogue: Catalogue | None = None
+
+
+def selection_fit_options(*, solver: str = "casadi", window_s: float = 0.5, max_windows: int | None = 160,
+                          fixed: Mapping[str, float] | None = None, seed: int = 0,
+                          catalogue: Catalogue | None = None) -> FitOptions:
+    """The selection's fit options: one thread per fit (the folds run in parallel),
+    at most 60 iterations and ``max_windows`` windows per fit."""
+    return FitOptions(solver=solver, window_s=window_s, max_windows=max_windows, fixed=dict(fixed or {}),
+                      seed=seed, catalogue=catalogue, threads=1, max_iter=60)
 
 
 def _train_residuals(outcome) -> tuple[np.ndarray, tuple[float, float]]:
@@ -263,11 +268,10 @@ def _run_task(task: _Task):
     from s2r_sysid.identify.fit import fit_episodes
 
     t0 = time.perf_counter()
-    cat = task.catalogue or default_catalogue()
+    cat = task.options.catalogue or default_catalogue()
     if task.fit:
-        outcome = fit_episodes(list(task.train), effects=list(task.effects), fixed=task.fixed, catalogue=cat,
-                               solver=task.solver, window_s=task.window_s, threads=1, progress=None,
-                               start=task.start, max_windows=task.max_windows, seed=task.seed, max_iter=60)
+        options = replace(task.options, effects=tuple(task.effects), start=task.start, catalogue=cat)
+        outcome = fit_episodes(list(task.train), options=options, progress=None)
         values = outcome.values
         stds = {p.name: p.std for p in outcome.result.params if not p.fixed}
         train_res, own_sigma = _train_residuals(outcome)
@@ -315,8 +319,14 @@ def forward_selection(episodes: Sequence[Episode], *, heldout: Sequence[Episode]
                       horizon: float = 0.5, window_s: float = 0.5, folds: int = 2,
                       criterion: SelectionCriterion | None = None, solver: str = "casadi",
                       workers: int = 2, max_windows: int | None = 160, fixed: Mapping[str, float] | None = None,
-                      seed: int = 0, progress=sys.stderr, pairs: bool = True) -> Selection:
-    """Run the selection (see module doc); every fit and score is recorded."""
+                      seed: int = 0, progress=sys.stderr, pairs: bool = True,
+                      fit_options: FitOptions | None = None) -> Selection:
+    """Run the selection (see module doc); every fit and score is recorded.
+
+    ``fit_options``: the options of every fit (``effects`` and ``start`` are set per
+    fit, ``window_s`` is at least 3 frame periods); when given, it replaces ``solver``,
+    ``window_s``, ``max_windows``, ``fixed`` and ``seed`` (see ``selection_fit_options``).
+    """
     if base not in BASES:
         raise S2RError(f"--base {base!r}: expected one of {', '.join(BASES)}")
     cat = catalogue or default_catalogue()
@@ -327,13 +337,14 @@ def forward_selection(episodes: Sequence[Episode], *, heldout: Sequence[Episode]
     cands = tuple(cat.resolve(list(candidates))) if candidates is not None else cat.names
     period = frame_statistics(list(episodes) + list(heldout))[0]
     horizon = max(horizon, 4 * period)
-    window_s = max(window_s, 3 * period)
+    opts = fit_options or selection_fit_options(solver=solver, window_s=window_s, max_windows=max_windows,
+                                                fixed=fixed, seed=seed)
+    opts = replace(opts, window_s=max(opts.window_s, 3 * period), catalogue=cat, fixed=dict(opts.fixed or {}))
     fold_list = make_folds(episodes, heldout, k=folds, horizon=horizon)
     all_test = [f.test for f in fold_list]
     y = np.concatenate([np.where(w.mask[..., None], w.y, np.nan).reshape(-1, 2) for w in all_test])
     scale = np.nanstd(y, axis=0)
     scale = np.where(scale > 0, scale, 1.0)
-    fixed = dict(fixed or {})
     evaluations: dict = {}
     if workers > 1:
         try:
@@ -357,8 +368,7 @@ def forward_selection(episodes: Sequence[Episode], *, heldout: Sequence[Episode]
         for j, (effects, starts, fit) in enumerate(jobs):
             for f, fold in enumerate(fold_list):
                 tasks.append((j, _Task(f, fold.train, fold.test, tuple(effects),
-                                       None if starts is None else starts[f], fixed, window_s, solver,
-                                       max_windows, seed, fit, cat)))
+                                       None if starts is None else starts[f], opts, fit)))
         if pool is None:
             results = [(j, _run_task(t)) for j, t in tasks]
         else:

@@ -275,7 +275,7 @@ def run_trial(kind, injected, values, *, seed: int, duration: float, experiment:
               cat: Catalogue, progress=None, metadata_error: float = 0.0) -> Trial:
     from s2r_sysid.diagnose.diagnose import diagnose_episodes
     from s2r_sysid.diagnose.select import score_fixed
-    from s2r_sysid.identify.fit import fit_episodes
+    from s2r_sysid.identify.fit import FitOptions, fit_episodes
     from s2r_sysid.identify.mujoco_check import mujoco_check
     from s2r_sysid.logio.reader import read_log
     from s2r_sysid.rig.run import RigConfig, simulate
@@ -304,7 +304,8 @@ def run_trial(kind, injected, values, *, seed: int, duration: float, experiment:
     final = d.selection.final.mean_values()
     recovery, z = {}, {}
     # the selected model fitted to the whole log, as `fit` would, and its MuJoCo check
-    out = fit_episodes(log.episodes, effects=list(selected), catalogue=cat, progress=None, seed=seed)
+    out = fit_episodes(log.episodes, options=FitOptions(effects=tuple(selected), catalogue=cat, seed=seed),
+                       progress=None)
     check = mujoco_check(out.problem.windows, out.values, out.result.effects, out.states, catalogue=cat,
                          track_half_length=out.result.track_half_length)
     an, mj = check["rmse_analytic_vs_data"], check["rmse_mujoco_vs_data"]

@@ -155,7 +155,7 @@ def _errors(res, truth) -> dict:
 def run_bench_fit(config: BenchFitConfig) -> BenchFitResult | BenchFitComparison:
     """Simulate the bench logs once, fit them with each solver of ``config.solver``; a
     ``BenchFitResult`` for one solver, a ``BenchFitComparison`` for several."""
-    from s2r_sysid.identify.fit import fit_episodes
+    from s2r_sysid.identify.fit import FitOptions, fit_episodes
     from s2r_sysid.logio.reader import read_log
     from s2r_sysid.rig.run import RigConfig, simulate
 
@@ -174,7 +174,8 @@ def run_bench_fit(config: BenchFitConfig) -> BenchFitResult | BenchFitComparison
     runs = []
     for solver in solvers:
         t0, c0 = time.perf_counter(), time.process_time()
-        outcome = fit_episodes(log.episodes, effects=",".join(REQUIRED_EFFECTS), solver=solver, progress=None)
+        outcome = fit_episodes(log.episodes, options=FitOptions(effects=",".join(REQUIRED_EFFECTS), solver=solver),
+                               progress=None)
         wall, cpu = time.perf_counter() - t0, time.process_time() - c0
         res = outcome.result
         runs.append(BenchFitResult(duration, outcome.problem.windows.n, wall, sim_s, res.iterations,

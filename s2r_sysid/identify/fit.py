@@ -17,7 +17,7 @@ import math
 import sys
 import time
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
 
 import numpy as np
@@ -27,14 +27,15 @@ from s2r_sysid.errors import S2RError
 from s2r_sysid.identify import casadi_fit, mujoco_fit, scipy_fit
 from s2r_sysid.identify.identifiability import Identifiability, analyse, delta_std
 from s2r_sysid.identify.initial import SCALE_ANCHORS, regress
+from s2r_sysid.identify.options import FitOptions
 from s2r_sysid.identify.priors import METADATA_KEYS, Prior, metadata_priors, read_rig_metadata
 from s2r_sysid.identify.problem import FitProblem, build_problem, noise_sigma
 from s2r_sysid.identify.result import FitResult, FitStatus, ParamEstimate, RatioEstimate, Rmse
 from s2r_sysid.identify.score import window_errors
-from s2r_sysid.identify.windows import make_windows
+from s2r_sysid.identify.windows import WindowSet, make_windows
 from s2r_sysid.logio.episode import Episode
 
-__all__ = ["METADATA_KEYS", "SOLVERS", "FitConfig", "FitOutcome", "fit_episodes", "run_fit", "format_table",
+__all__ = ["METADATA_KEYS", "SOLVERS", "FitConfig", "FitOptions", "FitOutcome", "fit_episodes", "run_fit", "format_table",
            "read_episodes"]
 
 SOLVERS = ("casadi", "scipy", "mujoco")
@@ -93,36 +94,62 @@ def track_half_length(episodes: Sequence[Episode]) -> float | None:
 # --- the fit ------------------------------------------------------------------------
 
 
-def fit_episodes(episodes: Sequence[Episode], *, effects: Sequence[str] | str = "all",
-                 fixed: Mapping[str, float] | None = None, catalogue: Catalogue | None = None,
-                 solver: str = "casadi", window_s: float = 0.5, heldout: Sequence[Episode] = (),
-                 max_iter: int = 100, threads: int = 2, seed: int = 0, progress=sys.stderr,
-                 start: Mapping[str, float] | None = None, use_metadata: bool = True,
-                 robust: bool = True, max_windows: int | None = None,
-                 analyse_fit: bool = True, priors: Mapping[str, Prior | tuple[float, float]] | None = None,
-                 rig_metadata: Mapping[str, object] | None = None, std_method: str = "cluster") -> FitOutcome:
-    """Fit the analytic model with ``effects`` to ``episodes`` (see module doc).
+_OPTION_NAMES = frozenset(f.name for f in fields(FitOptions))
 
-    ``fixed``: exact values (``--fix``); ``priors``: ``name -> Prior`` or ``(mean, std)``
-    (``--prior``), which replace the rig metadata's for those names; ``rig_metadata``: a
-    ``rig`` record that replaces the logs' (``--rig-metadata``); ``use_metadata=False``
-    ignores the metadata altogether.
+
+@dataclass(frozen=True)
+class _Setup:
+    """The resolved fit: effects, known values, priors and the free parameters."""
+
+    cat: Catalogue
+    eff: tuple[str, ...]
+    user_fixed: dict
+    priors: dict  # name -> Prior (rig metadata and --prior)
+    base: dict  # nominal values with priors' means and fixed values
+    free_all: tuple[str, ...]  # every unknown (the scale anchor included)
+    free: tuple[str, ...]  # what the solver moves
+    notes: list
+
+
+def fit_episodes(episodes: Sequence[Episode], *, options: FitOptions | None = None,
+                 heldout: Sequence[Episode] = (), progress=sys.stderr, **option_values) -> FitOutcome:
+    """Fit the analytic model to ``episodes`` (see module doc and ``FitOptions``).
+
+    ``fit_episodes(eps, options=FitOptions(effects=...))``; the options may also be given
+    as keywords (``fit_episodes(eps, effects=..., max_iter=...)``), which replace those of
+    ``options``.
     """
-    if solver not in SOLVERS:
-        raise S2RError(f"--solver {solver!r}: expected one of {', '.join(SOLVERS)}")
+    unknown = sorted(set(option_values) - _OPTION_NAMES)
+    if unknown:
+        raise TypeError(f"fit_episodes() got unexpected keyword argument(s) {', '.join(map(repr, unknown))}")
+    opt = replace(options or FitOptions(), **option_values)
+    if opt.solver not in SOLVERS:
+        raise S2RError(f"--solver {opt.solver!r}: expected one of {', '.join(SOLVERS)}")
     t_start = time.perf_counter()
-    cat = catalogue or default_catalogue()
-    eff = cat.resolve(effects) if isinstance(effects, str) else cat.resolve(list(effects))
+    setup = _resolve(episodes, opt)
+    windows = _windows(episodes, opt, setup)
+    start_vals = _start_values(episodes, opt, setup, windows)
+    stages = _solve(setup, opt, windows, start_vals, progress)
+    # uncertainty and identifiability over every unknown (the scale anchor included), from
+    # the numpy realisation's Jacobian at the optimum, whichever solver found it
+    return _analyse(episodes, heldout, opt, setup, windows, stages, time.perf_counter() - t_start)
+
+
+def _resolve(episodes: Sequence[Episode], opt: FitOptions) -> _Setup:
+    """Effects, ``--fix`` and ``--prior`` checked against the catalogue; the rig
+    metadata's priors; the free parameters and the scale anchor."""
+    cat = opt.catalogue or default_catalogue()
+    eff = tuple(cat.resolve(opt.effects) if isinstance(opt.effects, str) else cat.resolve(list(opt.effects)))
     check_identifiable_data(episodes)
     user_fixed = {}
-    for name, v in dict(fixed or {}).items():
+    for name, v in dict(opt.fixed or {}).items():
         d = cat.parameter(name)  # unknown name -> one-line error
         if d.effect is not None and d.effect not in eff:
             raise S2RError(f"--fix {name}: it belongs to effect {d.effect}, which is not in --effects "
                            f"({', '.join(eff) or 'none'})")
         user_fixed[name] = d.check(v, source="--fix")
     user_priors: dict[str, Prior] = {}
-    for name, pr in dict(priors or {}).items():
+    for name, pr in dict(opt.priors or {}).items():
         d = cat.parameter(name)
         pr = pr if isinstance(pr, Prior) else Prior(float(pr[0]), float(pr[1]), "--prior")
         if name in user_fixed:
@@ -134,8 +161,8 @@ def fit_episodes(episodes: Sequence[Episode], *, effects: Sequence[str] | str = 
             raise S2RError(f"--prior {name}: std {pr.std!r} must be a positive number")
         user_priors[name] = Prior(d.check(pr.mean, source="--prior"), float(pr.std), pr.source)
     notes: list[str] = []
-    if use_metadata:
-        meta_priors, meta_notes = metadata_priors(episodes, override=rig_metadata,
+    if opt.use_metadata:
+        meta_priors, meta_notes = metadata_priors(episodes, override=opt.rig_metadata,
                                                   skip=set(user_fixed) | set(user_priors))
         notes.extend(meta_notes)
     else:
@@ -143,43 +170,74 @@ def fit_episodes(episodes: Sequence[Episode], *, effects: Sequence[str] | str = 
     all_priors = {**meta_priors, **user_priors}
     for name, pr in all_priors.items():
         cat.parameter(name).check(pr.mean, source=pr.source)
-    fixed_all = dict(user_fixed)
     anchor = None
-    if not any(a in fixed_all or a in all_priors for a in SCALE_ANCHORS):
+    if not any(a in user_fixed or a in all_priors for a in SCALE_ANCHORS):
         anchor = "mass_pole"
         notes.append("no mass or force is known (rig metadata, --prior or --fix): with u normalised, the masses, "
                      "force_max and the friction coefficients are determined only as ratios (the fit "
                      "holds mass_pole at its starting value to pin the scale)")
-
     base = cat.nominal().with_effects(eff).to_dict()
     base.update({n: pr.mean for n, pr in all_priors.items()})
-    base.update(fixed_all)
+    base.update(user_fixed)
     free_all = tuple(d.name for d in cat.parameters
-                     if d.name not in fixed_all and (d.effect is None or d.effect in eff))
+                     if d.name not in user_fixed and (d.effect is None or d.effect in eff))
     free = tuple(n for n in free_all if n != anchor)
+    return _Setup(cat, eff, user_fixed, all_priors, base, free_all, free, notes)
+
+
+def _windows(episodes: Sequence[Episode], opt: FitOptions, setup: _Setup) -> WindowSet:
     # RK4 substeps: 20 ms resolve the pendulum and the motor; the regularised dry friction
     # is stiff (slope cart_coulomb / 0.01 m/s), so with it 10 ms
-    h_max = 0.01 if "cart_coulomb" in eff else 0.02
-    windows = make_windows(episodes, window_s=window_s, h_max=h_max)
-    if max_windows is not None and windows.n > max_windows:
+    h_max = 0.01 if "cart_coulomb" in setup.eff else 0.02
+    windows = make_windows(episodes, window_s=opt.window_s, h_max=h_max)
+    if opt.max_windows is not None and windows.n > opt.max_windows:
         # an even, seeded subsample (same seed, same windows)
-        rng = np.random.default_rng(seed)
-        windows = windows.subset(np.sort(rng.choice(windows.n, size=max_windows, replace=False)))
-    guess = windows.initial_guess()
-    period = float(np.median(np.diff(windows.t, axis=1)))
+        rng = np.random.default_rng(opt.seed)
+        windows = windows.subset(np.sort(rng.choice(windows.n, size=opt.max_windows, replace=False)))
+    return windows
+
+
+def _period(windows: WindowSet) -> float:
+    return float(np.median(np.diff(windows.t, axis=1)))
+
+
+def _start_values(episodes: Sequence[Episode], opt: FitOptions, setup: _Setup, windows: WindowSet) -> dict:
+    """Stage 1: starting values from the regressions (or ``opt.start``), within bounds."""
+    cat = setup.cat
     lat_def = cat.parameter("latency")
-    if start is None:
+    if opt.start is None:
         # the regression takes its mass/force scale from a fixed value or a prior's mean
-        anchors = tuple(fixed_all) + tuple(n for n in all_priors if n in SCALE_ANCHORS)
-        init = regress(episodes, effects=eff, start=base, fixed=anchors,
-                       latency_range=(lat_def.lower, min(lat_def.upper, max(0.3, 2.5 * period))))
-        start_vals = {**base, **{k: v for k, v in init.values.items() if k in free}}
-        notes.extend(init.notes)
+        anchors = tuple(setup.user_fixed) + tuple(n for n in setup.priors if n in SCALE_ANCHORS)
+        init = regress(episodes, effects=setup.eff, start=setup.base, fixed=anchors,
+                       latency_range=(lat_def.lower, min(lat_def.upper, max(0.3, 2.5 * _period(windows)))))
+        start_vals = {**setup.base, **{k: v for k, v in init.values.items() if k in setup.free}}
+        setup.notes.extend(init.notes)
     else:
-        start_vals = {**base, **{k: float(v) for k, v in start.items() if k in free}}
-    start_vals = {k: float(np.clip(v, cat.parameter(k).lower, cat.parameter(k).upper))
-                  for k, v in start_vals.items()}
-    start_set = cat.params(start_vals)
+        start_vals = {**setup.base, **{k: float(v) for k, v in opt.start.items() if k in setup.free}}
+    return {k: float(np.clip(v, cat.parameter(k).lower, cat.parameter(k).upper)) for k, v in start_vals.items()}
+
+
+@dataclass(frozen=True)
+class _Solved:
+    """The end of stages 2 and 3."""
+
+    problem: FitProblem
+    xi: np.ndarray
+    zeta: np.ndarray
+    values: dict
+    sigma: np.ndarray
+    bracket: tuple[float, float] | None
+    iterations: int
+    out: object  # the last SolverOutput
+
+
+def _solve(setup: _Setup, opt: FitOptions, windows: WindowSet, start_vals: dict, progress) -> _Solved:
+    """Stages 2 and 3: least squares, then (if the residuals have outliers) soft-L1; the
+    latency bracket moves while the latency ends at its edge."""
+    cat, eff, free = setup.cat, setup.eff, setup.free
+    lat_def = cat.parameter("latency")
+    period = _period(windows)
+    guess = windows.initial_guess()
 
     def bracket_around(d0):
         if "latency" not in free:
@@ -188,29 +246,26 @@ def fit_episodes(episodes: Sequence[Episode], *, effects: Sequence[str] | str = 
         return (max(lat_def.lower, d0 - half), min(lat_def.upper, d0 + half))
 
     sigma = noise_sigma(windows)
-    prior_ms = {n: (pr.mean, pr.std) for n, pr in all_priors.items()}
-    solve = {"casadi": casadi_fit.solve, "scipy": scipy_fit.solve, "mujoco": mujoco_fit.solve}[solver]
-    bracket = bracket_around(start_set["latency"])
-    stages = [None, 3.0] if robust else [None]
+    prior_ms = {n: (pr.mean, pr.std) for n, pr in setup.priors.items()}
+    solve = {"casadi": casadi_fit.solve, "scipy": scipy_fit.solve, "mujoco": mujoco_fit.solve}[opt.solver]
+    values = cat.params(start_vals).to_dict()
+    bracket = bracket_around(values["latency"])
+    stages = [None, 3.0] if opt.robust else [None]
     cache: dict = {}
     xi = zeta = None
-    values = start_set.to_dict()
     iterations = 0
     out = problem = None
-    ok = True
-    message = ""
     for stage, loss in enumerate(stages):
         for _attempt in range(4):
             problem = build_problem(cat, windows, effects=eff, start=cat.params(values), free=free, guess=guess,
                                     sigma=sigma, latency_bracket=bracket, loss_scale=loss, priors=prior_ms)
             xi0 = problem.xi_of(values)
             label = f"stage {stage + 1}/{len(stages)} ({'least squares' if loss is None else 'soft-L1'})"
-            out = solve(problem, xi0=xi0, zeta0=zeta, max_iter=max_iter, threads=threads,
+            out = solve(problem, xi0=xi0, zeta0=zeta, max_iter=opt.max_iter, threads=opt.threads,
                         progress=progress, label=label, warm=zeta is not None, cache=cache)
             iterations += out.iterations
             xi, zeta = out.xi, out.zeta
             values = problem.values(xi)
-            ok, message = out.converged, out.message
             if bracket is None:
                 break
             lo, hi = problem.lower["latency"], problem.upper["latency"]
@@ -220,9 +275,9 @@ def fit_episodes(episodes: Sequence[Episode], *, effects: Sequence[str] | str = 
             if not (at_lo or at_hi):
                 break
             bracket = bracket_around(values["latency"])
-        if loss is None and robust:
+        if loss is None and opt.robust:
             # the residuals of the model the solver fitted (the MJCF for --solver mujoco)
-            resid_fn = mujoco_fit.residuals if solver == "mujoco" else scipy_fit.residuals
+            resid_fn = mujoco_fit.residuals if opt.solver == "mujoco" else scipy_fit.residuals
             r = resid_fn(problem, xi, zeta).reshape(windows.n, -1, 2) * sigma
             m = np.repeat(windows.mask[..., None], 2, axis=-1)
             sigma = np.array([max(1.4826 * np.median(np.abs(r[..., c][m[..., c]])), 1e-5) for c in range(2)])
@@ -230,27 +285,42 @@ def fit_episodes(episodes: Sequence[Episode], *, effects: Sequence[str] | str = 
             # residuals exceed 4 sigma at 6e-5 of the nodes; spikes make it far more
             z = np.abs(r) / sigma
             if float(np.mean(z[m] > 4.0)) < 0.005:
-                notes.append("no outliers in the least-squares residuals: the soft-L1 stage was skipped")
+                setup.notes.append("no outliers in the least-squares residuals: the soft-L1 stage was skipped")
                 break
+    return _Solved(problem, xi, zeta, values, sigma, bracket, iterations, out)
 
-    # uncertainty and identifiability over every unknown (the scale anchor included), from
-    # the numpy realisation's Jacobian at the optimum, whichever solver found it
-    states = problem.states(zeta, values)
-    if not analyse_fit:
-        ident = Identifiability({n: None for n in free_all}, {n: True for n in free_all}, np.zeros(0), (),
-                                np.zeros((0, 0)), float("nan"), 0)
-        result = FitResult(FitStatus.CONVERGED if ok else FitStatus.FAILED,
-                           _estimates(cat, problem, values, ident, user_fixed, all_priors, eff), tuple(eff),
-                           Rmse(math.nan, math.nan), None, tuple(sorted({ep.source for ep in episodes})), solver,
-                           time.perf_counter() - t_start, iterations, notes=tuple(notes), window_s=window_s,
-                           track_half_length=track_half_length(episodes))
+
+def _status(out) -> FitStatus:
+    ok, message = out.converged, out.message
+    return FitStatus.CONVERGED if ok and "Acceptable" not in message else (
+        FitStatus.ACCEPTABLE if ok else (FitStatus.MAX_ITERATIONS if "Maximum" in message or "max" in message.lower()
+                                         else FitStatus.FAILED))
+
+
+def _analyse(episodes, heldout, opt: FitOptions, setup: _Setup, windows: WindowSet, solved: _Solved,
+             seconds: float) -> FitOutcome:
+    """Uncertainties, identifiability, ratios and metrics; the ``FitResult``."""
+    cat, eff, notes = setup.cat, setup.eff, setup.notes
+    problem, xi, values = solved.problem, solved.xi, solved.values
+    status = _status(solved.out)
+    states = problem.states(solved.zeta, values)
+    logs = tuple(sorted({ep.source for ep in episodes}))
+    half = track_half_length(episodes)
+    if not opt.analyse_fit:
+        ident = Identifiability({n: None for n in setup.free_all}, {n: True for n in setup.free_all}, np.zeros(0),
+                                (), np.zeros((0, 0)), float("nan"), 0)
+        result = FitResult(status, _estimates(cat, problem, values, ident, setup.user_fixed, setup.priors, eff),
+                           eff, Rmse(math.nan, math.nan), None, logs, opt.solver, seconds, solved.iterations,
+                           notes=tuple(notes), window_s=opt.window_s, track_half_length=half)
         return FitOutcome(result, problem, xi, states, ident, values)
-    full = build_problem(cat, windows, effects=eff, start=cat.params(values), free=free_all, guess=guess,
-                         sigma=sigma, latency_bracket=bracket, loss_scale=problem.loss_scale, priors=prior_ms)
+    prior_ms = {n: (pr.mean, pr.std) for n, pr in setup.priors.items()}
+    full = build_problem(cat, windows, effects=eff, start=cat.params(values), free=setup.free_all,
+                         guess=windows.initial_guess(), sigma=solved.sigma, latency_bracket=solved.bracket,
+                         loss_scale=problem.loss_scale, priors=prior_ms)
     xi_full = full.xi_of(values)
     zeta_full = full.zeta_of(states, values)
     resid, jac_p, jac_s = scipy_fit.jacobian_blocks(full, xi_full, zeta_full)
-    ident = analyse(full, resid, jac_p, jac_s, values, method=std_method)
+    ident = analyse(full, resid, jac_p, jac_s, values, method=opt.std_method)
     problem, xi = full, xi_full
     active = cat.active(eff)
     # metrics use the scoring protocol of compare/diagnose (initial state estimated from
@@ -258,24 +328,20 @@ def fit_episodes(episodes: Sequence[Episode], *, effects: Sequence[str] | str = 
     train_rmse = Rmse(*window_errors(windows, values, active).rmse())
     heldout_rmse = None
     if heldout:
-        hw = make_windows(heldout, window_s=window_s, n_sub=windows.n_sub)
+        hw = make_windows(heldout, window_s=opt.window_s, n_sub=windows.n_sub)
         heldout_rmse = Rmse(*window_errors(hw, values, active).rmse())
-    params = _estimates(cat, problem, values, ident, user_fixed, all_priors, eff)
+    params = _estimates(cat, problem, values, ident, setup.user_fixed, setup.priors, eff)
     if any(not p.identifiable and not p.fixed for p in params):
         names = [p.name for p in params if not p.identifiable and not p.fixed]
         notes.append("not identifiable from these logs: " + ", ".join(names))
     ratios = _ratios(problem, ident, xi, eff)
-    status = FitStatus.CONVERGED if ok and "Acceptable" not in message else (
-        FitStatus.ACCEPTABLE if ok else (FitStatus.MAX_ITERATIONS if "Maximum" in message or "max" in message.lower()
-                                         else FitStatus.FAILED))
-    if not ok:
-        notes.append(f"solver stopped without converging: {message}")
+    if not solved.out.converged:
+        notes.append(f"solver stopped without converging: {solved.out.message}")
     result = FitResult(
-        status=status, params=params, effects=tuple(eff), train_rmse=train_rmse, heldout_rmse=heldout_rmse,
-        logs=tuple(sorted({ep.source for ep in episodes})), solver=f"{solver}", seconds=time.perf_counter() - t_start,
-        iterations=iterations, ratios=ratios, notes=tuple(notes),
-        heldout_logs=tuple(sorted({ep.source for ep in heldout})), window_s=window_s,
-        track_half_length=track_half_length(episodes), std_method=ident.std_method,
+        status=status, params=params, effects=eff, train_rmse=train_rmse, heldout_rmse=heldout_rmse,
+        logs=logs, solver=opt.solver, seconds=seconds, iterations=solved.iterations, ratios=ratios,
+        notes=tuple(notes), heldout_logs=tuple(sorted({ep.source for ep in heldout})), window_s=opt.window_s,
+        track_half_length=half, std_method=ident.std_method,
     )
     return FitOutcome(result, problem, xi, states, ident, values)
 
@@ -379,10 +445,10 @@ def run_fit(config: FitConfig, *, progress=sys.stderr, stdout=None) -> FitResult
     heldout = read_episodes(config.heldout) if config.heldout else []
     rig_meta = read_rig_metadata(config.rig_metadata) if config.rig_metadata else None
     priors = {n: Prior(m, sd, "--prior") for n, m, sd in config.priors}
-    outcome = fit_episodes(episodes, effects=config.effects, fixed=dict(config.fix), solver=config.solver,
-                           window_s=config.window_s, heldout=heldout, max_iter=config.max_iter,
-                           threads=config.threads, seed=config.seed, progress=progress, priors=priors,
-                           rig_metadata=rig_meta, std_method=config.std_method)
+    options = FitOptions(effects=config.effects, fixed=dict(config.fix), solver=config.solver,
+                         window_s=config.window_s, max_iter=config.max_iter, threads=config.threads,
+                         seed=config.seed, priors=priors, rig_metadata=rig_meta, std_method=config.std_method)
+    outcome = fit_episodes(episodes, options=options, heldout=heldout, progress=progress)
     result = outcome.result
     cat = default_catalogue()
     if config.mujoco_check:

@@ -1,0 +1,70 @@
+"""``FitOptions``: one frozen record of every fit option, passed on by diagnose/select/
+validate; the keyword call of ``fit_episodes`` still works and means the same fit."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from s2r_sysid.identify import FitOptions
+from s2r_sysid.identify.fit import fit_episodes
+from s2r_sysid.logio.reader import read_log
+from s2r_sysid.rig.run import RigConfig, simulate
+
+QUICK = dict(effects="cart_viscous", robust=False, analyse_fit=False, max_windows=12, max_iter=30, seed=4)
+
+
+@pytest.fixture(scope="module")
+def episodes(tmp_path_factory):
+    path = tmp_path_factory.mktemp("fitopt") / "clean.mcap"
+    simulate(RigConfig(out=path, preset="ideal", experiment="swing", duration=8.0, seed=5,
+                       overrides={"cart_viscous": 1.5}))
+    return read_log(path).episodes
+
+
+def test_options_is_frozen_and_exported():
+    from s2r_sysid.identify import fit as fit_mod
+
+    opt = FitOptions(**QUICK)
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        opt.solver = "scipy"
+    assert fit_mod.FitOptions is FitOptions and "FitOptions" in fit_mod.__all__
+
+
+def test_options_and_keywords_give_the_same_fit(episodes):
+    a = fit_episodes(episodes, options=FitOptions(**QUICK), progress=None)
+    b = fit_episodes(episodes, progress=None, **QUICK)
+    assert a.problem.windows.n == b.problem.windows.n == 12
+    assert a.values == b.values
+    # a keyword replaces that field of ``options``
+    c = fit_episodes(episodes, options=FitOptions(**{**QUICK, "max_windows": 40}), max_windows=12, progress=None)
+    assert c.values == a.values
+    assert a.result.effects == ("cart_viscous",)
+    assert np.isfinite(a.values["cart_viscous"])
+
+
+def test_unknown_keyword_is_a_type_error(episodes):
+    with pytest.raises(TypeError, match="max_iters"):
+        fit_episodes(episodes, max_iters=3, progress=None)
+
+
+def test_selection_passes_its_options_to_every_fit(monkeypatch):
+    """forward_selection hands one FitOptions to each fold's fit (effects/start per fit)."""
+    from s2r_sysid.diagnose import select
+
+    seen = []
+
+    def fake_fit(train, *, options, progress):
+        seen.append(options)
+        raise RuntimeError("stop")
+
+    monkeypatch.setattr("s2r_sysid.identify.fit.fit_episodes", fake_fit)
+    opt = select.selection_fit_options(solver="scipy", max_windows=7, seed=9)
+    assert (opt.threads, opt.max_iter, opt.solver, opt.max_windows, opt.seed) == (1, 60, "scipy", 7, 9)
+    task = select._Task(0, (), None, ("latency",), {"latency": 0.01}, opt)
+    with pytest.raises(RuntimeError, match="stop"):
+        select._run_task(task)
+    assert seen[0].effects == ("latency",) and seen[0].start == {"latency": 0.01}
+    assert seen[0].solver == "scipy" and seen[0].max_windows == 7 and seen[0].seed == 9
