@@ -68,3 +68,46 @@ def test_selection_passes_its_options_to_every_fit(monkeypatch):
         select._run_task(task)
     assert seen[0].effects == ("latency",) and seen[0].start == {"latency": 0.01}
     assert seen[0].solver == "scipy" and seen[0].max_windows == 7 and seen[0].seed == 9
+
+
+# --- FitStatus from the solver's status code ------------------------------------------
+
+
+def test_status_maps_the_solver_codes():
+    from s2r_sysid.identify.result import FitStatus, scipy_status, solver_status
+
+    assert solver_status("Solve_Succeeded") is FitStatus.CONVERGED
+    assert solver_status("Solved_To_Acceptable_Level") is FitStatus.ACCEPTABLE
+    assert solver_status("Maximum_Iterations_Exceeded") is FitStatus.MAX_ITERATIONS
+    assert solver_status("Restoration_Failed") is FitStatus.FAILED
+    assert solver_status("Objective_Stalled") is FitStatus.CONVERGED
+    assert [scipy_status(c) for c in (-1, 0, 1, 4)] == [FitStatus.FAILED, FitStatus.MAX_ITERATIONS,
+                                                         FitStatus.CONVERGED, FitStatus.CONVERGED]
+
+
+@pytest.mark.parametrize("solver", ["casadi", "scipy"])
+def test_iteration_cap_is_reported_as_such(episodes, solver):
+    """One iteration: the solver's own code says max_iterations (with or without analysis)."""
+    from s2r_sysid.identify.result import FitStatus
+
+    for analyse_fit in (False, True):
+        out = fit_episodes(episodes, progress=None, **{**QUICK, "max_iter": 1, "solver": solver,
+                                                       "analyse_fit": analyse_fit})
+        assert out.result.status is FitStatus.MAX_ITERATIONS, (solver, analyse_fit)
+
+
+def test_status_is_the_solvers_not_its_message(episodes, monkeypatch):
+    """A message that mentions a maximum does not make a failed solve "max_iterations"."""
+    from s2r_sysid.identify import casadi_fit
+    from s2r_sysid.identify.result import FitStatus
+
+    real = casadi_fit.solve
+
+    def failing(*args, **kw):
+        out = real(*args, **kw)
+        return dataclasses.replace(out, converged=False, message="step size below the maximum precision",
+                                   status=FitStatus.FAILED)
+
+    monkeypatch.setattr(casadi_fit, "solve", failing)
+    out = fit_episodes(episodes, progress=None, **{**QUICK, "analyse_fit": True})
+    assert out.result.status is FitStatus.FAILED

@@ -20,6 +20,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from s2r_sysid.identify.problem import STATE_SCALE, FitProblem, measured_to_true
+from s2r_sysid.identify.result import FitStatus, solver_status
 from s2r_sysid.identify.windows import WARMUP_STEPS, WindowSet
 from s2r_sysid.sim import analytic
 from s2r_sysid.sim.ops import casadi_ops
@@ -35,6 +36,8 @@ class SolverOutput:
     converged: bool
     message: str
     objective: float
+    #: from the solver's status code (``result.solver_status`` / ``scipy_status``)
+    status: FitStatus = FitStatus.FAILED
 
 
 def command_segments(windows: WindowSet, bracket: tuple[float, float]):
@@ -317,9 +320,10 @@ def solve(problem: FitProblem, *, xi0: np.ndarray | None = None, zeta0: np.ndarr
     status = str(stats.get("return_status", ""))
     if status == "User_Requested_Stop" and prog.stalled():
         status = "Objective_Stalled"
-    ok = bool(stats.get("success", False)) or status in ("Solved_To_Acceptable_Level", "Objective_Stalled")
+    fit_status = solver_status(status, success=bool(stats.get("success", False)))
+    ok = fit_status in (FitStatus.CONVERGED, FitStatus.ACCEPTABLE)
     return SolverOutput(xi_opt, zeta_opt, int(stats.get("iter_count", prog.iterations)), ok, status,
-                        float(sol["f"]))
+                        float(sol["f"]), fit_status)
 
 
 def jacobian_blocks(problem: FitProblem, nlp: _Nlp, xi: np.ndarray, zeta: np.ndarray, *, threads: int = 2):

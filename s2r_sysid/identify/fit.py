@@ -290,19 +290,12 @@ def _solve(setup: _Setup, opt: FitOptions, windows: WindowSet, start_vals: dict,
     return _Solved(problem, xi, zeta, values, sigma, bracket, iterations, out)
 
 
-def _status(out) -> FitStatus:
-    ok, message = out.converged, out.message
-    return FitStatus.CONVERGED if ok and "Acceptable" not in message else (
-        FitStatus.ACCEPTABLE if ok else (FitStatus.MAX_ITERATIONS if "Maximum" in message or "max" in message.lower()
-                                         else FitStatus.FAILED))
-
-
 def _analyse(episodes, heldout, opt: FitOptions, setup: _Setup, windows: WindowSet, solved: _Solved,
              seconds: float) -> FitOutcome:
     """Uncertainties, identifiability, ratios and metrics; the ``FitResult``."""
     cat, eff, notes = setup.cat, setup.eff, setup.notes
     problem, xi, values = solved.problem, solved.xi, solved.values
-    status = _status(solved.out)
+    status = solved.out.status
     states = problem.states(solved.zeta, values)
     logs = tuple(sorted({ep.source for ep in episodes}))
     half = track_half_length(episodes)

@@ -64,6 +64,7 @@ import numpy as np
 from s2r_sysid.errors import S2RError
 from s2r_sysid.identify.casadi_fit import SolverOutput
 from s2r_sysid.identify.problem import STATE_SCALE, FitProblem, measured_to_true
+from s2r_sysid.identify.result import solver_status
 from s2r_sysid.identify.windows import WARMUP_S, WindowSet
 from s2r_sysid.sim import analytic
 from s2r_sysid.sim.ops import NUMPY
@@ -594,4 +595,5 @@ def solve(problem: FitProblem, *, xi0: np.ndarray | None = None, zeta0: np.ndarr
         progress.flush()
     xi, zeta, r, _ = proj.last
     objective = proj.norm.objective(np.concatenate([r.reshape(-1), problem.prior_residuals(xi)]))
-    return SolverOutput(xi, zeta, int(trace_info["iterations"]), ok, status, float(objective))
+    return SolverOutput(xi, zeta, int(trace_info["iterations"]), ok, status, float(objective),
+                        solver_status(status))

@@ -36,10 +36,42 @@ FORMAT = "s2r-fit/1"
 
 
 class FitStatus(enum.Enum):
+    """How the solver ended, from its own status code (``solver_status``), never from
+    its message text."""
+
     CONVERGED = "converged"
     ACCEPTABLE = "acceptable"  # solver stopped at its looser tolerance
     MAX_ITERATIONS = "max_iterations"
     FAILED = "failed"
+
+
+#: IPOPT ``return_status`` names (CasADi's ``solver.stats()``); ``mujoco.minimize``'s
+#: terminations are named in the same vocabulary (``mujoco_fit``), and
+#: ``Objective_Stalled`` / ``Nothing_To_Fit`` are this package's own stops.
+_RETURN_STATUS = {
+    "Solve_Succeeded": FitStatus.CONVERGED,
+    "Objective_Stalled": FitStatus.CONVERGED,
+    "Nothing_To_Fit": FitStatus.CONVERGED,
+    "Insufficient_Reduction": FitStatus.CONVERGED,
+    "Solved_To_Acceptable_Level": FitStatus.ACCEPTABLE,
+    "Feasible_Point_Found": FitStatus.ACCEPTABLE,
+    "Maximum_Iterations_Exceeded": FitStatus.MAX_ITERATIONS,
+    "Maximum_CpuTime_Exceeded": FitStatus.MAX_ITERATIONS,
+    "Maximum_WallTime_Exceeded": FitStatus.MAX_ITERATIONS,
+}
+
+
+def solver_status(return_status: str, *, success: bool = False) -> FitStatus:
+    """``FitStatus`` of an IPOPT-style ``return_status`` (any other name: failed, unless
+    the solver reports ``success``)."""
+    st = _RETURN_STATUS.get(str(return_status), FitStatus.FAILED)
+    return FitStatus.CONVERGED if st is FitStatus.FAILED and success else st
+
+
+def scipy_status(status: int) -> FitStatus:
+    """``FitStatus`` of ``scipy.optimize.least_squares``'s ``status``: 1-4 a
+    tolerance was met, 0 the evaluation budget ran out, -1 improper input."""
+    return FitStatus.CONVERGED if status > 0 else (FitStatus.MAX_ITERATIONS if status == 0 else FitStatus.FAILED)
 
 
 @dataclass(frozen=True)

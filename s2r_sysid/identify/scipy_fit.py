@@ -17,6 +17,7 @@ from scipy.sparse import lil_matrix
 
 from s2r_sysid.identify.casadi_fit import SolverOutput
 from s2r_sysid.identify.problem import FitProblem
+from s2r_sysid.identify.result import scipy_status
 from s2r_sysid.identify.windows import predict
 
 
@@ -89,5 +90,5 @@ def solve(problem: FitProblem, *, xi0: np.ndarray | None = None, zeta0: np.ndarr
         progress.flush()
     xi, zeta = res.x[:npar], res.x[npar:].reshape(n, 4)
     return SolverOutput(xi, zeta, int(res.njev or res.nfev), bool(res.status > 0), str(res.message),
-                        float(2.0 * res.cost))
+                        float(2.0 * res.cost), scipy_status(int(res.status)))
 
