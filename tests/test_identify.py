@@ -244,6 +244,6 @@ def test_mujoco_check_reproduces_the_fit(tmp_path_factory):
                         overrides={"gyro_bias": 0.02})
     out = fit_episodes(log.episodes, effects="all", progress=None, max_windows=60)
     c = mujoco_check(out.problem.windows, out.values, out.result.effects, out.states, track_half_length=0.4)
-    assert c["windows"] > 10
-    assert c["rmse_mujoco_vs_analytic"]["x"] < 3e-3 and c["rmse_mujoco_vs_analytic"]["theta"] < 1e-2
-    assert c["rmse_mujoco_vs_data"]["theta"] < 1.5e-2
+    assert c.windows > 10
+    assert c.rmse_mujoco_vs_analytic.x < 3e-3 and c.rmse_mujoco_vs_analytic.theta < 1e-2
+    assert c.rmse_mujoco_vs_data.theta < 1.5e-2

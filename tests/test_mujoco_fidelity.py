@@ -115,9 +115,9 @@ def test_mujoco_check_matches_the_analytic_fit(dead_time_log, effects):
                        max_windows=60, analyse_fit=False)
     c = mujoco_check(out.problem.windows, out.values, out.result.effects, out.states, max_windows=24,
                      track_half_length=out.result.track_half_length)
-    m, a = c["rmse_mujoco_vs_data"], c["rmse_analytic_vs_data"]
-    assert m["theta"] <= 1.25 * a["theta"], (m, a)
-    assert m["x"] <= 1.25 * a["x"], (m, a)
+    m, a = c.rmse_mujoco_vs_data, c.rmse_analytic_vs_data
+    assert m.theta <= 1.25 * a.theta, (m, a)
+    assert m.x <= 1.25 * a.x, (m, a)
 
 
 def test_mujoco_check_maps_commands_before_averaging(tmp_path):
@@ -136,5 +136,5 @@ def test_mujoco_check_maps_commands_before_averaging(tmp_path):
                        analyse_fit=False)
     c = mujoco_check(out.problem.windows, out.values, out.result.effects, out.states, max_windows=24,
                      track_half_length=out.result.track_half_length)
-    m, a = c["rmse_mujoco_vs_data"], c["rmse_analytic_vs_data"]
-    assert m["x"] <= 1.25 * a["x"] and m["theta"] <= 1.25 * a["theta"], (m, a)
+    m, a = c.rmse_mujoco_vs_data, c.rmse_analytic_vs_data
+    assert m.x <= 1.25 * a.x and m.theta <= 1.25 * a.theta, (m, a)

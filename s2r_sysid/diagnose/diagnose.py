@@ -92,8 +92,7 @@ class Diagnosis:
         for k, st in enumerate(sel.steps):
             steps.append({"step": k + 1, "action": st.action, "model": list(st.current),
                           "error_before": st.error_before, "best": st.chosen, "significant": st.significant,
-                          "candidates": {c: {"heldout_error_with": v[0], "improvement": v[1], "p_value": v[2]}
-                                         for c, v in st.candidates.items()}})
+                          "candidates": {c: v._asdict() for c, v in st.candidates.items()}})
         shrink = (self.baseline_error - self.final_error) / self.baseline_error if self.baseline_error > 0 else 0.0
         return {
             "format": FORMAT,
@@ -113,8 +112,7 @@ class Diagnosis:
             "heldout_logs": list(self.heldout_logs),
             "seconds": self.seconds,
             "final_params": self.selection.final.mean_values(),
-            "alternatives": {e: {f: {"heldout_error": err, "p_value": p} for f, (err, p) in alts.items()}
-                             for e, alts in sel.alternatives.items()},
+            "alternatives": {e: {f: a._asdict() for f, a in alts.items()} for e, alts in sel.alternatives.items()},
         }
 
 
@@ -133,9 +131,8 @@ def _ranking(sel, cat: Catalogue) -> tuple[EffectRank, ...]:
     ranks = []
     for c, (k, key) in sorted(added.items(), key=lambda kv: kv[1][0]):
         st = sel.steps[k]
-        err_with, imp, p = st.candidates[key]
         ev = sel.evaluations[tuple(n for n in cat.names if n in st.current + tuple(key.split("+")))]
-        ranks.append(_rank(cat, c, True, k + 1, ev, st.error_before, err_with, imp, p))
+        ranks.append(_rank(cat, c, True, k + 1, ev, st.error_before, st.candidates[key]))
     rest = []
     for c in cat.names:
         if c in added:
@@ -144,18 +141,17 @@ def _ranking(sel, cat: Catalogue) -> tuple[EffectRank, ...]:
         if not tried:
             continue
         k, st = tried[-1]
-        err_with, imp, p = st.candidates[c]
         ev = sel.evaluations[tuple(n for n in cat.names if n in st.current + (c,))]
-        rest.append(_rank(cat, c, False, k + 1, ev, st.error_before, err_with, imp, p))
+        rest.append(_rank(cat, c, False, k + 1, ev, st.error_before, st.candidates[c]))
     rest.sort(key=lambda r: -r.improvement)
     return tuple(ranks + rest)
 
 
-def _rank(cat, name, selected, step, ev, without, with_, imp, p) -> EffectRank:
+def _rank(cat, name, selected, step, ev, without, score) -> EffectRank:
     names = [q.name for q in cat.effect(name).parameters]
     mean, spread = ev.mean_values(), ev.spread()
     return EffectRank(name, selected, step, {n: mean[n] for n in names}, {n: spread.get(n) for n in names},
-                      float(without), float(with_), float(imp), float(p))
+                      float(without), float(score.heldout_error_with), float(score.improvement), float(score.p_value))
 
 
 def _joined(ev, folds) -> tuple[WindowSet, WindowErrors]:
@@ -235,7 +231,7 @@ def summary_text(d: Diagnosis) -> str:
              f"({100 * (1 - d.final_error / d.baseline_error) if d.baseline_error > 0 else 0:.1f}% smaller)",
              f"selected effects: {', '.join(d.selected) or 'none'}"]
     for e, alts in d.selection.alternatives.items():
-        alt = ", ".join(f"{f} (held-out {err:.4f}, p={p:.2g})" for f, (err, p) in alts.items())
+        alt = ", ".join(f"{f} (held-out {a.heldout_error:.4f}, p={a.p_value:.2g})" for f, a in alts.items())
         lines.append(f"  {e} is not distinguishable from {alt} on held-out data; the training fit prefers {e}")
     lines.append("where the gap lies (base model):")
     lines += [f"  - {f.text}" for f in d.where.findings[:6]]
@@ -260,7 +256,7 @@ def write_diagnosis_report(d: Diagnosis, out_dir) -> tuple[Path, Path]:
     for st in sel.steps:
         if st.significant:
             sign = "-" if st.action == "remove" else "+"
-            steps.append((f"{sign} {st.chosen}", st.candidates[st.chosen][0]))
+            steps.append((f"{sign} {st.chosen}", st.candidates[st.chosen].heldout_error_with))
     shrink_png = plots.shrink_chart(steps, out / "shrink.png")
     where_pngs = plots.where_figures(d.where, out, prefix="where_base")
     remain_pngs = plots.where_figures(d.remaining, out, prefix="where_final")

@@ -48,6 +48,7 @@ import sys
 from collections.abc import Mapping, Sequence
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field, replace
+from typing import NamedTuple
 
 import numpy as np
 from scipy.stats import wilcoxon
@@ -142,7 +143,7 @@ class Step:
 
     current: tuple[str, ...]
     error_before: float
-    candidates: dict  # effect -> (error_with, improvement, p_value)
+    candidates: dict  # effect (or "a+b") -> CandidateScore
     chosen: str | None
     significant: bool
     action: str = "add"
@@ -159,8 +160,8 @@ class Selection:
     criterion: SelectionCriterion
     horizon: float
     heldout_given: bool
-    #: selected effect -> unselected effects the held-out data cannot tell from it, each
-    #: with (held-out error of the swapped model, two-sided paired p)
+    #: selected effect -> {unselected effect the held-out data cannot tell from it ->
+    #: Alternative (held-out error of the swapped model, two-sided paired p)}
     alternatives: dict = field(default_factory=dict)
 
     @property
@@ -229,6 +230,35 @@ def _check_enough(test: WindowSet, min_windows: int, what: str) -> None:
 # --- fitting and scoring ---------------------------------------------------------------
 
 
+class CandidateScore(NamedTuple):
+    """A candidate model scored against the current one on the held-out windows."""
+
+    heldout_error_with: float  # held-out NRMSE with the candidate added
+    improvement: float  # relative to the current model's error
+    p_value: float  # one-sided paired Wilcoxon (two-sided for a swap's alternative)
+
+
+class Alternative(NamedTuple):
+    """An effect the held-out data cannot tell from a selected one."""
+
+    heldout_error: float  # of the model with the two swapped
+    p_value: float  # two-sided paired test
+
+
+class _FoldScore(NamedTuple):
+    """One fold's fit and score (``_run_task``)."""
+
+    fold: int
+    values: dict
+    stds: dict
+    sq: np.ndarray  # (W, 2) sum of squared errors per held-out window
+    count: np.ndarray  # (W, 2) nodes per window and channel
+    seconds: float
+    errors: object  # WindowErrors
+    train_residuals: np.ndarray | None
+    sigma: tuple[float, float] | None
+
+
 @dataclass(frozen=True)
 class _Task:
     fold: int
@@ -282,7 +312,7 @@ def _run_task(task: _Task):
     e = err.error
     sq = np.nansum(e**2, axis=1)
     count = np.sum(np.isfinite(e), axis=1)
-    return task.fold, values, stds, sq, count, time.perf_counter() - t0, err, train_res, own_sigma
+    return _FoldScore(task.fold, values, stds, sq, count, time.perf_counter() - t0, err, train_res, own_sigma)
 
 
 def _pool(workers: int):
@@ -376,13 +406,13 @@ def forward_selection(episodes: Sequence[Episode], *, heldout: Sequence[Episode]
             results = [(j, fu.result()) for j, fu in futures]
         out = []
         for j, (effects, _, _) in enumerate(jobs):
-            rs = sorted((r for jj, r in results if jj == j), key=lambda r: r[0])
-            sq = np.concatenate([r[3] for r in rs])
-            cnt = np.concatenate([r[4] for r in rs])
+            rs = sorted((r for jj, r in results if jj == j), key=lambda r: r.fold)
+            sq = np.concatenate([r.sq for r in rs])
+            cnt = np.concatenate([r.count for r in rs])
             err = window_mean_nrmse(sq, cnt, scale)
-            ev = Evaluation(tuple(effects), tuple(r[1] for r in rs), tuple(r[2] for r in rs), sq, cnt, err,
-                            float(sum(r[5] for r in rs)), tuple(r[6] for r in rs), tuple(r[7] for r in rs),
-                            tuple(r[8] for r in rs))
+            ev = Evaluation(tuple(effects), tuple(r.values for r in rs), tuple(r.stds for r in rs), sq, cnt, err,
+                            float(sum(r.seconds for r in rs)), tuple(r.errors for r in rs),
+                            tuple(r.train_residuals for r in rs), tuple(r.sigma for r in rs))
             evaluations[tuple(effects)] = ev
             out.append(ev)
         return out
@@ -420,11 +450,12 @@ def forward_selection(episodes: Sequence[Episode], *, heldout: Sequence[Episode]
                 imp = (current.error - ev.error) / current.error if current.error > 0 else 0.0
                 diff = before - ev.window_nrmse(scale)
                 p = _paired_p(diff)
-                table[c] = (ev.error, imp, p)
+                table[c] = CandidateScore(ev.error, imp, p)
             # the best significant candidate; the lowest error alone may fail the paired test
             # while a runner-up passes it
-            passing = [c for c in remaining if table[c][1] >= crit.min_improvement and table[c][2] < crit.alpha]
-            best = min(passing or remaining, key=lambda c: table[c][0])
+            passing = [c for c in remaining
+                       if table[c].improvement >= crit.min_improvement and table[c].p_value < crit.alpha]
+            best = min(passing or remaining, key=lambda c: table[c].heldout_error_with)
             err_b, imp_b, p_b = table[best]
             significant = bool(passing)
             steps.append(Step(selected, current.error, table, best, significant))
@@ -432,7 +463,7 @@ def forward_selection(episodes: Sequence[Episode], *, heldout: Sequence[Episode]
                 f"({100 * imp_b:.1f}%, p={p_b:.2g}) {'selected' if significant else 'not significant'}")
             added = (best,)
             # pairs of effects that each help a little alone (interacting effects)
-            helpful = [c for c in remaining if table[c][1] > 0]
+            helpful = [c for c in remaining if table[c].improvement > 0]
             if not significant and pairs and len(helpful) >= 2:
                 combos = [(a, b) for i, a in enumerate(helpful) for b in helpful[i + 1:]]
                 jobs = []
@@ -448,8 +479,8 @@ def forward_selection(episodes: Sequence[Episode], *, heldout: Sequence[Episode]
                 ptable = {}
                 for (a, b), ev in zip(combos, evs):
                     imp = (current.error - ev.error) / current.error if current.error > 0 else 0.0
-                    ptable[f"{a}+{b}"] = (ev.error, imp, _paired_p(before - ev.window_nrmse(scale)))
-                label = min(ptable, key=lambda k: ptable[k][0])
+                    ptable[f"{a}+{b}"] = CandidateScore(ev.error, imp, _paired_p(before - ev.window_nrmse(scale)))
+                label = min(ptable, key=lambda k: ptable[k].heldout_error_with)
                 err_b, imp_b, p_b = ptable[label]
                 level = crit.alpha / len(combos)
                 significant = imp_b >= crit.min_improvement and p_b < level
@@ -507,10 +538,10 @@ def _alternatives(selected, current, steps, evaluations, cat, fold_list, scale, 
         step = next((st for st in reversed(steps) if st.action == "add" and st.chosen == e), None)
         if step is None:
             continue
-        err_e = step.candidates[e][0]
+        err_e = step.candidates[e].heldout_error_with
         close = [f for f, v in step.candidates.items()
                  if f != e and f not in selected and "+" not in f
-                 and v[0] - err_e <= 2.0 * crit.min_improvement * step.error_before]
+                 and v.heldout_error_with - err_e <= 2.0 * crit.min_improvement * step.error_before]
         for f in close:
             swapped = tuple(n for n in cat.names if n in selected and n != e or n == f)
             if swapped not in evaluations:
@@ -531,14 +562,15 @@ def _alternatives(selected, current, steps, evaluations, cat, fold_list, scale, 
                 say(f"diagnose: {e} and {f} are indistinguishable on held-out data (p={p:.2g}); the training "
                     f"fit prefers {f} (objective {j_alt:.4g} against {j_cur:.4g}): {f} replaces {e}")
                 out.pop(e, None)
-                out[f] = {e: (float(current.error), float(p))}
+                out[f] = {e: Alternative(float(current.error), float(p))}
                 without = tuple(n for n in selected if n != e)
                 before = evaluations[without].error if without in evaluations else float("nan")
                 imp = (before - ev.error) / before if np.isfinite(before) and before > 0 else float("nan")
-                steps.append(Step(without, before, {f: (float(ev.error), float(imp), float(p))}, f, True, "swap"))
+                steps.append(Step(without, before, {f: CandidateScore(float(ev.error), float(imp), float(p))}, f,
+                                   True, "swap"))
                 selected, current = swapped, ev
                 break
-            out.setdefault(e, {})[f] = (float(ev.error), float(p))
+            out.setdefault(e, {})[f] = Alternative(float(ev.error), float(p))
     return selected, current, out
 
 

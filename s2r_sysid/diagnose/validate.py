@@ -308,8 +308,8 @@ def run_trial(kind, injected, values, *, seed: int, duration: float, experiment:
                        progress=None)
     check = mujoco_check(out.problem.windows, out.values, out.result.effects, out.states, catalogue=cat,
                          track_half_length=out.result.track_half_length)
-    an, mj = check["rmse_analytic_vs_data"], check["rmse_mujoco_vs_data"]
-    ratio = {c: mj[c] / an[c] if an[c] > 0 else float("nan") for c in ("x", "theta")}
+    an, mj = check.rmse_analytic_vs_data, check.rmse_mujoco_vs_data
+    ratio = {c: getattr(mj, c) / getattr(an, c) if getattr(an, c) > 0 else float("nan") for c in ("x", "theta")}
     for name in injected:
         for p in cat.effect(name).parameters:
             t = truth[p.name]

@@ -502,10 +502,10 @@ def format_table(result: FitResult) -> str:
                      f"theta {result.heldout_rmse.theta * 1000:.2f} mrad")
     if result.mujoco_check:
         c = result.mujoco_check
-        m, a = c["rmse_mujoco_vs_data"], c["rmse_analytic_vs_data"]
-        lines.append(f"MuJoCo check ({c['windows']} windows, cartpole.identified.xml via mujoco.rollout): "
-                     f"x {m['x'] * 1000:.2f} mm, theta {m['theta'] * 1000:.2f} mrad vs the data "
-                     f"(analytic model: {a['x'] * 1000:.2f} mm, {a['theta'] * 1000:.2f} mrad)")
+        m, a = c.rmse_mujoco_vs_data, c.rmse_analytic_vs_data
+        lines.append(f"MuJoCo check ({c.windows} windows, cartpole.identified.xml via mujoco.rollout): "
+                     f"x {m.x * 1000:.2f} mm, theta {m.theta * 1000:.2f} mrad vs the data "
+                     f"(analytic model: {a.x * 1000:.2f} mm, {a.theta * 1000:.2f} mrad)")
     for n in result.notes:
         lines.append(f"note: {n}")
     return "\n".join(lines)

@@ -22,6 +22,7 @@ from collections.abc import Mapping, Sequence
 import numpy as np
 
 from s2r_sysid.effects import Catalogue, default_catalogue
+from s2r_sysid.identify.result import MujocoCheck, Rmse
 from s2r_sysid.identify.windows import WARMUP_S, WindowSet, predict
 from s2r_sysid.sim import analytic
 from s2r_sysid.sim.ops import NUMPY
@@ -29,7 +30,7 @@ from s2r_sysid.sim.ops import NUMPY
 
 def mujoco_check(windows: WindowSet, values: Mapping[str, float], effects: Sequence[str], states0: np.ndarray, *,
                  catalogue: Catalogue | None = None, max_windows: int = 48,
-                 track_half_length: float | None = None, nthread: int = 2) -> dict:
+                 track_half_length: float | None = None, nthread: int = 2) -> MujocoCheck:
     """RMSE (x m, theta rad) of MuJoCo vs data, analytic vs data, MuJoCo vs analytic."""
     from s2r_sysid.sim import mujoco_model as mjm
     from s2r_sysid.sim.rollout import rollout_batch
@@ -76,11 +77,9 @@ def mujoco_check(windows: WindowSet, values: Mapping[str, float], effects: Seque
 
     def rmse(a, b):
         e = np.where(mask, a - b, np.nan)
-        return {"x": float(np.sqrt(np.nanmean(e[..., 0] ** 2))), "theta": float(np.sqrt(np.nanmean(e[..., 1] ** 2)))}
+        return Rmse(float(np.sqrt(np.nanmean(e[..., 0] ** 2))), float(np.sqrt(np.nanmean(e[..., 1] ** 2))))
 
-    return {"windows": int(w.n), "timestep_s": dt,
-            "rmse_mujoco_vs_data": rmse(mj, w.y), "rmse_analytic_vs_data": rmse(an, w.y),
-            "rmse_mujoco_vs_analytic": rmse(mj, an)}
+    return MujocoCheck(int(w.n), dt, rmse(mj, w.y), rmse(an, w.y), rmse(mj, an))
 
 
 #: The end stops are moved this far out for the check (m).

@@ -124,6 +124,38 @@ class Rmse:
 
 
 @dataclass(frozen=True)
+class MujocoCheck:
+    """The MuJoCo-side confirmation of a fit (``identify.mujoco_check``): open-loop RMSE
+    of the identified MJCF and of the analytic model over the checked windows."""
+
+    windows: int
+    timestep_s: float
+    rmse_mujoco_vs_data: Rmse
+    rmse_analytic_vs_data: Rmse
+    rmse_mujoco_vs_analytic: Rmse
+
+    def to_json(self) -> dict:
+        return {"windows": self.windows, "timestep_s": self.timestep_s,
+                "rmse_mujoco_vs_data": self.rmse_mujoco_vs_data.to_json(),
+                "rmse_analytic_vs_data": self.rmse_analytic_vs_data.to_json(),
+                "rmse_mujoco_vs_analytic": self.rmse_mujoco_vs_analytic.to_json()}
+
+    @classmethod
+    def from_json(cls, doc, *, source="mujoco_check") -> MujocoCheck:
+        def rmse(key):
+            m = doc.get(key)
+            if not isinstance(m, dict) or not all(isinstance(m.get(c), (int, float)) or m.get(c) is None
+                                                  for c in ("x", "theta")):
+                raise S2RError(f"{source}: field 'mujoco_check.{key}' must be {{x, theta}}, got {m!r}")
+            return Rmse(*(math.nan if m.get(c) is None else float(m[c]) for c in ("x", "theta")))
+
+        if not isinstance(doc, dict):
+            raise S2RError(f"{source}: field 'mujoco_check' must be an object, got {doc!r}")
+        return cls(int(doc.get("windows", 0)), float(doc.get("timestep_s", math.nan)), rmse("rmse_mujoco_vs_data"),
+                   rmse("rmse_analytic_vs_data"), rmse("rmse_mujoco_vs_analytic"))
+
+
+@dataclass(frozen=True)
 class FitResult:
     status: FitStatus
     params: tuple[ParamEstimate, ...]
@@ -139,7 +171,7 @@ class FitResult:
     heldout_logs: tuple[str, ...] = ()
     window_s: float = 0.5
     track_half_length: float | None = None
-    mujoco_check: dict | None = field(default=None, compare=False)
+    mujoco_check: MujocoCheck | None = field(default=None, compare=False)
     #: how the standard deviations were computed (``identifiability.STD_METHODS``)
     std_method: str = "white"
 
@@ -175,7 +207,7 @@ class FitResult:
             "notes": list(self.notes),
             "window_s": self.window_s,
             "track_half_length": self.track_half_length,
-            "mujoco_check": self.mujoco_check,
+            "mujoco_check": self.mujoco_check.to_json() if self.mujoco_check is not None else None,
             "std_method": self.std_method,
         }
 
@@ -239,5 +271,6 @@ def read_fit(path) -> FitResult:
                      rmse("heldout_rmse"), tuple(doc.get("logs", [])), str(doc.get("solver", "")),
                      float(doc.get("seconds", 0.0)), int(doc.get("iterations", 0)), ratios,
                      tuple(doc.get("notes", [])), tuple(doc.get("heldout_logs", [])),
-                     float(doc.get("window_s", 0.5)), doc.get("track_half_length"), doc.get("mujoco_check"),
+                     float(doc.get("window_s", 0.5)), doc.get("track_half_length"),
+                     None if doc.get("mujoco_check") is None else MujocoCheck.from_json(doc["mujoco_check"], source=p),
                      str(doc.get("std_method", "white")))
