@@ -34,6 +34,7 @@ import numpy as np
 from s2r_sysid.effects import Catalogue, default_catalogue
 from s2r_sysid.errors import S2RError
 from s2r_sysid.identify.options import FitOptions
+from s2r_sysid.identify.priors import track_half_length
 from s2r_sysid.identify.score import WindowErrors
 from s2r_sysid.identify.windows import WindowSet
 from s2r_sysid.logio.episode import Episode
@@ -184,11 +185,7 @@ def diagnose_episodes(episodes: Sequence[Episode], *, heldout: Sequence[Episode]
                             workers=workers, progress=progress,
                             fit_options=fit_options or selection_fit_options(solver=solver, max_windows=max_windows,
                                                                              seed=seed))
-    thl = None
-    for ep in list(episodes) + list(heldout):
-        if "track_half_length_m" in ep.rig:
-            thl = float(ep.rig["track_half_length_m"])
-            break
+    thl = track_half_length(list(episodes) + list(heldout))
     wb, eb = _joined(sel.base, sel.folds)
     where = analyse_where(wb, eb, values=sel.base.values[0], effects=sel.base.effects, label="base", catalogue=cat,
                           track_half_length=thl)

@@ -52,6 +52,7 @@ from scipy import signal
 from s2r_sysid.diagnose.compare import channel_nrmse, channel_rmse, horizon_mask
 from s2r_sysid.effects import Catalogue, default_catalogue
 from s2r_sysid.errors import S2RError
+from s2r_sysid.identify.priors import track_half_length as metadata_track_half_length
 from s2r_sysid.identify.score import WindowErrors
 from s2r_sysid.identify.windows import WindowSet
 from s2r_sysid.sim.analytic import GRAVITY
@@ -226,19 +227,6 @@ class WhereResult:
 
 
 # --- per-frame features -------------------------------------------------------------------
-
-
-def _track_half_length(windows: WindowSet) -> float | None:
-    for ep in windows.episodes:
-        v = ep.rig.get("track_half_length_m")
-        if v is not None:
-            try:
-                out = float(v)
-            except (TypeError, ValueError):
-                raise S2RError(f"{ep.source}: rig metadata track_half_length_m = {v!r} is not a number") from None
-            if out > 0 and math.isfinite(out):
-                return out
-    return None
 
 
 def _speed(t: np.ndarray, x: np.ndarray, period: float) -> np.ndarray:
@@ -530,7 +518,7 @@ def analyse_where(windows: WindowSet, errors: WindowErrors, *, values: Mapping[s
     # by regime
     feats = _node_features(windows, period=period, reversal_s=reversal_s)
     c = np.cos(windows.y[..., 1])
-    half = track_half_length if track_half_length is not None else _track_half_length(windows)
+    half = track_half_length if track_half_length is not None else metadata_track_half_length(windows.episodes)
     if half is None:
         xs = np.abs(windows.y[..., 0][windows.mask])
         half_used, half_src = (float(xs.max()) if xs.size else 0.0), "data's max |x|"

@@ -16,7 +16,7 @@ from __future__ import annotations
 import math
 import sys
 import time
-from collections.abc import Mapping, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
 
@@ -28,9 +28,9 @@ from s2r_sysid.identify import casadi_fit, mujoco_fit, scipy_fit
 from s2r_sysid.identify.identifiability import Identifiability, analyse, delta_std
 from s2r_sysid.identify.initial import SCALE_ANCHORS, regress
 from s2r_sysid.identify.options import FitOptions
-from s2r_sysid.identify.priors import METADATA_KEYS, Prior, metadata_priors, read_rig_metadata
+from s2r_sysid.identify.priors import METADATA_KEYS, Prior, metadata_priors, read_rig_metadata, track_half_length
 from s2r_sysid.identify.problem import FitProblem, build_problem, noise_sigma
-from s2r_sysid.identify.result import FitResult, FitStatus, ParamEstimate, RatioEstimate, Rmse
+from s2r_sysid.identify.result import FitResult, ParamEstimate, RatioEstimate, Rmse
 from s2r_sysid.identify.score import window_errors
 from s2r_sysid.identify.windows import WindowSet, make_windows
 from s2r_sysid.logio.episode import Episode
@@ -78,17 +78,6 @@ def check_identifiable_data(episodes: Sequence[Episode]) -> None:
     if span < 3e-3:
         raise S2RError(f"{where}: the cart never moves (x spans {span * 1000:.1f} mm): force, masses and "
                        "cart friction cannot be identified from a cart at rest")
-
-
-def track_half_length(episodes: Sequence[Episode]) -> float | None:
-    for ep in episodes:
-        v = ep.rig.get("track_half_length_m")
-        if v is not None:
-            try:
-                return float(v)
-            except ValueError:
-                raise S2RError(f"{ep.source}: rig metadata track_half_length_m = {v!r} is not a number") from None
-    return None
 
 
 # --- the fit ------------------------------------------------------------------------

@@ -63,6 +63,7 @@ import numpy as np
 
 from s2r_sysid.errors import S2RError
 from s2r_sysid.identify.casadi_fit import SolverOutput
+from s2r_sysid.identify.priors import track_half_length
 from s2r_sysid.identify.problem import STATE_SCALE, FitProblem, measured_to_true
 from s2r_sysid.identify.result import solver_status
 from s2r_sysid.identify.windows import WARMUP_S, WindowSet
@@ -112,15 +113,7 @@ def _track_half_length(windows: WindowSet) -> float:
     """The travel limit for the MJCF: the rig metadata's, widened to the data's reach."""
     from s2r_sysid.sim.mujoco_model import DEFAULT_TRACK_HALF_LENGTH
 
-    half = None
-    for ep in windows.episodes:
-        v = ep.rig.get("track_half_length_m") if isinstance(ep.rig, Mapping) else None
-        if v is not None:
-            try:
-                half = float(v)
-                break
-            except (TypeError, ValueError):
-                pass
+    half = track_half_length(windows.episodes)
     half = DEFAULT_TRACK_HALF_LENGTH if half is None else half
     reach = float(np.max(np.abs(windows.y[..., 0][windows.mask]))) if windows.mask.any() else 0.0
     return max(half, reach + 0.05)

@@ -152,6 +152,28 @@ def metadata_priors(episodes: Sequence[Episode], *, override: Mapping[str, objec
     return priors, notes
 
 
+#: The rig metadata key of the travel limit (m from the centre to an end stop).
+TRACK_KEY = "track_half_length_m"
+
+
+def track_half_length(episodes: Iterable[Episode]) -> float | None:
+    """The rig metadata's track half length (m), from the first log that gives one; a
+    value that is not a positive number is a one-line error naming the log."""
+    for ep in episodes:
+        rig = ep.rig if isinstance(ep.rig, Mapping) else {}
+        v = rig.get(TRACK_KEY)
+        if v is None:
+            continue
+        try:
+            out = float(v)
+        except (TypeError, ValueError):
+            raise S2RError(f"{ep.source}: rig metadata {TRACK_KEY} = {v!r} is not a number") from None
+        if not (math.isfinite(out) and out > 0):
+            raise S2RError(f"{ep.source}: rig metadata {TRACK_KEY} = {v!r} must be a positive number")
+        return out
+    return None
+
+
 def combined_metadata_values(episodes: Sequence[Episode]) -> tuple[dict[str, float], dict[str, str]]:
     """Canonical values from the rig metadata (combined over logs) and where each came from."""
     priors, _ = metadata_priors(episodes)
