@@ -21,11 +21,13 @@ from collections.abc import Mapping, Sequence
 from types import SimpleNamespace
 
 import mujoco
+import numpy as np
 
 from s2r_sysid.effects import Catalogue, builtin_catalogue
 from s2r_sysid.errors import S2RError
 from s2r_sysid.params import ParameterSet
 from s2r_sysid.sim import analytic
+from s2r_sysid.sim.commands import zoh_mean
 from s2r_sysid.sim.mujoco_model import build_model
 
 ENGINES = ("mujoco", "analytic")
@@ -146,16 +148,11 @@ class AnalyticEngine:
             self.u_now = pend.popleft()[1]
         if not pend or pend[0][0] >= b - 1e-12:
             return self.u_now
-        total = 0.0
-        t = a
-        u = self.u_now
-        for t_eff, v in pend:
-            if t_eff >= b:
-                break
-            total += u * (t_eff - t)
-            t, u = t_eff, v
-        total += u * (b - t)
-        return total / (b - a)
+        # commands that take effect within the step: the one mean (sim.commands.zoh_mean)
+        inside = [(t_eff, v) for t_eff, v in pend if t_eff < b]
+        t = np.array([a] + [t_eff for t_eff, _ in inside])
+        u = np.array([self.u_now] + [v for _, v in inside])
+        return float(zoh_mean(t, u, a, b))
 
     def step(self) -> None:
         a = self.time

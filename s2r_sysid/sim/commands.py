@@ -19,6 +19,34 @@ import numpy as np
 from s2r_sysid.errors import S2RError
 
 
+def zoh_cumulative(t: np.ndarray, u: np.ndarray, times, *, hold_first: bool = False) -> np.ndarray:
+    """``C(times)``: the integral of the zero-order hold of ``u`` (sent at ``t``, increasing)
+    from ``t[0]``; 0 before ``t[0]``, or with ``hold_first`` the first value held before it
+    (negative there). ``u``: ``(K,)``, or ``(B, K)`` rows of one time grid with ``times``
+    ``(B, S)``."""
+    t = np.asarray(t, dtype=float)
+    u = np.asarray(u, dtype=float)
+    times = np.asarray(times, dtype=float)
+    c = np.concatenate([np.zeros(u.shape[:-1] + (1,)), np.cumsum(u[..., :-1] * np.diff(t), axis=-1)], axis=-1)
+    k = np.clip(np.searchsorted(t, times, side="right") - 1, 0, None)
+    if u.ndim == 1:
+        out = c[k] + u[k] * (times - t[k])
+    else:
+        k = np.broadcast_to(k, u.shape[:-1] + k.shape[-1:])
+        out = np.take_along_axis(c, k, axis=-1) + np.take_along_axis(u, k, axis=-1) * (times - t[k])
+    return out if hold_first else np.where(times < t[0], 0.0, out)
+
+
+def zoh_mean(t: np.ndarray, u: np.ndarray, a, b, delay=0.0, *, hold_first: bool = False) -> np.ndarray:
+    """The delayed zero-order-hold command mean (module doc): the mean of
+    ``u_zoh(s - delay)`` over each ``[a, b]`` (broadcast; ``b > a``). The one
+    implementation: ``CommandSignal``, ``sim.rollout`` and the rig's analytic engine."""
+    a = np.asarray(a, dtype=float)
+    b = np.asarray(b, dtype=float)
+    return (zoh_cumulative(t, u, b - delay, hold_first=hold_first)
+            - zoh_cumulative(t, u, a - delay, hold_first=hold_first)) / (b - a)
+
+
 @dataclass(frozen=True)
 class CommandSignal:
     """Zero-order-hold command: times ``t`` s (increasing) and values ``u`` (normalised)."""
@@ -47,21 +75,17 @@ class CommandSignal:
     def cumulative(self, times, values: np.ndarray | None = None) -> np.ndarray:
         """``C(times) = integral_{-inf}^{times} v_zoh`` for ``v = values`` (default ``u``)."""
         v = self.u if values is None else np.asarray(values, dtype=float)
-        times = np.asarray(times, dtype=float)
         if self.t.size == 0:
-            return np.zeros_like(times)
-        dt = np.diff(self.t)
-        c = np.concatenate([[0.0], np.cumsum(v[:-1] * dt)])
-        k = np.clip(np.searchsorted(self.t, times, side="right") - 1, 0, None)
-        out = c[k] + v[k] * (times - self.t[k])
-        return np.where(times < self.t[0], 0.0, out)
+            return np.zeros_like(np.asarray(times, dtype=float))
+        return zoh_cumulative(self.t, v, times)
 
     def mean_delayed(self, a, b, delay: float | np.ndarray = 0.0,
                      values: np.ndarray | None = None) -> np.ndarray:
         """Mean of ``v_zoh(t - delay)`` over ``[a, b]`` (elementwise, ``b > a``)."""
-        a = np.asarray(a, dtype=float)
-        b = np.asarray(b, dtype=float)
-        return (self.cumulative(b - delay, values) - self.cumulative(a - delay, values)) / (b - a)
+        v = self.u if values is None else np.asarray(values, dtype=float)
+        if self.t.size == 0:
+            return np.zeros(np.broadcast(np.asarray(a, dtype=float), np.asarray(b, dtype=float)).shape)
+        return zoh_mean(self.t, v, a, b, delay)
 
     def segments(self, a: np.ndarray, b: np.ndarray, d_lo: float, d_hi: float):
         """For each substep ``[a, b]``: the commands that can reach it for a delay in

@@ -53,6 +53,7 @@ from s2r_sysid.errors import S2RError
 from s2r_sysid.params import ParameterSet
 from s2r_sysid.sim import analytic
 from s2r_sysid.sim import mujoco_model as mjm
+from s2r_sysid.sim.commands import zoh_mean
 from s2r_sysid.sim.ops import NUMPY
 
 #: Sensor-side effects that ``chain_from_effects`` realises on MuJoCo readings (their
@@ -302,19 +303,12 @@ def _zoh(u_ext: np.ndarray, n_prior: int, period: float, times: np.ndarray) -> n
 
 def _mean_delayed(u_ext: np.ndarray, n_prior: int, period: float, a: np.ndarray, b: np.ndarray,
                   delay: np.ndarray) -> np.ndarray:
-    """Mean of ``u_zoh(t - delay[b])`` over each ``[a[s], b[s]]`` s: ``(B, S)`` (exact for
-    a zero-order hold, continuous and piecewise linear in the delay)."""
-    n = u_ext.shape[1]
-    cum = np.concatenate([np.zeros((u_ext.shape[0], 1)), np.cumsum(u_ext, axis=1)], axis=1) * period
-
-    def integral(t):  # integral of u_zoh from the first command's start to t (B, S)
-        s = t / period + n_prior
-        k = np.clip(np.floor(s), 0, n - 1).astype(np.int64)
-        return (np.take_along_axis(cum, k, axis=1)
-                + np.take_along_axis(u_ext, k, axis=1) * (s - k) * period)
-
+    """Mean of ``u_zoh(t - delay[b])`` over each ``[a[s], b[s]]`` s: ``(B, S)``
+    (``commands.zoh_mean`` on the command grid; the first command held before it)."""
+    t = (np.arange(u_ext.shape[1]) - n_prior) * period
     d = np.asarray(delay, dtype=float)[:, None]
-    return (integral(b[None, :] - d) - integral(a[None, :] - d)) / (b - a)[None, :]
+    return zoh_mean(t, u_ext, np.asarray(a, dtype=float)[None, :], np.asarray(b, dtype=float)[None, :], d,
+                    hold_first=True)
 
 
 def _warmup_force(batch: _Batch, h: float) -> np.ndarray:
