@@ -39,3 +39,70 @@ def test_track_half_length_has_one_reader(value):
     with pytest.raises(S2RError, match="bad.mcap: rig metadata track_half_length_m"):
         analyse_where(w, err, values=vals, effects=(), label="base")
     assert track_half_length([_episode({}), _episode({"track_half_length_m": "0.45"})]) == 0.45
+
+
+def test_one_delayed_zoh_mean(monkeypatch):
+    """CommandSignal, sim.rollout and the rig's analytic engine all take the mean of the
+    delayed zero-order-hold command from sim.commands.zoh_mean, and agree."""
+    from s2r_sysid.effects import default_catalogue
+    from s2r_sysid.rig import engine as eng
+    from s2r_sysid.sim import commands, rollout
+    from s2r_sysid.sim.commands import CommandSignal
+
+    rng = np.random.default_rng(3)
+    period, n_prior, delay = 0.02, 3, 0.033
+    u = rng.uniform(-1, 1, size=(2, 12))
+    t = (np.arange(12) - n_prior) * period
+    a = np.linspace(0.0, 0.15, 16)[:-1]
+    b = a + 0.01
+    calls = []
+    real = commands.zoh_mean
+
+    def spy(*args, **kw):
+        calls.append(1)
+        return real(*args, **kw)
+
+    monkeypatch.setattr(commands, "zoh_mean", spy)
+    monkeypatch.setattr(rollout, "zoh_mean", spy, raising=False)
+    monkeypatch.setattr(eng, "zoh_mean", spy, raising=False)
+    got = rollout._mean_delayed(u, n_prior, period, a, b, np.full(2, delay))
+    assert calls, "rollout does not use commands.zoh_mean"
+    for r in range(2):
+        sig = CommandSignal(t, u[r])
+        np.testing.assert_allclose(got[r], sig.mean_delayed(a, b, delay), atol=1e-12)
+
+    cat = default_catalogue()
+    p = cat.params({**cat.nominal().to_dict(), "latency": 0.0031})
+    e = eng.AnalyticEngine(p, ("latency",), track_half_length=1.0)
+    e.reset(0.0, np.pi)
+    calls.clear()
+    sent_t, sent_u, means = [], [], []
+    for k in range(40):
+        if k % 5 == 0:
+            sent_t.append(e.time)
+            sent_u.append(float(rng.uniform(-1, 1)))
+            e.send(sent_u[-1])
+        means.append(e._mean_command(e.time, e.time + e.dt))
+        e.k += 1
+    assert calls, "the analytic engine does not use commands.zoh_mean"
+    sig = CommandSignal(np.array(sent_t), np.array(sent_u))
+    starts = np.arange(40) * e.dt
+    np.testing.assert_allclose(means, sig.mean_delayed(starts, starts + e.dt, 0.0031), atol=1e-12)
+
+
+def test_gymnasium_constants_are_defined_once():
+    """diagnose.models takes the CartPole-v1 constants from sim.gym_baseline (one source),
+    and importing the model table does not load MuJoCo for them."""
+    import subprocess
+    import sys
+
+    from s2r_sysid.diagnose import models
+    from s2r_sysid.sim import gym_baseline
+
+    assert models.GYMNASIUM_GRAVITY is gym_baseline.GYMNASIUM_GRAVITY
+    assert dict(models.GYMNASIUM_VALUES) == {k: gym_baseline.GYMNASIUM_PARAMS[k] for k in models.GYMNASIUM_VALUES}
+    src = open(models.__file__, encoding="utf-8").read()
+    assert "9.8\n" not in src and '"force_max": 10.0' not in src
+    code = "import sys, s2r_sysid.sim.gym_baseline; print('s2r_sysid.sim.rollout' in sys.modules)"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "False"

@@ -37,12 +37,12 @@ from s2r_sysid.identify.priors import METADATA_KEYS, combined_metadata_values
 from s2r_sysid.logio.episode import Episode
 from s2r_sysid.params import ParameterSet
 from s2r_sysid.sim.analytic import GRAVITY
+from s2r_sysid.sim.gym_baseline import GYMNASIUM_GRAVITY, GYMNASIUM_PARAMS
 
-#: CartPole-v1 (gymnasium ``CartPoleEnv``) constants in canonical names and SI units.
+#: CartPole-v1 (gymnasium ``CartPoleEnv``) constants in canonical names and SI units: the
+#: masses, length and force of ``sim.gym_baseline.GYMNASIUM_PARAMS`` (the one definition).
 GYMNASIUM_VALUES: Mapping[str, float] = MappingProxyType(
-    {"mass_cart": 1.0, "mass_pole": 0.1, "pole_length": 1.0, "force_max": 10.0})
-#: CartPole-v1 gravity, m/s^2.
-GYMNASIUM_GRAVITY = 9.8
+    {n: float(GYMNASIUM_PARAMS[n]) for n in ("mass_cart", "mass_pole", "pole_length", "force_max")})
 #: Rig metadata keys of ``gymnasium_rig``: contract key -> canonical parameter (the fit's table).
 RIG_KEYS: Mapping[str, str] = MappingProxyType(dict(METADATA_KEYS))
 #: The standard model names, in the order compare reports them.

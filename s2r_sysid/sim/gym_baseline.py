@@ -18,6 +18,7 @@ from __future__ import annotations
 import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -25,7 +26,9 @@ from s2r_sysid.errors import S2RError
 from s2r_sysid.params import RIGID_PARAMETERS, ParameterSet
 from s2r_sysid.sim import analytic
 from s2r_sysid.sim.ops import NUMPY
-from s2r_sysid.sim.rollout import RolloutResult, stack_params
+
+if TYPE_CHECKING:
+    from s2r_sysid.sim.rollout import RolloutResult
 
 #: Gymnasium CartPole-v1 constants: Euler step (s) and gravity (m/s^2).
 GYMNASIUM_TAU = 0.02
@@ -61,6 +64,8 @@ def _rigid_arrays(params) -> dict[str, np.ndarray]:
         raise S2RError("params is an empty sequence; give at least one ParameterSet")
     sets = [p if isinstance(p, ParameterSet) else GYMNASIUM_PARAMS.replace(dict(p), source="params")
             for p in items]
+    from s2r_sysid.sim.rollout import stack_params  # MuJoCo: only when a batch is stacked
+
     stacked = stack_params(sets)
     missing = [n for n in RIGID_NAMES if n not in stacked]
     if missing:
@@ -169,6 +174,8 @@ class GymnasiumModel:
         fine = self.rollout(x0, np.repeat(u, n, axis=1))
         states = np.ascontiguousarray(fine[:, ::n])
         measured = {ch: states[:, :, k].copy() for k, ch in enumerate(("x", "x_dot", "theta", "theta_dot"))}
+        from s2r_sysid.sim.rollout import RolloutResult
+
         return RolloutResult(t=np.arange(states.shape[1]) * cp, states=states,
                              measured=measured,
                              commands=np.clip(np.broadcast_to(u, (states.shape[0], u.shape[1])), -1.0, 1.0),
