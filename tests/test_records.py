@@ -48,3 +48,17 @@ def test_candidate_scores_are_named():
     assert c._asdict() == {"heldout_error_with": 0.2, "improvement": 0.5, "p_value": 1e-4}
     a = Alternative(0.21, 0.6)
     assert a._asdict() == {"heldout_error": 0.21, "p_value": 0.6} and not math.isnan(a.p_value)
+
+
+def test_rmse_of_zero_reads_back_as_zero(tmp_path):
+    """A perfect fit (RMSE 0.0, e.g. noiseless synthetic data) stays 0.0, not NaN."""
+    path = FitResult(FitStatus.CONVERGED, (PARAM,), ("latency",), Rmse(0.0, 0.0), Rmse(0.0, 1e-3), ("a.mcap",),
+                     "casadi", 1.0, 3).write(tmp_path / "identified.json")
+    back = read_fit(path)
+    assert back.train_rmse == Rmse(0.0, 0.0)
+    assert back.heldout_rmse == Rmse(0.0, 1e-3)
+    doc = json.loads(path.read_text())
+    doc["metrics"]["train_rmse"] = {"x": None, "theta": 0.0}
+    path.write_text(json.dumps(doc))
+    r = read_fit(path).train_rmse
+    assert math.isnan(r.x) and r.theta == 0.0

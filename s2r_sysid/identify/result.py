@@ -256,7 +256,7 @@ def read_fit(path) -> FitResult:
         m = metrics.get(key)
         if not isinstance(m, dict):
             return None
-        return Rmse(float(m.get("x") or math.nan), float(m.get("theta") or math.nan))
+        return Rmse(*(math.nan if m.get(c) is None else float(m[c]) for c in ("x", "theta")))
 
     status = doc.get("status", FitStatus.CONVERGED.value)
     try:
