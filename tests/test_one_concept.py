@@ -106,3 +106,35 @@ def test_gymnasium_constants_are_defined_once():
     code = "import sys, s2r_sysid.sim.gym_baseline; print('s2r_sysid.sim.rollout' in sys.modules)"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "False"
+
+
+def test_joints_are_addressed_by_name(monkeypatch):
+    """The rig's MuJoCo engine, the env and the rollouts find x and theta through
+    mujoco_model.joint_addresses (by joint name): a model with one more joint (a marker
+    body on its own slide joint) still reads and sets the cart-pole state right."""
+    import mujoco
+
+    from s2r_sysid.effects import builtin_catalogue
+    from s2r_sysid.rig import engine as eng
+    from s2r_sysid.sim import mujoco_model as mjm
+
+    real = mjm.build_model
+
+    def with_marker(*args, **kw):
+        spec = mjm.build_spec(*args, **kw)
+        body = spec.worldbody.add_body(name="marker", pos=[0, 2.0, 1.0], mass=0.01, inertia=[1e-5, 1e-5, 1e-5],
+                                       explicitinertial=True)
+        body.add_joint(name="marker_slide", type=mujoco.mjtJoint.mjJNT_SLIDE, axis=[0, 0, 1])
+        body.add_geom(type=mujoco.mjtGeom.mjGEOM_SPHERE, size=[0.01, 0, 0], contype=0, conaffinity=0, mass=0.01)
+        return spec.compile()
+
+    monkeypatch.setattr(eng, "build_model", with_marker)
+    cat = builtin_catalogue()
+    e = eng.MujocoEngine(cat.nominal().with_effects(()), (), track_half_length=1.0, catalogue=cat)
+    assert e.model.nq == 3
+    e.reset(0.1, 3.0, 0.2, -0.3)
+    assert e.state() == pytest.approx((0.1, 0.2, 3.0, -0.3))
+    adr = mjm.joint_addresses(e.model)
+    assert adr == mjm.joint_addresses(real(cat.nominal()))
+    state = mjm.nominal_state(e.model, x=0.05, theta=1.0)
+    assert state[1 + adr.x] == 0.05 and state[1 + adr.theta] == 1.0

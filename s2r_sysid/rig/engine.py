@@ -28,7 +28,7 @@ from s2r_sysid.errors import S2RError
 from s2r_sysid.params import ParameterSet
 from s2r_sysid.sim import analytic
 from s2r_sysid.sim.commands import zoh_mean
-from s2r_sysid.sim.mujoco_model import build_model
+from s2r_sysid.sim.mujoco_model import build_model, joint_addresses
 
 ENGINES = ("mujoco", "analytic")
 DEFAULT_DT = 0.002
@@ -75,14 +75,12 @@ class MujocoEngine:
         cat = catalogue or builtin_catalogue()
         self.effects = cat.active(active)
         self.params = dict(params)
-        self._qpos = self.data.qpos
-        self._qvel = self.data.qvel
+        self._adr = joint_addresses(self.model)
 
     def reset(self, x: float, theta: float, x_dot: float = 0.0, theta_dot: float = 0.0) -> None:
         """New episode at time 0: state set, motor at rest, command history 0."""
         mujoco.mj_resetData(self.model, self.data)
-        self.data.qpos[:] = (x, theta)
-        self.data.qvel[:] = (x_dot, theta_dot)
+        self._adr.set(self.data, x, x_dot, theta, theta_dot)
         self.data.ctrl[:] = 0.0
         mujoco.mj_forward(self.model, self.data)
         self.k = 0
@@ -92,8 +90,7 @@ class MujocoEngine:
         return self.k * self.dt
 
     def state(self) -> tuple[float, float, float, float]:
-        q, v = self._qpos, self._qvel
-        return float(q[0]), float(v[0]), float(q[1]), float(v[1])
+        return self._adr.get(self.data)
 
     def send(self, u_motor: float) -> None:
         """Command (after ``command_map``) sent now; the actuator delay adds the latency."""

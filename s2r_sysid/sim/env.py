@@ -205,9 +205,7 @@ class CartPoleMuJoCoEnv(gym.Env):
         self._command_hooks = tuple(e for e in active if e.command is not None)
         self._measure_hooks = tuple(e for e in active if e.measure is not None and e.name not in CHAIN_EFFECTS)
         self._p = dict(p)
-        slider, hinge = model.joint("slider"), model.joint("hinge")
-        self._qadr = (int(slider.qposadr[0]), int(hinge.qposadr[0]))
-        self._vadr = (int(slider.dofadr[0]), int(hinge.dofadr[0]))
+        self._adr = mjm.joint_addresses(model)
         high = np.array([2 * self.track_half_length, X_DOT_RANGE, THETA_RANGE, THETA_DOT_RANGE], dtype=np.float32)
         self.observation_space = spaces.Box(-high, high, dtype=np.float32)
         if action_type == "discrete":
@@ -225,8 +223,7 @@ class CartPoleMuJoCoEnv(gym.Env):
     @property
     def state(self) -> np.ndarray:
         """True ``(x m, x_dot m/s, theta rad, theta_dot rad/s)`` (float64 copy)."""
-        q, v = self.data.qpos, self.data.qvel
-        return np.array([q[self._qadr[0]], v[self._vadr[0]], q[self._qadr[1]], v[self._vadr[1]]])
+        return np.array(self._adr.get(self.data))
 
     @property
     def time(self) -> float:
@@ -282,8 +279,7 @@ class CartPoleMuJoCoEnv(gym.Env):
         s = self.np_random.uniform(low=low, high=high, size=(4,))
         m, d = self.model, self.data
         self._mj_reset(m, d)
-        d.qpos[self._qadr[0]], d.qvel[self._vadr[0]] = s[0], s[1]
-        d.qpos[self._qadr[1]], d.qvel[self._vadr[1]] = s[2], s[3]
+        self._adr.set(d, s[0], s[1], s[2], s[3])
         self._mj_forward(m, d)
         self._step_count = 0
         self._terminated_steps = None

@@ -16,6 +16,7 @@ import json
 import math
 import os
 from pathlib import Path
+from typing import NamedTuple
 
 import mujoco
 import numpy as np
@@ -243,7 +244,8 @@ def read_track_half_length(model: mujoco.MjModel) -> float:
 def read_field(model: mujoco.MjModel, name: str) -> float | None:
     """A parameter read from the compiled model's own fields (round-trip check)."""
     cart, pole = model.body("cart").id, model.body("pole").id
-    slider, hinge = model.joint("slider").dofadr[0], model.joint("hinge").dofadr[0]
+    adr = joint_addresses(model)
+    slider, hinge = adr.x_dot, adr.theta_dot
     act = model.actuator("motor").id
     if name == "mass_cart":
         return float(model.body_mass[cart])
@@ -303,12 +305,36 @@ def sensor_slices(model: mujoco.MjModel) -> dict[str, slice]:
     return out
 
 
+class JointAddress(NamedTuple):
+    """Where the cart-pole state lives in ``qpos``/``qvel``: the joints ``slider`` (x) and
+    ``hinge`` (theta) addressed by name, never by index (the one helper for it)."""
+
+    x: int  # qpos address of the slider
+    x_dot: int  # dof (qvel) address of the slider
+    theta: int  # qpos address of the hinge
+    theta_dot: int  # dof (qvel) address of the hinge
+
+    def get(self, data: mujoco.MjData) -> tuple[float, float, float, float]:
+        """``(x, x_dot, theta, theta_dot)`` of ``data``."""
+        q, v = data.qpos, data.qvel
+        return float(q[self.x]), float(v[self.x_dot]), float(q[self.theta]), float(v[self.theta_dot])
+
+    def set(self, data: mujoco.MjData, x: float, x_dot: float, theta: float, theta_dot: float) -> None:
+        data.qpos[self.x], data.qvel[self.x_dot] = x, x_dot
+        data.qpos[self.theta], data.qvel[self.theta_dot] = theta, theta_dot
+
+
+def joint_addresses(model: mujoco.MjModel) -> JointAddress:
+    """The ``JointAddress`` of a compiled cart-pole model (joints ``slider``, ``hinge``)."""
+    sl, hi = model.joint("slider"), model.joint("hinge")
+    return JointAddress(int(sl.qposadr[0]), int(sl.dofadr[0]), int(hi.qposadr[0]), int(hi.dofadr[0]))
+
+
 def nominal_state(model: mujoco.MjModel, *, x: float = 0.0, theta: float = 0.0,
                   x_dot: float = 0.0, theta_dot: float = 0.0) -> np.ndarray:
     """A full-physics state vector for ``mujoco.rollout`` from cart-pole coordinates."""
     data = mujoco.MjData(model)
-    data.qpos[:] = [x, theta]
-    data.qvel[:] = [x_dot, theta_dot]
+    joint_addresses(model).set(data, x, x_dot, theta, theta_dot)
     spec = mujoco.mjtState.mjSTATE_FULLPHYSICS
     state = np.empty(mujoco.mj_stateSize(model, spec))
     mujoco.mj_getState(model, data, state, spec)

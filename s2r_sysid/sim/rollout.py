@@ -472,11 +472,10 @@ def _initial_state(m: mujoco.MjModel, d: mujoco.MjData, x0: np.ndarray, act0: fl
     velocities half a step earlier, ``v0 - h/2 a`` with ``a`` the acceleration under that
     motor force (the mean over ``[-h/2, 0]``); ``act``; ctrl history."""
     mujoco.mj_resetData(m, d)
-    sl, hi = m.joint("slider"), m.joint("hinge")
-    qs, qh, vs, vh = sl.qposadr[0], hi.qposadr[0], sl.dofadr[0], hi.dofadr[0]
-    d.qpos[qs], d.qvel[vs], d.qpos[qh], d.qvel[vh] = x0[0], x0[1], x0[2], x0[3]
+    adr = mjm.joint_addresses(m)
+    adr.set(d, x0[0], x0[1], x0[2], x0[3])
     if force_half is not None:
-        _half_step_back(m, d, x0, force_half, vs, vh)
+        _half_step_back(m, d, x0, force_half, adr.x_dot, adr.theta_dot)
     act = m.actuator("motor")
     if act0 is not None and m.na and m.actuator_dyntype[act.id] != mujoco.mjtDyn.mjDYN_NONE:
         d.act[m.actuator_actadr[act.id]] = act0
@@ -631,10 +630,10 @@ def rollout_batch(params, *, x0, controls, control_period: float,
                                                        int(nthread))
         m0 = gm[0]
         qpos0, qvel0 = 1, 1 + m0.nq  # mjSTATE_FULLPHYSICS: time, qpos, qvel, act, history, ...
-        sl, hi = m0.joint("slider"), m0.joint("hinge")
-        states[idx, :, 0] = node_states[:, :, qpos0 + sl.qposadr[0]]
-        states[idx, :, 2] = node_states[:, :, qpos0 + hi.qposadr[0]]
-        for col, dof in ((1, sl.dofadr[0]), (3, hi.dofadr[0])):
+        adr = mjm.joint_addresses(m0)
+        states[idx, :, 0] = node_states[:, :, qpos0 + adr.x]
+        states[idx, :, 2] = node_states[:, :, qpos0 + adr.theta]
+        for col, dof in ((1, adr.x_dot), (3, adr.theta_dot)):
             v = node_states[:, :, qvel0 + dof]
             if leapfrog:  # v(t_k): the mean of qvel at t_k (v(t_k - h/2)) and one step later
                 v = 0.5 * (v + next_states[:, :, qvel0 + dof])
