@@ -25,7 +25,7 @@ def test_run_bench_sim_tiny(tmp_path):
         assert doc["ratios_to_gymnasium"][k] > 0
     assert doc["ratios_to_gymnasium"]["gymnasium_env_steps_per_s"] == pytest.approx(1.0)
     assert set(doc["goals"]) == set(GOALS)
-    assert doc["schema"] == "s2r-bench-sim/1" and doc["config"]["json"] == str(out)
+    assert doc["format"] == "s2r-bench-sim/1" and doc["config"]["json"] == str(out)
     assert doc["machine"]["cpu_count"] >= 1 and doc["mujoco_rollout_states_only_steps_per_s"] > 0
     table = result.table()
     for k in KEYS:

@@ -9,14 +9,25 @@ Four figures, each in steps per second (best of ``repeats`` timed runs, after a 
 * ``mujoco_env_steps_per_s``: ``s2r_sysid/CartPoleMuJoCo-v0`` ``env.step`` (one control
   period of 0.02 s = 10 physics steps each), through ``gymnasium.make``;
 * ``mujoco_rollout_steps_per_s``: physics steps of batched ``mujoco.rollout`` rollouts
-  (``rollout_batch``, ``nthread`` threads) with every catalogue effect on, sensors and
-  the sensor chain included, models compiled beforehand.
+  (``rollout_batch``, ``nthread`` threads) with every catalogue effect on and the sensor
+  chain applied, models compiled beforehand, reading x and theta (and their rates) as a
+  fit, a check or a training rollout does: MuJoCo's sensor stage, which nothing then
+  reads, is skipped (``sensordata=False``, ``mjDSBL_SENSOR``).
 
-Also reported, not one of the four: ``mujoco_rollout_states_only_steps_per_s``, the same
-rollouts without MuJoCo's sensors (``sensordata=False``: x, theta and their rates only,
-as a fit needs).
+Also reported, not one of the four:
+
+* ``mujoco_rollout_all_sensors_steps_per_s``: the same rollouts with every MuJoCo sensor
+  computed (IMU, range finders, motor force: what the headline figure measured before
+  issue 9); ``mujoco_rollout_states_only_steps_per_s`` is the headline figure (kept
+  for readers of older files);
+* ``mj_step_floor_steps_per_s``: ``mujoco.mj_step`` (``nstep`` in C, one thread) on the
+  bare rigid model (no effect, no sensor, no contact): this machine's floor for one
+  thread, measured in the same run; ``ratios_to_floor`` gives the rollouts against it
+  (above 1 with more than one rollout thread).
 
 Ratios are to the Gymnasium figure; goals: rollouts >= 5x, vectorised analytic >= 100x.
+Every figure is measured in the same process, so the ratios hold on a loaded machine
+better than the absolute figures do.
 """
 
 from __future__ import annotations
@@ -36,7 +47,8 @@ from s2r_sysid.errors import S2RError
 GOALS = {"mujoco_rollout_steps_per_s": 5.0, "analytic_vec_steps_per_s": 100.0}
 FIGURES = ("gymnasium_env_steps_per_s", "analytic_vec_steps_per_s", "mujoco_env_steps_per_s",
            "mujoco_rollout_steps_per_s")
-SCHEMA = "s2r-bench-sim/1"
+FORMAT = "s2r-bench-sim/1"
+SCHEMA = FORMAT  # the former name of the constant
 
 
 @dataclass(frozen=True)
@@ -84,11 +96,22 @@ class BenchSimResult:
     rollout_compile_s: float
     config: BenchSimConfig
     machine: dict
+    #: every MuJoCo sensor computed (the former headline rollout)
+    mujoco_rollout_all_sensors_steps_per_s: float = float("nan")
+    #: ``mj_step`` on the bare rigid model, one thread: the floor
+    mj_step_floor_steps_per_s: float = float("nan")
 
     @property
     def ratios(self) -> dict[str, float]:
         ref = self.gymnasium_env_steps_per_s
         return {k: getattr(self, k) / ref for k in FIGURES}
+
+    @property
+    def ratios_to_floor(self) -> dict[str, float]:
+        """The rollouts (and Gymnasium) against ``mj_step`` on the bare rigid model."""
+        f = self.mj_step_floor_steps_per_s
+        keys = ("mujoco_rollout_steps_per_s", "mujoco_rollout_all_sensors_steps_per_s", "gymnasium_env_steps_per_s")
+        return {k: getattr(self, k) / f for k in keys}
 
     @property
     def goals_met(self) -> dict[str, bool]:
@@ -97,7 +120,7 @@ class BenchSimResult:
     def to_dict(self) -> dict:
         cfg = asdict(self.config)
         cfg["json"] = None if self.config.json is None else str(self.config.json)
-        doc = {"schema": SCHEMA}
+        doc = {"format": FORMAT}
         doc.update({k: float(getattr(self, k)) for k in FIGURES})
         doc["us_per_step"] = {k: 1e6 / getattr(self, k) for k in FIGURES}
         doc["ratios_to_gymnasium"] = self.ratios
@@ -105,6 +128,11 @@ class BenchSimResult:
         doc["mujoco_rollout_states_only_steps_per_s"] = float(self.mujoco_rollout_states_only_steps_per_s)
         doc["mujoco_rollout_states_only_ratio"] = self.mujoco_rollout_states_only_steps_per_s / \
             self.gymnasium_env_steps_per_s
+        doc["mujoco_rollout_all_sensors_steps_per_s"] = float(self.mujoco_rollout_all_sensors_steps_per_s)
+        doc["mujoco_rollout_all_sensors_ratio"] = self.mujoco_rollout_all_sensors_steps_per_s / \
+            self.gymnasium_env_steps_per_s
+        doc["mj_step_floor_steps_per_s"] = float(self.mj_step_floor_steps_per_s)
+        doc["ratios_to_floor"] = self.ratios_to_floor
         doc["rollout_compile_s"] = float(self.rollout_compile_s)
         doc["config"] = cfg
         doc["machine"] = dict(self.machine)
@@ -120,12 +148,17 @@ class BenchSimResult:
         lines = ["  ".join(c.ljust(w) if i == 0 else c.rjust(w) for i, (c, w) in enumerate(zip(r, widths)))
                  for r in rows]
         lines.insert(1, "  ".join("-" * w for w in widths))
-        v = self.mujoco_rollout_states_only_steps_per_s
-        lines.append(f"(rollouts without MuJoCo sensors: {v:,.0f} steps/s, {1e6 / v:.3f} us/step, "
+        v = self.mujoco_rollout_all_sensors_steps_per_s
+        lines.append(f"(rollouts with every MuJoCo sensor: {v:,.0f} steps/s, {1e6 / v:.3f} us/step, "
                      f"{v / self.gymnasium_env_steps_per_s:.2f} x gymnasium)")
+        f = self.mj_step_floor_steps_per_s
+        r = self.ratios_to_floor
+        lines.append(f"(floor: mj_step on the bare rigid model, 1 thread: {f:,.0f} steps/s, {1e6 / f:.3f} us/step; "
+                     f"rollouts {r['mujoco_rollout_steps_per_s']:.2f} x floor, with every sensor "
+                     f"{r['mujoco_rollout_all_sensors_steps_per_s']:.2f} x floor)")
         c = self.config
         lines.append(f"({self.machine.get('cpu_count')} CPUs; rollouts: {c.rollout_states} states x "
-                     f"{c.rollout_physics_steps} physics steps, {c.nthread} threads, all effects on; "
+                     f"{c.rollout_physics_steps} physics steps, {c.nthread} threads, all effects on, x and theta read; "
                      f"analytic: {c.analytic_envs} envs x {c.analytic_steps} steps; best of {c.repeats})")
         return "\n".join(lines)
 
@@ -201,8 +234,9 @@ def bench_mujoco_env(config: BenchSimConfig) -> float:
     return out
 
 
-def bench_rollout(config: BenchSimConfig, *, sensordata: bool = True) -> tuple[float, float]:
-    """(physics steps/s, model compile time s) of batched rollouts, all effects on."""
+def bench_rollout(config: BenchSimConfig, *, sensordata: bool = False) -> tuple[float, float]:
+    """(physics steps/s, model compile time s) of batched rollouts, all effects on;
+    ``sensordata``: MuJoCo's sensors computed too (default: x and theta only)."""
     from s2r_sysid.effects import builtin_catalogue
     from s2r_sysid.sim.rollout import compile_models, rollout_batch
 
@@ -230,6 +264,30 @@ def bench_rollout(config: BenchSimConfig, *, sensordata: bool = True) -> tuple[f
     return _best(run, config.repeats), compile_s
 
 
+def bench_floor(config: BenchSimConfig) -> float:
+    """Steps/s of ``mj_step`` (``nstep`` in C, one thread) on the bare rigid model: no
+    effect, no sensor, no contact; as many steps as one rollout run."""
+    import mujoco
+
+    from s2r_sysid.effects import builtin_catalogue
+    from s2r_sysid.sim import mujoco_model as mjm
+
+    m = mjm.build_model(builtin_catalogue().nominal().with_effects(()))
+    m.opt.disableflags |= int(mujoco.mjtDisableBit.mjDSBL_SENSOR) | int(mujoco.mjtDisableBit.mjDSBL_CONTACT)
+    d = mujoco.MjData(m)
+    d.ctrl[:] = 0.3
+    n = max(1000, config.rollout_states * config.rollout_physics_steps // max(1, config.nthread))
+
+    def run() -> int:
+        mujoco.mj_resetData(m, d)
+        d.qpos[:] = 0.0
+        mujoco.mj_step(m, d, nstep=n)
+        return n
+
+    mujoco.mj_step(m, d, nstep=min(n, 1000))
+    return _best(run, config.repeats)
+
+
 def machine_info() -> dict:
     import gymnasium
     import mujoco
@@ -244,12 +302,14 @@ def run_bench_sim(config: BenchSimConfig) -> BenchSimResult:
     gym_sps = bench_gymnasium(config)
     analytic_sps = bench_analytic(config)
     env_sps = bench_mujoco_env(config)
-    rollout_sps, compile_s = bench_rollout(config)
-    lean_sps, _ = bench_rollout(config, sensordata=False)
+    rollout_sps, compile_s = bench_rollout(config, sensordata=False)
+    sensors_sps, _ = bench_rollout(config, sensordata=True)
+    floor_sps = bench_floor(config)
     result = BenchSimResult(gymnasium_env_steps_per_s=gym_sps, analytic_vec_steps_per_s=analytic_sps,
                             mujoco_env_steps_per_s=env_sps, mujoco_rollout_steps_per_s=rollout_sps,
-                            mujoco_rollout_states_only_steps_per_s=lean_sps, rollout_compile_s=compile_s,
-                            config=config, machine=machine_info())
+                            mujoco_rollout_states_only_steps_per_s=rollout_sps, rollout_compile_s=compile_s,
+                            config=config, machine=machine_info(),
+                            mujoco_rollout_all_sensors_steps_per_s=sensors_sps, mj_step_floor_steps_per_s=floor_sps)
     if config.json is not None:
         from s2r_sysid.cli.common import write_json
 

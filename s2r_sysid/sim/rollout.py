@@ -655,7 +655,9 @@ def rollout_batch(params, *, x0, controls, control_period: float,
     t = np.arange(t_len + 1) * batch.control_period
     hooks = tuple(e for e in batch.active if e.measure is not None and e.name not in CHAIN_EFFECTS)
     extra = _sensor_models(sensors)
-    chains = [sensor_chain_for(p, batch.effects, extra) for p in batch.params]
+    built: dict = {}  # one chain per distinct parameter set (a batch repeats a few)
+    chains = [built[p] if p in built else built.setdefault(p, sensor_chain_for(p, batch.effects, extra))
+              for p in batch.params]
     measured = _apply_sensor_side(t, measured, batch, hooks, chains, _rng(seed))
     return RolloutResult(t=t, states=states, measured=measured, commands=batch.u_eff,
                          control_period=batch.control_period, effects=batch.effects, model="mujoco",
