@@ -106,3 +106,76 @@ def test_compare_section(tmp_path):
     assert len(sec.table.rows) == 3 and sec.table.rows[0][0] == "gymnasium_rig"
     md, _ = write_report(tmp_path, title="compare", sections=[sec], stem="compare")
     assert md.name == "compare.md" and "gymnasium_rig" in md.read_text(encoding="utf-8")
+
+
+def _diagnosis(where_result):
+    """A small real ``Diagnosis`` (hand-made selection, real where breakdown)."""
+    import numpy as np
+
+    from s2r_sysid.diagnose.diagnose import Diagnosis, _ranking
+    from s2r_sysid.diagnose.select import (
+        Alternative,
+        CandidateScore,
+        Evaluation,
+        Selection,
+        SelectionCriterion,
+        Step,
+    )
+    from s2r_sysid.effects import default_catalogue
+
+    cat = default_catalogue()
+
+    def key(*names):
+        return tuple(n for n in cat.names if n in names)
+
+    def ev(effects, err, **vals):
+        v = {**cat.nominal().with_effects(effects).to_dict(), **vals}
+        return Evaluation(effects, (v,), ({n: 0.002 for n in vals},), np.zeros((1, 2)), np.ones((1, 2)), err)
+
+    evals = {(): ev((), 0.5), key("latency"): ev(key("latency"), 0.1, latency=0.041),
+             key("deadband"): ev(key("deadband"), 0.45), key("latency", "deadband"): ev(key("latency", "deadband"),
+                                                                                      0.099, latency=0.04)}
+    steps = (Step((), 0.5, {"latency": CandidateScore(0.1, 0.8, 1e-5), "deadband": CandidateScore(0.45, 0.1, 0.2)},
+                  "latency", True),
+             Step(key("latency"), 0.1, {"deadband": CandidateScore(0.099, 0.01, 0.4)}, "deadband", False))
+    sel = Selection(evals[()], evals[key("latency")], steps, evals, np.ones(2), (), SelectionCriterion(), 0.5, False,
+                    {"latency": {"motor_lag": Alternative(0.11, 0.3)}})
+    return Diagnosis(sel, _ranking(sel, cat), where_result, where_result, "rigid", ("logs/r0.mcap",), (), 1.0)
+
+
+def test_diagnose_command_report_is_the_builders(where_result, tmp_path, monkeypatch):
+    """``diagnose --report`` (write_diagnosis_report) writes through diagnosis_report and
+    the section builders, on the diagnosis' own s2r-diagnosis/1 doc; its content (rule,
+    p values, steps, method, key figures) is all there."""
+    from s2r_sysid.diagnose import report
+    from s2r_sysid.diagnose.diagnose import write_diagnosis_report
+
+    d = _diagnosis(where_result)
+    doc = d.to_json()
+    assert doc["steps"][0]["candidates"]["latency"] == {"heldout_error_with": 0.1, "improvement": 0.8,
+                                                        "p_value": 1e-5}
+    assert doc["alternatives"] == {"latency": {"motor_lag": {"heldout_error": 0.11, "p_value": 0.3}}}
+    calls = []
+    real = report.diagnosis_report
+
+    def spy(out_dir, doc, **kw):
+        calls.append(doc)
+        return real(out_dir, doc, **kw)
+
+    monkeypatch.setattr(report, "diagnosis_report", spy)
+    md, html = write_diagnosis_report(d, tmp_path / "rep")
+    assert len(calls) == 1 and calls[0]["format"] == "s2r-diagnosis/1"
+    m = md.read_text(encoding="utf-8")
+    for title in ("Where the gap lies", "Which effect causes it", "How far it shrinks", "What remains unexplained",
+                  "Method"):
+        assert f"## {title}" in m
+    assert "kept if improvement >= 5% of the held-out NRMSE and p < 0.01" in m
+    assert "| rank | effect | selected | fitted parameters | held-out error without | with | p | change |" in m
+    assert "| 1 | latency | yes | latency = 0.041 ± 0.002 | 0.5 | 0.1 | 1e-05 | -80.0% |" in m
+    assert "| + latency | 0.1 |" in m and "| base | 0.5 |" in m
+    assert "| held-out data | 2-fold by episode |" not in m and "| held-out data | 0-fold by episode |" in m
+    assert "| logs | r0.mcap |" in m and "| base model | rigid |" in m and "| horizon | 0.5 s |" in m
+    assert "The same breakdown for the final model:" in m and "as MATLAB's resid" in m
+    assert "held-out NRMSE: per held-out window" in m
+    assert (tmp_path / "rep" / "shrink.png").is_file() and "(shrink.png)" in m
+    assert 'src="where_base_regimes.png"' in html.read_text(encoding="utf-8")

@@ -243,56 +243,18 @@ def summary_text(d: Diagnosis) -> str:
 
 
 def write_diagnosis_report(d: Diagnosis, out_dir) -> tuple[Path, Path]:
-    from s2r_sysid.diagnose import plots
-    from s2r_sysid.diagnose.report import Section, write_report
+    """The Markdown + HTML report: the figures, then ``report.diagnosis_report`` on the
+    diagnosis' own ``s2r-diagnosis/1`` doc (the tested builders are the shipped path)."""
+    from s2r_sysid.diagnose import plots, report
 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    sel = d.selection
-    steps = [("base" + ("" if d.base == "rigid" else f" ({d.base})"), d.baseline_error)]
-    for st in sel.steps:
-        if st.significant:
-            sign = "-" if st.action == "remove" else "+"
-            steps.append((f"{sign} {st.chosen}", st.candidates[st.chosen].heldout_error_with))
-    shrink_png = plots.shrink_chart(steps, out / "shrink.png")
-    where_pngs = plots.where_figures(d.where, out, prefix="where_base")
-    remain_pngs = plots.where_figures(d.remaining, out, prefix="where_final")
-    shrink = 1 - d.final_error / d.baseline_error if d.baseline_error > 0 else 0.0
-    summary = [("logs", ", ".join(Path(p).name for p in d.logs[:6]) + (" ..." if len(d.logs) > 6 else "")),
-               ("held-out data", "given" if sel.heldout_given else f"{len(sel.folds)}-fold by episode"),
-               ("base model", d.base), ("horizon", f"{sel.horizon:g} s"),
-               ("held-out NRMSE, base", f"{d.baseline_error:.4f}"),
-               ("held-out NRMSE, final", f"{d.final_error:.4f}"),
-               ("shrink", f"{100 * shrink:.1f}%"), ("selected effects", ", ".join(d.selected) or "none")]
-    rank_rows = [(r.name, "yes" if r.selected else "no",
-                  ", ".join(f"{k}={v:.4g}" + (f" ± {r.params_std[k]:.2g}" if r.params_std.get(k) is not None else "")
-                            for k, v in r.params.items()),
-                  f"{r.heldout_error_without:.4f}", f"{r.heldout_error_with:.4f}", f"{100 * r.improvement:.1f}%",
-                  f"{r.p_value:.2g}") for r in d.ranking]
-    step_rows = []
-    prev = d.baseline_error
-    for k, (label, err) in enumerate(steps):
-        step_rows.append((str(k), label, f"{err:.4f}", f"{100 * (1 - err / prev):.1f}%" if k else "",
-                          f"{100 * (1 - err / d.baseline_error):.1f}%"))
-        prev = err
-    sections = [
-        Section("Where the gap lies", paragraphs=(
-            "Breakdown of the base model's held-out error (regimes, frequency bands, residual whiteness and "
-            "residual-to-command correlation, as MATLAB's resid):",), bullets=tuple(f.text for f in d.where.findings),
-            figures=tuple(where_pngs)),
-        Section("Which effect causes it", paragraphs=(
-            "Every catalogue effect was added to the current model in turn, refitted on the training data and "
-            "scored on the held-out windows; the best one was kept if " + sel.criterion.to_json()["rule"] + ".",),
-            table=(("effect", "selected", "fitted parameters", "error without", "error with", "improvement",
-                    "p"), rank_rows)),
-        Section("How far it shrinks", table=(("step", "model", "held-out NRMSE", "step shrink", "cumulative"),
-                                              step_rows), figures=(shrink_png,)),
-        Section("What remains unexplained", paragraphs=(
-            "The same breakdown for the final model:",), bullets=tuple(f.text for f in d.remaining.findings),
-            figures=tuple(remain_pngs)),
-        Section("Method", paragraphs=(METRIC + ".", f"Held-out horizon {sel.horizon:g} s.")),
-    ]
-    return write_report(out, title="s2r-sysid diagnosis", summary_rows=summary, sections=sections)
+    doc = d.to_json()
+    steps = report.diagnosis_steps(doc)
+    figures = {"where": plots.where_figures(d.where, out, prefix="where_base"),
+               "shrink": [plots.shrink_chart(steps, out / "shrink.png")],
+               "remaining": plots.where_figures(d.remaining, out, prefix="where_final")}
+    return report.diagnosis_report(out, doc, remaining=d.remaining, steps=steps, figures=figures)
 
 
 def read_episodes_checked(paths: Sequence[str]) -> list[Episode]:

@@ -205,10 +205,11 @@ def _where_doc(where) -> Mapping:
     return where.to_json() if hasattr(where, "to_json") else where
 
 
-def where_section(where, *, title: str = "Where the gap lies", figures: Sequence = (), max_findings: int = 8,
-                  intro: str | None = None) -> Section:
-    """Findings (strongest first), the error by state and the regime table of a where
-    breakdown (``WhereResult`` or its ``to_json()``)."""
+def where_section(where, *, title: str = "Where the gap lies", figures: Sequence = (),
+                  max_findings: int | None = 8, intro: str | None = None, lead: Sequence[str] = ()) -> Section:
+    """Findings (strongest first; ``max_findings=None``: all), the error by state and the
+    regime table of a where breakdown (``WhereResult`` or its ``to_json()``); ``lead``:
+    paragraphs before the summary one."""
     d = _where_doc(where)
     st = d["by_state"]
     para = intro if intro is not None else (
@@ -218,21 +219,25 @@ def where_section(where, *, title: str = "Where the gap lies", figures: Sequence
         f"(NRMSE {_num(st['x']['nrmse'])}), θ RMSE "
         f"{_num(st['theta']['rmse'] * 1000 if st['theta']['rmse'] is not None else None)} mrad "
         f"(NRMSE {_num(st['theta']['nrmse'])}).")
-    bullets = tuple(f["text"] for f in d.get("findings", [])[:max_findings]) or ("no finding stands out",)
+    findings = d.get("findings", [])
+    bullets = tuple(f["text"] for f in (findings if max_findings is None else findings[:max_findings])) or (
+        "no finding stands out",)
     rows = []
     for name, r in d["by_regime"].items():
         rows.append((name, f"{(r['share'] or 0) * 100:.0f}%", _num(r["ratio_x"], 2), _num(r["ratio_theta"], 2),
                      _num(r.get("accel_ratio_x"), 2), _num(r.get("accel_ratio_theta"), 2)))
     table = Table(("regime", "nodes", "x error ×", "θ error ×", "x accel. mismatch ×", "θ accel. mismatch ×"),
                   tuple(rows))
-    return Section(title, (para,), table, tuple(figures), bullets)
+    return Section(title, tuple(lead) + (para,), table, tuple(figures), bullets)
 
 
 def ranking_section(effects: Sequence[Mapping], *, title: str = "Which effect causes it",
                     paragraphs: Sequence[str] = ()) -> Section:
     """The ranking table of ``s2r-diagnosis/1`` ``effects`` (most important first):
     effect, selected, fitted parameters (with ``std`` when given as ``params_std``),
-    held-out error without and with it."""
+    held-out error without and with it, the paired test's ``p`` (when the effects carry
+    ``p_value``) and the change."""
+    with_p = any("p_value" in eff for eff in effects)
     rows = []
     for i, eff in enumerate(effects, 1):
         stds = eff.get("params_std") or {}
@@ -243,11 +248,12 @@ def ranking_section(effects: Sequence[Mapping], *, title: str = "Which effect ca
         wo, wi = eff.get("heldout_error_without"), eff.get("heldout_error_with")
         gain = (f"{(wi / wo - 1) * 100:+.1f}%"
                 if isinstance(wo, (int, float)) and isinstance(wi, (int, float)) and wo else "–")
+        p = (_num(eff.get("p_value"), 2),) if with_p else ()
         rows.append((str(i), str(eff.get("name", "?")), "yes" if eff.get("selected") else "no",
-                     "; ".join(parts) or "–", _num(wo), _num(wi), gain))
-    return Section(title, tuple(paragraphs), Table(
-        ("rank", "effect", "selected", "fitted parameters", "held-out error without", "with", "change"),
-        tuple(rows)))
+                     "; ".join(parts) or "–", _num(wo), _num(wi)) + p + (gain,))
+    headers = ("rank", "effect", "selected", "fitted parameters", "held-out error without", "with") + (
+        ("p",) if with_p else ()) + ("change",)
+    return Section(title, tuple(paragraphs), Table(headers, tuple(rows)))
 
 
 def shrink_section(steps: Sequence[tuple[str, float]], *, title: str = "How far it shrinks",
@@ -284,15 +290,34 @@ def compare_section(result, *, title: str = "Models against the real data", figu
                                          tuple(rows)), tuple(figures))
 
 
+def diagnosis_steps(doc: Mapping) -> list[tuple[str, float]]:
+    """``[(label, held-out error), ...]`` of an ``s2r-diagnosis/1`` doc: the base model,
+    then every significant step (``+ effect``, ``- effect`` for a removal)."""
+    he = doc.get("heldout_error") or {}
+    base = doc.get("base", "rigid")
+    out = [("base" + ("" if base == "rigid" else f" ({base})"), he.get("baseline"))]
+    for st in doc.get("steps") or []:
+        if st.get("significant"):
+            sign = "-" if st.get("action") == "remove" else "+"
+            out.append((f"{sign} {st['best']}", st["candidates"][st["best"]]["heldout_error_with"]))
+    return out
+
+
+def _short_list(paths: Sequence, n: int = 6) -> str:
+    return ", ".join(Path(str(p)).name for p in paths[:n]) + (" ..." if len(paths) > n else "")
+
+
 def diagnosis_report(out_dir, doc: Mapping, *, remaining=None, steps: Sequence[tuple[str, float]] | None = None,
                      figures: Mapping[str, Sequence] | None = None, title: str = "s2r-sysid diagnosis",
                      summary_rows: Sequence[tuple[str, object]] | None = None,
                      notes: Sequence[str] = ()) -> tuple[Path, Path]:
-    """The diagnosis report from an ``s2r-diagnosis/1`` doc: key figures, where the gap
-    lies (``doc["where"]``), the ranking (``doc["effects"]``), how far it shrinks
-    (``steps``, default base -> final), what remains (``remaining``: a where breakdown of
-    the final model) and figures (``figures``: ``{"where"|"ranking"|"shrink"|"remaining"|
-    "other": [paths]}``)."""
+    """The diagnosis report from an ``s2r-diagnosis/1`` doc (what ``s2r-sysid diagnose
+    --report`` writes): key figures, where the gap lies (``doc["where"]``), the ranking
+    (``doc["effects"]``, with the selection rule of ``doc["criterion"]``), how far it
+    shrinks (``steps``; default ``diagnosis_steps(doc)`` when the doc has its ``steps``,
+    else base -> final), what remains (``remaining``, default ``doc["remaining"]``: the
+    where breakdown of the final model), the method (``doc["metric"]``) and figures
+    (``figures``: ``{"where"|"ranking"|"shrink"|"remaining"|"other": [paths]}``)."""
     figs = {k: list(v) for k, v in (figures or {}).items()}
     he = doc.get("heldout_error") or {}
     base, final = he.get("baseline"), he.get("final")
@@ -300,31 +325,56 @@ def diagnosis_report(out_dir, doc: Mapping, *, remaining=None, steps: Sequence[t
     selected = [e["name"] for e in effects if e.get("selected")]
     rows = list(summary_rows) if summary_rows is not None else []
     if summary_rows is None:
-        rows += [("held-out error, base model", _num(base)), ("held-out error, final model", _num(final))]
+        if doc.get("logs"):
+            rows.append(("logs", _short_list(doc["logs"])))
+        if doc.get("heldout"):
+            rows.append(("held-out data", doc["heldout"]))
+        if doc.get("base"):
+            rows.append(("base model", doc["base"]))
+        if isinstance(doc.get("horizon_s"), (int, float)):
+            rows.append(("horizon", f"{doc['horizon_s']:g} s"))
+        rows += [("held-out error, base model", _num(base, 4)), ("held-out error, final model", _num(final, 4))]
         if isinstance(base, (int, float)) and isinstance(final, (int, float)) and base:
             rows.append(("shrink", f"{(1 - final / base) * 100:.1f}%"))
         rows.append(("effects selected", ", ".join(selected) or "none"))
-        for k in ("error_metric", "horizon_s", "logs", "heldout_logs"):
-            if k in doc:
+        for k in ("error_metric", "heldout_logs"):
+            if doc.get(k):
                 v = doc[k]
-                rows.append((k.replace("_", " "), ", ".join(map(str, v)) if isinstance(v, list) else v))
+                rows.append((k.replace("_", " "), _short_list(v) if isinstance(v, list) else v))
     sections = []
     if notes:
         sections.append(Section("Notes", tuple(notes)))
     if doc.get("where"):
-        sections.append(where_section(doc["where"], figures=figs.get("where", ())))
-    sections.append(ranking_section(effects, paragraphs=(
-        "Every candidate effect, selected or not, most important first. Errors are held-out NRMSE.",)))
+        sections.append(where_section(doc["where"], figures=figs.get("where", ()), max_findings=None, lead=(
+            "Breakdown of the base model's held-out error (regimes, frequency bands, residual whiteness and "
+            "residual-to-command correlation, as MATLAB's resid):",)))
+    rule = (doc.get("criterion") or {}).get("rule")
+    paragraphs = ["Every candidate effect, selected or not, most important first. Errors are held-out NRMSE."]
+    if rule:
+        paragraphs.append("Every catalogue effect was added to the current model in turn, refitted on the training "
+                          f"data and scored on the held-out windows; the best one was kept if {rule}.")
+    sections.append(ranking_section(effects, paragraphs=paragraphs))
     if figs.get("ranking"):
         sections[-1] = Section(sections[-1].title, sections[-1].paragraphs, sections[-1].table,
                                tuple(figs["ranking"]))
-    st = list(steps) if steps is not None else (
-        [("base", base), ("final: " + (" + ".join(selected) or "no effect"), final)]
-        if base is not None and final is not None else [])
+    if steps is not None:
+        st = list(steps)
+    elif doc.get("steps") is not None and base is not None:
+        st = diagnosis_steps(doc)
+    else:
+        st = ([("base", base), ("final: " + (" + ".join(selected) or "no effect"), final)]
+              if base is not None and final is not None else [])
     if st:
         sections.append(shrink_section(st, figures=figs.get("shrink", ())))
+    remaining = remaining if remaining is not None else doc.get("remaining")
     if remaining is not None:
-        sections.append(where_section(remaining, title="What remains unexplained", figures=figs.get("remaining", ())))
+        sections.append(where_section(remaining, title="What remains unexplained", figures=figs.get("remaining", ()),
+                                      max_findings=None, lead=("The same breakdown for the final model:",)))
+    if doc.get("metric"):
+        method = [str(doc["metric"]) + "."]
+        if isinstance(doc.get("horizon_s"), (int, float)):
+            method.append(f"Held-out horizon {doc['horizon_s']:g} s.")
+        sections.append(Section("Method", tuple(method)))
     if figs.get("other"):
         sections.append(Section("Figures", (), None, tuple(figs["other"])))
     return write_report(out_dir, title=title, summary_rows=rows, sections=sections)
