@@ -35,6 +35,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="horizons, s (the longest is the window length)")
     p.add_argument("--stride", type=float, default=0.5, metavar="S",
                    help="one window every S seconds (0: back to back)")
+    p.add_argument("--force", action="store_true",
+                   help="go on when a log fails a data check (millimetres, degrees, |u| > 1, time in ms, a "
+                        "flipped theta sign), with a warning")
     p.set_defaults(func=_run)
 
 
@@ -60,6 +63,7 @@ def _run(args) -> int:
         plots=args.plots,
         horizons=_horizons(args.horizons),
         stride_s=None if args.stride == 0 else float(args.stride),
+        force=args.force,
     )
     run_compare(config)
     return 0

@@ -27,6 +27,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--solver", choices=("casadi", "scipy"), default="casadi")
     p.add_argument("--workers", type=int, default=2, help="parallel candidate fits (processes)")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--force", action="store_true",
+                   help="go on when a log fails a data check (millimetres, degrees, |u| > 1, time in ms, a "
+                        "flipped theta sign), with a warning")
     p.set_defaults(func=_diagnose)
 
     v = sub.add_parser("validate", help="the withheld-effect check: inject effects on the virtual rig, "
@@ -58,7 +61,7 @@ def _diagnose(args) -> int:
         heldout=tuple(str(p) for p in existing_files(args.heldout)) if args.heldout else (),
         base=args.base, json=args.json, report=args.report, effects=args.effects, horizon=args.horizon,
         folds=args.folds, min_improvement=args.min_improvement, alpha=args.alpha, solver=args.solver,
-        workers=args.workers, seed=args.seed,
+        workers=args.workers, seed=args.seed, force=args.force,
     )
     run_diagnose(config)
     return 0

@@ -34,6 +34,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--window", type=float, default=0.5, metavar="S", help="window length, s (0.2-1)")
     p.add_argument("--max-iter", type=int, default=100, help="solver iterations per stage")
+    p.add_argument("--force", action="store_true",
+                   help="go on when a log fails a data check (millimetres, degrees, |u| > 1, time in ms, a "
+                        "flipped theta sign), with a warning")
     p.set_defaults(func=_run)
 
 
@@ -58,6 +61,7 @@ def _run(args) -> int:
         priors=tuple((k, v.mean, v.std) for k, v in priors.items()),
         rig_metadata=args.rig_metadata,
         std_method=args.std_method,
+        force=args.force,
     )
     run_fit(config)
     return 0

@@ -474,6 +474,8 @@ class CompareConfig:
     stride_s: float | None = 0.5
     n_init: int | None = None
     max_windows: int | None = 2000
+    #: ``--force``: go on when a log fails a data check (``logio.checks``)
+    force: bool = False
 
 
 def run_compare(config: CompareConfig, *, stdout=None) -> CompareResult:
@@ -487,7 +489,7 @@ def run_compare(config: CompareConfig, *, stdout=None) -> CompareResult:
     stdout = stdout if stdout is not None else sys.stdout
     if not config.logs:
         raise S2RError("no log files given")
-    episodes = read_episodes(config.logs)
+    episodes = read_episodes(config.logs, force=config.force)
     if not episodes:
         raise S2RError(f"{config.logs[0]}{' ...' if len(config.logs) > 1 else ''}: the logs hold no episode "
                        "with measurements")

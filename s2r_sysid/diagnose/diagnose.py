@@ -220,6 +220,8 @@ class DiagnoseConfig:
     solver: str = "casadi"
     workers: int = 2
     seed: int = 0
+    #: ``--force``: go on when a log fails a data check (``logio.checks``)
+    force: bool = False
 
 
 def summary_text(d: Diagnosis) -> str:
@@ -298,10 +300,10 @@ def write_diagnosis_report(d: Diagnosis, out_dir) -> tuple[Path, Path]:
     return write_report(out, title="s2r-sysid diagnosis", summary_rows=summary, sections=sections)
 
 
-def read_episodes_checked(paths: Sequence[str]) -> list[Episode]:
+def read_episodes_checked(paths: Sequence[str], *, force: bool = False) -> list[Episode]:
     from s2r_sysid.identify.fit import read_episodes
 
-    return read_episodes(paths)
+    return read_episodes(paths, force=force)
 
 
 def run_diagnose(config: DiagnoseConfig, *, progress=sys.stderr, stdout=None) -> Diagnosis:
@@ -309,8 +311,8 @@ def run_diagnose(config: DiagnoseConfig, *, progress=sys.stderr, stdout=None) ->
 
     stdout = stdout if stdout is not None else sys.stdout
     cat = default_catalogue()
-    episodes = read_episodes_checked(config.logs)
-    heldout = read_episodes_checked(config.heldout) if config.heldout else []
+    episodes = read_episodes_checked(config.logs, force=config.force)
+    heldout = read_episodes_checked(config.heldout, force=config.force) if config.heldout else []
     d = diagnose_episodes(episodes, heldout=heldout, base=config.base, catalogue=cat,
                           candidates=cat.resolve(config.effects), horizon=config.horizon, folds=config.folds,
                           min_improvement=config.min_improvement, alpha=config.alpha, solver=config.solver,

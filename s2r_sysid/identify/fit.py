@@ -354,15 +354,24 @@ class FitConfig:
     #: ``--rig-metadata``: a JSON file of rig keys that replaces the logs' records
     rig_metadata: str | None = None
     std_method: str = "cluster"
+    #: ``--force``: go on when a log fails a data check (``logio.checks``)
+    force: bool = False
 
 
-def read_episodes(paths: Sequence[str]) -> list[Episode]:
+def read_episodes(paths: Sequence[str], *, force: bool = False) -> list[Episode]:
+    """The episodes of the logs, with the reader's warnings printed; the data checks
+    (``logio.checks``: units, scales, theta's sign) refuse a log that fails one unless
+    ``force`` (``--force``)."""
+    from s2r_sysid.logio.checks import check_log, enforce
     from s2r_sysid.logio.reader import read_log
 
     episodes = []
     for p in paths:
         log = read_log(p)
+        checked = enforce(check_log(log), force=force)
         for w in log.warnings:
+            print(f"s2r-sysid: warning: {log.path}: {w}", file=sys.stderr)
+        for w in checked:
             print(f"s2r-sysid: warning: {w}", file=sys.stderr)
         episodes.extend(log.episodes)
     return episodes
@@ -375,8 +384,8 @@ def run_fit(config: FitConfig, *, progress=sys.stderr, stdout=None) -> FitResult
     from s2r_sysid.sim.mujoco_model import save_model
 
     out_dir = Path(config.out) if config.out else default_run_dir("fit")
-    episodes = read_episodes(config.logs)
-    heldout = read_episodes(config.heldout) if config.heldout else []
+    episodes = read_episodes(config.logs, force=config.force)
+    heldout = read_episodes(config.heldout, force=config.force) if config.heldout else []
     rig_meta = read_rig_metadata(config.rig_metadata) if config.rig_metadata else None
     priors = {n: Prior(m, sd, "--prior") for n, m, sd in config.priors}
     outcome = fit_episodes(episodes, effects=config.effects, fixed=dict(config.fix), solver=config.solver,

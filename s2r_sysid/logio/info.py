@@ -22,6 +22,7 @@ from pathlib import Path
 import numpy as np
 
 from s2r_sysid.logio import contract as C
+from s2r_sysid.logio.checks import check_log
 from s2r_sysid.logio.reader import Log, read_log
 
 
@@ -101,7 +102,6 @@ def suspicious(log: Log) -> list[str]:
     x = _concat(e.x for e in eps)
     th = _concat(e.theta for e in eps)
     u = _concat(e.u for e in eps)
-    half = log.rig_value("track_half_length_m")
     for name, v in (("x", x), ("theta", th), ("u", u)):
         bad = int(np.count_nonzero(~np.isfinite(v)))
         if bad:
@@ -110,25 +110,7 @@ def suspicious(log: Log) -> list[str]:
         for name, v in e.fields.items():
             if name != "publish_time" and np.any(np.isinf(v)):
                 out.append(f"episode {e.index}: field {name} has infinite values")
-    if th.size:
-        amax = float(np.nanmax(np.abs(th))) if np.isfinite(th).any() else 0.0
-        if amax > 2 * math.pi + 0.5:
-            out.append(f"theta reaches {amax:.4g}: looks like degrees (expected rad, within about +-pi)")
-    if x.size and np.isfinite(x).any():
-        xmax = float(np.nanmax(np.abs(x)))
-        if half is not None and xmax > 2.0 * half:
-            hint = ": looks like millimetres (expected m)" if xmax > 20 * half else ""
-            out.append(f"x reaches {xmax:.4g} m, more than twice track_half_length_m {half:g}{hint}")
-        elif half is None and xmax > 5.0:
-            out.append(f"x reaches {xmax:.4g}: looks like millimetres (expected m, 0 at track centre)")
-        elif half is not None:
-            beyond = int(np.count_nonzero(np.abs(x) > half * 1.02))
-            if beyond:
-                out.append(f"x: {beyond} frames beyond the track (|x| > track_half_length_m {half:g} m)")
-    if u.size:
-        outside = int(np.count_nonzero(np.abs(u[np.isfinite(u)]) > 1.0 + 1e-9))
-        if outside:
-            out.append(f"u: {outside} commands outside [-1, 1] (range {np.nanmin(u):.4g} .. {np.nanmax(u):.4g})")
+    out.extend(p.text for p in check_log(log))  # units, scales, signs: logio.checks
     for topic, n in log.out_of_order.items():
         out.append(f"{topic}: time is not monotonic ({n} steps backwards in file order)")
     for e in eps:

@@ -13,6 +13,9 @@ fields are ignored (numeric measurement fields are kept in ``Episode.fields``).
 
 Episodes: ``/cartpole/episode`` ``start``/``end`` events delimit them; without events,
 a measurement gap longer than ``contract.GAP_PERIODS`` median frame periods splits them.
+A non-finite value (a NaN or infinite ``x``, ``theta`` or ``u``, which JSON writers other
+than ``LogWriter`` can produce) splits its episode there too, with a warning that counts
+them (``logio.episode.split_nonfinite``).
 Times in an ``Episode`` are seconds since its start (``t0_ns``): the ``start`` event's
 log_time if there is one, else the first message's.
 """
@@ -26,7 +29,7 @@ import os
 import re
 import struct
 from collections.abc import Iterable, Mapping
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from types import MappingProxyType
 
@@ -38,7 +41,7 @@ from mcap.stream_reader import get_chunk_data_stream
 
 from s2r_sysid.errors import S2RError
 from s2r_sysid.logio import contract as C
-from s2r_sysid.logio.episode import Episode
+from s2r_sysid.logio.episode import Episode, split_nonfinite
 
 MAGIC = b"\x89MCAP0\r\n"
 _HDR = struct.Struct("<BQ")
@@ -676,7 +679,15 @@ def _split(path, rig, events, cmd_t, cmd_u, meas_t, meas_pub, mx, mth, extra, *,
         ))
     if dropped_cmds:
         warnings.append(f"{dropped_cmds} commands in episodes without any measurement; not in any episode")
-    return episodes, outside
+    # a non-finite sample splits its episode there (logio.episode.split_nonfinite)
+    pieces = []
+    for ep in episodes:
+        split = split_nonfinite(ep)
+        if split.bad:
+            warnings.append(split.describe(ep))
+        for piece in split.pieces:
+            pieces.append(piece if piece.index == len(pieces) else replace(piece, index=len(pieces)))
+    return pieces, outside
 
 
 def read_logs(paths: Iterable[str | os.PathLike], **kwargs) -> tuple[Log, ...]:

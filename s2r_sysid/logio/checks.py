@@ -1,0 +1,245 @@
+"""Data checks: units, signs and scales that would give a silent wrong fit.
+
+One implementation, used by ``log info`` (as warnings), by ``log import`` (on the
+converted CSV columns, before anything is written) and by every command that reads logs
+(``fit``, ``compare``, ``diagnose``: ``enforce`` refuses the obvious cases unless
+``--force``). Each finding is a ``DataProblem`` naming the log, the field, what looks
+wrong (with the value) and the fix:
+
+=====================================  ==============================  ==================
+finding                                rule                            fix
+=====================================  ==============================  ==================
+x in millimetres                       ``|x|`` > 20 track_half_length  ``--scale x=0.001``
+                                       (or > ``X_MM`` m without it)
+theta in degrees                       ``|theta|`` > 2 pi + 0.5        ``--scale theta=pi/180``
+u not normalised                       ``|u|`` > ``U_REFUSE``          ``--scale u=1/max|u|``
+time in ms (or us)                     median frame interval >         ``--scale time=0.001``
+                                       ``FRAME_INTERVAL_REFUSE_S``,
+                                       or an episode longer than
+                                       ``EPISODE_REFUSE_S``
+theta sign flipped                     the importer's physics check    ``--sign theta=-1``
+                                       (``importers.check_signs``,
+                                       ``x_ddot cos(theta)`` term)
+                                       contradicts in most frames
+=====================================  ==============================  ==================
+
+Milder findings are warnings only (``refuse`` False): x beyond the track but within 20
+times its half length, ``1 < |u| <= U_REFUSE``. Of the importer's three physics checks
+only the theta-sign one is applied to MCAP logs: over the virtual rig's presets and
+experiments and the bundled INI recordings it never contradicted correct data and always
+contradicted flipped data, while the gravity check is confounded by a balancing
+controller and the cart check by slow frames. It is called only in episodes where the
+cart check agrees (theta's sign is defined relative to +x).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterable, Sequence
+from typing import NamedTuple
+
+import numpy as np
+
+from s2r_sysid.errors import S2RError
+
+#: ``|x|`` (m) beyond which x looks like millimetres when no track length is known.
+X_MM = 5.0
+#: ``|x|`` beyond this many track half lengths looks like millimetres.
+X_MM_TRACKS = 20.0
+#: ``|theta|`` (rad) beyond this looks like degrees (a wrapped angle stays within +-pi).
+THETA_DEG = 2 * math.pi + 0.5
+#: ``|u|`` beyond this is refused (a scale, not an overshoot); beyond 1 it is warned.
+U_REFUSE = 1.5
+#: A median frame interval (s) beyond this looks like time in ms (50 Hz in ms: 20 "s").
+FRAME_INTERVAL_REFUSE_S = 0.9
+#: An episode (s) longer than this looks like time in ms.
+EPISODE_REFUSE_S = 1e4
+#: Fraction of the frames (in conclusive episodes) where the theta-sign check must
+#: contradict for a flipped theta to be reported.
+SIGN_MAJORITY = 2.0 / 3.0
+
+DEG = math.pi / 180.0
+
+
+class DataProblem(NamedTuple):
+    """One finding: ``log`` (path or CSV), ``field`` (``x``, ``theta``, ``u``, ``time``),
+    ``value`` (the offending value), ``problem`` (what looks wrong), ``fix`` (the option
+    that repairs it, e.g. ``--scale x=0.001``) and ``refuse`` (obvious: commands that read
+    logs refuse it unless ``--force``)."""
+
+    log: str
+    field: str
+    value: float
+    problem: str
+    fix: str
+    refuse: bool = True
+
+    @property
+    def text(self) -> str:
+        """``FIELD: PROBLEM; fix: FIX`` (without the log: ``log info`` lists per file)."""
+        return f"{self.field}: {self.problem}; fix: {self.fix}"
+
+    def line(self, *, hint: str = "") -> str:
+        """One line naming the log, the field, the value and the fix."""
+        return f"{self.log}: {self.text}{hint}"
+
+
+def _fmt(v: float) -> str:
+    return f"{v:.6g}"
+
+
+def check_values(log: str, *, t: Iterable[np.ndarray], x: np.ndarray, theta: np.ndarray, u: np.ndarray,
+                 track_half_length: float | None = None) -> list[DataProblem]:
+    """Unit and scale checks of pooled samples (SI units expected). ``t``: the frame times
+    (s) of each episode or recording, for the frame-interval and span checks."""
+    out: list[DataProblem] = []
+    x = np.asarray(x, float)
+    x = x[np.isfinite(x)]
+    th = np.asarray(theta, float)
+    th = th[np.isfinite(th)]
+    u = np.asarray(u, float)
+    u = u[np.isfinite(u)]
+    half = track_half_length
+    if x.size:
+        xmax = float(np.max(np.abs(x)))
+        if half is not None and xmax > X_MM_TRACKS * half:
+            out.append(DataProblem(log, "x", xmax, f"reaches {xmax:.4g} m, more than {X_MM_TRACKS:g} times "
+                                   f"track_half_length_m {half:g}: looks like millimetres (expected m)",
+                                   "--scale x=0.001"))
+        elif half is not None and xmax > 2.0 * half:
+            out.append(DataProblem(log, "x", xmax, f"reaches {xmax:.4g} m, more than twice track_half_length_m "
+                                   f"{half:g}", "check the x offset (--offset x=...) and track_half_length_m",
+                                   refuse=False))
+        elif half is None and xmax > X_MM:
+            out.append(DataProblem(log, "x", xmax, f"reaches {xmax:.4g}: looks like millimetres "
+                                   "(expected m, 0 at track centre)", "--scale x=0.001"))
+        elif half is not None:
+            beyond = int(np.count_nonzero(np.abs(x) > half * 1.02))
+            if beyond:
+                out.append(DataProblem(log, "x", xmax, f"{beyond} frames beyond the track "
+                                       f"(|x| > track_half_length_m {half:g} m)",
+                                       "check the x offset (--offset x=...) and track_half_length_m", refuse=False))
+    if th.size:
+        amax = float(np.max(np.abs(th)))
+        if amax > THETA_DEG:
+            out.append(DataProblem(log, "theta", amax, f"reaches {amax:.4g}: looks like degrees "
+                                   "(expected rad, within about +-pi)", f"--scale theta={DEG!r}"))
+    if u.size:
+        umax = float(np.max(np.abs(u)))
+        outside = int(np.count_nonzero(np.abs(u) > 1.0 + 1e-9))
+        if outside:
+            rng = f"{outside} commands outside [-1, 1] (range {u.min():.4g} .. {u.max():.4g})"
+            if umax > U_REFUSE:
+                out.append(DataProblem(log, "u", umax, f"{rng}: not normalised", f"--scale u={_fmt(1.0 / umax)} "
+                                       f"(1/{umax:.4g})"))
+            else:
+                out.append(DataProblem(log, "u", umax, rng, f"--scale u={_fmt(1.0 / umax)} to normalise",
+                                       refuse=False))
+    intervals, longest = [], 0.0
+    for tt in t:
+        tt = np.asarray(tt, float)
+        tt = tt[np.isfinite(tt)]
+        if tt.size > 1:
+            d = np.diff(tt)
+            intervals.append(d[d > 0])
+            longest = max(longest, float(tt[-1] - tt[0]))
+    d = np.concatenate(intervals) if intervals else np.zeros(0)
+    med = float(np.median(d)) if d.size else math.nan
+    if d.size and med > FRAME_INTERVAL_REFUSE_S:
+        scale = 1e-3 if med < 1e3 * FRAME_INTERVAL_REFUSE_S else 1e-6
+        unit = "ms" if scale == 1e-3 else "us"
+        out.append(DataProblem(log, "time", med, f"median frame interval {med:.4g} s "
+                               f"({1.0 / med:.3g} Hz): looks like {unit} (expected s)", f"--scale time={scale:g}"))
+    elif longest > EPISODE_REFUSE_S:
+        out.append(DataProblem(log, "time", longest, f"one recording spans {longest:.4g} s without a break: "
+                               "looks like ms (expected s)", "--scale time=0.001"))
+    return out
+
+
+def commands_at_frames(t_meas: np.ndarray, t_cmd: np.ndarray, u: np.ndarray) -> np.ndarray:
+    """The command holding at each frame (zero-order hold; 0 before the first)."""
+    from s2r_sysid.sim.commands import CommandSignal
+
+    if np.asarray(t_cmd).size == 0:
+        return np.zeros(np.asarray(t_meas).size)
+    return CommandSignal(t_cmd, u).value_at(t_meas)
+
+
+def check_theta_sign(log: str, recordings: Iterable[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]]
+                     ) -> DataProblem | None:
+    """The importer's theta-sign physics check (``importers.check_signs``) over
+    ``(t, x, theta, u)`` recordings (u at the frame times); a problem when it
+    contradicts in at least ``SIGN_MAJORITY`` of the frames of the recordings where it
+    and the cart check are conclusive."""
+    from s2r_sysid.logio.importers import CONTRADICTS, INCONCLUSIVE, OK, check_signs
+
+    agree = against = 0
+    worst = None
+    for t, x, th, u in recordings:
+        t, x, th, u = (np.asarray(a, float) for a in (t, x, th, u))
+        ok = np.isfinite(t) & np.isfinite(x) & np.isfinite(th) & np.isfinite(u)
+        if ok.sum() < 10:
+            continue
+        checks = check_signs(t[ok], x[ok], th[ok], u[ok])
+        cart = next((c for c in checks if c.quantity == "x"), None)
+        sign = next((c for c in checks if c.quantity == "theta" and "x_ddot" in c.test), None)
+        if cart is None or sign is None or cart.verdict != OK or sign.verdict == INCONCLUSIVE:
+            continue
+        n = int(ok.sum())
+        if sign.verdict == CONTRADICTS:
+            against += n
+            if worst is None or abs(sign.t_stat) > abs(worst.t_stat):
+                worst = sign
+        else:
+            agree += n
+    if worst is None or against < SIGN_MAJORITY * (agree + against):
+        return None
+    return DataProblem(log, "theta", float(worst.coefficient),
+                       f"sign looks flipped: the pole tips WITH the cart's acceleration in {against} of "
+                       f"{agree + against} frames (x_ddot cos(theta) coefficient {worst.coefficient:.3g} 1/m, "
+                       f"t = {worst.t_stat:.1f}; theta > 0 must lean toward +x)", "--sign theta=-1")
+
+
+def check_episodes(log: str, episodes: Sequence, *, track_half_length: float | None = None,
+                   signs: bool = True) -> list[DataProblem]:
+    """``check_values`` and ``check_theta_sign`` over the episodes of one log."""
+    eps = list(episodes)
+    cat = (lambda arrs: np.concatenate([np.asarray(a, float) for a in arrs]) if arrs else np.zeros(0))
+    out = check_values(log, t=[e.t_meas for e in eps], x=cat([e.x for e in eps]),
+                       theta=cat([e.theta for e in eps]), u=cat([e.u for e in eps]),
+                       track_half_length=track_half_length)
+    # the sign check needs SI data: skip it when the units are already refused
+    if signs and not any(p.refuse for p in out):
+        p = check_theta_sign(log, ((e.t_meas, e.x, e.theta_unwrapped, commands_at_frames(e.t_meas, e.t_cmd, e.u))
+                                   for e in eps if e.t_cmd.size))
+        if p is not None:
+            out.append(p)
+    return out
+
+
+def check_log(log) -> list[DataProblem]:
+    """Every check of a read ``Log`` (``logio.reader.Log``)."""
+    return check_episodes(log.path, log.episodes, track_half_length=log.rig_value("track_half_length_m"))
+
+
+#: How a command that reads logs says where the fix goes.
+READ_FIX_HINT = ", when importing (log import), or correct the recording"
+FORCE_HINT = "; --force to go on anyway"
+
+
+def enforce(problems: Iterable[DataProblem], *, force: bool = False, fix_hint: str = READ_FIX_HINT,
+            force_hint: str = FORCE_HINT) -> list[str]:
+    """Refuse the first obvious problem unless ``force``: an ``S2RError``, one line naming
+    the log, the field, the value and the fix (``fix_hint``, ``force_hint`` appended).
+    Returns the warning lines of the others (with ``force``, of the refused ones too)."""
+    problems = list(problems)
+    if not force:
+        for p in problems:
+            if p.refuse:
+                raise S2RError(p.line(hint=fix_hint + force_hint))
+    return [p.line(hint=fix_hint) for p in problems]
+
+
+__all__ = ["DataProblem", "EPISODE_REFUSE_S", "FRAME_INTERVAL_REFUSE_S", "SIGN_MAJORITY", "THETA_DEG", "U_REFUSE",
+           "X_MM", "X_MM_TRACKS", "check_episodes", "check_log", "check_theta_sign", "check_values",
+           "commands_at_frames", "enforce"]
