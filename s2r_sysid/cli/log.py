@@ -29,6 +29,7 @@ def _import(args) -> int:
         offsets=parse_numbers(args.offset, what="--offset"),
         rig=parse_pairs(args.rig, what="--rig"),
         preset=args.preset, check_signs=not args.no_sign_check, delimiter=args.delimiter,
+        check_units=not args.no_unit_check,
     )
     results = run_import(config)
     write_config(Path(args.out) / "import.config.json", config.resolved(), command="log import")
@@ -73,5 +74,9 @@ def register(subparsers) -> None:
     pm.add_argument("--preset", choices=sorted(PRESETS), help="a known source (ini: the INI Zurich recordings)")
     pm.add_argument("--delimiter", default=",", help="CSV delimiter (default ,)")
     pm.add_argument("--no-sign-check", action="store_true", help="skip the physics sign check")
+    pm.add_argument("--no-unit-check", action="store_true",
+                    help="import values that look like millimetres, degrees, an unnormalised u or time in ms "
+                         "(refused by default, with the --scale that fixes them); fit, compare and diagnose "
+                         "then refuse the log unless --force")
     pm.add_argument("--out", required=True, metavar="DIR", help="output folder")
     pm.set_defaults(func=_import)

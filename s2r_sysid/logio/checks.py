@@ -50,6 +50,8 @@ X_MM_TRACKS = 20.0
 THETA_DEG = 2 * math.pi + 0.5
 #: ``|u|`` beyond this is refused (a scale, not an overshoot); beyond 1 it is warned.
 U_REFUSE = 1.5
+#: ``|u|`` up to ``1 + U_TOLERANCE`` counts as in [-1, 1] (rounding of a scale factor).
+U_TOLERANCE = 1e-6
 #: A median frame interval (s) beyond this looks like time in ms (50 Hz in ms: 20 "s").
 FRAME_INTERVAL_REFUSE_S = 0.9
 #: An episode (s) longer than this looks like time in ms.
@@ -82,10 +84,6 @@ class DataProblem(NamedTuple):
     def line(self, *, hint: str = "") -> str:
         """One line naming the log, the field, the value and the fix."""
         return f"{self.log}: {self.text}{hint}"
-
-
-def _fmt(v: float) -> str:
-    return f"{v:.6g}"
 
 
 def check_values(log: str, *, t: Iterable[np.ndarray], x: np.ndarray, theta: np.ndarray, u: np.ndarray,
@@ -126,14 +124,14 @@ def check_values(log: str, *, t: Iterable[np.ndarray], x: np.ndarray, theta: np.
                                    "(expected rad, within about +-pi)", f"--scale theta={DEG!r}"))
     if u.size:
         umax = float(np.max(np.abs(u)))
-        outside = int(np.count_nonzero(np.abs(u) > 1.0 + 1e-9))
+        outside = int(np.count_nonzero(np.abs(u) > 1.0 + U_TOLERANCE))
         if outside:
             rng = f"{outside} commands outside [-1, 1] (range {u.min():.4g} .. {u.max():.4g})"
             if umax > U_REFUSE:
-                out.append(DataProblem(log, "u", umax, f"{rng}: not normalised", f"--scale u={_fmt(1.0 / umax)} "
+                out.append(DataProblem(log, "u", umax, f"{rng}: not normalised", f"--scale u={1.0 / umax!r} "
                                        f"(1/{umax:.4g})"))
             else:
-                out.append(DataProblem(log, "u", umax, rng, f"--scale u={_fmt(1.0 / umax)} to normalise",
+                out.append(DataProblem(log, "u", umax, rng, f"--scale u={1.0 / umax!r} to normalise",
                                        refuse=False))
     intervals, longest = [], 0.0
     for tt in t:

@@ -7,7 +7,12 @@ becomes ``sign * scale * raw + offset`` (``--sign theta=-1``, ``--scale x=0.001`
 frame: the measurement and the command ``u`` (the command computed for that frame) are
 both logged at the row's time. Lines starting with ``#`` are comments.
 
-The importer checks the mapping against physics and reports when the data contradict it
+Before anything is written, the converted columns go through the data checks of every
+command that reads logs (``logio.checks``): values that look like millimetres, degrees,
+an unnormalised ``u`` or time in ms refuse the import, with the ``--scale`` that fixes
+them (``--no-unit-check`` imports them anyway; milder findings are warnings).
+
+The importer also checks the mapping against physics and reports when the data contradict it
 (``check_signs``):
 
 * cart: the differenced acceleration regressed on ``u`` (and velocity) must have a
@@ -36,6 +41,7 @@ from types import MappingProxyType
 import numpy as np
 
 from s2r_sysid.errors import S2RError
+from s2r_sysid.logio.checks import check_values, enforce
 from s2r_sysid.logio.writer import LogWriter, check_rig
 from s2r_sysid.params import parse_assignments as parse_numbers
 from s2r_sysid.params import parse_pairs
@@ -116,6 +122,8 @@ class ImportConfig:
     preset: str | None = None
     check_signs: bool = True
     delimiter: str = ","
+    #: ``False`` (``--no-unit-check``): import values that fail a unit check (``logio.checks``)
+    check_units: bool = True
 
     def __post_init__(self):
         object.__setattr__(self, "csvs", tuple(Path(p) for p in self.csvs))
@@ -137,7 +145,8 @@ class ImportConfig:
             d.update(getattr(self, name))
             merge[name] = d
         return ImportConfig(csvs=self.csvs, out=self.out, preset=self.preset,
-                            check_signs=self.check_signs, delimiter=self.delimiter, **merge)
+                            check_signs=self.check_signs, delimiter=self.delimiter,
+                            check_units=self.check_units, **merge)
 
     def validate(self) -> None:
         """One-line errors for an incomplete or inconsistent mapping."""
@@ -390,9 +399,24 @@ def check_signs(t: np.ndarray, x: np.ndarray, theta: np.ndarray, u: np.ndarray,
 # --- conversion -------------------------------------------------------------------
 
 
-def convert_csv(path: Path, out: Path, config: ImportConfig) -> ImportResult:
-    """Convert one CSV (``config`` resolved and validated) into ``out``."""
-    table = read_csv(path, config)
+def unit_checks(table: Table, config: ImportConfig) -> list:
+    """The data checks (``logio.checks.check_values``) of one table's converted columns,
+    each naming the CSV column in its field."""
+    cols = table.columns
+    half = config.rig.get("track_half_length_m")
+    try:
+        half = float(half) if half is not None else None
+    except ValueError:
+        half = None
+    found = check_values(str(table.path), t=[cols["time"]], x=cols["x"], theta=cols["theta"], u=cols["u"],
+                         track_half_length=half)
+    return [p._replace(field=f"{p.field} (column {config.mapping[p.field]!r})") for p in found]
+
+
+def convert_csv(path: Path, out: Path, config: ImportConfig, *, table: Table | None = None) -> ImportResult:
+    """Convert one CSV (``config`` resolved and validated) into ``out`` (``table``: the
+    CSV already read with ``read_csv``)."""
+    table = table if table is not None else read_csv(path, config)
     cols = table.columns
     t = cols["time"]
     n = t.size
@@ -404,10 +428,7 @@ def convert_csv(path: Path, out: Path, config: ImportConfig) -> ImportResult:
     if dup:
         warnings.append(f"{path}: {dup} rows repeat the previous row's time")
     u = cols["u"]
-    outside = int(np.count_nonzero(np.abs(u) > 1.0 + 1e-9))
-    if outside:
-        warnings.append(f"{path}: {outside} commands outside [-1, 1] (column {config.mapping['u']!r}); "
-                        "use --scale u=... to normalise")
+    warnings.extend(p.line() for p in unit_checks(table, config))
     checks = check_signs(t, cols["x"], cols["theta"], u) if config.check_signs else ()
     for c in checks:
         if c.verdict == CONTRADICTS:
@@ -454,13 +475,17 @@ def run_import(config: ImportConfig) -> tuple[ImportResult, ...]:
         if p.stem in stems:
             raise S2RError(f"{p}: same name as {stems[p.stem]}; both would write {p.stem}.mcap")
         stems[p.stem] = p
+    tables = [read_csv(p, cfg) for p in cfg.csvs]
+    if cfg.check_units:  # every CSV is checked before anything is written
+        for table in tables:
+            enforce(unit_checks(table, cfg), fix_hint="", force_hint="; --no-unit-check to import it anyway")
     try:
         cfg.out.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
         raise S2RError(f"--out {cfg.out}: cannot create the folder: {exc.strerror}") from None
     results = []
-    for p in cfg.csvs:
-        results.append(convert_csv(p, cfg.out / f"{p.stem}.mcap", cfg))
+    for p, table in zip(cfg.csvs, tables):
+        results.append(convert_csv(p, cfg.out / f"{p.stem}.mcap", cfg, table=table))
     return tuple(results)
 
 
@@ -468,5 +493,5 @@ def run_import(config: ImportConfig) -> tuple[ImportResult, ...]:
 __all__ = [
     "CONTRADICTS", "INCONCLUSIVE", "INI", "ImportConfig", "ImportPreset", "ImportResult", "OK",
     "SignCheck", "check_signs", "convert_csv", "get_import_preset", "parse_numbers", "parse_pairs",
-    "read_csv", "run_import",
+    "read_csv", "run_import", "unit_checks",
 ]
