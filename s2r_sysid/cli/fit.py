@@ -5,6 +5,7 @@
 from __future__ import annotations
 
 import argparse
+import sys
 
 from s2r_sysid.cli.common import existing_files
 from s2r_sysid.params import parse_assignments
@@ -63,5 +64,11 @@ def _run(args) -> int:
         std_method=args.std_method,
         force=args.force,
     )
-    run_fit(config)
+    from s2r_sysid.identify.result import FitStatus
+
+    result = run_fit(config)
+    if result.status is FitStatus.FAILED:
+        why = next((n[len("FAILED: "):] for n in result.notes if n.startswith("FAILED: ")), "the solver failed")
+        print(f"s2r-sysid: fit FAILED: {why}", file=sys.stderr)
+        return 1
     return 0

@@ -34,7 +34,8 @@ from s2r_sysid.diagnose.models import identified_model, ModelSpec, standard_mode
 from s2r_sysid.errors import S2RError
 from s2r_sysid.jsonio import finite
 from s2r_sysid.identify.score import WindowErrors, init_intervals, window_errors
-from s2r_sysid.identify.windows import WindowSet, frame_statistics, make_windows
+from s2r_sysid.identify.windows import (ProblemSizeError, WindowSet, check_size, frame_statistics,
+                                        make_windows)
 from s2r_sysid.logio.episode import Episode
 
 FORMAT = "s2r-compare/1"
@@ -356,9 +357,12 @@ def compare_models(episodes: Sequence[Episode], models: Sequence[ModelSpec], *,
         raise S2RError(f"n_init = {n_init!r}: at least 1 interval is needed")
     try:
         windows = make_windows(episodes, window_s=window_s, stride_s=stride_s)
+    except ProblemSizeError:
+        raise
     except S2RError as exc:
         raise S2RError(f"too little data ({total:.1f} s in {len(episodes)} episodes): {exc}") from None
     windows = _subsample(windows, max_windows)
+    check_size(windows, what="the comparison")
     if windows.n < min_windows:
         raise S2RError(f"too little data: {total:.1f} s of measurements give {windows.n} window(s) of "
                        f"{window_s:g} s; at least {min_windows} are needed")

@@ -56,7 +56,7 @@ from s2r_sysid.effects import Catalogue, default_catalogue
 from s2r_sysid.errors import S2RError
 from s2r_sysid.identify.problem import soft_l1
 from s2r_sysid.identify.score import window_errors
-from s2r_sysid.identify.windows import WindowSet, frame_statistics, make_windows
+from s2r_sysid.identify.windows import ProblemSizeError, WindowSet, frame_statistics, make_windows
 from s2r_sysid.logio.episode import Episode
 
 BASES = ("rigid", "gymnasium_rig")
@@ -211,6 +211,8 @@ def make_folds(episodes: Sequence[Episode], heldout: Sequence[Episode], *, k: in
         train_eps = [p for g in range(k) if g != f for p in groups[g]]
         try:
             test = make_windows(test_eps, window_s=horizon, **shape)
+        except ProblemSizeError:
+            raise
         except S2RError:
             raise S2RError(f"held-out fold {f + 1}/{k} holds no window of {horizon:g} s: too little data "
                            "for k-fold diagnosis (give longer logs or --heldout)") from None

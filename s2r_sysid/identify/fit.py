@@ -29,9 +29,9 @@ from s2r_sysid.identify.identifiability import Identifiability, analyse, delta_s
 from s2r_sysid.identify.initial import SCALE_ANCHORS, regress
 from s2r_sysid.identify.priors import METADATA_KEYS, Prior, metadata_priors, read_rig_metadata
 from s2r_sysid.identify.problem import FitProblem, build_problem, noise_sigma
-from s2r_sysid.identify.result import FitResult, FitStatus, ParamEstimate, RatioEstimate, Rmse
+from s2r_sysid.identify.result import FitResult, FitStatus, ParamEstimate, RatioEstimate, Rmse, implausible_fit
 from s2r_sysid.identify.score import window_errors
-from s2r_sysid.identify.windows import make_windows
+from s2r_sysid.identify.windows import check_size, make_windows
 from s2r_sysid.logio.episode import Episode
 
 __all__ = ["METADATA_KEYS", "SOLVERS", "FitConfig", "FitOutcome", "fit_episodes", "run_fit", "format_table",
@@ -165,6 +165,7 @@ def fit_episodes(episodes: Sequence[Episode], *, effects: Sequence[str] | str = 
         # an even, seeded subsample (same seed, same windows)
         rng = np.random.default_rng(seed)
         windows = windows.subset(np.sort(rng.choice(windows.n, size=max_windows, replace=False)))
+    check_size(windows)  # an absurd problem is refused before it is built
     guess = windows.initial_guess()
     period = float(np.median(np.diff(windows.t, axis=1)))
     lat_def = cat.parameter("latency")
@@ -270,6 +271,15 @@ def fit_episodes(episodes: Sequence[Episode], *, effects: Sequence[str] | str = 
                                          else FitStatus.FAILED))
     if not ok:
         notes.append(f"solver stopped without converging: {message}")
+    # a small, separate rule: an absurd error, or parameters at bounds with an error beyond the data's range
+    y = np.where(windows.mask[..., None], windows.y, np.nan)
+    half = track_half_length(episodes)
+    implausible = implausible_fit(params, train_rmse, x_range=float(np.nanmax(y[..., 0]) - np.nanmin(y[..., 0])),
+                                  theta_range=float(np.nanmax(y[..., 1]) - np.nanmin(y[..., 1])),
+                                  track_length=2.0 * half if half else None)
+    if implausible:
+        status = FitStatus.FAILED
+        notes.append(f"FAILED: {implausible}")
     result = FitResult(
         status=status, params=params, effects=tuple(eff), train_rmse=train_rmse, heldout_rmse=heldout_rmse,
         logs=tuple(sorted({ep.source for ep in episodes})), solver=f"{solver}", seconds=time.perf_counter() - t_start,
@@ -394,7 +404,7 @@ def run_fit(config: FitConfig, *, progress=sys.stderr, stdout=None) -> FitResult
                            rig_metadata=rig_meta, std_method=config.std_method)
     result = outcome.result
     cat = default_catalogue()
-    if config.mujoco_check:
+    if config.mujoco_check and result.status is not FitStatus.FAILED:
         from s2r_sysid.identify.mujoco_check import mujoco_check
 
         check = mujoco_check(outcome.problem.windows, outcome.values, result.effects, outcome.states,

@@ -24,7 +24,7 @@ import numpy as np
 from scipy.signal import lfilter, savgol_filter
 
 from s2r_sysid.effects.builtin import COULOMB_VELOCITY_SCALE, deadband_map
-from s2r_sysid.logio.episode import Episode
+from s2r_sysid.logio.episode import Episode, split_all_nonfinite
 from s2r_sysid.sim.analytic import GRAVITY
 from s2r_sysid.sim.commands import CommandSignal
 from s2r_sysid.sim.ops import NUMPY
@@ -137,6 +137,7 @@ def regress(episodes: Sequence[Episode], *, effects: Sequence[str], start: dict,
     """Starting values for the rigid-body and actuator parameters (see module doc)."""
     notes = []
     values: dict = {}
+    episodes = split_all_nonfinite(episodes)  # one NaN command would make every regression row NaN
     bias = start.get("gyro_bias", 0.0)
     if "gyro_bias" in effects and "gyro_bias" not in fixed:
         bias = gyro_drift_rate(episodes)

@@ -154,6 +154,44 @@ class FitResult:
         return out
 
 
+#: A train RMSE of theta beyond this (rad, a full turn) is absurd for any model.
+THETA_RMSE_ABSURD = 2 * math.pi
+
+
+def implausible_fit(params, train_rmse: Rmse, *, x_range: float, theta_range: float,
+                    track_length: float | None = None) -> str | None:
+    """Why a fit is a failure whatever the solver says, or ``None``. Either
+
+    * the open-loop train RMSE is absurd on its own: not finite, x's larger than the
+      track's length ``track_length`` (2 track_half_length_m; the cart cannot be further
+      off than its track is long), or theta's larger than ``THETA_RMSE_ABSURD``; or
+    * a free parameter ends at one of its bounds *and* the RMSE of x or theta is larger
+      than that channel's own range in the training data (``x_range``, ``theta_range``:
+      max - min; no better than any constant inside the range).
+
+    Such fits explain data the model cannot describe, mostly because of wrong units or
+    signs (``logio.checks``)."""
+    at_bound = [p.name for p in params if p.at_bound and not p.fixed and p.source != "effect off"]
+    absurd, beyond = [], []
+    for name, rmse, spread, unit in (("x", train_rmse.x, x_range, "m"), ("theta", train_rmse.theta, theta_range, "rad")):
+        limit = track_length if name == "x" else THETA_RMSE_ABSURD
+        what = "the track's length" if name == "x" else "a full turn"
+        if not math.isfinite(rmse):
+            absurd.append(f"train RMSE of {name} is not finite")
+        elif limit is not None and rmse > limit:
+            absurd.append(f"train RMSE of {name} {rmse:.4g} {unit} is larger than {what} ({limit:.4g} {unit})")
+        elif math.isfinite(spread) and rmse > spread:
+            beyond.append(f"train RMSE of {name} {rmse:.4g} {unit} is larger than the data's own range "
+                          f"{spread:.4g} {unit}")
+    bounds = (f"{', '.join(at_bound)} at {'its bound' if len(at_bound) == 1 else 'their bounds'}"
+              if at_bound else "")
+    if absurd:
+        return ", ".join(absurd + beyond) + (f" ({bounds})" if bounds else "")
+    if beyond and at_bound:
+        return f"{', '.join(beyond)}, with {bounds}"
+    return None
+
+
 def _read_prior(path, name: str, doc) -> Prior | None:
     if doc is None:
         return None

@@ -19,7 +19,7 @@ import numpy as np
 
 from s2r_sysid.effects.base import Effect
 from s2r_sysid.errors import S2RError
-from s2r_sysid.logio.episode import Episode
+from s2r_sysid.logio.episode import Episode, split_all_nonfinite
 from s2r_sysid.sim import analytic
 from s2r_sysid.sim.commands import CommandSignal
 from s2r_sysid.sim.ops import NUMPY
@@ -30,6 +30,18 @@ from s2r_sysid.sim.ops import NUMPY
 #: forgotten the details, 10 ms just before the window. 1.5 s in 26 steps.
 WARMUP_STEPS = (0.2,) * 5 + (0.05,) * 6 + (0.02,) * 5 + (0.01,) * 10
 WARMUP_S = float(sum(WARMUP_STEPS))
+
+#: Longest time one window may span, s (twice the longest ``window_s``): windows of a few
+#: frames spanning more come from absurd frame intervals (time in ms read as s), and need
+#: thousands of RK4 substeps per interval. Refused before any array is allocated.
+MAX_WINDOW_SPAN_S = 20.0
+#: Most RK4 substeps (windows x intervals x substeps) one fit or comparison may take:
+#: 2e6 is about 40 times a 300 s, 50 Hz fit (about 5e4) and needs a few GB in CasADi.
+MAX_SUBSTEPS = 2_000_000
+
+
+class ProblemSizeError(S2RError):
+    """Windows of an absurd size (``MAX_WINDOW_SPAN_S``, ``MAX_SUBSTEPS``)."""
 
 
 @dataclass(frozen=True)
@@ -173,15 +185,28 @@ def make_windows(episodes: Sequence[Episode], *, window_s: float = 0.5, stride_s
     """Cut episodes into windows of about ``window_s`` s (``n_intervals`` overrides).
 
     Windows never span a gap longer than ``gap_factor`` median frame periods, and start
-    every ``stride_s`` s (default: back to back, so no sample is in two windows).
+    every ``stride_s`` s (default: back to back, so no sample is in two windows). Episodes
+    with non-finite samples are split there first (``logio.episode.split_nonfinite``;
+    ``read_log`` already does), so ``episodes`` of the result may be those pieces.
+    Windows spanning more than ``MAX_WINDOW_SPAN_S`` are refused (``ProblemSizeError``).
     """
     if not episodes:
         raise S2RError("no episodes to cut into windows")
+    episodes = split_all_nonfinite(episodes)  # a NaN command would spoil every later window
+    period, p95 = frame_statistics(episodes)
+
+    def check_span(m):
+        if m * period > MAX_WINDOW_SPAN_S:
+            raise ProblemSizeError(f"windows of {m} frames would span {m * period:.4g} s (median frame interval "
+                                   f"{period:.4g} s), more than {MAX_WINDOW_SPAN_S:g} s: is the time in ms? "
+                                   "(log import --scale time=0.001)")
+
+    check_span(3)  # the shortest window
     if not (0.0 < window_s <= 10.0):
         raise S2RError(f"window_s = {window_s!r} s is outside (0, 10] s")
-    period, p95 = frame_statistics(episodes)
     m = int(n_intervals) if n_intervals is not None else max(3, int(round(window_s / period)))
     s = int(n_sub) if n_sub is not None else max(1, int(np.ceil(min(p95, gap_factor * period) / h_max - 1e-9)))
+    check_span(m)
     stride = m if stride_s is None else max(1, int(round(stride_s / period)))
     eps, starts, ts, ys, masks = [], [], [], [], []
     for e, ep in enumerate(episodes):
@@ -212,6 +237,17 @@ def make_windows(episodes: Sequence[Episode], *, window_s: float = 0.5, stride_s
         )
     return WindowSet(tuple(episodes), np.array(eps), np.array(starts), m, s, np.array(ts),
                      np.array(ys), np.array(masks))
+
+
+def check_size(windows: WindowSet, *, limit: int = MAX_SUBSTEPS, what: str = "the fit") -> int:
+    """The number of RK4 substeps of ``windows``; a one-line error beyond ``limit``
+    (before a problem is built on them)."""
+    n = int(windows.n) * int(windows.n_intervals) * int(windows.n_sub)
+    if n > limit:
+        raise ProblemSizeError(f"{what} would take {windows.n} windows x {windows.n_intervals} intervals x "
+                       f"{windows.n_sub} RK4 substeps = {n:.3g} substeps, more than the limit {limit:.3g} "
+                       "(identify.windows.MAX_SUBSTEPS): give fewer or shorter logs")
+    return n
 
 
 def simulate(windows: WindowSet, p, effects: Sequence[Effect], states0: np.ndarray, *,
