@@ -132,12 +132,12 @@ def split_nonfinite(episode: Episode) -> Split:
     good_c = np.isfinite(tc) & np.isfinite(np.asarray(ep.u, float))
     if good_m.all() and good_c.all():
         return Split((ep,), (), 0)
-    bad: list[NonFinite] = []
+    bad: list[tuple[float, NonFinite]] = []  # (when, sample)
     cuts: list[tuple[float, float, bool]] = []  # data in [a, b) unknown; hold: next piece inherits
     for j in np.flatnonzero(~good_m):
         c = _finite_time(tm, int(j))
         name = "t" if not math.isfinite(tm[j]) else ("x" if not math.isfinite(ep.x[j]) else "theta")
-        bad.append(NonFinite(name, float(tm[j]) if math.isfinite(tm[j]) else math.nan))
+        bad.append((c, NonFinite(name, float(tm[j]) if math.isfinite(tm[j]) else math.nan)))
         cuts.append((c, c, True))
     for k in np.flatnonzero(~good_c):
         k = int(k)
@@ -145,7 +145,7 @@ def split_nonfinite(episode: Episode) -> Split:
         later = tc[k + 1:][np.isfinite(tc[k + 1:])]
         b = float(later[0]) if later.size else math.inf
         name = "t" if not math.isfinite(tc[k]) else "u"
-        bad.append(NonFinite(name, float(tc[k]) if math.isfinite(tc[k]) else math.nan))
+        bad.append((a, NonFinite(name, float(tc[k]) if math.isfinite(tc[k]) else math.nan)))
         cuts.append((a, max(a, b), False))
     cuts.sort(key=lambda c: (c[0], c[1]))
     merged: list[list] = []  # [a, b, hold], disjoint, in time order
@@ -187,8 +187,8 @@ def split_nonfinite(episode: Episode) -> Split:
             fields=MappingProxyType(fields),
             start_reason=ep.start_reason if first else "non_finite",
             end_reason=ep.end_reason if hi == math.inf else "non_finite"))
-    bad.sort(key=lambda b: (math.isnan(b.t), b.t))
-    return Split(tuple(pieces), tuple(bad), int(np.count_nonzero(good_m & ~kept)))
+    bad.sort(key=lambda b: b[0])
+    return Split(tuple(pieces), tuple(b for _, b in bad), int(np.count_nonzero(good_m & ~kept)))
 
 
 def split_all_nonfinite(episodes: Sequence[Episode]) -> tuple[Episode, ...]:
