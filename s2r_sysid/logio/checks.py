@@ -41,6 +41,7 @@ from typing import NamedTuple
 import numpy as np
 
 from s2r_sysid.errors import S2RError
+from s2r_sysid.sim.commands import CommandSignal
 
 #: ``|x|`` (m) beyond which x looks like millimetres when no track length is known.
 X_MM = 5.0
@@ -149,15 +150,13 @@ def check_values(log: str, *, t: Iterable[np.ndarray], x: np.ndarray, theta: np.
         out.append(DataProblem(log, "time", med, f"median frame interval {med:.4g} s "
                                f"({1.0 / med:.3g} Hz): looks like {unit} (expected s)", f"--scale time={scale:g}"))
     elif longest > EPISODE_REFUSE_S:
-        out.append(DataProblem(log, "time", longest, f"one recording spans {longest:.4g} s without a break: "
+        out.append(DataProblem(log, "time", longest, f"one episode spans {longest:.4g} s without a break: "
                                "looks like ms (expected s)", "--scale time=0.001"))
     return out
 
 
 def commands_at_frames(t_meas: np.ndarray, t_cmd: np.ndarray, u: np.ndarray) -> np.ndarray:
     """The command holding at each frame (zero-order hold; 0 before the first)."""
-    from s2r_sysid.sim.commands import CommandSignal
-
     if np.asarray(t_cmd).size == 0:
         return np.zeros(np.asarray(t_meas).size)
     return CommandSignal(t_cmd, u).value_at(t_meas)
@@ -202,9 +201,11 @@ def check_episodes(log: str, episodes: Sequence, *, track_half_length: float | N
                    signs: bool = True) -> list[DataProblem]:
     """``check_values`` and ``check_theta_sign`` over the episodes of one log."""
     eps = list(episodes)
-    cat = (lambda arrs: np.concatenate([np.asarray(a, float) for a in arrs]) if arrs else np.zeros(0))
-    out = check_values(log, t=[e.t_meas for e in eps], x=cat([e.x for e in eps]),
-                       theta=cat([e.theta for e in eps]), u=cat([e.u for e in eps]),
+
+    def pooled(name):
+        return np.concatenate([np.asarray(getattr(e, name), float) for e in eps]) if eps else np.zeros(0)
+
+    out = check_values(log, t=[e.t_meas for e in eps], x=pooled("x"), theta=pooled("theta"), u=pooled("u"),
                        track_half_length=track_half_length)
     # the sign check needs SI data: skip it when the units are already refused
     if signs and not any(p.refuse for p in out):
@@ -238,6 +239,6 @@ def enforce(problems: Iterable[DataProblem], *, force: bool = False, fix_hint: s
     return [p.line(hint=fix_hint) for p in problems]
 
 
-__all__ = ["DataProblem", "EPISODE_REFUSE_S", "FRAME_INTERVAL_REFUSE_S", "SIGN_MAJORITY", "THETA_DEG", "U_REFUSE",
+__all__ = ["DEG", "DataProblem", "EPISODE_REFUSE_S", "FRAME_INTERVAL_REFUSE_S", "SIGN_MAJORITY", "THETA_DEG", "U_REFUSE",
            "X_MM", "X_MM_TRACKS", "check_episodes", "check_log", "check_theta_sign", "check_values",
            "commands_at_frames", "enforce"]
