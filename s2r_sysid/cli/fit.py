@@ -5,6 +5,7 @@
 from __future__ import annotations
 
 import argparse
+import sys
 
 from s2r_sysid.cli.common import existing_files
 from s2r_sysid.params import parse_assignments
@@ -34,6 +35,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--window", type=float, default=0.5, metavar="S", help="window length, s (0.2-1)")
     p.add_argument("--max-iter", type=int, default=100, help="solver iterations per stage")
+    p.add_argument("--force", action="store_true",
+                   help="go on when a log fails a data check (millimetres, degrees, |u| > 1, time in ms, a "
+                        "flipped theta sign), with a warning")
     p.set_defaults(func=_run)
 
 
@@ -58,6 +62,13 @@ def _run(args) -> int:
         priors=tuple((k, v.mean, v.std) for k, v in priors.items()),
         rig_metadata=args.rig_metadata,
         std_method=args.std_method,
+        force=args.force,
     )
-    run_fit(config)
+    from s2r_sysid.identify.result import FitStatus
+
+    result = run_fit(config)
+    if result.status is FitStatus.FAILED:
+        why = next((n[len("FAILED: "):] for n in result.notes if n.startswith("FAILED: ")), "the solver failed")
+        print(f"s2r-sysid: fit FAILED: {why}", file=sys.stderr)
+        return 1
     return 0

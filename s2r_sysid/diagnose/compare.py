@@ -34,7 +34,8 @@ from s2r_sysid.diagnose.models import identified_model, ModelSpec, standard_mode
 from s2r_sysid.errors import S2RError
 from s2r_sysid.jsonio import finite
 from s2r_sysid.identify.score import WindowErrors, init_intervals, window_errors
-from s2r_sysid.identify.windows import WindowSet, frame_statistics, make_windows
+from s2r_sysid.identify.windows import (ProblemSizeError, WindowSet, check_size, frame_statistics,
+                                        make_windows)
 from s2r_sysid.logio.episode import Episode
 
 FORMAT = "s2r-compare/1"
@@ -356,9 +357,12 @@ def compare_models(episodes: Sequence[Episode], models: Sequence[ModelSpec], *,
         raise S2RError(f"n_init = {n_init!r}: at least 1 interval is needed")
     try:
         windows = make_windows(episodes, window_s=window_s, stride_s=stride_s)
+    except ProblemSizeError:
+        raise
     except S2RError as exc:
         raise S2RError(f"too little data ({total:.1f} s in {len(episodes)} episodes): {exc}") from None
     windows = _subsample(windows, max_windows)
+    check_size(windows, what="the comparison")
     if windows.n < min_windows:
         raise S2RError(f"too little data: {total:.1f} s of measurements give {windows.n} window(s) of "
                        f"{window_s:g} s; at least {min_windows} are needed")
@@ -474,6 +478,8 @@ class CompareConfig:
     stride_s: float | None = 0.5
     n_init: int | None = None
     max_windows: int | None = 2000
+    #: ``--force``: go on when a log fails a data check (``logio.checks``)
+    force: bool = False
 
 
 def run_compare(config: CompareConfig, *, stdout=None) -> CompareResult:
@@ -487,7 +493,7 @@ def run_compare(config: CompareConfig, *, stdout=None) -> CompareResult:
     stdout = stdout if stdout is not None else sys.stdout
     if not config.logs:
         raise S2RError("no log files given")
-    episodes = read_episodes(config.logs)
+    episodes = read_episodes(config.logs, force=config.force)
     if not episodes:
         raise S2RError(f"{config.logs[0]}{' ...' if len(config.logs) > 1 else ''}: the logs hold no episode "
                        "with measurements")

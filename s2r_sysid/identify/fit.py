@@ -30,9 +30,9 @@ from s2r_sysid.identify.initial import SCALE_ANCHORS, regress
 from s2r_sysid.identify.options import FitOptions
 from s2r_sysid.identify.priors import METADATA_KEYS, Prior, metadata_priors, read_rig_metadata, track_half_length
 from s2r_sysid.identify.problem import FitProblem, build_problem, noise_sigma
-from s2r_sysid.identify.result import FitResult, ParamEstimate, RatioEstimate, Rmse
+from s2r_sysid.identify.result import FitResult, FitStatus, ParamEstimate, RatioEstimate, Rmse, implausible_fit
 from s2r_sysid.identify.score import window_errors
-from s2r_sysid.identify.windows import WindowSet, make_windows
+from s2r_sysid.identify.windows import WindowSet, check_size, make_windows
 from s2r_sysid.logio.episode import Episode
 
 __all__ = ["METADATA_KEYS", "SOLVERS", "FitConfig", "FitOptions", "FitOutcome", "fit_episodes", "run_fit", "format_table",
@@ -183,6 +183,7 @@ def _windows(episodes: Sequence[Episode], opt: FitOptions, setup: _Setup) -> Win
         # an even, seeded subsample (same seed, same windows)
         rng = np.random.default_rng(opt.seed)
         windows = windows.subset(np.sort(rng.choice(windows.n, size=opt.max_windows, replace=False)))
+    check_size(windows)  # an absurd problem is refused before it is built
     return windows
 
 
@@ -319,6 +320,14 @@ def _analyse(episodes, heldout, opt: FitOptions, setup: _Setup, windows: WindowS
     ratios = _ratios(problem, ident, xi, eff)
     if not solved.out.converged:
         notes.append(f"solver stopped without converging: {solved.out.message}")
+    # a small, separate rule: an absurd error, or parameters at bounds with an error beyond the data's range
+    y = np.where(windows.mask[..., None], windows.y, np.nan)
+    implausible = implausible_fit(params, train_rmse, x_range=float(np.nanmax(y[..., 0]) - np.nanmin(y[..., 0])),
+                                  theta_range=float(np.nanmax(y[..., 1]) - np.nanmin(y[..., 1])),
+                                  track_length=2.0 * half if half else None)
+    if implausible:
+        status = FitStatus.FAILED
+        notes.append(f"FAILED: {implausible}")
     result = FitResult(
         status=status, params=params, effects=eff, train_rmse=train_rmse, heldout_rmse=heldout_rmse,
         logs=logs, solver=opt.solver, seconds=seconds, iterations=solved.iterations, ratios=ratios,
@@ -402,15 +411,24 @@ class FitConfig:
     #: ``--rig-metadata``: a JSON file of rig keys that replaces the logs' records
     rig_metadata: str | None = None
     std_method: str = "cluster"
+    #: ``--force``: go on when a log fails a data check (``logio.checks``)
+    force: bool = False
 
 
-def read_episodes(paths: Sequence[str]) -> list[Episode]:
+def read_episodes(paths: Sequence[str], *, force: bool = False) -> list[Episode]:
+    """The episodes of the logs, with the reader's warnings printed; the data checks
+    (``logio.checks``: units, scales, theta's sign) refuse a log that fails one unless
+    ``force`` (``--force``)."""
+    from s2r_sysid.logio.checks import check_log, enforce
     from s2r_sysid.logio.reader import read_log
 
     episodes = []
     for p in paths:
         log = read_log(p)
+        checked = enforce(check_log(log), force=force)
         for w in log.warnings:
+            print(f"s2r-sysid: warning: {log.path}: {w}", file=sys.stderr)
+        for w in checked:
             print(f"s2r-sysid: warning: {w}", file=sys.stderr)
         episodes.extend(log.episodes)
     return episodes
@@ -423,8 +441,8 @@ def run_fit(config: FitConfig, *, progress=sys.stderr, stdout=None) -> FitResult
     from s2r_sysid.sim.mujoco_model import save_model
 
     out_dir = Path(config.out) if config.out else default_run_dir("fit")
-    episodes = read_episodes(config.logs)
-    heldout = read_episodes(config.heldout) if config.heldout else []
+    episodes = read_episodes(config.logs, force=config.force)
+    heldout = read_episodes(config.heldout, force=config.force) if config.heldout else []
     rig_meta = read_rig_metadata(config.rig_metadata) if config.rig_metadata else None
     priors = {n: Prior(m, sd, "--prior") for n, m, sd in config.priors}
     options = FitOptions(effects=config.effects, fixed=dict(config.fix), solver=config.solver,
@@ -433,7 +451,7 @@ def run_fit(config: FitConfig, *, progress=sys.stderr, stdout=None) -> FitResult
     outcome = fit_episodes(episodes, options=options, heldout=heldout, progress=progress)
     result = outcome.result
     cat = default_catalogue()
-    if config.mujoco_check:
+    if config.mujoco_check and result.status is not FitStatus.FAILED:
         from s2r_sysid.identify.mujoco_check import mujoco_check
 
         check = mujoco_check(outcome.problem.windows, outcome.values, result.effects, outcome.states,
