@@ -39,11 +39,23 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _subcommand_parser(parser: argparse.ArgumentParser, args) -> argparse.ArgumentParser:
+    """The innermost (sub)command parser that ``args`` went through."""
+    while True:
+        subs = [a for a in parser._actions if isinstance(a, argparse._SubParsersAction)]
+        if not subs:
+            return parser
+        chosen = getattr(args, subs[0].dest, None)
+        if chosen not in subs[0].choices:
+            return parser
+        parser = subs[0].choices[chosen]
 
 
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
-    args = parser.parse_args(argv)
+    args, unknown = parser.parse_known_args(argv)
+    if unknown:  # named by the subcommand's parser, so its usage is shown
+        _subcommand_parser(parser, args).error(f"unrecognized arguments: {' '.join(unknown)}")
     try:
         result = args.func(args)
     except S2RError as exc:

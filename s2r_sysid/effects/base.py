@@ -139,14 +139,21 @@ class Catalogue:
             s = spec.strip()
             if s == "all":
                 return self.names
-            if s in ("none", ""):
+            if s == "none":
                 return ()
             items = [x.strip() for x in s.split(",") if x.strip()]
+            if not items:
+                raise S2RError(f"{what} {spec!r} is empty: give all, none or a comma-separated list of "
+                               f"{', '.join(self.names)}")
         else:
             items = [str(x) for x in spec]
         for it in items:
-            if it not in self.names:
+            if it not in self.names and it not in ("all", "none"):
                 raise S2RError(f"{what}: unknown effect {it!r}; known: all, none, {', '.join(self.names)}")
+        if "none" in items and len(items) > 1:
+            raise S2RError(f"{what} {','.join(items)}: 'none' cannot be combined with other effects")
+        if "all" in items:  # all,NAME: every effect (NAME, e.g. a plug-in's, is in all already)
+            return self.names
         return tuple(n for n in self.names if n in items)
 
     def active(self, names: Iterable[str]) -> tuple[Effect, ...]:

@@ -207,6 +207,11 @@ def make_windows(episodes: Sequence[Episode], *, window_s: float = 0.5, stride_s
                 masks.append(mask)
             k += stride
     if not eps:
+        dup = sum(int(np.count_nonzero(np.diff(np.asarray(ep.t_meas, float)) <= 0)) for ep in episodes)
+        if dup:
+            raise S2RError(
+                f"no window of {m} frames (~{m * period:.2f} s) fits in the data: {dup} measurement frames have "
+                "the same timestamp as the frame before (duplicate log_time); windows need increasing times")
         raise S2RError(
             f"no window of {m} frames (~{m * period:.2f} s) fits in the data: episodes are too short or gappy"
         )

@@ -15,12 +15,14 @@ track, frozen sensors, frames received before they were sampled).
 from __future__ import annotations
 
 import math
+import sys
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
+from s2r_sysid.errors import S2RError
 from s2r_sysid.logio import contract as C
 from s2r_sysid.logio.reader import Log, read_log
 
@@ -43,7 +45,7 @@ class FileInfo:
     complete: bool
     recovered: bool
     lost_bytes: int
-    lost_messages: int
+    lost_messages: int | None  # None: unknown
     messages: Mapping[str, int]
     rates_hz: Mapping[str, float]
     episodes: int
@@ -54,6 +56,7 @@ class FileInfo:
     ranges: Mapping[str, tuple[float, float]] = field(default_factory=dict)
     rig: Mapping[str, str] = field(default_factory=dict)
     warnings: tuple[str, ...] = ()
+    lost_messages_exact: bool = True  # False: an estimate
 
     def to_json(self) -> dict:
         return {
@@ -68,6 +71,7 @@ class FileInfo:
             "complete": self.complete,
             "lost_bytes": self.lost_bytes,
             "lost_messages": self.lost_messages,
+            "lost_messages_exact": self.lost_messages_exact,
             "rates_hz": {k: _finite(v) for k, v in self.rates_hz.items()},
             "episode_duration_s": _finite(self.episode_duration_s),
             "episode_list": [dict(e) for e in self.episode_list],
@@ -202,7 +206,9 @@ def file_info(path, *, log: Log | None = None) -> FileInfo:
                      "start_reason": e.start_reason, "end_reason": e.end_reason} for e in eps)
     return FileInfo(
         path=log.path, size_bytes=log.size_bytes, profile=log.profile, complete=log.complete,
-        recovered=log.recovered, lost_bytes=log.lost_bytes, lost_messages=log.lost_messages,
+        recovered=log.recovered, lost_bytes=log.lost_bytes,
+        lost_messages=log.lost_messages if log.lost_messages_known else None,
+        lost_messages_exact=log.lost_messages_exact,
         messages=dict(log.messages), rates_hz=rates, episodes=len(eps), duration_s=dur,
         episode_duration_s=float(sum(e.duration for e in eps)), episode_list=ep_list,
         timing=_timing(log), ranges=ranges, rig=dict(log.rig),
@@ -223,8 +229,10 @@ def _fmt(v: float, unit: str = "") -> str:
 def format_info(info: FileInfo) -> str:
     """Human-readable text of one file's summary."""
     lines = [f"{info.path}"]
+    lost = ("an unknown number of" if info.lost_messages is None
+            else f"{'' if info.lost_messages_exact else 'about '}{info.lost_messages}")
     state = "complete" if info.complete and not info.recovered else (
-        f"RECOVERED ({info.lost_bytes} bytes, {info.lost_messages} messages lost)")
+        "EMPTY" if info.size_bytes == 0 else f"RECOVERED ({info.lost_bytes} bytes, {lost} messages lost)")
     lines.append(f"  format    {info.profile or '(no profile)'}, {info.size_bytes} bytes, {state}")
     lines.append(f"  duration  {_fmt(info.duration_s, ' s')}, {info.episodes} episodes "
                  f"({_fmt(info.episode_duration_s, ' s')} in episodes)")
@@ -265,13 +273,25 @@ def run_info(config: InfoConfig) -> list[FileInfo]:
     """Print every file's summary; write the JSON (and its config beside it) if asked."""
     from s2r_sysid.cli.common import existing_files, write_config, write_json
 
-    files = existing_files(config.files, what="log")
-    infos = [file_info(p) for p in files]
-    for i, info in enumerate(infos):
-        if i:
+    if not config.files:
+        existing_files(config.files, what="log")  # the one-line error
+    infos, docs, failed = [], [], []
+    for p in config.files:  # one bad file is reported, and the others are still read
+        try:
+            info = file_info(existing_files([p], what="log")[0])
+        except S2RError as exc:
+            print(f"s2r-sysid: error: {exc}", file=sys.stderr)
+            failed.append(str(p))
+            docs.append({"path": str(p), "error": str(exc)})
+            continue
+        if infos:
             print()
         print(format_info(info))
+        infos.append(info)
+        docs.append(info.to_json())
     if config.json is not None:
-        write_json(config.json, info_json(infos))
+        write_json(config.json, {**info_json(()), "files": docs})
         write_config(Path(config.json).with_suffix(".config.json"), config, command="log info")
+    if failed:
+        raise S2RError(f"{len(failed)} of {len(config.files)} files could not be read: {', '.join(failed)}")
     return infos

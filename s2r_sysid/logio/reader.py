@@ -62,7 +62,8 @@ class Log:
     """A read log. ``messages``: messages read per topic (unknown topics included).
     ``recovered``: the file was incomplete or damaged and was read as far as possible;
     ``lost_bytes``/``lost_messages`` say how much was lost (``lost_messages_exact``
-    False: an estimate from the bytes). ``outside_episodes``: data messages that fall in
+    False: an estimate, from the cut chunk's header or the damaged bytes;
+    ``lost_messages_known`` False: unknown). ``outside_episodes``: data messages that fall in
     no episode (warned). Times ``start_ns``/``end_ns``: first and last message log_time."""
 
     path: str
@@ -74,6 +75,8 @@ class Log:
     lost_bytes: int = 0
     lost_messages: int = 0
     lost_messages_exact: bool = True
+    #: False: how many messages were lost is unknown (``lost_messages`` counts only the known part)
+    lost_messages_known: bool = True
     size_bytes: int = 0
     profile: str = ""
     library: str = ""
@@ -128,6 +131,10 @@ class _Scan:
     chunks: int = 0
     chunk_bytes: int = 0
     chunk_messages: int = 0
+    chunk_raw_bytes: int = 0  # uncompressed bytes of the message records of the intact chunks
+    #: the record cut in two at ``truncated_at``: (opcode or None, message_start_time,
+    #: message_end_time, uncompressed_size) as far as its header survives
+    cut_record: tuple | None = None
 
 
 def _stream(body: bytes) -> ReadDataStream:
@@ -197,6 +204,7 @@ def _record(data: bytes, pos: int, scan: _Scan | None) -> tuple[int, int, object
                 scan.chunks += 1
                 scan.chunk_bytes += end - pos
                 scan.chunk_messages += len(msgs)
+                scan.chunk_raw_bytes += sum(31 + len(m[3]) for m in msgs)
             return opcode, end, chunk
         if opcode == Opcode.MESSAGE:
             if length < 22:
@@ -269,6 +277,34 @@ def _resync(data: bytes, start: int) -> int | None:
     return None
 
 
+def _cut_header(data: bytes, pos: int) -> tuple:
+    """What survives of the header of the record cut in two at ``pos``: (opcode or None,
+    and for a chunk message_start_time, message_end_time and uncompressed_size, else None)."""
+    if len(data) - pos < 1:
+        return (None, None, None, None)
+    opcode = data[pos]
+    if opcode == Opcode.CHUNK and len(data) - pos >= 9 + 24:
+        start, end, size = struct.unpack_from("<QQQ", data, pos + 9)
+        return (opcode, start, end, size)
+    return (opcode, None, None, None)
+
+
+def _cut_estimate(scan: _Scan) -> tuple[int | None, str]:
+    """Messages lost in the record cut in two (``None``: unknown) and why."""
+    opcode, t_a, t_b, raw = scan.cut_record or (None, None, None, None)
+    if opcode == Opcode.MESSAGE:
+        return 1, "a message record was cut in two"
+    if opcode == Opcode.CHUNK:
+        if raw is not None and scan.chunk_messages and scan.chunk_raw_bytes and raw <= 1 << 31:
+            n = int(round(raw * scan.chunk_messages / scan.chunk_raw_bytes))
+            span = f", log_time {t_a}..{t_b} ns" if t_b is not None and t_b >= t_a else ""
+            return n, f"the chunk cut in two held {raw} bytes of records{span}"
+        return None, "a chunk was cut in two"
+    if opcode is not None and opcode in _KNOWN_OPCODES:
+        return 0, f"the record cut in two is a {Opcode(opcode).name.lower()} record, which holds no messages"
+    return None, "the record cut in two is unreadable"
+
+
 def _scan(data: bytes, path: str) -> _Scan:
     scan = _Scan(size=len(data))
     n = len(data)
@@ -287,6 +323,7 @@ def _scan(data: bytes, path: str) -> _Scan:
             nxt = _resync(data, pos + 1)
             if nxt is None:
                 scan.truncated_at = pos
+                scan.cut_record = _cut_header(data, pos)
                 break
             scan.damaged.append((pos, nxt, len(scan.messages)))
             pos = nxt
@@ -456,38 +493,60 @@ def read_log(path: str | os.PathLike, *, gap_periods: float = C.GAP_PERIODS) -> 
         if before is not None and after is not None and after >= before:
             span = f", {(after - before) / 1e9:.3g} s of log time between intact messages"
         damaged_desc.append(f"bytes {a}-{b} damaged and skipped ({b - a} bytes{span})")
+    damaged_bytes = lost_bytes
     if scan.truncated_at is not None:
         lost_bytes += scan.size - scan.truncated_at
+    lost_known = True
+    cut_why = ""
     if expected is not None:
         lost_messages = max(0, expected - len(scan.messages)) + unknown_channel
     elif scan.data_end and not scan.damaged:
         pass  # cut in the summary section: the data section is complete
     elif lost_bytes:
-        lost_exact = False
-        lost_messages += int(round(lost_bytes / per_msg)) if per_msg else 0
+        if damaged_bytes:
+            lost_exact = False
+            if per_msg:
+                lost_messages += int(round(damaged_bytes / per_msg))
+            else:
+                lost_known = False
+        if scan.truncated_at is not None:
+            # what the file held after the cut is gone without trace; what is known is
+            # the record cut in two (a chunk's header gives its size)
+            cut_lost, cut_why = _cut_estimate(scan)
+            if cut_lost is None:
+                lost_known = False
+            else:
+                lost_messages += cut_lost
+                lost_exact = lost_exact and scan.cut_record[0] != Opcode.CHUNK
     if garbled:
         warnings.append(f"recovered: {garbled} salvaged messages are garbled (invalid content); not read")
         lost_messages += garbled
     recovered = bool(scan.damaged or scan.truncated_at is not None or not scan.footer or lost_messages)
     about = "" if lost_exact else "about "
+    n_lost = f"{about}{lost_messages}" if lost_known else "an unknown number of"
     for d in damaged_desc:
         warnings.append(f"recovered: {d}")
     if scan.truncated_at is not None and scan.data_end and not scan.damaged:
         warnings.append(f"recovered: file is cut short at byte {scan.truncated_at} of {scan.size}, "
                         f"in its summary section: all data was read, no messages lost")
+    elif scan.size == 0:
+        warnings.append("empty file (0 bytes): it holds no MCAP data")
+    elif scan.header is None and not scan.messages:
+        warnings.append(f"file is cut short at byte {scan.truncated_at or scan.size} of {scan.size}, in "
+                        "its MCAP header: it holds no messages")
     elif scan.truncated_at is not None:
         last = max((m[1] for m in scan.messages), default=None)
-        upto = "" if last is None else f" (last intact message at log_time {last} ns)"
+        upto = "" if last is None else f"; last intact message at log_time {last} ns"
         warnings.append(
             f"recovered: file is cut short at byte {scan.truncated_at} of {scan.size}: "
-            f"{scan.size - scan.truncated_at} bytes lost, {about}{lost_messages} messages{upto}")
+            f"{scan.size - scan.truncated_at} bytes lost, {n_lost} messages ({cut_why}{upto})")
     elif not scan.footer:
         warnings.append(f"recovered: file has no footer (writer did not finish); read all "
                         f"{read_total} intact messages, any unflushed chunk is lost")
     elif lost_messages and not scan.damaged:
         warnings.append(f"recovered: {lost_messages} messages counted in the file's statistics were not found")
     if scan.damaged and lost_messages:
-        warnings.append(f"recovered: {about}{lost_messages} messages lost in damaged parts")
+        warnings.append(f"recovered: {n_lost} messages lost in damaged parts")
 
     profile = scan.header.profile if scan.header is not None else ""
     library = scan.header.library if scan.header is not None else ""
@@ -579,6 +638,7 @@ def read_log(path: str | os.PathLike, *, gap_periods: float = C.GAP_PERIODS) -> 
         path=spath, episodes=tuple(episodes), rig=MappingProxyType(rig),
         messages=MappingProxyType(counts), recovered=recovered, warnings=tuple(warnings),
         lost_bytes=int(lost_bytes), lost_messages=int(lost_messages), lost_messages_exact=lost_exact,
+        lost_messages_known=lost_known,
         size_bytes=scan.size, profile=profile, library=library, complete=scan.footer,
         start_ns=start_ns, end_ns=end_ns, events=tuple(events), outside_episodes=outside,
         out_of_order=MappingProxyType(out_of_order),

@@ -119,6 +119,15 @@ def default_model_path() -> Path:
     return Path(__file__).resolve().parents[1] / "data" / "cartpole.xml"
 
 
+def _one_line(exc: Exception) -> str:
+    """MuJoCo's multi-line error message (parse error, line number, element) on one line."""
+    parts = [" ".join(line.split()) for line in str(exc).splitlines() if line.strip()]
+    out = ""
+    for part in parts:
+        out += part if not out else (" " if out.endswith(":") else "; ") + part
+    return out or type(exc).__name__
+
+
 def load_spec(path: str | os.PathLike | None = None) -> mujoco.MjSpec:
     """Parse an MJCF file, with a one-line error naming it if it is malformed."""
     p = Path(path) if path is not None else default_model_path()
@@ -129,7 +138,7 @@ def load_spec(path: str | os.PathLike | None = None) -> mujoco.MjSpec:
     try:
         spec = mujoco.MjSpec.from_file(str(p))
     except Exception as exc:  # mujoco raises ValueError with a multi-line message
-        raise S2RError(f"{p}: malformed MJCF: {str(exc).strip().splitlines()[0]}") from None
+        raise S2RError(f"{p}: malformed MJCF: {_one_line(exc)}") from None
     for kind, getter, name in (("body", spec.body, "cart"), ("body", spec.body, "pole"),
                                ("joint", spec.joint, "slider"), ("joint", spec.joint, "hinge"),
                                ("actuator", spec.actuator, "motor")):
@@ -283,7 +292,7 @@ def _compile(spec, path) -> mujoco.MjModel:
     try:
         return spec.compile()
     except Exception as exc:
-        raise S2RError(f"{path}: model does not compile: {str(exc).strip().splitlines()[0]}") from None
+        raise S2RError(f"{path}: model does not compile: {_one_line(exc)}") from None
 
 
 def pole_inertia_about_pivot(model: mujoco.MjModel) -> float:
