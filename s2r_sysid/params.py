@@ -443,6 +443,8 @@ def parse_pairs(items: Iterable[str] | None, *, what: str) -> dict[str, str]:
             k = k.strip()
             if not k:
                 raise S2RError(f"{what} {part!r}: empty key")
+            if k in out:
+                raise S2RError(f"{what} {k} given twice ({k}={out[k]}, then {k}={v.strip()}): give it once")
             out[k] = v.strip()
     return out
 

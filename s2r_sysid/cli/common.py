@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+import sys
 from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any
@@ -29,13 +30,35 @@ def default_run_dir(kind: str) -> Path:
 
 
 def existing_files(paths, *, what: str = "log") -> list[Path]:
-    """The given paths as ``Path``s, with a one-line error for one that is missing."""
+    """The given paths as ``Path``s, with a one-line error for one that is missing. A file
+    given twice (under any name) is read once, with a warning: its data counted twice
+    would shrink the standard deviations by sqrt(2)."""
     out = []
+    seen: dict[tuple[int, int], Path] = {}
     for p in paths:
         q = Path(p)
         if not q.is_file():
             raise S2RError(f"{q}: {what} file not found")
+        st = q.stat()
+        first = seen.setdefault((st.st_dev, st.st_ino), q)
+        if first is not q:
+            also = "" if str(first) == str(q) else f" (as {first} and {q})"
+            print(f"s2r-sysid: warning: {first} is given twice{also}: it is read once", file=sys.stderr)
+            continue
         out.append(q)
     if not out:
         raise S2RError(f"no {what} files given")
     return out
+
+
+def disjoint_heldout(logs, heldout) -> None:
+    """A one-line error when a ``--heldout`` log is also a training log (the same file
+    under any name): scores on training data are not held out."""
+    train = {(s.st_dev, s.st_ino): p for p in logs for s in (Path(p).stat(),)}
+    for h in heldout:
+        st = Path(h).stat()
+        if (st.st_dev, st.st_ino) in train:
+            t = train[(st.st_dev, st.st_ino)]
+            same = "" if str(t) == str(h) else f" (as {t})"
+            raise S2RError(f"--heldout {h} is also a training log{same}: a score on training data is not "
+                           "held out; give other logs to --heldout, or leave it out")

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import argparse
 
-from s2r_sysid.cli.common import existing_files
+from s2r_sysid.cli.common import disjoint_heldout, existing_files
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -53,9 +53,12 @@ def register(sub: argparse._SubParsersAction) -> None:
 def _diagnose(args) -> int:
     from s2r_sysid.diagnose.diagnose import DiagnoseConfig, run_diagnose
 
+    logs = tuple(str(p) for p in existing_files(args.logs))
+    heldout = tuple(str(p) for p in existing_files(args.heldout)) if args.heldout else ()
+    disjoint_heldout(logs, heldout)
     config = DiagnoseConfig(
-        logs=tuple(str(p) for p in existing_files(args.logs)),
-        heldout=tuple(str(p) for p in existing_files(args.heldout)) if args.heldout else (),
+        logs=logs,
+        heldout=heldout,
         base=args.base, json=args.json, report=args.report, effects=args.effects, horizon=args.horizon,
         folds=args.folds, min_improvement=args.min_improvement, alpha=args.alpha, solver=args.solver,
         workers=args.workers, seed=args.seed,

@@ -6,7 +6,7 @@ from __future__ import annotations
 
 import argparse
 
-from s2r_sysid.cli.common import existing_files
+from s2r_sysid.cli.common import disjoint_heldout, existing_files
 from s2r_sysid.params import parse_assignments
 
 
@@ -45,12 +45,15 @@ def _run(args) -> int:
     priors = parse_priors(args.prior, catalogue=default_catalogue())
     if args.rig_metadata is not None:
         read_rig_metadata(args.rig_metadata)  # checked before any work
+    logs = tuple(str(p) for p in existing_files(args.logs))
+    heldout = tuple(str(p) for p in existing_files(args.heldout)) if args.heldout else ()
+    disjoint_heldout(logs, heldout)
     config = FitConfig(
-        logs=tuple(str(p) for p in existing_files(args.logs)),
+        logs=logs,
         effects=args.effects,
         fix=tuple(parse_assignments(args.fix, what="--fix").items()),
         solver=args.solver,
-        heldout=tuple(str(p) for p in existing_files(args.heldout)) if args.heldout else (),
+        heldout=heldout,
         out=args.out,
         seed=args.seed,
         window_s=args.window,

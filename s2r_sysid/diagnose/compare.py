@@ -31,7 +31,7 @@ from pathlib import Path
 import numpy as np
 
 from s2r_sysid.diagnose.models import identified_model, ModelSpec, standard_models
-from s2r_sysid.errors import S2RError
+from s2r_sysid.errors import S2RError, check_range
 from s2r_sysid.jsonio import finite
 from s2r_sysid.identify.score import WindowErrors, init_intervals, window_errors
 from s2r_sysid.identify.windows import WindowSet, frame_statistics, make_windows
@@ -344,6 +344,10 @@ def compare_models(episodes: Sequence[Episode], models: Sequence[ModelSpec], *,
         raise S2RError(f"--stride {stride_s!r}: must be a positive number of s")
     check_same_rig(episodes)
     sources = tuple(sorted({ep.source for ep in episodes}))
+    if not any(ep.u.size for ep in episodes):
+        where = sources[0] if len(sources) == 1 else f"{len(sources)} logs"
+        raise S2RError(f"{where}: no /cartpole/command messages: the models would be simulated with nothing "
+                       "pushing the cart; compare needs the commands that drove it")
     period, _ = frame_statistics(episodes)
     window_s = hs[-1]
     total = sum(ep.duration for ep in episodes)
@@ -363,7 +367,9 @@ def compare_models(episodes: Sequence[Episode], models: Sequence[ModelSpec], *,
         raise S2RError(f"too little data: {total:.1f} s of measurements give {windows.n} window(s) of "
                        f"{window_s:g} s; at least {min_windows} are needed")
     n_i = min(n_i, windows.n_intervals)
-    notes = []
+    from s2r_sysid.identify.priors import metadata_coverage
+
+    notes = [n for n in (metadata_coverage(episodes),) if n]
     scores = []
     for spec in models:
         with np.errstate(all="ignore"):
@@ -474,6 +480,10 @@ class CompareConfig:
     stride_s: float | None = 0.5
     n_init: int | None = None
     max_windows: int | None = 2000
+
+    def __post_init__(self):  # documented ranges, checked before any work
+        for h in self.horizons:
+            check_range("--horizons", h, low=0.0, high=10.0, low_open=True, unit="s")
 
 
 def run_compare(config: CompareConfig, *, stdout=None) -> CompareResult:

@@ -32,7 +32,7 @@ from pathlib import Path
 import numpy as np
 
 from s2r_sysid.effects import Catalogue, default_catalogue
-from s2r_sysid.errors import S2RError
+from s2r_sysid.errors import S2RError, check_range
 from s2r_sysid.identify.score import WindowErrors
 from s2r_sysid.identify.windows import WindowSet
 from s2r_sysid.logio.episode import Episode
@@ -220,6 +220,13 @@ class DiagnoseConfig:
     solver: str = "casadi"
     workers: int = 2
     seed: int = 0
+
+    def __post_init__(self):  # documented ranges, checked before any work
+        check_range("--horizon", self.horizon, low=0.0, high=10.0, low_open=True, unit="s")
+        check_range("--folds", self.folds, low=2, integer=True)
+        check_range("--min-improvement", self.min_improvement, low=0.0, high=1.0, high_open=True)
+        check_range("--alpha", self.alpha, low=0.0, high=1.0, low_open=True, high_open=True)
+        check_range("--workers", self.workers, low=1, integer=True)
 
 
 def summary_text(d: Diagnosis) -> str:

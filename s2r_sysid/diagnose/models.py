@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import math
 import os
+import sys
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from types import MappingProxyType
@@ -135,7 +136,7 @@ def nominal_model(path: str | os.PathLike | None = None, *, catalogue: Catalogue
 
 def identified_model(fit, *, catalogue: Catalogue | None = None, name: str = "identified") -> ModelSpec:
     """An identified model from an ``identified.json`` path (``s2r-fit/1``) or a ``FitResult``."""
-    from s2r_sysid.identify.result import FitResult, read_fit
+    from s2r_sysid.identify.result import FitResult, FitStatus, read_fit
 
     cat = catalogue or default_catalogue()
     if isinstance(fit, FitResult):
@@ -146,6 +147,13 @@ def identified_model(fit, *, catalogue: Catalogue | None = None, name: str = "id
     if unknown:
         raise S2RError(f"{src}: field 'effects' names {unknown[0]!r}, which is not in the effect catalogue "
                        f"({', '.join(cat.names)})")
+    for e in result.effects:
+        lost = [n for n in cat.effect(e).parameter_names if n not in result.values]
+        if lost:
+            raise S2RError(f"{src}: field 'params.{lost[0]}' is missing, but effect {e} is in 'effects'")
+    if result.status in (FitStatus.FAILED, FitStatus.MAX_ITERATIONS):
+        print(f"s2r-sysid: warning: {src}: status {result.status.value!r}: the fit did not converge; "
+              f"model {name!r} is scored anyway, but its parameters may be far from the rig's", file=sys.stderr)
     pset = result.parameter_set(cat)
     return ModelSpec(name, pset.to_dict(), tuple(result.effects), GRAVITY,
                      f"{src} ({result.status.value}), effects: {', '.join(result.effects) or 'none'}", cat)

@@ -42,7 +42,7 @@ from types import MappingProxyType
 import numpy as np
 
 from s2r_sysid.effects import Catalogue, default_catalogue
-from s2r_sysid.errors import S2RError
+from s2r_sysid.errors import S2RError, check_range
 
 PRESET = "bench"
 SLOW_PRESET = "slow"
@@ -69,6 +69,12 @@ class ValidateConfig:
     metadata_error: float = 0.03
     slow: int | None = None  # default: trials + 1
     slow_duration: float = 120.0
+
+    def __post_init__(self):  # documented ranges, checked before any work
+        check_range("--trials", self.trials, low=1, integer=True)
+        check_range("--workers", self.workers, low=1, integer=True)
+        check_range("--duration", self.duration, low=0.0, low_open=True, unit="s")
+        check_range("--metadata-error", self.metadata_error, low=0.0, high=1.0, high_open=True)
 
 
 @dataclass(frozen=True)

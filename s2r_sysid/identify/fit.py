@@ -23,7 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from s2r_sysid.effects import Catalogue, default_catalogue
-from s2r_sysid.errors import S2RError
+from s2r_sysid.errors import S2RError, check_range
 from s2r_sysid.identify import casadi_fit, mujoco_fit, scipy_fit
 from s2r_sysid.identify.identifiability import Identifiability, analyse, delta_std
 from s2r_sysid.identify.initial import SCALE_ANCHORS, regress
@@ -354,6 +354,10 @@ class FitConfig:
     #: ``--rig-metadata``: a JSON file of rig keys that replaces the logs' records
     rig_metadata: str | None = None
     std_method: str = "cluster"
+
+    def __post_init__(self):  # documented ranges, checked before any work
+        check_range("--window", self.window_s, low=0.2, high=1.0, unit="s")
+        check_range("--max-iter", self.max_iter, low=1, integer=True)
 
 
 def read_episodes(paths: Sequence[str]) -> list[Episode]:

@@ -102,6 +102,25 @@ def read_rig_metadata(path) -> dict[str, object]:
     return dict(doc)
 
 
+def metadata_coverage(episodes: Sequence[Episode]) -> str | None:
+    """A warning when some logs carry rig metadata and others none (two rigs, or a log
+    whose metadata was lost?), else ``None``."""
+    keys = set(METADATA_KEYS) | {"track_half_length_m"}
+    with_meta: dict[str, None] = {}
+    without: dict[str, None] = {}
+    for ep in episodes:
+        (with_meta if keys & set(ep.rig) else without)[ep.source] = None
+    without = {s: None for s in without if s not in with_meta}
+    if not with_meta or not without:
+        return None
+    def names(d):
+        s = list(d)
+        return ", ".join(s[:3]) + (f" and {len(s) - 3} more" if len(s) > 3 else "")
+    return (f"only {names(with_meta)} carr{'ies' if len(with_meta) == 1 else 'y'} rig metadata; "
+            f"{names(without)} {'has' if len(without) == 1 else 'have'} none: its values are taken to hold for "
+            "all the logs; if they come from different rigs, analyse them separately")
+
+
 def metadata_priors(episodes: Sequence[Episode], *, override: Mapping[str, object] | None = None,
                     override_source: str = "--rig-metadata", rel_std: Mapping[str, float] | None = None,
                     skip: Iterable[str] = ()) -> tuple[dict[str, Prior], list[str]]:
@@ -131,6 +150,9 @@ def metadata_priors(episodes: Sequence[Episode], *, override: Mapping[str, objec
             seen.setdefault(name, []).append((v, source, key))
     priors: dict[str, Prior] = {}
     notes: list[str] = []
+    coverage = metadata_coverage(episodes) if override is None and seen else None
+    if coverage:
+        notes.append(coverage)
     for name, vals in seen.items():
         lo = min(vals, key=lambda t: t[0])
         hi = max(vals, key=lambda t: t[0])

@@ -30,7 +30,7 @@ from s2r_sysid.effects.base import Catalogue
 from s2r_sysid.errors import S2RError
 from s2r_sysid.identify.priors import Prior
 from s2r_sysid.jsonio import finite, read_json
-from s2r_sysid.params import ParameterSet
+from s2r_sysid.params import RIGID_PARAMETERS, ParameterSet
 
 FORMAT = "s2r-fit/1"
 
@@ -183,7 +183,14 @@ def read_fit(path) -> FitResult:
             float(v.get("lower", -math.inf)), float(v.get("upper", math.inf)),
             str(v.get("source", "fit")), str(v.get("note", "")), _read_prior(p, name, v.get("prior")),
         ))
-    effects = doc.get("effects", [])
+    missing = [d.name for d in RIGID_PARAMETERS if d.name not in params]
+    if missing:
+        raise S2RError(f"{p}: field 'params.{missing[0]}' is missing: a fit result holds every rigid-body "
+                       f"parameter ({', '.join(d.name for d in RIGID_PARAMETERS)}); a nominal value would be "
+                       "used silently")
+    if "effects" not in doc:
+        raise S2RError(f"{p}: field 'effects' is missing: the list of the fitted effects ([] for none)")
+    effects = doc.get("effects")
     if not isinstance(effects, list) or not all(isinstance(e, str) for e in effects):
         raise S2RError(f"{p}: field 'effects' must be a list of effect names, got {effects!r}")
     metrics = doc.get("metrics") or {}
