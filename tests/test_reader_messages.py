@@ -113,8 +113,8 @@ def test_lost_messages_of_a_cut_chunk_are_its_messages_not_the_bytes_left(tmp_pa
             cut = tmp_path / "cut.mcap"
             cut.write_bytes(data[:cut_at])
             log = read_log(cut)
-            assert log.lost_messages_known and not log.lost_messages_exact
             assert abs(log.lost_messages - n) <= max(2, 0.1 * n), (cut_at - a, log.lost_messages, n)
+            assert log.lost_messages_known and not log.lost_messages_exact
             assert any(f"about {log.lost_messages} messages" in w for w in log.warnings)
 
 
@@ -147,8 +147,8 @@ def test_a_cut_chunk_header_gives_an_unknown_count_not_a_wrong_one(tmp_path, sam
     cut = tmp_path / "cut.mcap"
     cut.write_bytes(data[:chunks[2] + 15])  # the chunk's size is not in the file
     log = read_log(cut)
-    assert not log.lost_messages_known
     assert any("an unknown number of messages" in w for w in log.warnings), log.warnings
+    assert not log.lost_messages_known
     info = file_info(cut)
     assert info.lost_messages is None and "unknown" in format_info(info)
     assert info_json([info])["files"][0]["lost_messages"] is None
