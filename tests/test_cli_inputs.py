@@ -38,7 +38,7 @@ def _log(path: Path, *, rig=RIG, commands: bool = True, seconds: float = 8.0) ->
 @pytest.fixture(scope="module")
 def logs(tmp_path_factory) -> dict[str, Path]:
     d = tmp_path_factory.mktemp("inputs")
-    return {"a": _log(d / "a.mcap"), "b": _log(d / "b.mcap"), "bare": _log(d / "bare.mcap", rig={}),
+    return {"a": _log(d / "a.mcap"), "b": _log(d / "b.mcap", seconds=9.0), "bare": _log(d / "bare.mcap", rig={}),
             "nocmd": _log(d / "nocmd.mcap", commands=False)}
 
 
@@ -66,6 +66,10 @@ def test_the_same_file_twice_is_read_once_with_a_warning(logs, capsys, monkeypat
     assert [p.name for p in out] == ["a.mcap", "b.mcap"]
     err = capsys.readouterr().err
     assert err.count("given twice") == 2 and "read once" in err
+    copy = logs["a"].parent / "copy-of-a.mcap"
+    copy.write_bytes(logs["a"].read_bytes())
+    assert [p.name for p in existing_files(["a.mcap", copy.name])] == ["a.mcap"]
+    assert "same content" in capsys.readouterr().err
 
 
 def test_compare_reads_a_repeated_log_once(logs, capsys, tmp_path):
@@ -86,6 +90,10 @@ def test_compare_reads_a_repeated_log_once(logs, capsys, tmp_path):
 def test_heldout_equal_to_a_training_log_is_refused(logs, capsys, command):
     msg = _one_line_error([command, logs["a"], logs["b"], "--heldout", os.path.relpath(logs["b"])], capsys)
     assert "--heldout" in msg and "also a training log" in msg and "b.mcap" in msg
+    copy = logs["b"].parent / f"copy-of-b-{command}.mcap"
+    copy.write_bytes(logs["b"].read_bytes())
+    msg = _one_line_error([command, logs["a"], logs["b"], "--heldout", copy], capsys)
+    assert "also a training log" in msg and "same content" in msg
 
 
 # --- rig metadata in only some logs --------------------------------------------------------

@@ -198,7 +198,9 @@ def test_fix_errors_name_the_parameter(clean):
 def test_cli_fit_writes_contract_outputs(clean, tmp_path, capsys):
     path, log, truth = clean
     out = tmp_path / "fit"
-    rc = main(["fit", str(path), "--effects", "cart_viscous", "--out", str(out), "--heldout", str(path)])
+    held = simulate(RigConfig(out=tmp_path / "held.mcap", preset="ideal", experiment="mixed", duration=10.0,
+                              seed=7)).path  # --heldout must not be a training log
+    rc = main(["fit", str(path), "--effects", "cart_viscous", "--out", str(out), "--heldout", str(held)])
     assert rc == 0
     doc = json.loads((out / "identified.json").read_text())
     assert doc["format"] == "s2r-fit/1"

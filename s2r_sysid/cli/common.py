@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 import sys
@@ -29,22 +30,32 @@ def default_run_dir(kind: str) -> Path:
     return Path("runs") / f"{kind}-{stamp}"
 
 
+def file_identity(path: str | os.PathLike) -> tuple[int, str]:
+    """``(size, content digest)``: the same for a file under any name, link or copy."""
+    h = hashlib.blake2b(digest_size=16)
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return os.path.getsize(path), h.hexdigest()
+
+
 def existing_files(paths, *, what: str = "log") -> list[Path]:
     """The given paths as ``Path``s, with a one-line error for one that is missing. A file
-    given twice (under any name) is read once, with a warning: its data counted twice
-    would shrink the standard deviations by sqrt(2)."""
+    given twice (under any name, or a copy of it) is read once, with a warning: its data
+    counted twice would shrink the standard deviations by sqrt(2)."""
+    paths = list(paths)
     out = []
-    seen: dict[tuple[int, int], Path] = {}
+    seen: dict[tuple[int, str], Path] = {}
     for p in paths:
         q = Path(p)
         if not q.is_file():
             raise S2RError(f"{q}: {what} file not found")
-        st = q.stat()
-        first = seen.setdefault((st.st_dev, st.st_ino), q)
-        if first is not q:
-            also = "" if str(first) == str(q) else f" (as {first} and {q})"
-            print(f"s2r-sysid: warning: {first} is given twice{also}: it is read once", file=sys.stderr)
-            continue
+        if len(paths) > 1:
+            first = seen.setdefault(file_identity(q), q)
+            if first is not q:
+                also = "" if str(first) == str(q) else f" (as {first} and {q}, same content)"
+                print(f"s2r-sysid: warning: {first} is given twice{also}: it is read once", file=sys.stderr)
+                continue
         out.append(q)
     if not out:
         raise S2RError(f"no {what} files given")
@@ -53,12 +64,11 @@ def existing_files(paths, *, what: str = "log") -> list[Path]:
 
 def disjoint_heldout(logs, heldout) -> None:
     """A one-line error when a ``--heldout`` log is also a training log (the same file
-    under any name): scores on training data are not held out."""
-    train = {(s.st_dev, s.st_ino): p for p in logs for s in (Path(p).stat(),)}
+    under any name, or a copy of it): scores on training data are not held out."""
+    train = {file_identity(p): p for p in logs} if heldout else {}
     for h in heldout:
-        st = Path(h).stat()
-        if (st.st_dev, st.st_ino) in train:
-            t = train[(st.st_dev, st.st_ino)]
-            same = "" if str(t) == str(h) else f" (as {t})"
+        t = train.get(file_identity(h))
+        if t is not None:
+            same = "" if str(t) == str(h) else f" (as {t}, same content)"
             raise S2RError(f"--heldout {h} is also a training log{same}: a score on training data is not "
                            "held out; give other logs to --heldout, or leave it out")
