@@ -9,7 +9,9 @@ track, frozen sensors, frames received before they were sampled).
 
 ``info_json`` gives the JSON document ``{"files": [...]}``; each file has at least
 ``path``, ``messages`` (topic -> count), ``episodes`` (int), ``duration_s``,
-``recovered`` and ``warnings``.
+``recovered`` and ``warnings`` (``lost_messages`` null: unknown). ``run_info`` reports a
+file it cannot read (``{"path", "error"}`` in the JSON), goes on with the others, and
+fails at the end.
 """
 
 from __future__ import annotations
