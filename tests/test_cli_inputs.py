@@ -111,6 +111,16 @@ def test_logs_with_and_without_rig_metadata_are_warned(logs, capsys, tmp_path):
     out = tmp_path / "c.json"
     assert main(["compare", str(logs["a"]), str(logs["bare"]), "--json", str(out), "--horizons", "0.1,0.5"]) == 0
     assert any("bare.mcap" in n and "rig metadata" in n for n in json.loads(out.read_text())["notes"])
+    # diagnose warns before its (here: impossible) selection starts
+    import io
+
+    from s2r_sysid.diagnose.diagnose import diagnose_episodes
+
+    short = _log(tmp_path / "short-bare.mcap", rig={}, seconds=0.3)
+    progress = io.StringIO()
+    with pytest.raises(S2RError):
+        diagnose_episodes(read_log(logs["a"]).episodes, heldout=read_log(short).episodes, progress=progress)
+    assert "warning" in progress.getvalue() and "short-bare.mcap has none" in progress.getvalue()
 
 
 # --- compare without commands -----------------------------------------------------------

@@ -181,6 +181,11 @@ def diagnose_episodes(episodes: Sequence[Episode], *, heldout: Sequence[Episode]
     if not episodes:
         raise S2RError("no episodes with measurements to diagnose")
     check_same_rig(list(episodes) + list(heldout))
+    from s2r_sysid.identify.priors import metadata_coverage
+
+    coverage = metadata_coverage(list(episodes) + list(heldout))
+    if coverage and progress is not None:
+        print(f"s2r-sysid: warning: {coverage}", file=progress)
     sel = forward_selection(episodes, heldout=heldout, base=base, catalogue=cat, candidates=candidates,
                             horizon=horizon, folds=folds, criterion=SelectionCriterion(min_improvement, alpha),
                             solver=solver, workers=workers, max_windows=max_windows, seed=seed, progress=progress)
