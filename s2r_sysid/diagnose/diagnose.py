@@ -32,7 +32,7 @@ from pathlib import Path
 import numpy as np
 
 from s2r_sysid.effects import Catalogue, default_catalogue
-from s2r_sysid.errors import S2RError
+from s2r_sysid.errors import S2RError, check_range
 from s2r_sysid.identify.options import FitOptions
 from s2r_sysid.identify.priors import track_half_length
 from s2r_sysid.identify.score import WindowErrors
@@ -180,6 +180,11 @@ def diagnose_episodes(episodes: Sequence[Episode], *, heldout: Sequence[Episode]
     if not episodes:
         raise S2RError("no episodes with measurements to diagnose")
     check_same_rig(list(episodes) + list(heldout))
+    from s2r_sysid.identify.priors import metadata_coverage
+
+    coverage = metadata_coverage(list(episodes) + list(heldout))
+    if coverage and progress is not None:
+        print(f"s2r-sysid: warning: {coverage}", file=progress)
     sel = forward_selection(episodes, heldout=heldout, base=base, catalogue=cat, candidates=candidates,
                             horizon=horizon, folds=folds, criterion=SelectionCriterion(min_improvement, alpha),
                             workers=workers, progress=progress,
@@ -219,6 +224,13 @@ class DiagnoseConfig:
     seed: int = 0
     #: ``--force``: go on when a log fails a data check (``logio.checks``)
     force: bool = False
+
+    def __post_init__(self):  # documented ranges, checked before any work
+        check_range("--horizon", self.horizon, low=0.0, high=10.0, low_open=True, unit="s")
+        check_range("--folds", self.folds, low=2, integer=True)
+        check_range("--min-improvement", self.min_improvement, low=0.0, high=1.0, high_open=True)
+        check_range("--alpha", self.alpha, low=0.0, high=1.0, low_open=True, high_open=True)
+        check_range("--workers", self.workers, low=1, integer=True)
 
 
 def summary_text(d: Diagnosis) -> str:
