@@ -1,4 +1,5 @@
-"""JSON helpers shared by every command: plain values, no NaN; one-line read errors."""
+"""JSON helpers shared by every command: plain values, no NaN; one-line read errors;
+atomic writes (``s2r_sysid.outputs.atomic_write``)."""
 
 from __future__ import annotations
 
@@ -6,8 +7,11 @@ import dataclasses
 import json
 import math
 import os
+from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any
+
+from s2r_sysid.outputs import write_text
 
 
 def to_jsonable(obj: Any) -> Any:
@@ -58,8 +62,14 @@ def read_json(path: str | os.PathLike, *, what: str) -> Any:
 
 
 def write_json(path: str | os.PathLike, doc: Any) -> Path:
-    """Write ``doc`` as indented JSON (converted with ``to_jsonable``; NaN -> null)."""
-    out = Path(path)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps(finite(to_jsonable(doc)), indent=2, allow_nan=False) + "\n")
-    return out
+    """Write ``doc`` as indented JSON (converted with ``to_jsonable``; NaN -> null),
+    atomically: a failure leaves the old file as it was."""
+    text = json.dumps(finite(to_jsonable(doc)), indent=2, allow_nan=False) + "\n"
+    return write_text(path, text)
+
+
+def write_config(path: str | os.PathLike, config: Any, *, command: str) -> Path:
+    """Write the resolved config of ``command`` as JSON at ``path`` (atomically)."""
+    doc = {"command": command, "written": datetime.now(timezone.utc).isoformat(timespec="seconds"),
+           "config": to_jsonable(config)}
+    return write_json(path, doc)

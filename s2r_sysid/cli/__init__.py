@@ -4,7 +4,9 @@ Each subcommand lives in its own module here. A module's ``register(subparsers)`
 its parser and sets ``func``: a function that turns the parsed options into a typed,
 frozen config and calls one plain ``run_*`` function of the library, which writes the
 resolved config next to its outputs. User mistakes raise ``S2RError`` and are printed as
-one line, without a traceback.
+one line, without a traceback (exit 2). Ctrl-C (SIGINT) and SIGTERM stop any command
+within a few seconds, with exit code 130 for both and no result written
+(``s2r_sysid.interrupt``).
 """
 
 from __future__ import annotations
@@ -12,9 +14,11 @@ from __future__ import annotations
 import argparse
 import importlib
 import os
+import signal
 import sys
 
 from s2r_sysid.errors import S2RError
+from s2r_sysid.interrupt import handle_signals, received
 
 #: Subcommand modules, in the order ``--help`` lists them.
 COMMAND_MODULES = ("demo", "log", "rig", "fit", "compare", "diagnose", "bench")
@@ -44,20 +48,24 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
-    try:
-        result = args.func(args)
-    except S2RError as exc:
-        print(f"s2r-sysid: error: {exc}", file=sys.stderr)
-        return 2
-    except KeyboardInterrupt:
-        print("s2r-sysid: interrupted", file=sys.stderr)
-        return 130
-    except BrokenPipeError:  # output piped into e.g. head
+    with handle_signals():
         try:
-            sys.stdout = open(os.devnull, "w")
-        except OSError:
-            pass
-        return 0
+            result = args.func(args)
+        except S2RError as exc:
+            print(f"s2r-sysid: error: {exc}", file=sys.stderr)
+            return 2
+        except KeyboardInterrupt as exc:
+            sig = received()
+            name = f" ({signal.Signals(sig).name})" if sig is not None else ""
+            notes = "".join(f"; {n}" for n in getattr(exc, "__notes__", ()))
+            print(f"\ns2r-sysid: interrupted{name}{notes}", file=sys.stderr)
+            return 130
+        except BrokenPipeError:  # output piped into e.g. head
+            try:
+                sys.stdout = open(os.devnull, "w")
+            except OSError:
+                pass
+            return 0
     return int(result or 0)
 
 

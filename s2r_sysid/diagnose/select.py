@@ -52,6 +52,7 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 from scipy.stats import wilcoxon
 
+from s2r_sysid import interrupt
 from s2r_sysid.effects import Catalogue, default_catalogue
 from s2r_sysid.errors import S2RError
 from s2r_sysid.identify.problem import soft_l1
@@ -284,7 +285,8 @@ def _run_task(task: _Task):
 def _pool(workers: int):
     if workers <= 1:
         return None
-    return ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("fork"))
+    return ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("fork"),
+                               initializer=interrupt.worker_init)
 
 
 def _warm_start(cat: Catalogue, effects: Sequence[str], current: Mapping[str, float], new: str,
@@ -479,6 +481,11 @@ def forward_selection(episodes: Sequence[Episode], *, heldout: Sequence[Episode]
                     break
         selected, current, alternatives = _alternatives(selected, current, steps, evaluations, cat, fold_list,
                                                         scale, crit, evaluate_many, say)
+    except BaseException:  # Ctrl-C, SIGTERM or an error: do not wait for the running fits
+        if pool is not None:
+            interrupt.kill_pool(pool)
+            pool = None
+        raise
     finally:
         if pool is not None:
             pool.shutdown()

@@ -19,6 +19,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from s2r_sysid import interrupt
 from s2r_sysid.identify.problem import STATE_SCALE, FitProblem, measured_to_true
 from s2r_sysid.identify.windows import WARMUP_STEPS, WindowSet
 from s2r_sysid.sim import analytic
@@ -172,7 +173,7 @@ class _Progress:
                     outer.stream.write(f"\r  {outer.label}: IPOPT iteration {outer.iterations:3d}  "
                                        f"objective {f:.6g}   ")
                     outer.stream.flush()
-                return [1 if outer.stalled() else 0]
+                return [1 if outer.stalled() or interrupt.requested() else 0]  # 1: stop IPOPT
 
         self.label = label
         self.stream = stream
@@ -311,6 +312,7 @@ def solve(problem: FitProblem, *, xi0: np.ndarray | None = None, zeta0: np.ndarr
                          np.zeros(4 * n) if zeta0 is None else np.asarray(zeta0).reshape(-1)])
     sol = solver(x0=x0, lbx=lbx, ubx=ubx)
     prog.done()
+    interrupt.check()  # CasADi swallows a Ctrl-C or SIGTERM during the solve: raise it again
     stats = solver.stats()
     xs = np.asarray(sol["x"]).ravel()
     xi_opt, zeta_opt = xs[:npar], xs[npar:].reshape(n, 4)

@@ -1,0 +1,252 @@
+"""Output paths: checked before the work, never an input, written atomically.
+
+Every command checks its output paths *before* it computes anything, and refuses with one
+line (``S2RError``) when an output
+
+* is one of its inputs (symlinks resolved): ``log info X.mcap --json X.mcap``;
+* is an existing recording (an MCAP file): only the commands that write logs replace
+  one, and only with ``--force``;
+* cannot be written: under ``/proc`` or ``/sys``, a folder where a file is wanted (or a
+  file where a folder is wanted), below a file, or on a read-only or full file system
+  (a probe file is created and removed in the nearest existing folder).
+
+Results are then written with :func:`atomic_write`: to a temporary name in the same
+folder, flushed to disk, and renamed over the target (``os.replace``). A crash or a
+Ctrl-C leaves the old file as it was, never half a result over it.
+
+``existing_files`` and ``default_run_dir`` are the input- and folder-name helpers every
+command shares.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import errno
+import os
+import tempfile
+from collections.abc import Iterable, Iterator, Sequence
+from datetime import datetime, timezone
+from pathlib import Path
+
+from s2r_sysid.errors import S2RError
+
+#: The first bytes of every MCAP file: such a file is a recording.
+MCAP_MAGIC = b"\x89MCAP"
+#: Pseudo file systems no result belongs in.
+SYSTEM_DIRS = ("/proc", "/sys")
+#: Suffix of a log that its writer has not finished (see ``logio.writer``).
+PARTIAL_SUFFIX = ".partial"
+
+_UMASK = os.umask(0)
+os.umask(_UMASK)
+
+
+def _resolved(path: str | os.PathLike) -> Path:
+    return Path(os.path.realpath(os.path.abspath(os.fspath(path))))
+
+
+def same_path(a: str | os.PathLike, b: str | os.PathLike) -> bool:
+    """True when ``a`` and ``b`` name the same file (symlinks and hard links resolved)."""
+    try:
+        return os.path.samefile(a, b)
+    except OSError:
+        return _resolved(a) == _resolved(b)
+
+
+def is_recording(path: str | os.PathLike) -> bool:
+    """True when ``path`` is a file that starts like an MCAP log."""
+    try:
+        with open(path, "rb") as f:
+            return f.read(len(MCAP_MAGIC)) == MCAP_MAGIC
+    except OSError:
+        return False
+
+
+def partial_path(path: str | os.PathLike) -> Path:
+    """``NAME.partial`` beside ``NAME``: where an unfinished log is written."""
+    p = Path(path)
+    return p.with_name(p.name + PARTIAL_SUFFIX)
+
+
+def _under_system_dir(path: Path) -> str | None:
+    r = _resolved(path)
+    for s in SYSTEM_DIRS:
+        if r == Path(s) or Path(s) in r.parents:
+            return s
+    return None
+
+
+def _label(option: str | None, path) -> str:
+    return f"{option} {path}" if option else str(path)
+
+
+def _nearest_folder(path: Path, label: str) -> Path:
+    """The nearest existing ancestor of ``path``; a one-line error if it is not a folder."""
+    q = Path(os.path.abspath(os.fspath(path))).parent
+    while not q.exists():
+        if q.is_symlink():
+            raise S2RError(f"{label}: {q} is a broken symbolic link")
+        q = q.parent
+    if not q.is_dir():
+        raise S2RError(f"{label}: {q} is a file, not a folder")
+    return q
+
+
+def _probe(folder: Path, label: str) -> None:
+    """Create and remove a file in ``folder``: a one-line error if that fails."""
+    try:
+        fd, name = tempfile.mkstemp(dir=folder, prefix=".s2r-probe-")
+    except OSError as exc:
+        why = "read-only file system" if exc.errno == errno.EROFS else (exc.strerror or str(exc))
+        raise S2RError(f"{label}: cannot write in {folder}: {why}") from None
+    os.close(fd)
+    with contextlib.suppress(OSError):
+        os.unlink(name)
+
+
+def check_not_input(path: str | os.PathLike, inputs: Iterable[str | os.PathLike], *,
+                    option: str | None = None) -> None:
+    """Refuse an output ``path`` that is one of ``inputs``."""
+    for inp in inputs:
+        if same_path(path, inp):
+            what = "" if str(inp) == str(path) else f" ({inp})"
+            raise S2RError(f"{_label(option, path)}: is an input{what}; an output must not overwrite an input")
+
+
+def check_output_file(path: str | os.PathLike, *, option: str | None = None,
+                      inputs: Iterable[str | os.PathLike] = (), force: bool = False,
+                      force_flag: str | None = None, keep_existing: bool = False,
+                      probe: bool = True) -> Path:
+    """Check, before any work, that the file ``path`` can be written as an output.
+
+    Refused with one line naming ``option`` and the path: an input, a folder, not a
+    regular file, under ``/proc`` or ``/sys``, below a file, not writable, an existing
+    recording (unless ``force``), any existing file when ``keep_existing`` (unless
+    ``force``). ``force_flag``: the option that sets ``force`` (named in the message; a
+    command without one says to remove the file). Returns ``Path(path)``."""
+    p = Path(path)
+    label = _label(option, path)
+    if not os.fspath(path):
+        raise S2RError(f"{option or 'output'}: empty file name")
+    system = _under_system_dir(p)
+    if system:
+        raise S2RError(f"{label}: {system} is not a place for output files")
+    check_not_input(p, inputs, option=option)
+    if p.is_dir():
+        raise S2RError(f"{label}: is a folder; give a file name")
+    if p.exists() and not p.is_file():
+        raise S2RError(f"{label}: exists and is not a regular file")
+    if p.is_file() and not force and (keep_existing or is_recording(p)):
+        what = "an existing recording" if is_recording(p) else "exists"
+        how = f"give {force_flag} to replace it" if force_flag else "remove it first or choose another name"
+        raise S2RError(f"{label}: {what}; refusing to overwrite it ({how})")
+    if probe:
+        _probe(_nearest_folder(p, label), label)
+    return p
+
+
+def check_output_dir(path: str | os.PathLike, *, option: str | None = None,
+                     inputs: Iterable[str | os.PathLike] = (), files: Sequence[str] = (),
+                     force: bool = False, force_flag: str | None = None,
+                     keep_existing: bool = False) -> Path:
+    """Check, before any work, that ``path`` can be (or be created as) an output folder
+    into which the ``files`` (names) will be written; see ``check_output_file``."""
+    d = Path(path)
+    label = _label(option, path)
+    if not os.fspath(path):
+        raise S2RError(f"{option or 'output'}: empty folder name")
+    system = _under_system_dir(d)
+    if system:
+        raise S2RError(f"{label}: {system} is not a place for output files")
+    check_not_input(d, inputs, option=option)
+    if d.exists() and not d.is_dir():
+        raise S2RError(f"{label}: is a file, not a folder")
+    _probe(d if d.is_dir() else _nearest_folder(d, label), label)
+    inputs = tuple(inputs)
+    for name in files:
+        check_output_file(d / name, option=option, inputs=inputs, force=force, force_flag=force_flag,
+                          keep_existing=keep_existing, probe=False)
+    return d
+
+
+def _file_mode(target: Path) -> int:
+    try:
+        return os.stat(target).st_mode & 0o7777
+    except OSError:
+        return 0o666 & ~_UMASK
+
+
+@contextlib.contextmanager
+def atomic_write(path: str | os.PathLike, mode: str = "w", *, encoding: str | None = "utf-8") -> Iterator:
+    """``with atomic_write(path) as f: f.write(...)``: the file appears at ``path`` only
+    when the block ends without an exception (temporary name in the same folder, fsync,
+    ``os.replace``); otherwise ``path`` keeps its old content and the temporary file is
+    removed. A symbolic link at ``path`` is followed. ``mode``: ``"w"`` or ``"wb"``."""
+    if mode not in ("w", "wb"):
+        raise ValueError(f"atomic_write: mode {mode!r}; expected 'w' or 'wb'")
+    target = _resolved(path) if Path(path).is_symlink() else Path(path)
+    target.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=target.parent, prefix=f".{target.name}.", suffix=".tmp")
+    done = False
+    try:
+        with os.fdopen(fd, mode, encoding=None if "b" in mode else encoding) as f:
+            yield f
+            f.flush()
+            os.fsync(f.fileno())
+        os.chmod(tmp, _file_mode(target))
+        os.replace(tmp, target)
+        done = True
+    finally:
+        if not done:
+            with contextlib.suppress(OSError):
+                os.unlink(tmp)
+
+
+def write_text(path: str | os.PathLike, text: str) -> Path:
+    """Write ``text`` (UTF-8) to ``path`` atomically."""
+    with atomic_write(path, "w") as f:
+        f.write(text)
+    return Path(path)
+
+
+def write_bytes(path: str | os.PathLike, data: bytes) -> Path:
+    """Write ``data`` to ``path`` atomically."""
+    with atomic_write(path, "wb") as f:
+        f.write(data)
+    return Path(path)
+
+
+def sidecar(path: str | os.PathLike, suffix: str = ".config.json") -> Path:
+    """``NAME.config.json`` beside ``NAME.ext``: where a command writes its resolved config."""
+    p = Path(path)
+    return p.with_name(p.stem + suffix)
+
+
+def existing_files(paths, *, what: str = "log") -> list[Path]:
+    """The given paths as ``Path``s, with a one-line error for one that is missing."""
+    out = []
+    for p in paths:
+        q = Path(p)
+        if not q.is_file():
+            hint = ""
+            if partial_path(q).is_file():
+                hint = (f" ({partial_path(q).name} is an unfinished recording of it: read it under that name "
+                        "or rename it)")
+            raise S2RError(f"{q}: {what} file not found{hint}")
+        out.append(q)
+    if not out:
+        raise S2RError(f"no {what} files given")
+    return out
+
+
+def default_run_dir(kind: str) -> Path:
+    """``runs/<kind>-<UTC timestamp>/``."""
+    stamp = datetime.now(timezone.utc).strftime("%Y%m%d-%H%M%S")
+    return Path("runs") / f"{kind}-{stamp}"
+
+
+__all__ = [
+    "MCAP_MAGIC", "PARTIAL_SUFFIX", "atomic_write", "check_not_input", "check_output_dir", "check_output_file",
+    "default_run_dir", "existing_files", "is_recording", "partial_path", "same_path", "sidecar", "write_bytes",
+    "write_text",
+]
