@@ -24,6 +24,7 @@ from s2r_sysid.logio import contract as C
 from s2r_sysid.logio.info import file_info, format_info, info_json
 from s2r_sysid.logio.reader import read_log
 from s2r_sysid.logio.writer import MAX_CHUNK_SIZE, LogWriter, available_compression
+from s2r_sysid.outputs import partial_path
 
 T0 = 1_700_000_000 * 10**9
 MS = 1_000_000
@@ -310,7 +311,9 @@ def test_killed_writer_loses_at_most_the_last_chunk(tmp_path, sig):
     finally:
         if proc.poll() is None:
             proc.kill()
-    log = read_log(path)
+    # a writer that did not close leaves NAME.partial (finished on Ctrl-C) and no NAME
+    assert not path.exists()
+    log = read_log(partial_path(path))
     n = log.messages.get(C.TOPIC_MEASUREMENT, 0)
     assert n >= 2000
     ep = log.episodes[0]

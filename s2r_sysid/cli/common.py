@@ -4,3 +4,5 @@ from __future__ import annotations
 
 from s2r_sysid.jsonio import finite, to_jsonable, write_config, write_json  # noqa: F401  (re-exported)
 from s2r_sysid.outputs import default_run_dir, existing_files  # noqa: F401  (re-exported)
+
+__all__ = ["default_run_dir", "existing_files", "finite", "to_jsonable", "write_config", "write_json"]

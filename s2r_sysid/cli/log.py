@@ -7,7 +7,7 @@ from pathlib import Path
 
 from s2r_sysid.cli.common import write_config
 from s2r_sysid.errors import S2RError
-from s2r_sysid.logio.importers import PRESETS, ImportConfig, parse_numbers, parse_pairs, run_import
+from s2r_sysid.logio.importers import IMPORT_CONFIG, PRESETS, ImportConfig, parse_numbers, parse_pairs, run_import
 from s2r_sysid.logio.info import InfoConfig, run_info
 
 
@@ -28,10 +28,10 @@ def _import(args) -> int:
         scales=parse_numbers(args.scale, what="--scale"),
         offsets=parse_numbers(args.offset, what="--offset"),
         rig=parse_pairs(args.rig, what="--rig"),
-        preset=args.preset, check_signs=not args.no_sign_check, delimiter=args.delimiter,
+        preset=args.preset, check_signs=not args.no_sign_check, delimiter=args.delimiter, force=args.force,
     )
     results = run_import(config)
-    write_config(Path(args.out) / "import.config.json", config.resolved(), command="log import")
+    write_config(Path(args.out) / IMPORT_CONFIG, config.resolved(), command="log import")
     bad = 0
     for r in results:
         checks = ", ".join(f"{c.quantity} {c.verdict}" for c in r.checks) or "not checked"
@@ -74,4 +74,5 @@ def register(subparsers) -> None:
     pm.add_argument("--delimiter", default=",", help="CSV delimiter (default ,)")
     pm.add_argument("--no-sign-check", action="store_true", help="skip the physics sign check")
     pm.add_argument("--out", required=True, metavar="DIR", help="output folder")
+    pm.add_argument("--force", action="store_true", help="replace existing logs in --out")
     pm.set_defaults(func=_import)

@@ -7,6 +7,7 @@ from pathlib import Path
 
 from s2r_sysid.cli.common import write_config
 from s2r_sysid.errors import S2RError
+from s2r_sysid.outputs import check_output_file, sidecar
 from s2r_sysid.params import parse_assignments
 from s2r_sysid.rig.engine import ENGINES
 from s2r_sysid.rig.experiments import EXPERIMENTS
@@ -16,7 +17,7 @@ from s2r_sysid.rig.run import DEFAULT_START_NS, RigConfig, simulate
 
 def config_path(out: Path) -> Path:
     """``OUT.config.json`` beside ``OUT.mcap``."""
-    return out.with_name(out.stem + ".config.json")
+    return sidecar(out)
 
 
 def _run(args) -> int:
@@ -27,8 +28,9 @@ def _run(args) -> int:
         out=out, preset=args.preset, experiment=args.experiment, duration=args.duration,
         seed=args.seed, overrides=parse_assignments(args.set or (), what="--set"),
         effects=args.effects, engine=args.engine, start_time_ns=args.start_time, raw=args.raw,
-        metadata_error=args.metadata_error,
+        metadata_error=args.metadata_error, force=args.force,
     )
+    check_output_file(config_path(out), option="--out")
     result = simulate(config)
     write_config(config_path(out), config, command="rig run")
     reasons = Counter(f"{a}->{b}" for a, b, _ in result.episodes)
@@ -63,4 +65,5 @@ def register(subparsers) -> None:
                    help="the builder's relative error on hand-measured metadata (masses, length, force), "
                         "e.g. 0.03; the truth_* keys stay exact")
     r.add_argument("--out", required=True, metavar="FILE.mcap", help="output log")
+    r.add_argument("--force", action="store_true", help="replace an existing file at --out")
     r.set_defaults(func=_run)

@@ -7,7 +7,6 @@ damping, motor lag and latency on); candidate fits run in parallel worker proces
 
 from __future__ import annotations
 
-import json
 import tempfile
 import time
 from dataclasses import dataclass, field
@@ -62,6 +61,10 @@ def run_bench_diagnose(config: BenchDiagnoseConfig) -> BenchDiagnoseResult:
     from s2r_sysid.logio.reader import read_log
     from s2r_sysid.rig.run import RigConfig, simulate
 
+    if config.json is not None:
+        from s2r_sysid.outputs import check_output_file
+
+        check_output_file(config.json, option="--json")
     duration = 60.0 if config.quick else float(config.duration)
     with tempfile.TemporaryDirectory() as tmp:
         path = Path(tmp) / "bench.mcap"
@@ -76,6 +79,7 @@ def run_bench_diagnose(config: BenchDiagnoseConfig) -> BenchDiagnoseResult:
     out = BenchDiagnoseResult(duration, wall, fits, len(sel.steps), tuple(rig.active_effects), d.selected,
                               d.baseline_error, d.final_error, config.workers, fit_s)
     if config.json is not None:
-        Path(config.json).parent.mkdir(parents=True, exist_ok=True)
-        Path(config.json).write_text(json.dumps(out.to_json(), indent=2) + "\n")
+        from s2r_sysid.jsonio import write_json
+
+        write_json(config.json, out.to_json())
     return out

@@ -430,6 +430,11 @@ def representative_windows(result: CompareResult, *, count: int = 3) -> list[tup
     return out
 
 
+#: The files ``write_plots`` writes (``count`` = 3 windows).
+PLOT_FILES = ("compare_window_1.png", "compare_window_2.png", "compare_window_3.png",
+              "compare_error_vs_horizon.png", "compare_fit_percent.png")
+
+
 def write_plots(result: CompareResult, out_dir, *, count: int = 3) -> list[Path]:
     """PNG overlays of the real trajectory and every model on representative windows,
     and the error against horizon; returns the paths."""
@@ -450,10 +455,10 @@ def write_plots(result: CompareResult, out_dir, *, count: int = 3) -> list[Path]
                                               u=(ep.t_cmd[sel] - t[0], ep.u[sel]), title=title))
     paths.append(plots.error_vs_horizon(
         result.horizons_s, {m.name: (m.rmse_x, m.rmse_theta) for m in result.models},
-        d / "compare_error_vs_horizon.png",
+        d / PLOT_FILES[-2],
         kstep={m.name: (m.kstep_t, m.kstep_rmse_x, m.kstep_rmse_theta) for m in result.models}))
     paths.append(plots.fit_vs_horizon(
-        result.horizons_s, {m.name: (m.fit_x, m.fit_theta) for m in result.models}, d / "compare_fit_percent.png"))
+        result.horizons_s, {m.name: (m.fit_x, m.fit_theta) for m in result.models}, d / PLOT_FILES[-1]))
     return paths
 
 
@@ -481,12 +486,19 @@ def run_compare(config: CompareConfig, *, stdout=None) -> CompareResult:
     the table; write the JSON, the plots and the resolved config where asked."""
     import dataclasses
 
-    from s2r_sysid.cli.common import write_config, write_json
     from s2r_sysid.identify.fit import read_episodes
+    from s2r_sysid.jsonio import write_config, write_json
+    from s2r_sysid.outputs import check_output_dir, check_output_file, sidecar
 
     stdout = stdout if stdout is not None else sys.stdout
     if not config.logs:
         raise S2RError("no log files given")
+    inputs = config.logs + tuple(p for p in (config.params,) if p) + tuple(p for _, p in config.models)
+    if config.json:
+        check_output_file(config.json, option="--json", inputs=inputs)
+        check_output_file(sidecar(config.json), option="--json", inputs=inputs)
+    if config.plots:
+        check_output_dir(config.plots, option="--plots", inputs=inputs, files=PLOT_FILES + ("compare.config.json",))
     episodes = read_episodes(config.logs)
     if not episodes:
         raise S2RError(f"{config.logs[0]}{' ...' if len(config.logs) > 1 else ''}: the logs hold no episode "
@@ -507,7 +519,7 @@ def run_compare(config: CompareConfig, *, stdout=None) -> CompareResult:
     stdout.write(result.format_table() + "\n")
     if config.json:
         out = write_json(config.json, result.to_json())
-        write_config(out.with_name(out.stem + ".config.json"), config, command="compare")
+        write_config(sidecar(out), config, command="compare")
         stdout.write(f"wrote {out}\n")
     if config.plots:
         write_config(Path(config.plots) / "compare.config.json", config, command="compare")

@@ -305,9 +305,17 @@ def read_episodes_checked(paths: Sequence[str]) -> list[Episode]:
 
 
 def run_diagnose(config: DiagnoseConfig, *, progress=sys.stderr, stdout=None) -> Diagnosis:
-    from s2r_sysid.cli.common import write_config, write_json
+    from s2r_sysid.jsonio import write_config, write_json
+    from s2r_sysid.outputs import check_output_dir, check_output_file, sidecar
 
     stdout = stdout if stdout is not None else sys.stdout
+    inputs = tuple(config.logs) + tuple(config.heldout)
+    if config.json:
+        check_output_file(config.json, option="--json", inputs=inputs)
+        check_output_file(sidecar(config.json), option="--json", inputs=inputs)
+    if config.report:
+        check_output_dir(config.report, option="--report", inputs=inputs,
+                         files=("report.md", "report.html", "diagnose.config.json"))
     cat = default_catalogue()
     episodes = read_episodes_checked(config.logs)
     heldout = read_episodes_checked(config.heldout) if config.heldout else []
@@ -318,7 +326,7 @@ def run_diagnose(config: DiagnoseConfig, *, progress=sys.stderr, stdout=None) ->
     stdout.write(summary_text(d) + "\n")
     if config.json:
         write_json(config.json, d.to_json())
-        write_config(Path(config.json).with_suffix(".config.json"), config, command="diagnose")
+        write_config(sidecar(config.json), config, command="diagnose")
         stdout.write(f"wrote {config.json}\n")
     if config.report:
         md, html = write_diagnosis_report(d, config.report)

@@ -15,6 +15,8 @@ import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
+from s2r_sysid.outputs import atomic_write
+
 #: Fixed colours per model name (others cycle through the default palette).
 MODEL_COLOURS = {"gymnasium": "tab:red", "gymnasium_rig": "tab:orange", "nominal": "tab:purple",
                  "identified": "tab:green", "base": "tab:red", "final": "tab:green"}
@@ -30,8 +32,8 @@ def _figure(rows: int, cols: int, *, width: float = 9.0, height: float = 2.6, sh
 
 def _save(fig: Figure, path) -> Path:
     out = Path(path)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out, dpi=DPI)
+    with atomic_write(out, "wb") as f:
+        fig.savefig(f, dpi=DPI, format=out.suffix.lstrip(".").lower() or "png")
     return out
 
 

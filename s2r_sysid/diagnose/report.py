@@ -22,6 +22,7 @@ from pathlib import Path
 from urllib.parse import quote
 
 from s2r_sysid.errors import S2RError
+from s2r_sysid.outputs import write_text
 
 
 @dataclass(frozen=True)
@@ -193,8 +194,8 @@ def write_report(out_dir, *, title: str, summary_rows: Sequence[tuple[str, objec
                if summary_rows else None)
     md = d / f"{stem}.md"
     ht = d / f"{stem}.html"
-    md.write_text(_markdown(title, summary, list(sections), d), encoding="utf-8")
-    ht.write_text(_html(title, summary, list(sections), d), encoding="utf-8")
+    write_text(md, _markdown(title, summary, list(sections), d))
+    write_text(ht, _html(title, summary, list(sections), d))
     return md, ht
 
 

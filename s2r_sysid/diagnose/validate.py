@@ -322,9 +322,13 @@ def run_trial(kind, injected, values, *, seed: int, duration: float, experiment:
 
 
 def run_validate(config: ValidateConfig, *, progress=sys.stderr, stdout=None) -> ValidateResult:
-    from s2r_sysid.cli.common import write_config, write_json
+    from s2r_sysid.jsonio import write_config, write_json
+    from s2r_sysid.outputs import check_output_file, sidecar
 
     stdout = stdout if stdout is not None else sys.stdout
+    if config.json:
+        check_output_file(config.json, option="--json")
+        check_output_file(sidecar(config.json), option="--json")
     if config.trials < 0 or (config.pairs or 0) < 0 or (config.clean or 0) < 0:
         raise S2RError("--trials, --pairs and --clean must be >= 0")
     if not (5.0 <= config.duration <= 3600.0):
@@ -366,6 +370,6 @@ def run_validate(config: ValidateConfig, *, progress=sys.stderr, stdout=None) ->
     stdout.write(result.table() + "\n")
     if config.json:
         write_json(config.json, result.to_json())
-        write_config(Path(config.json).with_suffix(".config.json"), config, command="validate")
+        write_config(sidecar(config.json), config, command="validate")
         stdout.write(f"wrote {config.json}\n")
     return result

@@ -18,7 +18,6 @@ rig's MuJoCo physics.
 
 from __future__ import annotations
 
-import json
 import math
 import tempfile
 import time
@@ -159,6 +158,10 @@ def run_bench_fit(config: BenchFitConfig) -> BenchFitResult | BenchFitComparison
     from s2r_sysid.logio.reader import read_log
     from s2r_sysid.rig.run import RigConfig, simulate
 
+    if config.json is not None:
+        from s2r_sysid.outputs import check_output_file
+
+        check_output_file(config.json, option="--json")
     solvers = parse_solvers(config.solver)
     duration = 40.0 if config.quick else float(config.duration)
     if not (math.isfinite(duration) and duration >= 5.0):
@@ -181,6 +184,7 @@ def run_bench_fit(config: BenchFitConfig) -> BenchFitResult | BenchFitComparison
                                    res.status.value, _errors(res, truth), solver, cpu))
     out = runs[0] if len(runs) == 1 else BenchFitComparison(tuple(runs))
     if config.json is not None:
-        Path(config.json).parent.mkdir(parents=True, exist_ok=True)
-        Path(config.json).write_text(json.dumps(out.to_json(), indent=2) + "\n")
+        from s2r_sysid.jsonio import write_json
+
+        write_json(config.json, out.to_json())
     return out

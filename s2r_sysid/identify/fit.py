@@ -368,13 +368,20 @@ def read_episodes(paths: Sequence[str]) -> list[Episode]:
     return episodes
 
 
+#: What ``run_fit`` writes into its ``--out`` folder.
+FIT_FILES = ("identified.json", "cartpole.identified.xml", "fit.config.json")
+
+
 def run_fit(config: FitConfig, *, progress=sys.stderr, stdout=None) -> FitResult:
     """Read the logs, fit, write ``identified.json`` + ``cartpole.identified.xml``."""
     stdout = stdout if stdout is not None else sys.stdout
-    from s2r_sysid.cli.common import default_run_dir, write_config
+    from s2r_sysid.jsonio import write_config
+    from s2r_sysid.outputs import check_output_dir, default_run_dir
     from s2r_sysid.sim.mujoco_model import save_model
 
     out_dir = Path(config.out) if config.out else default_run_dir("fit")
+    inputs = tuple(config.logs) + tuple(config.heldout) + ((config.rig_metadata,) if config.rig_metadata else ())
+    check_output_dir(out_dir, option="--out", inputs=inputs, files=FIT_FILES)
     episodes = read_episodes(config.logs)
     heldout = read_episodes(config.heldout) if config.heldout else []
     rig_meta = read_rig_metadata(config.rig_metadata) if config.rig_metadata else None
@@ -392,10 +399,11 @@ def run_fit(config: FitConfig, *, progress=sys.stderr, stdout=None) -> FitResult
                              catalogue=cat, track_half_length=result.track_half_length)
         result = replace(result, mujoco_check=check)
     out_dir.mkdir(parents=True, exist_ok=True)
+    # the config and the model first: identified.json, the result, appears last
+    write_config(out_dir / "fit.config.json", config, command="fit")
     save_model(out_dir / "cartpole.identified.xml", result.parameter_set(cat),
                track_half_length=result.track_half_length)
     result.write(out_dir / "identified.json")
-    write_config(out_dir / "fit.config.json", config, command="fit")
     stdout.write(format_table(result) + "\n")
     stdout.write(f"wrote {out_dir / 'identified.json'} and {out_dir / 'cartpole.identified.xml'}\n")
     return result

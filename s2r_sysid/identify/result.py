@@ -148,10 +148,9 @@ class FitResult:
         }
 
     def write(self, path) -> Path:
-        out = Path(path)
-        out.parent.mkdir(parents=True, exist_ok=True)
-        out.write_text(json.dumps(finite(self.to_json()), indent=2) + "\n")
-        return out
+        from s2r_sysid.outputs import write_text
+
+        return write_text(path, json.dumps(finite(self.to_json()), indent=2) + "\n")
 
 
 def _read_prior(path, name: str, doc) -> Prior | None:

@@ -37,6 +37,7 @@ import numpy as np
 
 from s2r_sysid.errors import S2RError
 from s2r_sysid.logio.writer import LogWriter, check_rig
+from s2r_sysid.outputs import check_output_dir, check_output_file
 from s2r_sysid.params import parse_assignments as parse_numbers
 from s2r_sysid.params import parse_pairs
 
@@ -116,6 +117,8 @@ class ImportConfig:
     preset: str | None = None
     check_signs: bool = True
     delimiter: str = ","
+    #: replace existing logs in ``out`` (``--force``); without it, one is refused
+    force: bool = False
 
     def __post_init__(self):
         object.__setattr__(self, "csvs", tuple(Path(p) for p in self.csvs))
@@ -137,7 +140,7 @@ class ImportConfig:
             d.update(getattr(self, name))
             merge[name] = d
         return ImportConfig(csvs=self.csvs, out=self.out, preset=self.preset,
-                            check_signs=self.check_signs, delimiter=self.delimiter, **merge)
+                            check_signs=self.check_signs, delimiter=self.delimiter, force=self.force, **merge)
 
     def validate(self) -> None:
         """One-line errors for an incomplete or inconsistent mapping."""
@@ -441,8 +444,13 @@ def convert_csv(path: Path, out: Path, config: ImportConfig) -> ImportResult:
                         checks=checks, warnings=tuple(warnings))
 
 
+#: The resolved config that ``log import`` writes beside the logs.
+IMPORT_CONFIG = "import.config.json"
+
+
 def run_import(config: ImportConfig) -> tuple[ImportResult, ...]:
-    """Convert every CSV of ``config`` into ``config.out/<stem>.mcap``."""
+    """Convert every CSV of ``config`` into ``config.out/<stem>.mcap``. The output paths
+    are checked first: an existing log is refused unless ``config.force``."""
     cfg = config.resolved()
     cfg.validate()
     if not cfg.csvs:
@@ -454,6 +462,9 @@ def run_import(config: ImportConfig) -> tuple[ImportResult, ...]:
         if p.stem in stems:
             raise S2RError(f"{p}: same name as {stems[p.stem]}; both would write {p.stem}.mcap")
         stems[p.stem] = p
+    check_output_dir(cfg.out, option="--out", inputs=cfg.csvs, files=[f"{stem}.mcap" for stem in stems],
+                     force=cfg.force, force_flag="--force", keep_existing=True)
+    check_output_file(cfg.out / IMPORT_CONFIG, option="--out", inputs=cfg.csvs, probe=False)
     try:
         cfg.out.mkdir(parents=True, exist_ok=True)
     except OSError as exc:

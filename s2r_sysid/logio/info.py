@@ -263,9 +263,13 @@ def format_info(info: FileInfo) -> str:
 
 def run_info(config: InfoConfig) -> list[FileInfo]:
     """Print every file's summary; write the JSON (and its config beside it) if asked."""
-    from s2r_sysid.cli.common import existing_files, write_config, write_json
+    from s2r_sysid.jsonio import write_config, write_json
+    from s2r_sysid.outputs import check_output_file, existing_files, sidecar
 
     files = existing_files(config.files, what="log")
+    if config.json is not None:
+        check_output_file(config.json, option="--json", inputs=files)
+        check_output_file(sidecar(config.json), option="--json", inputs=files)
     infos = [file_info(p) for p in files]
     for i, info in enumerate(infos):
         if i:
@@ -273,5 +277,5 @@ def run_info(config: InfoConfig) -> list[FileInfo]:
         print(format_info(info))
     if config.json is not None:
         write_json(config.json, info_json(infos))
-        write_config(Path(config.json).with_suffix(".config.json"), config, command="log info")
+        write_config(sidecar(config.json), config, command="log info")
     return infos

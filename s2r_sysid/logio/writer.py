@@ -5,6 +5,14 @@ chunk is also closed once ``flush_every_s`` seconds of log time have passed. Eve
 chunk is handed to the operating system at once (the file is unbuffered), so a crash, a
 SIGKILL or a Ctrl-C loses at most the chunk in progress: ``read_log`` recovers the rest.
 
+While it is written, the log is ``NAME.partial`` (``NAME.2.partial``... if that is taken:
+an unfinished log is never overwritten); ``close()`` finishes it and renames it to
+``NAME``, replacing a file there only then. A writer that dies (SIGKILL, a crash) or whose
+``with`` block ends in an exception (Ctrl-C included) leaves the partial file, finished
+when it could be, for ``read_log`` to recover, and any old ``NAME`` as it was: nothing
+that looks like a complete recording. A recorder that is stopped by Ctrl-C as a matter
+of course catches ``KeyboardInterrupt`` inside the ``with`` block.
+
     with LogWriter("run.mcap", rig={"track_half_length_m": 0.3}) as log:
         log.start_episode(t_ns, "balance")
         log.measurement(t_ns, x=0.01, theta=0.02)
@@ -16,6 +24,7 @@ Times are integer nanoseconds (MCAP ``log_time``) on one epoch of the writer's c
 
 from __future__ import annotations
 
+import errno
 import json
 import math
 import os
@@ -28,6 +37,7 @@ from mcap.writer import LIBRARY_IDENTIFIER, CompressionType, IndexType, Writer
 from s2r_sysid import __version__
 from s2r_sysid.errors import S2RError
 from s2r_sysid.logio import contract as C
+from s2r_sysid.outputs import PARTIAL_SUFFIX, partial_path
 
 #: Largest chunk the contract allows (uncompressed bytes).
 MAX_CHUNK_SIZE = 64 * 1024
@@ -102,10 +112,20 @@ def check_rig(rig: Mapping[str, Any], *, source: str = "rig") -> dict[str, str]:
 
 
 class _UnbufferedFile:
-    """What ``mcap.writer.Writer`` writes to: every write reaches the OS at once."""
+    """What ``mcap.writer.Writer`` writes to: every write reaches the OS at once. Opened
+    at the first free one of ``NAME.partial``, ``NAME.2.partial``, ... (``path``)."""
 
-    def __init__(self, path: Path, *, fsync: bool):
-        self._f = open(path, "wb", buffering=0)
+    def __init__(self, final: Path, *, fsync: bool):
+        for k in range(1, 100):
+            p = partial_path(final) if k == 1 else final.with_name(f"{final.name}.{k}{PARTIAL_SUFFIX}")
+            try:
+                self._f = open(p, "xb", buffering=0)
+            except FileExistsError:
+                continue
+            break
+        else:
+            raise FileExistsError(errno.EEXIST, f"{partial_path(final)} and 98 more unfinished logs exist")
+        self.path = p
         self._fsync = fsync
 
     def write(self, data) -> int:
@@ -124,6 +144,9 @@ class _UnbufferedFile:
 
     def close(self) -> None:
         self._f.close()
+
+    def sync(self) -> None:
+        os.fsync(self._f.fileno())
 
 
 def _check_time(t_ns, what: str) -> int:
@@ -172,6 +195,8 @@ class LogWriter:
             self._file = _UnbufferedFile(self.path, fsync=fsync)
         except OSError as exc:
             raise S2RError(f"{self.path}: cannot write log: {exc.strerror}") from None
+        #: where the log is while it is written (renamed to ``path`` by ``close``)
+        self.partial_path = self._file.path
         # The Writer closes a chunk once it exceeds chunk_size; leave room for one record.
         self._mcap = Writer(self._file, chunk_size=max(128, int(chunk_size) - 4096),
                             compression=comp,
@@ -267,20 +292,43 @@ class LogWriter:
 
     # -- lifetime --------------------------------------------------------------------
     def close(self) -> Path:
-        """Finish the file (summary, footer); idempotent."""
+        """Finish the file (summary, footer) and rename it from ``partial_path`` to
+        ``path``; idempotent."""
         if not self._closed:
-            self._closed = True
-            try:
-                self._mcap.finish()
-            finally:
-                self._file.close()
+            self._finish(sync=True)
+            os.replace(self.partial_path, self.path)
         return self.path
+
+    def abort(self) -> Path:
+        """Finish the file but leave it at ``partial_path`` (``path`` is not touched)."""
+        if not self._closed:
+            self._finish()
+        return self.partial_path
+
+    def _finish(self, *, sync: bool = False) -> None:
+        self._closed = True
+        try:
+            self._mcap.finish()
+            if sync:
+                self._file.sync()
+        finally:
+            self._file.close()
 
     def __enter__(self) -> LogWriter:
         return self
 
     def __exit__(self, exc_type, exc, tb) -> None:
-        self.close()
+        if exc_type is None:
+            self.close()
+            return
+        if self._closed:
+            return
+        try:
+            kept = self.abort()
+        except Exception:  # the file stays as far as it got: read_log recovers it
+            kept = self.partial_path
+        if isinstance(exc, BaseException) and hasattr(exc, "add_note"):
+            exc.add_note(f"the unfinished log is kept as {kept}")
 
 
 def _extra(topic: str, fields: Mapping[str, Any]) -> dict:

@@ -69,6 +69,8 @@ class RigConfig:
     start_time_ns: int = DEFAULT_START_NS
     raw: bool = False
     metadata_error: float = 0.0
+    #: replace an existing file at ``out`` (``--force``); without it, one is refused
+    force: bool = False
 
     def __post_init__(self):
         object.__setattr__(self, "out", Path(self.out))
@@ -292,11 +294,16 @@ def _raw_line(t: float, x: float, theta: float, fields: Mapping[str, float]) -> 
 
 
 def simulate(config: RigConfig) -> RigResult:
-    """Run the rig of ``config`` and write ``config.out``; a summary of what was written."""
+    """Run the rig of ``config`` and write ``config.out``; a summary of what was written.
+    An existing file at ``config.out`` is refused before any work unless ``config.force``;
+    the log is written as ``OUT.partial`` and renamed when it is complete."""
+    from s2r_sysid.outputs import check_output_file
+
     wall0 = time.perf_counter()
     preset = get_preset(config.preset)
     cat = builtin_catalogue()
     truth, active = resolve_truth(preset, overrides=config.overrides, effects=config.effects, catalogue=cat)
+    check_output_file(config.out, option="--out", force=config.force, force_flag="--force", keep_existing=True)
     effects = cat.active(active)
     engine = make_engine(config.engine, truth, active, track_half_length=preset.track_half_length,
                          catalogue=cat)

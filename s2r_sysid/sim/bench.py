@@ -241,6 +241,10 @@ def machine_info() -> dict:
 
 def run_bench_sim(config: BenchSimConfig) -> BenchSimResult:
     """Measure the four figures; write them as JSON to ``config.json`` if given."""
+    if config.json is not None:
+        from s2r_sysid.outputs import check_output_file
+
+        check_output_file(config.json, option="--json")
     gym_sps = bench_gymnasium(config)
     analytic_sps = bench_analytic(config)
     env_sps = bench_mujoco_env(config)
@@ -251,7 +255,7 @@ def run_bench_sim(config: BenchSimConfig) -> BenchSimResult:
                             mujoco_rollout_states_only_steps_per_s=lean_sps, rollout_compile_s=compile_s,
                             config=config, machine=machine_info())
     if config.json is not None:
-        from s2r_sysid.cli.common import write_json
+        from s2r_sysid.jsonio import write_json
 
         write_json(config.json, result.to_dict())
     return result

@@ -192,10 +192,9 @@ def save_model(path: str | os.PathLike, params: ParameterSet, *, track_half_leng
     """Write the MJCF with ``params`` (e.g. ``cartpole.identified.xml``)."""
     spec = build_spec(params, path=source, track_half_length=track_half_length)
     spec.compile()
-    out = Path(path)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(spec.to_xml())
-    return out
+    from s2r_sysid.outputs import write_text
+
+    return write_text(path, spec.to_xml())
 
 
 def read_numeric(model: mujoco.MjModel, name: str) -> float | None:
