@@ -84,6 +84,10 @@ def run_demo(config: DemoConfig) -> DemoResult:
     from s2r_sysid.sim.gym_baseline import GymnasiumModel
     from s2r_sysid.sim.rollout import rollout_analytic, rollout_batch
 
+    if config.json is not None:
+        from s2r_sysid.outputs import check_output_file
+
+        check_output_file(config.json, option="--json")
     t_start = time.perf_counter()
     cat = builtin_catalogue()
     rig = cat.nominal()
@@ -110,7 +114,7 @@ def run_demo(config: DemoConfig) -> DemoResult:
         rows.append(DemoRow(name, float(s[-1, 0]), float(s[-1, 2]), 1e3 * rmse_x, 1e3 * rmse_th))
     result = DemoResult(tuple(rows), config, time.perf_counter() - t_start)
     if config.json is not None:
-        from s2r_sysid.cli.common import write_json
+        from s2r_sysid.jsonio import write_json
 
         write_json(config.json, {"command": "demo", "config": config, "rows": list(rows)})
     return result

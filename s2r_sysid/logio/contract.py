@@ -157,12 +157,14 @@ def schema_bytes(topic: str) -> bytes:
 
 def write_schema_files(folder: str | Path | None = None) -> list[Path]:
     """(Re)write the shipped schema files from the dicts above."""
+    from s2r_sysid.outputs import write_text
+
     out_dir = Path(folder) if folder is not None else schema_dir()
     out_dir.mkdir(parents=True, exist_ok=True)
     paths = []
     for topic in TOPICS:
         name, schema = SCHEMAS[topic]
         p = out_dir / f"{name}.json"
-        p.write_text(json.dumps(schema, indent=2) + "\n")
+        write_text(p, json.dumps(schema, indent=2) + "\n")
         paths.append(p)
     return paths
