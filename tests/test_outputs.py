@@ -241,3 +241,19 @@ def test_an_unfinished_log_is_kept_beside_the_old_one(log, tmp_path):
     (tmp_path / "gone.mcap.partial").write_bytes(partial.read_bytes())
     with pytest.raises(S2RError, match=r"gone.mcap: log file not found \(gone.mcap.partial is an unfinished"):
         existing_files([tmp_path / "gone.mcap"])
+
+
+def test_the_library_never_imports_the_cli():
+    import ast
+
+    root = Path(__file__).resolve().parents[1] / "s2r_sysid"
+    bad = []
+    for path in root.rglob("*.py"):
+        if (root / "cli") in path.parents:
+            continue
+        for node in ast.walk(ast.parse(path.read_text())):
+            names = ([a.name for a in node.names] if isinstance(node, ast.Import) else
+                     [f"{node.module}.{a.name}" for a in node.names] if isinstance(node, ast.ImportFrom) else [])
+            bad += [f"{path.relative_to(root)}: {n}" for n in names if n == "s2r_sysid.cli" or
+                    n.startswith("s2r_sysid.cli.")]
+    assert not bad, bad
