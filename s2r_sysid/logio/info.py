@@ -255,10 +255,15 @@ def format_info(info: FileInfo) -> str:
 
 def run_info(config: InfoConfig) -> list[FileInfo]:
     """Print every file's summary; write the JSON (and its config beside it) if asked."""
-    from s2r_sysid.cli.common import existing_files, write_config, write_json
+    from s2r_sysid.jsonio import write_config, write_json
+    from s2r_sysid.outputs import check_output_file, existing_files, sidecar
 
     if not config.files:
         existing_files(config.files, what="log")  # the one-line error
+    if config.json is not None:  # checked before any file is read
+        present = [p for p in config.files if Path(p).is_file()]
+        check_output_file(config.json, option="--json", inputs=present)
+        check_output_file(sidecar(config.json), option="--json", inputs=present)
     infos, docs, failed = [], [], []
     for p in config.files:  # one bad file is reported, and the others are still read
         try:
@@ -275,7 +280,7 @@ def run_info(config: InfoConfig) -> list[FileInfo]:
         docs.append(info.to_json())
     if config.json is not None:
         write_json(config.json, {**info_json(()), "files": docs})
-        write_config(Path(config.json).with_suffix(".config.json"), config, command="log info")
+        write_config(sidecar(config.json), config, command="log info")
     if failed:
         raise S2RError(f"{len(failed)} of {len(config.files)} files could not be read: {', '.join(failed)}")
     return infos
