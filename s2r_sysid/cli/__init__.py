@@ -17,7 +17,7 @@ import sys
 from s2r_sysid.errors import S2RError
 
 #: Subcommand modules, in the order ``--help`` lists them.
-COMMAND_MODULES = ("demo", "log", "rig", "fit", "compare", "diagnose", "bench")
+COMMAND_MODULES = ("demo", "log", "rig", "fit", "compare", "diagnose", "train", "evaluate", "bench")
 
 
 def build_parser() -> argparse.ArgumentParser:

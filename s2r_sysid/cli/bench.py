@@ -21,6 +21,7 @@ from s2r_sysid.errors import S2RError
 LATER_BENCHES = {
     "fit": ("s2r_sysid.identify.bench", "run_bench_fit", "BenchFitConfig"),
     "diagnose": ("s2r_sysid.diagnose.bench", "run_bench_diagnose", "BenchDiagnoseConfig"),
+    "transfer": ("s2r_sysid.randomize.transfer", "run_bench_transfer", "BenchTransferConfig"),
 }
 
 
@@ -43,6 +44,13 @@ def register(subparsers) -> None:
                                 "solvers fit the same logs in one run, wall time also as a ratio to casadi's")
             p.add_argument("--duration", type=float, default=300.0, metavar="S",
                            help="seconds of virtual-rig data (default 300; --quick: 40)")
+        if name == "transfer":
+            p.add_argument("--rigs", default="bench,lagged", help="virtual-rig presets (comma-separated)")
+            p.add_argument("--seeds", type=int, default=3, help="training seeds per policy (default 3)")
+            p.add_argument("--timesteps", type=int, default=100_000, help="training steps per policy")
+            p.add_argument("--episodes", type=int, default=100, help="evaluation episodes per policy")
+            p.add_argument("--work", type=Path, default=None, metavar="DIR",
+                           help="keep logs, fits and policies here (default: a temporary folder)")
         p.set_defaults(func=_run_later, bench_name=name)
 
 
@@ -78,7 +86,8 @@ def _run_later(args) -> int:
         raise S2RError(f"bench {args.bench_name} is not available in this version")
     fields = {f.name for f in dataclasses.fields(config_cls)} if dataclasses.is_dataclass(config_cls) else set()
     given = {"json": args.json, "quick": args.quick, "seed": args.seed}
-    given.update({k: getattr(args, k) for k in ("solver", "duration") if hasattr(args, k)})
+    given.update({k: getattr(args, k) for k in ("solver", "duration", "rigs", "seeds", "timesteps", "episodes",
+                                                 "work") if hasattr(args, k)})
     config = config_cls(**{k: v for k, v in given.items() if k in fields})
     result = run(config)
     if hasattr(result, "table"):

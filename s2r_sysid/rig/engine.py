@@ -18,7 +18,6 @@ from __future__ import annotations
 import math
 from collections import deque
 from collections.abc import Mapping, Sequence
-from types import SimpleNamespace
 
 import mujoco
 
@@ -27,6 +26,7 @@ from s2r_sysid.errors import S2RError
 from s2r_sysid.params import ParameterSet
 from s2r_sysid.sim import analytic
 from s2r_sysid.sim.mujoco_model import build_model
+from s2r_sysid.sim.ops import SCALAR
 
 ENGINES = ("mujoco", "analytic")
 DEFAULT_DT = 0.002
@@ -34,16 +34,8 @@ DEFAULT_DT = 0.002
 SUBSTEPS = 8
 
 
-def _sign(v):
-    return (v > 0) - (v < 0)
-
-
 #: Scalar math namespace for the analytic model (faster than numpy on Python floats).
-MATH = SimpleNamespace(
-    name="math", sin=math.sin, cos=math.cos, tanh=math.tanh, exp=math.exp, sqrt=math.sqrt,
-    fabs=abs, sign=_sign, fmax=max, fmin=min, where=lambda c, a, b: a if c else b,
-    expm1=math.expm1,
-)
+MATH = SCALAR
 
 
 def command_map(u: float, params: Mapping[str, float], effects: Sequence) -> float:

@@ -183,8 +183,22 @@ SLOW = RigPreset(
     max_balance_s=5.0,
 )
 
+LAGGED = RigPreset(
+    name="lagged",
+    description="a 50 Hz rig that only a model of its delays balances: 30 ms dead time, a 40 ms motor lag, "
+                "dry friction of 8% of the motor force",
+    truth=_frozen({"mass_cart": 0.8, "mass_pole": 0.12, "pole_length": 0.5, "force_max": 6.0,
+                   "cart_viscous": 1.0, "cart_coulomb": 0.48, "motor_tau": 0.04, "latency": 0.03}),
+    effects=("cart_viscous", "cart_coulomb", "motor_lag", "latency"),
+    clock=FrameClock(0.02, 0.001),
+    track_half_length=0.4,
+    measured=_BENCH_MEASURED,
+    sensing="encoders",
+    sensor_models=(GaussianNoise("x", 0.0002), GaussianNoise("theta", 0.001)),
+)
+
 #: The presets by name (read-only).
-PRESETS: Mapping[str, RigPreset] = MappingProxyType({p.name: p for p in (STUDY, BENCH, IDEAL, SLOW)})
+PRESETS: Mapping[str, RigPreset] = MappingProxyType({p.name: p for p in (STUDY, BENCH, IDEAL, SLOW, LAGGED)})
 PRESET_NAMES: tuple[str, ...] = tuple(PRESETS)
 
 

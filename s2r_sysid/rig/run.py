@@ -204,7 +204,8 @@ class _Episode:
             xm = float(out["x"])
         return xm, math.remainder(float(out["theta"]), TWO_PI), fields
 
-    def run(self, kind: str, t_start_ns: int, max_len: float, *, final: bool) -> tuple[str, float]:
+    def run(self, kind: str, t_start_ns: int, max_len: float, *, final: bool, controller=None,
+            fall_angle: float | None = None) -> tuple[str, float]:
         eng = self.engine
         w = self.writer
         p = self.preset
@@ -212,7 +213,7 @@ class _Episode:
         eng.reset(*x0)
         frames = p.clock.times(max_len, self.rng_sensor)
         real = self.chain.realise(frames, self.rng_sensor)
-        ctrl = self._controller(kind)
+        ctrl = controller if controller is not None else self._controller(kind)
         w.start_episode(t_start_ns, kind)
         dt = eng.dt
         n_steps = int(math.floor(max_len / dt + 1e-9))
@@ -226,7 +227,7 @@ class _Episode:
         frames_l = frames.tolist()
         j = 0
         prev = None  # (t, x, theta_continuous, theta_wrapped)
-        fall = p.fall_angle if kind == "balance" else math.inf
+        fall = (p.fall_angle if fall_angle is None else fall_angle) if kind == "balance" else math.inf
         reason = "end_of_run" if final else "time_limit"
         end_t = n_steps * dt
         state = eng.state
@@ -332,6 +333,54 @@ def simulate(config: RigConfig) -> RigResult:
     return RigResult(path=out, episodes=tuple(episodes), measurements=ep.counts[0],
                      commands=ep.counts[1], active_effects=active, truth=truth.to_dict(),
                      wall_s=time.perf_counter() - wall0)
+
+
+class _NoLog:
+    """A writer that keeps nothing (closed-loop runs that need no log)."""
+
+    def start_episode(self, *a, **k):
+        pass
+
+    measurement = command = raw = end_episode = start_episode
+
+
+def run_controller(preset: str, controller_factory, *, episodes: int, duration: float, seed: int,
+                   overrides: Mapping[str, float] | None = None, fall_angle: float | None = None,
+                   engine: str = "mujoco", out: Path | None = None) -> list[tuple[str, float]]:
+    """Balance episodes of ``duration`` s on the virtual rig ``preset`` under the controller
+    ``controller_factory()`` makes for each episode (called as ``u = c(t, x, x_dot, theta,
+    theta_dot)`` on each measured frame, velocities differenced as the rig's own
+    controller sees them). Returns ``(end reason, length s)`` per episode: ``fall`` (the
+    measured angle beyond ``fall_angle``, default the preset's), ``track_limit`` or
+    ``end_of_run`` (it lasted the duration). ``out``: also write the episodes as a log."""
+    p = get_preset(preset)
+    cat = builtin_catalogue()
+    truth, active = resolve_truth(p, overrides=overrides, catalogue=cat)
+    effects = cat.active(active)
+    eng = make_engine(engine, truth, active, track_half_length=p.track_half_length, catalogue=cat)
+    chain = p.sensor_chain(truth, active)
+    seeds = np.random.SeedSequence(seed).spawn(5)
+    _, rng_init, rng_ctrl, rng_sensor, _ = (np.random.default_rng(s) for s in seeds)
+    results = []
+
+    def loop(writer):
+        ep = _Episode(engine=eng, writer=writer, preset=p, truth=truth, active_effects=effects, chain=chain,
+                      rng_init=rng_init, rng_ctrl=rng_ctrl, rng_sensor=rng_sensor, gain=None, raw=False)
+        t_run = 0.0
+        for _ in range(episodes):
+            reason, length = ep.run("balance", DEFAULT_START_NS + int(round(t_run * 1e9)), duration, final=True,
+                                    controller=controller_factory(), fall_angle=fall_angle)
+            results.append((reason, length))
+            t_run += length + p.reset_s
+
+    if out is None:
+        loop(_NoLog())
+    else:
+        cfg = RigConfig(preset=preset, experiment="balance", duration=episodes * (duration + p.reset_s),
+                        seed=seed, out=Path(out), overrides=dict(overrides or {}))
+        with LogWriter(out, rig=rig_metadata(cfg, p, truth, active, rng=np.random.default_rng(seeds[4]))) as w:
+            loop(w)
+    return results
 
 
 def run_rig(config: RigConfig) -> Path:

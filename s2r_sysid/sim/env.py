@@ -129,6 +129,7 @@ class CartPoleMuJoCoEnv(gym.Env):
     | `catalogue`         | Catalogue or None        | None        | effect catalogue (default: built-in plus plug-ins)        |
     | `sensors`           | sensor models            | ()          | extra sensor models on the four channels                  |
     | `theta_threshold`   | float (rad)              | 12 deg      | termination angle                                         |
+    | `frame_jitter`      | float (s)                | 0.0         | each frame lasts control_period +- U(jitter), whole steps |
     | `model_path`        | path or None             | None        | MJCF file (default models/cartpole.xml)                   |
 
     ## Version History
@@ -142,7 +143,7 @@ class CartPoleMuJoCoEnv(gym.Env):
                  sensor_noise: float | Sequence[float] = 0.0, track_half_length: float | None = None,
                  action_type: str = "discrete", params=None, effects: str | Sequence[str] = "all",
                  catalogue=None, sensors: Sequence = (), theta_threshold: float = THETA_THRESHOLD,
-                 model_path=None, render_mode: str | None = None):
+                 model_path=None, frame_jitter: float = 0.0, render_mode: str | None = None):
         import mujoco
 
         from s2r_sysid.effects import default_catalogue
@@ -182,6 +183,14 @@ class CartPoleMuJoCoEnv(gym.Env):
         if not (1 <= n <= 100_000) or abs(n * dt - cp) > 1e-9 * max(1.0, cp):
             raise S2RError(f"control_period = {control_period!r} s must be a positive whole number of "
                            f"physics steps ({dt:g} s)")
+        try:
+            jit = float(frame_jitter)
+        except (TypeError, ValueError):
+            raise S2RError(f"frame_jitter = {frame_jitter!r} is not a number") from None
+        n_jit = int(round(jit / dt)) if math.isfinite(jit) and jit >= 0 else -1
+        if not 0 <= n_jit < n:
+            raise S2RError(f"frame_jitter = {frame_jitter!r} s must be >= 0 and below control_period ({cp:g} s)")
+        self.frame_jitter_steps = n_jit
         self._mj_step, self._mj_reset, self._mj_forward = mujoco.mj_step, mujoco.mj_resetData, mujoco.mj_forward
         self._ops = NUMPY
         self._command_map = analytic.command_map
@@ -215,6 +224,7 @@ class CartPoleMuJoCoEnv(gym.Env):
         else:
             self.action_space = spaces.Box(-1.0, 1.0, shape=(1,), dtype=np.float32)
         self._step_count = 0
+        self._time = 0.0
         self._terminated_steps: int | None = None
         self._realisation = None
         self._block_start = 0
@@ -230,8 +240,8 @@ class CartPoleMuJoCoEnv(gym.Env):
 
     @property
     def time(self) -> float:
-        """Time since the episode start, s."""
-        return self._step_count * self.control_period
+        """Time of the current frame since the episode start, s."""
+        return self._time
 
     def _command(self, action) -> float:
         if self.action_type == "discrete":
@@ -286,6 +296,7 @@ class CartPoleMuJoCoEnv(gym.Env):
         d.qpos[self._qadr[1]], d.qvel[self._vadr[1]] = s[2], s[3]
         self._mj_forward(m, d)
         self._step_count = 0
+        self._time = 0.0
         self._terminated_steps = None
         self._draw_block(0)
         first = self._measure(self.state)
@@ -298,8 +309,12 @@ class CartPoleMuJoCoEnv(gym.Env):
         if not self._obs_buffer:
             raise S2RError("call reset() before step()")
         self.data.ctrl[0] = self._command(action)
-        self._mj_step(self.model, self.data, nstep=self.n_substeps)
+        n = self.n_substeps
+        if self.frame_jitter_steps:
+            n += int(self.np_random.integers(-self.frame_jitter_steps, self.frame_jitter_steps + 1))
+        self._mj_step(self.model, self.data, nstep=n)
         self._step_count += 1
+        self._time += n * float(self.model.opt.timestep)
         s = self.state
         self._obs_buffer.append(self._measure(s))
         obs = self._obs_buffer[0].copy()

@@ -1,0 +1,48 @@
+"""``s2r-sysid train [--randomize] [--params identified.json | --model gymnasium|nominal]
+[--timesteps N] [--envs N] [--seed S] [--preset study|tuned] [--dr FILE] [--actions N] [--out DIR]``"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("train", help="train a DQN policy on the (identified) MuJoCo cart-pole",
+                       description="stable-baselines3 DQN on s2r_sysid/CartPoleMuJoCo-v0 seen through the rig's "
+                       "eyes (estimated, model-predicted state from measured x and theta). Writes policy.zip, "
+                       "policy.json (s2r-policy/1), train.config.json and the training curve into --out.")
+    p.add_argument("--params", default=None, metavar="FILE", help="identified.json (s2r-fit/1) to train on")
+    p.add_argument("--model", choices=("gymnasium", "nominal", "identified"), default=None,
+                   help="without --params: gymnasium (CartPole-v1 constants) or nominal (models/cartpole.xml)")
+    p.add_argument("--randomize", action="store_true",
+                   help="domain randomisation around the model's values (the fit's std, widened)")
+    p.add_argument("--dr", default=None, metavar="FILE", help="randomisation file (s2r-dr/1) instead of the default")
+    p.add_argument("--timesteps", type=int, default=100_000)
+    p.add_argument("--envs", type=int, default=1, help="vectorised environments")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--preset", choices=("study", "tuned"), default="tuned", help="DQN hyperparameters")
+    p.add_argument("--actions", type=int, default=2, help="command levels evenly spaced in [-1, 1] (2: bang-bang)")
+    p.add_argument("--control-period", type=float, default=0.02, metavar="S", help="frame period, s")
+    p.add_argument("--history", type=int, default=3, help="past commands in the observation")
+    p.add_argument("--predictor", choices=("model", "none"), default="model",
+                   help="predict the state over the model's dead time and motor lag (default) or not")
+    p.add_argument("--checkpoint-every", type=int, default=25_000, metavar="STEPS")
+    p.add_argument("--resume", action="store_true", help="continue from the last checkpoint in --out")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument("--out", default=None, metavar="DIR", help="output folder (default runs/train-<timestamp>/)")
+    p.set_defaults(func=_run)
+
+
+def _run(args) -> int:
+    from s2r_sysid.randomize.train import TrainConfig, default_train_dir, run_train
+
+    config = TrainConfig(
+        out=Path(args.out) if args.out else default_train_dir(),
+        params=Path(args.params) if args.params else None, model=args.model, randomize=args.randomize,
+        timesteps=args.timesteps, envs=args.envs, seed=args.seed, preset=args.preset,
+        dr=Path(args.dr) if args.dr else None, actions=args.actions, control_period=args.control_period,
+        history=args.history, predictor=args.predictor, checkpoint_every=args.checkpoint_every,
+        resume=args.resume, progress=not args.no_progress)
+    run_train(config)
+    return 0

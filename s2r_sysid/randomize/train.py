@@ -1,0 +1,361 @@
+"""``s2r-sysid train``: stable-baselines3 DQN on the (identified) MuJoCo cart-pole.
+
+The policy sees the rig's view (``RigObservationEnv``: estimator observations from
+measured x and theta) and sends one of ``actions`` command levels. Outputs in ``out``:
+``policy.zip`` (the SB3 model), ``policy.json`` (``s2r-policy/1``), ``train.config.json``,
+``randomize.json`` (with ``--randomize``: the distribution used), ``curve.csv`` and
+``curve.png`` (episode length over training steps), ``checkpoints/`` (``--resume``).
+
+Models:
+
+* ``--params identified.json``: the identified values and effects, its track length;
+* ``--model nominal``: ``models/cartpole.xml`` as shipped;
+* ``--model gymnasium``: CartPole-v1's constants (1.0 kg cart, 0.1 kg pole of 1.0 m,
+  10 N, no effects, a 2.4 m half track), what the reference study trained on.
+
+Presets (``--preset``): ``study`` is the reference study's DQN (learning rate 1e-4,
+gamma 0.5, epsilon 0.9 -> 0.05); ``tuned`` (default) rl-baselines3-zoo's CartPole DQN
+(learning rate 2.3e-3, gamma 0.99, 256x256 network, train every 256 steps with 128
+gradient steps), which solves it reliably.
+"""
+
+from __future__ import annotations
+
+import csv
+import math
+import os
+import sys
+import time
+from collections.abc import Mapping
+from dataclasses import dataclass
+from pathlib import Path
+from types import MappingProxyType
+
+import numpy as np
+
+from s2r_sysid.errors import S2RError
+
+#: DQN hyperparameters per preset (stable-baselines3 keyword names).
+PRESETS: Mapping[str, Mapping] = MappingProxyType({
+    "study": MappingProxyType(dict(learning_rate=1e-4, gamma=0.5, exploration_initial_eps=0.9,
+                                   exploration_final_eps=0.05, exploration_fraction=0.5, batch_size=64,
+                                   buffer_size=100_000, learning_starts=1000, target_update_interval=500,
+                                   train_freq=4, gradient_steps=1, net_arch=(64, 64))),
+    "tuned": MappingProxyType(dict(learning_rate=2.3e-3, gamma=0.99, exploration_initial_eps=1.0,
+                                   exploration_final_eps=0.04, exploration_fraction=0.16, batch_size=64,
+                                   buffer_size=100_000, learning_starts=1000, target_update_interval=10,
+                                   train_freq=256, gradient_steps=128, net_arch=(256, 256))),
+})
+MODELS = ("identified", "nominal", "gymnasium")
+GYMNASIUM_TRACK_HALF_LENGTH = 2.4
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """The resolved options of one ``train`` run."""
+
+    out: Path
+    params: Path | None = None
+    model: str | None = None
+    randomize: bool = False
+    timesteps: int = 100_000
+    envs: int = 1
+    seed: int = 0
+    preset: str = "tuned"
+    dr: Path | None = None
+    actions: int = 2
+    control_period: float = 0.02
+    history: int = 3
+    predictor: str = "model"
+    episode_s: float = 10.0
+    checkpoint_every: int = 25_000
+    resume: bool = False
+    progress: bool = True
+
+    def __post_init__(self):
+        if self.params is not None and self.model not in (None, "identified"):
+            raise S2RError(f"--params and --model {self.model} exclude each other")
+        if self.params is None and self.model in (None, "identified"):
+            if self.model == "identified":
+                raise S2RError("--model identified needs --params identified.json")
+            object.__setattr__(self, "model", "nominal")
+        if self.params is not None:
+            object.__setattr__(self, "model", "identified")
+        if self.model not in MODELS:
+            raise S2RError(f"--model {self.model!r}; expected one of {', '.join(MODELS)}")
+        if self.preset not in PRESETS:
+            raise S2RError(f"--preset {self.preset!r}; expected one of {', '.join(PRESETS)}")
+        for name, v, lo, hi in (("--timesteps", self.timesteps, 1, 100_000_000), ("--envs", self.envs, 1, 64),
+                                ("--seed", self.seed, 0, 2**32 - 1), ("--history", self.history, 0, 64),
+                                ("--checkpoint-every", self.checkpoint_every, 1, 100_000_000)):
+            if isinstance(v, bool) or not isinstance(v, int) or not lo <= v <= hi:
+                raise S2RError(f"{name} {v!r} must be an integer in [{lo}, {hi}]")
+        if not (math.isfinite(self.control_period) and 0.002 <= self.control_period <= 2.0):
+            raise S2RError(f"--control-period {self.control_period!r} s must be in [0.002, 2] s")
+        if not (math.isfinite(self.episode_s) and 0 < self.episode_s <= 600):
+            raise S2RError(f"--episode-s {self.episode_s!r} must be in (0, 600] s")
+        if self.dr is not None and not self.randomize:
+            raise S2RError("--dr FILE needs --randomize")
+
+
+def resolve_model(config: TrainConfig) -> dict:
+    """``{"name", "source", "params", "effects", "track_half_length", "fit"}`` of the config."""
+    from s2r_sysid.diagnose.models import GYMNASIUM_VALUES, nominal_model
+    from s2r_sysid.effects import default_catalogue
+
+    cat = default_catalogue()
+    if config.model == "identified":
+        from s2r_sysid.identify.result import FitStatus, read_fit
+
+        fit = read_fit(config.params)
+        if fit.status is FitStatus.FAILED:
+            raise S2RError(f"{config.params}: field 'status' is 'failed'; train on a fit that converged")
+        pset = fit.parameter_set(cat)
+        return {"name": "identified", "source": str(config.params), "params": pset.to_dict(),
+                "effects": list(fit.effects), "track_half_length": fit.track_half_length, "fit": fit}
+    if config.model == "gymnasium":
+        p = cat.params(dict(GYMNASIUM_VALUES)).with_effects(())
+        return {"name": "gymnasium", "source": "CartPole-v1 constants", "params": p.to_dict(), "effects": [],
+                "track_half_length": GYMNASIUM_TRACK_HALF_LENGTH, "fit": None}
+    spec = nominal_model(catalogue=cat)
+    return {"name": "nominal", "source": "models/cartpole.xml", "params": dict(spec.values),
+            "effects": list(spec.effects), "track_half_length": None, "fit": None}
+
+
+def make_sampler_for(config: TrainConfig, model: dict):
+    """The randomisation sampler of ``config`` (``None`` without ``--randomize``)."""
+    from s2r_sysid.randomize.distribution import make_sampler, read_distribution, sampler_from_fit
+
+    if not config.randomize:
+        return None
+    dist = read_distribution(config.dr)
+    if model["fit"] is not None:
+        return sampler_from_fit(model["fit"], control_period=config.control_period, distribution=dist)
+    return make_sampler(model["params"], {}, effects=model["effects"], control_period=config.control_period,
+                        distribution=dist)
+
+
+def estimator_for(config: TrainConfig, model: dict):
+    from s2r_sysid.deploy.estimator import EstimatorConfig
+
+    return EstimatorConfig(params=model["params"], effects=tuple(model["effects"]), history=config.history,
+                           predictor=config.predictor)
+
+
+def make_env(config: TrainConfig, model: dict, *, sampler=None):
+    """One training environment (unseeded: SB3 seeds it)."""
+    from s2r_sysid.randomize.envs import RigObservationEnv
+
+    return RigObservationEnv(params=model["params"], effects=model["effects"],
+                             estimator=estimator_for(config, model), control_period=config.control_period,
+                             levels=config.actions, track_half_length=model["track_half_length"],
+                             episode_s=config.episode_s, sampler=sampler)
+
+
+def _require_sb3():
+    try:
+        import stable_baselines3  # noqa: F401
+        import torch  # noqa: F401
+    except ImportError:
+        raise S2RError("train needs stable-baselines3 and torch: pip install -c constraints.txt "
+                       "'s2r-sysid[train]' (make setup installs them)") from None
+
+
+class _Progress:
+    """SB3 callback: a text progress bar with the running episode length, the learning
+    curve rows, checkpoints and an early stop on Ctrl-C."""
+
+    def __init__(self, *, total: int, stream, every_s: float, checkpoint_dir: Path, checkpoint_every: int,
+                 curve: list, start: int):
+        from stable_baselines3.common.callbacks import BaseCallback
+
+        outer = self
+
+        class Callback(BaseCallback):
+            def _on_step(self) -> bool:
+                return outer.on_step(self)
+
+        self.callback = Callback()
+        self.total, self.stream, self.every_s = total, stream, every_s
+        self.dir, self.every = checkpoint_dir, checkpoint_every
+        self.curve, self.start = curve, start
+        self.recent: list[float] = []
+        self._last = 0.0
+        self._next_ckpt = (start // checkpoint_every + 1) * checkpoint_every
+
+    def on_step(self, cb) -> bool:
+        n = cb.model.num_timesteps
+        for info in cb.locals.get("infos", ()):
+            ep = info.get("episode")
+            if ep is not None:
+                self.curve.append((n, len(self.curve) + 1, int(ep["l"]), float(ep["r"])))
+                self.recent = (self.recent + [float(ep["l"])])[-50:]
+        if n >= self._next_ckpt:
+            self.dir.mkdir(parents=True, exist_ok=True)
+            cb.model.save(str(self.dir / f"step-{n:09d}.zip"))
+            cb.model.save_replay_buffer(str(self.dir / "replay_buffer.pkl"))
+            write_curve(self.dir / "curve.csv", self.curve)
+            self._next_ckpt += self.every
+        now = time.monotonic()
+        if self.stream is not None and (now - self._last >= self.every_s or n >= self.total):
+            self._last = now
+            frac = min(1.0, n / self.total)
+            bar = "#" * int(30 * frac)
+            mean = f"{np.mean(self.recent):6.1f}" if self.recent else "     -"
+            self.stream.write(f"\rtrain [{bar:<30}] {n:>9d}/{self.total} steps, episode length (last 50) {mean}")
+            self.stream.flush()
+        return True
+
+
+def write_curve(path: Path, rows) -> Path:
+    lines = ["timestep,episode,length,reward"] + [f"{a},{b},{c},{d:g}" for a, b, c, d in rows]
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text("\n".join(lines) + "\n")
+    os.replace(tmp, path)
+    return path
+
+
+def read_curve(path: Path) -> list:
+    with open(path, newline="") as f:
+        return [(int(r["timestep"]), int(r["episode"]), int(r["length"]), float(r["reward"]))
+                for r in csv.DictReader(f)]
+
+
+def plot_curve(path: Path, rows, *, title: str) -> Path:
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=(7, 3.5), dpi=100)
+    FigureCanvasAgg(fig)
+    ax = fig.add_subplot(1, 1, 1)
+    if rows:
+        steps = np.array([r[0] for r in rows])
+        lengths = np.array([r[2] for r in rows], dtype=float)
+        ax.plot(steps, lengths, ".", ms=2, alpha=0.4, label="episode")
+        k = min(50, len(lengths))
+        run = np.convolve(lengths, np.ones(k) / k, mode="valid")
+        ax.plot(steps[k - 1:], run, "-", label=f"mean of {k}")
+        ax.legend(loc="upper left")
+    ax.set_xlabel("training step")
+    ax.set_ylabel("episode length, frames")
+    ax.set_title(title)
+    fig.tight_layout()
+    tmp = path.with_name(path.name + ".tmp")
+    fig.savefig(tmp, format="png")
+    os.replace(tmp, path)
+    return path
+
+
+def _latest_checkpoint(d: Path) -> Path | None:
+    found = sorted(d.glob("step-*.zip")) if d.is_dir() else []
+    return found[-1] if found else None
+
+
+def train(config: TrainConfig, *, stream=sys.stderr) -> dict:
+    """Train one policy; returns a summary ``{"policy", "seconds", "timesteps", "episodes", ...}``."""
+    _require_sb3()
+    import torch
+    from stable_baselines3 import DQN
+    from stable_baselines3.common.monitor import Monitor
+    from stable_baselines3.common.vec_env import DummyVecEnv
+
+    from s2r_sysid.deploy.runner import PolicySpec, check_model_matches
+    from s2r_sysid.jsonio import write_json
+
+    out = Path(config.out)
+    model_info = resolve_model(config)
+    sampler = make_sampler_for(config, model_info)
+    est = estimator_for(config, model_info)
+    ckpt_dir = out / "checkpoints"
+    resume_from = _latest_checkpoint(ckpt_dir) if config.resume else None
+    if config.resume and resume_from is None:
+        raise S2RError(f"--resume: no checkpoint in {ckpt_dir}")
+    if not config.resume and (out / "policy.zip").exists():
+        raise S2RError(f"{out / 'policy.zip'} exists; choose another --out, or --resume a run")
+    out.mkdir(parents=True, exist_ok=True)
+    torch.set_num_threads(1)
+    hp = dict(PRESETS[config.preset])
+    net = hp.pop("net_arch")
+
+    def factory(i):
+        def make():
+            return Monitor(make_env(config, model_info, sampler=sampler))
+        return make
+
+    venv = DummyVecEnv([factory(i) for i in range(config.envs)])
+    venv.seed(config.seed)
+    curve: list = []
+    t0 = time.perf_counter()
+    if resume_from is not None:
+        model = DQN.load(str(resume_from), env=venv, device="cpu")
+        rb = ckpt_dir / "replay_buffer.pkl"
+        if rb.is_file():
+            model.load_replay_buffer(str(rb))
+        if (ckpt_dir / "curve.csv").is_file():
+            curve = read_curve(ckpt_dir / "curve.csv")
+        start = int(model.num_timesteps)
+    else:
+        model = DQN("MlpPolicy", venv, seed=config.seed, device="cpu", verbose=0,
+                    policy_kwargs={"net_arch": list(net)}, **hp)
+        start = 0
+    check_model_matches(PolicySpec(est, tuple(venv.envs[0].unwrapped.levels), config.control_period),
+                        model.observation_space.shape, model.action_space.n, where="train")
+    prog = _Progress(total=config.timesteps, stream=stream if config.progress else None, every_s=1.0,
+                     checkpoint_dir=ckpt_dir, checkpoint_every=config.checkpoint_every, curve=curve, start=start)
+    remaining = max(0, config.timesteps - start)
+    model.learn(total_timesteps=remaining, callback=prog.callback, reset_num_timesteps=resume_from is None)
+    if stream is not None and config.progress:
+        stream.write("\n")
+    seconds = time.perf_counter() - t0
+    import stable_baselines3
+
+    levels = venv.envs[0].unwrapped.levels
+    training = {"preset": config.preset, "hyperparameters": dict(PRESETS[config.preset]),
+                "timesteps": int(model.num_timesteps), "envs": config.envs, "seed": config.seed,
+                "episode_s": config.episode_s, "seconds": seconds, "episodes": len(curve),
+                "versions": _versions(stable_baselines3.__version__, torch.__version__)}
+    mdl = {k: v for k, v in model_info.items() if k != "fit"}
+    spec = PolicySpec(est, levels, config.control_period, mdl,
+                      sampler.to_json() if sampler is not None else None, training)
+    tmp = out / "policy.zip.tmp.zip"
+    model.save(str(tmp))
+    os.replace(tmp, out / "policy.zip")
+    spec.write(out / "policy.json")
+    if sampler is not None:
+        write_json(out / "randomize.json", sampler.distribution.to_json())
+    write_curve(out / "curve.csv", curve)
+    plot_curve(out / "curve.png", curve, title=f"DQN ({config.preset}) on {model_info['name']}"
+               + (" with randomisation" if sampler is not None else "") + f", seed {config.seed}")
+    venv.close()
+    last = [r[2] for r in curve[-50:]]
+    return {"policy": str(out / "policy.zip"), "seconds": seconds, "timesteps": int(model.num_timesteps),
+            "episodes": len(curve), "mean_length_last_50": float(np.mean(last)) if last else math.nan}
+
+
+def _versions(sb3: str, torch_version: str) -> dict:
+    import gymnasium
+    import mujoco
+
+    from s2r_sysid import __version__
+
+    return {"s2r_sysid": __version__, "stable_baselines3": sb3, "torch": torch_version,
+            "gymnasium": gymnasium.__version__, "mujoco": mujoco.__version__, "python": sys.version.split()[0],
+            "numpy": np.__version__}
+
+
+def default_train_dir() -> Path:
+    """``runs/train-<UTC timestamp>/``."""
+    from datetime import datetime, timezone
+
+    return Path("runs") / f"train-{datetime.now(timezone.utc).strftime('%Y%m%d-%H%M%S')}"
+
+
+def run_train(config: TrainConfig, *, stream=sys.stderr) -> dict:
+    """``s2r-sysid train``: checks, trains, writes the outputs and ``train.config.json``."""
+    from s2r_sysid.jsonio import write_json
+
+    summary = train(config, stream=stream)
+    write_json(Path(config.out) / "train.config.json", {"command": "train", "config": config, "result": summary})
+    print(f"policy: {summary['policy']} ({summary['timesteps']} steps, {summary['episodes']} episodes, "
+          f"{summary['seconds']:.0f} s; mean episode length of the last 50: {summary['mean_length_last_50']:.0f})")
+    return summary
