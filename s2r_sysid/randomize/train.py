@@ -64,7 +64,9 @@ class TrainConfig:
     preset: str = "tuned"
     dr: Path | None = None
     actions: int = 2
-    control_period: float = 0.02
+    #: Frame period, s; ``None``: the identified logs' (rig metadata ``control_period_s``, else
+    #: their median frame interval), 0.02 s without logs.
+    control_period: float | None = None
     history: int = 3
     predictor: str = "model"
     episode_s: float = 10.0
@@ -90,7 +92,8 @@ class TrainConfig:
                                 ("--checkpoint-every", self.checkpoint_every, 1, 100_000_000)):
             if isinstance(v, bool) or not isinstance(v, int) or not lo <= v <= hi:
                 raise S2RError(f"{name} {v!r} must be an integer in [{lo}, {hi}]")
-        if not (math.isfinite(self.control_period) and 0.002 <= self.control_period <= 2.0):
+        if self.control_period is not None and not (
+                math.isfinite(self.control_period) and 0.002 <= self.control_period <= 2.0):
             raise S2RError(f"--control-period {self.control_period!r} s must be in [0.002, 2] s")
         if not (math.isfinite(self.episode_s) and 0 < self.episode_s <= 600):
             raise S2RError(f"--episode-s {self.episode_s!r} must be in (0, 600] s")
@@ -120,6 +123,40 @@ def resolve_model(config: TrainConfig) -> dict:
     spec = nominal_model(catalogue=cat)
     return {"name": "nominal", "source": "models/cartpole.xml", "params": dict(spec.values),
             "effects": list(spec.effects), "track_half_length": None, "fit": None}
+
+
+DEFAULT_CONTROL_PERIOD = 0.02
+
+
+def logs_control_period(paths) -> float | None:
+    """The frame period of the logs a fit was made from (``None`` if they are not at hand)."""
+    from s2r_sysid.logio.reader import read_logs
+
+    paths = [Path(p) for p in paths]
+    if not paths or not all(p.is_file() for p in paths):
+        return None
+    try:
+        logs = read_logs(paths)
+    except S2RError:
+        return None
+    for log in logs:
+        v = log.rig.get("control_period_s")
+        try:
+            if v is not None and 0.002 <= float(v) <= 2.0:
+                return float(v)
+        except ValueError:
+            pass
+    dts = np.concatenate([np.diff(e.t_meas) for log in logs for e in log.episodes if e.t_meas.size > 1] or [[]])
+    return float(np.median(dts)) if dts.size else None
+
+
+def resolve_control_period(config: TrainConfig, model: dict) -> float:
+    """The period to train at: ``--control-period``, else the fit's logs', else 0.02 s."""
+    if config.control_period is not None:
+        return float(config.control_period)
+    fit = model.get("fit")
+    found = logs_control_period(fit.logs) if fit is not None else None
+    return float(found) if found is not None else DEFAULT_CONTROL_PERIOD
 
 
 def make_sampler_for(config: TrainConfig, model: dict):
@@ -181,6 +218,7 @@ class _Progress:
         self.curve, self.start = curve, start
         self.recent: list[float] = []
         self._last = 0.0
+        self._done = False
         self._next_ckpt = (start // checkpoint_every + 1) * checkpoint_every
 
     def on_step(self, cb) -> bool:
@@ -197,8 +235,10 @@ class _Progress:
             write_curve(self.dir / "curve.csv", self.curve)
             self._next_ckpt += self.every
         now = time.monotonic()
-        if self.stream is not None and (now - self._last >= self.every_s or n >= self.total):
+        done = n >= self.total and not self._done
+        if self.stream is not None and (now - self._last >= self.every_s or done):
             self._last = now
+            self._done = self._done or done
             frac = min(1.0, n / self.total)
             bar = "#" * int(30 * frac)
             mean = f"{np.mean(self.recent):6.1f}" if self.recent else "     -"
@@ -262,8 +302,11 @@ def train(config: TrainConfig, *, stream=sys.stderr) -> dict:
     from s2r_sysid.deploy.runner import PolicySpec, check_model_matches
     from s2r_sysid.jsonio import write_json
 
+    import dataclasses
+
     out = Path(config.out)
     model_info = resolve_model(config)
+    config = dataclasses.replace(config, control_period=resolve_control_period(config, model_info))
     sampler = make_sampler_for(config, model_info)
     est = estimator_for(config, model_info)
     ckpt_dir = out / "checkpoints"
@@ -328,7 +371,7 @@ def train(config: TrainConfig, *, stream=sys.stderr) -> dict:
                + (" with randomisation" if sampler is not None else "") + f", seed {config.seed}")
     venv.close()
     last = [r[2] for r in curve[-50:]]
-    return {"policy": str(out / "policy.zip"), "seconds": seconds, "timesteps": int(model.num_timesteps),
+    return {"config": config, "policy": str(out / "policy.zip"), "seconds": seconds, "timesteps": int(model.num_timesteps),
             "episodes": len(curve), "mean_length_last_50": float(np.mean(last)) if last else math.nan}
 
 
@@ -354,8 +397,9 @@ def run_train(config: TrainConfig, *, stream=sys.stderr) -> dict:
     """``s2r-sysid train``: checks, trains, writes the outputs and ``train.config.json``."""
     from s2r_sysid.jsonio import write_json
 
-    summary = train(config, stream=stream)
-    write_json(Path(config.out) / "train.config.json", {"command": "train", "config": config, "result": summary})
+    summary = dict(train(config, stream=stream))
+    resolved = summary.pop("config")
+    write_json(Path(config.out) / "train.config.json", {"command": "train", "config": resolved, "result": summary})
     print(f"policy: {summary['policy']} ({summary['timesteps']} steps, {summary['episodes']} episodes, "
           f"{summary['seconds']:.0f} s; mean episode length of the last 50: {summary['mean_length_last_50']:.0f})")
     return summary

@@ -1,0 +1,337 @@
+"""Training, randomisation, the policy sidecar and the shared estimator (issue 10)."""
+
+from __future__ import annotations
+
+import json
+import math
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from s2r_sysid.deploy.estimator import Estimator, EstimatorConfig
+from s2r_sysid.effects import default_catalogue
+from s2r_sysid.errors import S2RError
+from s2r_sysid.randomize.distribution import (Distribution, make_sampler, read_distribution,
+                                              default_distribution_path)
+
+BENCH = {"mass_cart": 0.8, "mass_pole": 0.12, "pole_length": 0.5, "force_max": 6.0, "cart_viscous": 1.5,
+         "cart_coulomb": 0.25, "motor_tau": 0.03, "latency": 0.02}
+BENCH_EFFECTS = ("cart_viscous", "cart_coulomb", "motor_lag", "latency")
+
+def _sampler(stds, **kw):
+    return make_sampler(BENCH, stds, effects=BENCH_EFFECTS, control_period=0.02,
+                        distribution=kw.pop("distribution", read_distribution()), **kw)
+
+
+# --- the distribution and its samples ------------------------------------------------------------
+
+def test_shipped_distribution_reads_and_round_trips(tmp_path):
+    d = read_distribution()
+    assert d.widen > 1 and d.min_rel_spread > 0
+    p = tmp_path / "dr.json"
+    p.write_text(json.dumps(d.to_json()))
+    assert read_distribution(p) == Distribution.from_json(d.to_json(), where=str(p))
+    assert default_distribution_path().is_file()
+
+
+def test_samples_never_leave_the_parameter_bounds():
+    cat = default_catalogue()
+    # huge stds and an unidentifiable parameter: draws would leave the bounds if not clipped
+    stds = {k: 10 * abs(v) + 1.0 for k, v in BENCH.items()}
+    s = _sampler(stds, identifiable={"cart_coulomb": False})
+    rng = np.random.default_rng(0)
+    for _ in range(2000):
+        d = s.sample(rng)
+        for name, v in d.params.items():
+            par = cat.parameter(name)
+            assert par.lower <= v <= par.upper, (name, v)
+        assert d.control_period > 0 and d.noise_x >= 0 and d.noise_theta >= 0
+
+
+def test_spread_is_widened_std_with_a_floor_and_off_effects_stay_off():
+    d = read_distribution()
+    s = _sampler({"mass_cart": 0.001, "force_max": 0.5})
+    by = {sp.name: sp for sp in s.spreads}
+    assert by["mass_cart"].kind == "normal"
+    assert by["mass_cart"].std == pytest.approx(d.min_rel_spread * 0.8)  # the floor wins over 3 x 0.001
+    assert by["force_max"].std == pytest.approx(d.widen * 0.5)
+    assert by["latency"].kind == "uniform"  # no std given: the stated range
+    assert by["pivot_damping"].kind == "fixed" and by["pivot_damping"].mean == 0.0  # its effect is off
+    assert by["gyro_bias"].kind == "fixed"
+
+
+def test_same_seed_same_samples_different_seed_different():
+    s = _sampler({k: 0.1 * v for k, v in BENCH.items()})
+    a = [s.sample(np.random.default_rng(7)) for _ in range(3)]
+    b = [s.sample(np.random.default_rng(7)) for _ in range(3)]
+    c = s.sample(np.random.default_rng(8))
+    assert a == b
+    assert c.params != a[0].params
+
+
+@pytest.mark.parametrize("doc, needle", [
+    ({"format": "s2r-dr/2"}, "format"),
+    ({"format": "s2r-dr/1", "parameterz": {}}, "parameterz"),
+    ({"format": "s2r-dr/1", "parameters": {"widen": -1}}, "parameters.widen"),
+    ({"format": "s2r-dr/1", "sensor_noise": {"x": [0.1, 0.0]}}, "sensor_noise.x"),
+    ({"format": "s2r-dr/1", "parameters": {"overrides": {"mass_cart": {"low": 30, "high": 40}}}}, "mass_cart"),
+])
+def test_bad_distribution_files_give_one_line(tmp_path, doc, needle):
+    p = tmp_path / "dr.json"
+    p.write_text(json.dumps(doc))
+    with pytest.raises(S2RError, match=needle) as err:
+        make_sampler(BENCH, {}, effects=BENCH_EFFECTS, control_period=0.02, distribution=read_distribution(p))
+    assert "\n" not in str(err.value)
+
+
+# --- the estimator ------------------------------------------------------------------------------
+
+def _config(**kw):
+    return EstimatorConfig(params=BENCH, effects=BENCH_EFFECTS, **kw)
+
+
+def test_predictor_horizon_is_latency_plus_motor_lag_and_switchable():
+    assert _config().resolved_horizon() == pytest.approx(0.05)
+    assert _config(predictor="none").resolved_horizon() == 0.0
+    assert EstimatorConfig.from_json(_config(history=5).to_json()) == _config(history=5)
+
+
+def test_predictor_moves_the_state_the_way_the_commands_push():
+    """Sent +1 commands the motor has not yet acted on push the predicted cart toward +x."""
+    pred, raw = Estimator(_config()), Estimator(_config(predictor="none"))
+    for e in (pred, raw):
+        for k in range(5):
+            e.observe(0.02 * k, 0.0, 0.0)
+            e.record(1.0)
+    a, b = pred.observe(0.1, 0.0, 0.0), raw.observe(0.1, 0.0, 0.0)
+    assert b[1] == 0.0 and a[1] > 0.01  # predicted cart velocity from the pending pushes
+    assert a[3] < 0  # and the pole tips back, toward -theta
+    assert list(a[4:]) == [1.0, 1.0, 1.0]
+
+
+def test_estimator_unwraps_theta_and_removes_identified_drift():
+    cfg = EstimatorConfig(params={**BENCH, "gyro_bias": 0.1}, effects=("gyro_bias",), predictor="none")
+    e = Estimator(cfg)
+    e.observe(0.0, 0.0, math.pi - 0.01)
+    o = e.observe(1.0, 0.0, -math.pi + 0.01 + 0.1)  # wrapped, and 1 s of 0.1 rad/s drift
+    assert o[2] == pytest.approx(math.pi + 0.01, abs=1e-6)
+    assert o[3] == pytest.approx(0.02, abs=1e-6)
+
+
+def test_estimator_refuses_bad_measurements():
+    e = Estimator(_config())
+    e.observe(0.0, 0.0, 0.0)
+    with pytest.raises(S2RError, match="not after"):
+        e.observe(0.0, 0.0, 0.0)
+    with pytest.raises(S2RError, match="non-finite"):
+        e.observe(0.1, math.nan, 0.0)
+    with pytest.raises(S2RError, match="outside"):
+        e.record(2.0)
+
+
+def test_environment_and_runner_share_the_estimator():
+    """The training environment's observations are what a runner's estimator makes of the
+    same measurements: the env reads only measured x, theta and frame times."""
+    from s2r_sysid.randomize.envs import RigObservationEnv
+
+    env = RigObservationEnv(params=BENCH, effects=BENCH_EFFECTS, estimator=_config(), sensor_noise=(0.001, 0.002),
+                            frame_jitter=0.002)
+    obs, info = env.reset(seed=3)
+    inner = env.inner
+    mirror = Estimator(_config())
+    rng = np.random.default_rng(0)
+    measured = []
+    got = [obs]
+    last = inner._obs_buffer[-1]
+    measured.append((info["time"], float(last[0]), float(last[2])))
+    for _ in range(40):
+        a = int(rng.integers(2))
+        obs, _, term, trunc, info = env.step(a)
+        last = inner._obs_buffer[-1]
+        measured.append((info["time"], float(last[0]), float(last[2]), env.levels[a]))
+        got.append(obs)
+        if term or trunc:
+            break
+    times = [m[0] for m in measured]
+    assert len(set(np.round(np.diff(times), 6))) > 1  # jittered frames
+    exp = [mirror.observe(*measured[0])]
+    for m in measured[1:]:
+        mirror.record(m[3])
+        exp.append(mirror.observe(m[0], m[1], m[2]))
+    np.testing.assert_array_equal(np.array(got), np.array(exp))
+    # and not MuJoCo's velocities
+    assert not np.allclose(obs[[1, 3]], info["state"][[1, 3]], atol=1e-6)
+
+
+def test_randomised_env_draws_new_physics_each_episode():
+    from s2r_sysid.randomize.envs import RigObservationEnv
+
+    s = _sampler({k: 0.1 * v for k, v in BENCH.items()})
+    env = RigObservationEnv(params=BENCH, effects=BENCH_EFFECTS, estimator=_config(), sampler=s)
+    env.reset(seed=1)
+    m1 = float(env.inner.params["mass_cart"])
+    env.reset()
+    m2 = float(env.inner.params["mass_cart"])
+    assert m1 != m2
+    env2 = RigObservationEnv(params=BENCH, effects=BENCH_EFFECTS, estimator=_config(), sampler=s)
+    env2.reset(seed=1)
+    assert float(env2.inner.params["mass_cart"]) == m1
+
+
+# --- training, the sidecar and the runner ----------------------------------------------------------
+
+@pytest.fixture(scope="module")
+def tiny_policy(tmp_path_factory):
+    pytest.importorskip("stable_baselines3", reason="training needs the train extra (stable-baselines3)")
+    from s2r_sysid.randomize.train import TrainConfig, run_train
+
+    out = tmp_path_factory.mktemp("tiny") / "policy"
+    run_train(TrainConfig(out=out, model="nominal", timesteps=4000, seed=0, progress=False,
+                          checkpoint_every=2000), stream=None)
+    return out
+
+
+def test_train_writes_the_contract_files(tiny_policy):
+    for name in ("policy.zip", "policy.json", "train.config.json", "curve.csv", "curve.png"):
+        assert (tiny_policy / name).is_file(), name
+    doc = json.loads((tiny_policy / "policy.json").read_text())
+    assert doc["format"] == "s2r-policy/1"
+    assert doc["actions"]["levels"] == [-1.0, 1.0]
+    assert doc["control_period"] == 0.02
+    assert doc["observation"]["size"] == 7
+    assert doc["model"]["name"] == "nominal"
+    assert doc["training"]["seed"] == 0 and "torch" in doc["training"]["versions"]
+    assert sorted((tiny_policy / "checkpoints").glob("step-*.zip"))
+
+
+def test_tiny_policy_balances_the_ideal_rig_better_than_chance(tiny_policy):
+    from s2r_sysid.deploy.evaluate import evaluate_on_rig
+    from s2r_sysid.deploy.runner import load_policy
+
+    class Coin:
+        control_period = 0.02
+
+        def __init__(self):
+            self.rng = np.random.default_rng(0)
+
+        def reset(self):
+            pass
+
+        def act(self, t, x, theta):
+            return float(self.rng.choice([-1.0, 1.0]))
+
+    runner = load_policy(tiny_policy / "policy.zip")
+    trained = evaluate_on_rig(runner, "ideal", episodes=8, duration=5.0, seed=3)
+    chance = evaluate_on_rig(Coin(), "ideal", episodes=8, duration=5.0, seed=3)
+    med = lambda ev: float(np.median([e.seconds for e in ev.ends]))  # noqa: E731
+    assert med(trained) > 3 * med(chance), (trained.format(), chance.format())
+
+
+def test_runner_api(tiny_policy):
+    from s2r_sysid.deploy import load_policy
+
+    r = load_policy(tiny_policy / "policy.zip")
+    assert r.control_period == 0.02
+    r.reset()
+    us = [r.act(0.02 * k, 0.0, 0.01) for k in range(5)]
+    assert all(u in (-1.0, 1.0) for u in us)
+    r.reset()
+    assert [r.act(0.02 * k, 0.0, 0.01) for k in range(5)] == us
+
+
+def test_same_seed_same_policy(tmp_path):
+    pytest.importorskip("stable_baselines3", reason="training needs the train extra (stable-baselines3)")
+    import torch
+
+    from s2r_sysid.randomize.train import TrainConfig, train
+
+    def weights(out, seed):
+        train(TrainConfig(out=out, model="nominal", randomize=True, timesteps=1500, seed=seed, progress=False),
+              stream=None)
+        from stable_baselines3 import DQN
+
+        m = DQN.load(str(out / "policy.zip"), device="cpu")
+        return torch.cat([p.detach().flatten() for p in m.q_net.parameters()])
+
+    a, b, c = weights(tmp_path / "a", 5), weights(tmp_path / "b", 5), weights(tmp_path / "c", 6)
+    assert torch.equal(a, b)
+    assert not torch.equal(a, c)
+
+
+def _copy_policy(src: Path, dst: Path, **changes) -> Path:
+    dst.mkdir()
+    (dst / "policy.zip").write_bytes((src / "policy.zip").read_bytes())
+    doc = json.loads((src / "policy.json").read_text())
+    for path, value in changes.items():
+        node = doc
+        keys = path.split(".")
+        for k in keys[:-1]:
+            node = node[k]
+        node[keys[-1]] = value
+    (dst / "policy.json").write_text(json.dumps(doc))
+    return dst / "policy.zip"
+
+
+@pytest.mark.parametrize("changes, needle", [
+    ({"observation.estimator.history": 5, "observation.size": 9}, "observes"),
+    ({"actions.levels": [-1.0, 0.0, 1.0]}, "3 levels"),
+    ({"format": "s2r-policy/2"}, "cannot read"),
+    ({"observation.size": 8}, "observation.size"),
+])
+def test_sidecar_that_does_not_match_is_refused(tiny_policy, tmp_path, changes, needle):
+    from s2r_sysid.deploy import load_policy
+
+    p = _copy_policy(tiny_policy, tmp_path / "bad", **changes)
+    with pytest.raises(S2RError, match=needle) as err:
+        load_policy(p)
+    assert "\n" not in str(err.value)
+
+
+def test_period_mismatch_is_refused(tiny_policy):
+    from s2r_sysid.deploy import load_policy
+    from s2r_sysid.deploy.evaluate import evaluate_on_rig
+
+    with pytest.raises(S2RError, match="control period"):
+        evaluate_on_rig(load_policy(tiny_policy / "policy.zip"), "slow", episodes=1, duration=1.0, seed=0)
+
+
+def test_evaluate_cli_writes_json(tiny_policy, tmp_path):
+    out = tmp_path / "ev.json"
+    r = subprocess.run([sys.executable, "-m", "s2r_sysid", "evaluate", "--policy", str(tiny_policy / "policy.zip"),
+                        "--rig", "ideal", "--episodes", "2", "--duration", "1", "--json", str(out)],
+                       capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    doc = json.loads(out.read_text())
+    assert doc["episodes"] == 2 and 0.0 <= doc["survival_rate"] <= 1.0
+    assert set(doc["ends"]) == {"survived", "fall", "track_limit"}
+    assert "survived" in r.stdout
+
+
+def test_train_refuses_bad_options_before_work(tmp_path):
+    from s2r_sysid.randomize.train import TrainConfig
+
+    with pytest.raises(S2RError, match="--dr"):
+        TrainConfig(out=tmp_path, dr=tmp_path / "x.json")
+    with pytest.raises(S2RError, match="--timesteps"):
+        TrainConfig(out=tmp_path, timesteps=0)
+    with pytest.raises(S2RError, match="--params"):
+        TrainConfig(out=tmp_path, params=tmp_path / "i.json", model="gymnasium")
+
+
+def test_resume_continues_from_the_last_checkpoint(tmp_path):
+    pytest.importorskip("stable_baselines3", reason="training needs the train extra (stable-baselines3)")
+    from s2r_sysid.randomize.train import TrainConfig, train
+
+    out = tmp_path / "run"
+    cfg = TrainConfig(out=out, model="gymnasium", timesteps=1200, seed=1, progress=False, checkpoint_every=600)
+    first = train(cfg, stream=None)
+    assert first["timesteps"] >= 1200
+    with pytest.raises(S2RError, match="exists"):
+        train(cfg, stream=None)  # never overwrites a policy
+    more = train(TrainConfig(out=out, model="gymnasium", timesteps=2400, seed=1, progress=False,
+                             checkpoint_every=600, resume=True), stream=None)
+    assert more["timesteps"] >= 2400
+    assert more["episodes"] > first["episodes"]
