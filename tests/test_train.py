@@ -335,3 +335,31 @@ def test_resume_continues_from_the_last_checkpoint(tmp_path):
                              checkpoint_every=600, resume=True), stream=None)
     assert more["timesteps"] >= 2400
     assert more["episodes"] > first["episodes"]
+
+
+def test_the_best_evaluated_weights_are_kept_ties_go_to_the_later():
+    pytest.importorskip("stable_baselines3", reason="training needs the train extra (stable-baselines3)")
+    import torch
+
+    from s2r_sysid.randomize.train import _Progress
+
+    scores = iter([50.0, 200.0, 120.0, 200.0])
+
+    class Model:
+        def __init__(self):
+            self.q_net = torch.nn.Linear(2, 2)
+            self.num_timesteps = 0
+
+    m = Model()
+    prog = _Progress(total=100, stream=None, every_s=1.0, checkpoint_dir=Path("/nonexistent"),
+                     checkpoint_every=10**9, curve=[], start=0, scorer=lambda model: next(scores), eval_every=10)
+    marks = []
+    for step in (10, 20, 30, 40):
+        m.num_timesteps = step
+        with torch.no_grad():
+            m.q_net.weight.fill_(step)
+        prog.evaluate(m)
+        marks.append(prog.best[1])
+    assert marks == [10, 20, 20, 40]
+    assert float(prog.best[2]["weight"][0, 0]) == 40.0  # a copy, not the live weights
+    assert prog.evals == [(10, 50.0), (20, 200.0), (30, 120.0), (40, 200.0)]

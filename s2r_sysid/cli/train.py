@@ -28,6 +28,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--predictor", choices=("model", "none"), default="model",
                    help="predict the state over the model's dead time and motor lag (default) or not")
     p.add_argument("--checkpoint-every", type=int, default=25_000, metavar="STEPS")
+    p.add_argument("--eval-every", type=int, default=10_000, metavar="STEPS",
+                   help="score the greedy policy on fixed training-environment episodes this often and keep "
+                        "the best (0: keep the last)")
+    p.add_argument("--eval-episodes", type=int, default=10, help="episodes per evaluation (default 10)")
     p.add_argument("--resume", action="store_true", help="continue from the last checkpoint in --out")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--out", default=None, metavar="DIR", help="output folder (default runs/train-<timestamp>/)")
@@ -43,6 +47,7 @@ def _run(args) -> int:
         timesteps=args.timesteps, envs=args.envs, seed=args.seed, preset=args.preset,
         dr=Path(args.dr) if args.dr else None, actions=args.actions, control_period=args.control_period,
         history=args.history, predictor=args.predictor, checkpoint_every=args.checkpoint_every,
+        eval_every=args.eval_every, eval_episodes=args.eval_episodes,
         resume=args.resume, progress=not args.no_progress)
     run_train(config)
     return 0

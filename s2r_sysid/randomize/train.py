@@ -71,6 +71,11 @@ class TrainConfig:
     predictor: str = "model"
     episode_s: float = 10.0
     checkpoint_every: int = 25_000
+    #: Every this many steps the greedy policy is scored on ``eval_episodes`` fixed-seed
+    #: episodes of the training environment (randomised as in training); the best scoring
+    #: one is the policy written (0: the last one).
+    eval_every: int = 10_000
+    eval_episodes: int = 10
     resume: bool = False
     progress: bool = True
 
@@ -89,7 +94,9 @@ class TrainConfig:
             raise S2RError(f"--preset {self.preset!r}; expected one of {', '.join(PRESETS)}")
         for name, v, lo, hi in (("--timesteps", self.timesteps, 1, 100_000_000), ("--envs", self.envs, 1, 64),
                                 ("--seed", self.seed, 0, 2**32 - 1), ("--history", self.history, 0, 64),
-                                ("--checkpoint-every", self.checkpoint_every, 1, 100_000_000)):
+                                ("--checkpoint-every", self.checkpoint_every, 1, 100_000_000),
+                                ("--eval-every", self.eval_every, 0, 100_000_000),
+                                ("--eval-episodes", self.eval_episodes, 1, 10_000)):
             if isinstance(v, bool) or not isinstance(v, int) or not lo <= v <= hi:
                 raise S2RError(f"{name} {v!r} must be an integer in [{lo}, {hi}]")
         if self.control_period is not None and not (
@@ -203,7 +210,7 @@ class _Progress:
     curve rows, checkpoints and an early stop on Ctrl-C."""
 
     def __init__(self, *, total: int, stream, every_s: float, checkpoint_dir: Path, checkpoint_every: int,
-                 curve: list, start: int):
+                 curve: list, start: int, scorer=None, eval_every: int = 0):
         from stable_baselines3.common.callbacks import BaseCallback
 
         outer = self
@@ -220,6 +227,21 @@ class _Progress:
         self._last = 0.0
         self._done = False
         self._next_ckpt = (start // checkpoint_every + 1) * checkpoint_every
+        self.scorer, self.eval_every = scorer, eval_every
+        self._next_eval = (start // eval_every + 1) * eval_every if eval_every else None
+        self.evals: list[tuple[int, float]] = []
+        self.best: tuple[float, int, dict] | None = None  # (score, step, q-network state)
+
+    def evaluate(self, model) -> float:
+        """Score the greedy policy now; keep its weights if it is the best so far (ties: the later)."""
+        import copy
+
+        n = int(model.num_timesteps)
+        score = self.scorer(model)
+        self.evals.append((n, score))
+        if self.best is None or score >= self.best[0]:
+            self.best = (score, n, copy.deepcopy(model.q_net.state_dict()))
+        return score
 
     def on_step(self, cb) -> bool:
         n = cb.model.num_timesteps
@@ -228,6 +250,9 @@ class _Progress:
             if ep is not None:
                 self.curve.append((n, len(self.curve) + 1, int(ep["l"]), float(ep["r"])))
                 self.recent = (self.recent + [float(ep["l"])])[-50:]
+        if self._next_eval is not None and n >= self._next_eval:
+            self.evaluate(cb.model)
+            self._next_eval += self.eval_every
         if n >= self._next_ckpt:
             self.dir.mkdir(parents=True, exist_ok=True)
             cb.model.save(str(self.dir / f"step-{n:09d}.zip"))
@@ -245,6 +270,32 @@ class _Progress:
             self.stream.write(f"\rtrain [{bar:<30}] {n:>9d}/{self.total} steps, episode length (last 50) {mean}")
             self.stream.flush()
         return True
+
+
+def greedy_scorer(make_env, *, episodes: int, seed: int):
+    """A function scoring a DQN's greedy policy: the mean episode length (frames) over
+    ``episodes`` episodes of a fresh environment from ``make_env``, with fixed seeds (the
+    same episodes at every evaluation)."""
+    import torch
+
+    env = make_env()
+
+    def score(model) -> float:
+        q_net = model.q_net
+        lengths = []
+        with torch.no_grad():
+            for i in range(episodes):
+                obs, _ = env.reset(seed=seed + i)
+                n, done = 0, False
+                while not done:
+                    q = q_net(torch.as_tensor(obs, dtype=torch.float32).reshape(1, -1))
+                    obs, _, term, trunc, _ = env.step(int(q.argmax(dim=1)[0]))
+                    n += 1
+                    done = term or trunc
+                lengths.append(n)
+        return float(np.mean(lengths))
+
+    return score
 
 
 def write_curve(path: Path, rows) -> Path:
@@ -343,12 +394,25 @@ def train(config: TrainConfig, *, stream=sys.stderr) -> dict:
         start = 0
     check_model_matches(PolicySpec(est, tuple(venv.envs[0].unwrapped.levels), config.control_period),
                         model.observation_space.shape, model.action_space.n, where="train")
+    scorer = (greedy_scorer(lambda: make_env(config, model_info, sampler=sampler), episodes=config.eval_episodes,
+                            seed=config.seed * 1000 + 500_000) if config.eval_every else None)
     prog = _Progress(total=config.timesteps, stream=stream if config.progress else None, every_s=1.0,
-                     checkpoint_dir=ckpt_dir, checkpoint_every=config.checkpoint_every, curve=curve, start=start)
+                     checkpoint_dir=ckpt_dir, checkpoint_every=config.checkpoint_every, curve=curve, start=start,
+                     scorer=scorer, eval_every=config.eval_every)
     remaining = max(0, config.timesteps - start)
     model.learn(total_timesteps=remaining, callback=prog.callback, reset_num_timesteps=resume_from is None)
     if stream is not None and config.progress:
         stream.write("\n")
+    selected = None
+    if scorer is not None:
+        last = prog.evaluate(model) if not prog.evals or prog.evals[-1][0] != model.num_timesteps else prog.evals[-1][1]
+        best_score, best_step, best_state = prog.best
+        if best_score > last:  # the last weights score worse than an earlier evaluation: keep the best
+            model.q_net.load_state_dict(best_state)
+            model.q_net_target.load_state_dict(best_state)
+        selected = {"step": best_step if best_score > last else int(model.num_timesteps),
+                    "score_frames": max(best_score, last), "last_score_frames": last,
+                    "evaluations": [list(e) for e in prog.evals]}
     seconds = time.perf_counter() - t0
     import stable_baselines3
 
@@ -356,6 +420,7 @@ def train(config: TrainConfig, *, stream=sys.stderr) -> dict:
     training = {"preset": config.preset, "hyperparameters": dict(PRESETS[config.preset]),
                 "timesteps": int(model.num_timesteps), "envs": config.envs, "seed": config.seed,
                 "episode_s": config.episode_s, "seconds": seconds, "episodes": len(curve),
+                "selected": selected,
                 "versions": _versions(stable_baselines3.__version__, torch.__version__)}
     mdl = {k: v for k, v in model_info.items() if k != "fit"}
     spec = PolicySpec(est, levels, config.control_period, mdl,
