@@ -42,7 +42,7 @@ def study_mixed(tmp_path_factory) -> Path:
 
 
 def test_presets_are_documented_and_consistent():
-    assert set(PRESET_NAMES) == {"study", "bench", "ideal", "slow"}
+    assert set(PRESET_NAMES) == {"study", "bench", "ideal", "slow", "lagged"}
     cat = builtin_catalogue()
     for p in PRESETS.values():
         assert p.description
