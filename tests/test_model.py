@@ -171,9 +171,11 @@ def test_cli_reports_bad_model_in_one_line(tmp_path, capsys, monkeypatch):
 
 def test_shipped_model_is_package_data():
     """An installed (non-editable) wheel must carry the model: it lives in the package
-    (``s2r_sysid/data``, matched by pyproject's package-data) and ``models/cartpole.xml``
-    of a checkout is the same file."""
+    (``s2r_sysid/data``, matched by pyproject's package-data) and is found through
+    ``importlib.resources``; ``models/cartpole.xml`` of a checkout is the user-facing copy:
+    a real file (a symlink is lost in a wheel or an sdist), byte for byte the same."""
     import fnmatch
+    from importlib import resources
     from pathlib import Path
 
     tomllib = pytest.importorskip("tomllib", reason="tomllib needs Python 3.11")
@@ -182,9 +184,20 @@ def test_shipped_model_is_package_data():
     pkg = Path(s2r_sysid.__file__).resolve().parent
     path = mjm.default_model_path().resolve()
     assert path.is_file() and pkg in path.parents
+    assert path == Path(str(resources.files("s2r_sysid") / "data" / "cartpole.xml")).resolve()
     patterns = tomllib.loads((pkg.parent / "pyproject.toml").read_text())["tool"]["setuptools"]["package-data"]
     rel = path.relative_to(pkg).as_posix()
     assert any(fnmatch.fnmatch(rel, pat) for pat in patterns["s2r_sysid"]), rel
+    for schema in (pkg / "logio" / "schemas").glob("*.json"):  # read at run time too
+        assert any(fnmatch.fnmatch(schema.relative_to(pkg).as_posix(), pat) for pat in patterns["s2r_sysid"])
     checkout = pkg.parent / "models" / "cartpole.xml"
-    if checkout.exists():
-        assert checkout.resolve() == path
+    assert not checkout.is_symlink()
+    assert checkout.read_bytes() == path.read_bytes(), "models/cartpole.xml differs from s2r_sysid/data/cartpole.xml"
+
+
+def test_model_path_override(monkeypatch, tmp_path):
+    other = tmp_path / "mine.xml"
+    monkeypatch.setenv("S2R_MODEL", str(other))
+    assert mjm.default_model_path() == other
+    monkeypatch.delenv("S2R_MODEL")
+    assert mjm.default_model_path().name == "cartpole.xml"

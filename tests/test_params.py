@@ -140,3 +140,28 @@ def test_user_dynamics_effect_without_mjcf_is_refused_by_mujoco():
     with pytest.raises(S2RError, match="cart_drag.*MJCF writer"):
         rollout_batch(cat.params({"cart_drag": 1.0}), x0=[0, 0, 0, 0], controls=[0.0], control_period=0.02,
                       catalogue=cat)
+
+
+def test_import_params_does_not_import_gymnasium():
+    """``import s2r_sysid.params`` (and so ``import s2r_sysid``) stays light: Gymnasium is
+    loaded only when asked for, and the environment is still registered as soon as it is."""
+    import subprocess
+    import sys
+
+    code = ("import sys, s2r_sysid.params\n"
+            "assert not [m for m in sys.modules if m.split('.')[0] == 'gymnasium'], 'gymnasium imported'\n"
+            "import gymnasium as gym\n"
+            "assert 's2r_sysid/CartPoleMuJoCo-v0' in gym.envs.registry, 'not registered'\n")
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr
+
+
+def test_python_dash_m_runs_the_cli():
+    import subprocess
+    import sys
+
+    proc = subprocess.run([sys.executable, "-m", "s2r_sysid", "log", "info", "/nonexistent/x.mcap"],
+                          capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 2 and proc.stderr.strip() == "s2r-sysid: error: /nonexistent/x.mcap: log file not found"
+    proc = subprocess.run([sys.executable, "-m", "s2r_sysid", "--help"], capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0 and proc.stdout.startswith("usage: s2r-sysid")

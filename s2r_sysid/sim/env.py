@@ -2,7 +2,8 @@
 reference study's knobs (control period, latency, sensor noise, track length, discrete or
 continuous actions) and any identified parameters and effects.
 
-``register_envs()`` registers it; ``import s2r_sysid`` calls it. This module imports only
+``register_envs()`` (from ``s2r_sysid.sim.registration``) registers it; ``import
+s2r_sysid`` has it run when Gymnasium is imported. This module imports only
 gymnasium and numpy at import time (MuJoCo is loaded when an environment is made).
 """
 
@@ -17,12 +18,7 @@ import numpy as np
 from gymnasium import spaces
 
 from s2r_sysid.errors import S2RError
-
-#: Gymnasium id of the MuJoCo cart-pole.
-ENV_ID = "s2r_sysid/CartPoleMuJoCo-v0"
-ENTRY_POINT = "s2r_sysid.sim.env:CartPoleMuJoCoEnv"
-#: Episode length of CartPole-v1, steps.
-MAX_EPISODE_STEPS = 500
+from s2r_sysid.sim.registration import ENTRY_POINT, ENV_ID, MAX_EPISODE_STEPS, register_envs  # noqa: F401
 
 #: Pole angle beyond which an episode terminates, rad (12 degrees, as CartPole-v1).
 THETA_THRESHOLD = 12 * 2 * math.pi / 360
@@ -37,13 +33,6 @@ THETA_DOT_RANGE = 50.0
 _FRAME_BLOCK = 1024
 
 OBS_CHANNELS = ("x", "x_dot", "theta", "theta_dot")
-
-
-def register_envs() -> None:
-    """Register ``s2r_sysid/CartPoleMuJoCo-v0`` with Gymnasium (idempotent)."""
-    if ENV_ID not in gym.envs.registry:
-        gym.register(id=ENV_ID, entry_point=ENTRY_POINT, max_episode_steps=MAX_EPISODE_STEPS,
-                     reward_threshold=475.0)
 
 
 def _noise_stds(sensor_noise) -> tuple[float, float, float, float]:

@@ -12,9 +12,13 @@ around the simulation (``s2r_sysid.sim.rollout``).
 
 from __future__ import annotations
 
+import atexit
+import contextlib
+import functools
 import json
 import math
 import os
+from importlib import resources
 from pathlib import Path
 
 import mujoco
@@ -110,13 +114,26 @@ def timing_from_actuator(delay: float, filter_tau: float, timestep: float) -> tu
 
 
 def default_model_path() -> Path:
-    """The shipped model, read from package data (``s2r_sysid/data/cartpole.xml``, so an
-    installed wheel has it; ``models/cartpole.xml`` in a checkout links to it); override
-    with ``S2R_MODEL``."""
+    """The shipped model: the package data ``s2r_sysid/data/cartpole.xml`` (found with
+    ``importlib.resources``, so an installed wheel has it; ``models/cartpole.xml`` of a
+    checkout is the user-facing copy, held identical by a test); override with
+    ``S2R_MODEL``."""
     env = os.environ.get("S2R_MODEL")
     if env:
         return Path(env)
-    return Path(__file__).resolve().parents[1] / "data" / "cartpole.xml"
+    return _packaged_model()
+
+
+@functools.cache
+def _packaged_model() -> Path:
+    """A file-system path of the packaged MJCF (extracted once, for the life of the
+    process, if the package is imported from a zip)."""
+    res = resources.files("s2r_sysid") / "data" / "cartpole.xml"
+    if isinstance(res, Path):
+        return res
+    stack = contextlib.ExitStack()
+    atexit.register(stack.close)
+    return Path(stack.enter_context(resources.as_file(res)))
 
 
 def load_spec(path: str | os.PathLike | None = None) -> mujoco.MjSpec:
