@@ -2,7 +2,7 @@
 VENV ?= .venv
 STAMP := $(VENV)/.installed
 
-.PHONY: example test setup clean
+.PHONY: example test check-wheel setup clean
 
 $(STAMP): pyproject.toml constraints.txt scripts/setup.sh
 	VENV=$(VENV) bash scripts/setup.sh
@@ -17,6 +17,11 @@ example: $(STAMP)
 # The test suite.
 test: $(STAMP)
 	$(VENV)/bin/python -m pytest
+
+# The installed package: build the wheel, install it into a fresh venv, run fit, compare and
+# bench sim --quick from a folder outside the checkout (CI runs it after the tests).
+check-wheel: $(STAMP)
+	VENV=$(VENV) bash scripts/check_wheel.sh
 
 clean:
 	rm -rf $(VENV) runs .pytest_cache

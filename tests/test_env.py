@@ -245,4 +245,38 @@ def test_docstring_follows_gymnasium_layout():
     assert positions == sorted(positions)
     for unit in ("| m ", "| m/s ", "| rad ", "| rad/s "):
         assert unit in doc
-    assert math.isclose(THETA_THRESHOLD, math.radians(12))
+    # the Arguments table names exactly the constructor's options, with their defaults
+    import inspect
+    import re
+
+    table = doc[doc.index("## Arguments"):doc.index("## Version History")]
+    rows = {m.group(1): m.group(2).strip() for m in re.finditer(r"^\s*\| `(\w+)`\s*\|[^|]*\|([^|]*)\|", table, re.M)}
+    params = inspect.signature(CartPoleMuJoCoEnv.__init__).parameters
+    options = {n: p.default for n, p in params.items() if n not in ("self", "render_mode")}
+    assert set(rows) == set(options)
+    for name, default in options.items():
+        stated = rows[name]
+        if isinstance(default, str):
+            assert stated.startswith(f'"{default}"'), (name, stated)
+        elif default is None or isinstance(default, (int, float)) and not isinstance(default, bool):
+            if name == "theta_threshold":
+                assert stated == f"{math.degrees(default):g} deg", stated
+            else:
+                assert stated.split()[0] == repr(default), (name, stated)
+        elif default == ():
+            assert stated == "()", stated
+    # the numbers in the text are the code's
+    env = CartPoleMuJoCoEnv()
+    assert "(-12 deg, 12 deg)" in doc and math.isclose(math.degrees(THETA_THRESHOLD), 12.0)
+    assert f"{MAX_EPISODE_STEPS} steps" in doc and gym.envs.registry[ENV_ID].max_episode_steps == MAX_EPISODE_STEPS
+    from s2r_sysid.sim.env import TRACK_TOLERANCE
+
+    assert f"track_half_length - {TRACK_TOLERANCE * 1000:g} mm" in doc
+    high = env.observation_space.high
+    assert high[0] == np.float32(2 * env.track_half_length) and "2 * track_half_length" in doc
+    assert all(f"| {text} " in doc for text in ("10", "pi", "50"))
+    np.testing.assert_allclose(high[1:], [10, math.pi, 50], rtol=1e-6)
+    assert env.observation_space.dtype == np.float32 and "A ``float32`` array of shape ``(4,)``" in doc
+    assert env.action_space == gym.spaces.Discrete(2) and "``Discrete(2)``" in doc
+    assert CartPoleMuJoCoEnv(action_type="continuous").action_space == gym.spaces.Box(-1, 1, (1,), np.float32)
+    assert "``Box(-1, 1, (1,), float32)``" in doc
