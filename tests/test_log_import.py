@@ -157,11 +157,34 @@ def test_cli_import_writes_config(tmp_path, swing, capsys):
     assert "--map" in capsys.readouterr().err
 
 
-@needs_ini
+INI_HEADER = "time,angle,angleD,angle_cos,angle_sin,position,positionD,Q,target_position"
+
+
+def write_ini_csv(path: Path, log) -> Path:
+    """A bundled INI recording written back in the layout of the original CSVs (a comment
+    line, then INI_HEADER; angle = -theta, as the recordings count it)."""
+    ep = log.episodes[0]
+    t = (ep.t0_ns + np.round(ep.t_meas * 1e9)) / 1e9
+    angle, angle_d = -ep.theta, -ep.fields["theta_dot"]
+    cols = (t, angle, angle_d, np.cos(angle), np.sin(angle), ep.x, ep.fields["x_dot"], ep.u,
+            ep.fields["target_position"])
+    lines = ["# Saving: 0.02 s", INI_HEADER]
+    lines += [",".join(repr(float(c[k])) for c in cols) for k in range(t.size)]
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text("\n".join(lines) + "\n")
+    return path
+
+
 def test_ini_preset_on_real_recordings(tmp_path):
-    csvs = tuple(sorted((INI / "Test").glob("*.csv")))[:3]
+    """``--preset ini`` on real INI recordings (the bundled logs/ini/ data, written back as
+    INI CSVs): the physics checks pass with theta = -angle, and the import reproduces the
+    bundled log, samples and metadata alike."""
+    sources = sorted((BUNDLED / "test").glob("*.mcap"))[:3] + sorted((BUNDLED / "validate").glob("*.mcap"))[-1:]
+    bundled = [read_log(p) for p in sources]
+    csvs = tuple(write_ini_csv(tmp_path / "csv" / f"{p.stem}.csv", log) for p, log in zip(sources, bundled))
     results = run_import(ImportConfig(csvs=csvs, out=tmp_path / "ini", preset="ini"))
-    for res in results:
+    assert len(results) == len(sources)
+    for res, ref in zip(results, bundled):
         assert res.checks[0].verdict == OK and res.checks[2].verdict == OK
         assert res.checks[1].verdict != CONTRADICTS
         log = read_log(res.out)
@@ -169,13 +192,32 @@ def test_ini_preset_on_real_recordings(tmp_path):
         assert rig["track_half_length_m"] == "0.22" and rig["control_period_s"] == "0.02"
         assert rig["ini_hand_tuned_mass_pole_kg"] == "0.087"
         assert not {"mass_cart_kg", "mass_pole_kg", "pole_length_m", "force_max_n"} & set(rig)
-        ep = log.episodes[0]
+        assert rig == ref.rig
+        ep, ref_ep = log.episodes[0], ref.episodes[0]
         raw = np.genfromtxt(res.source, delimiter=",", skip_header=2)  # comment, header
         np.testing.assert_allclose(ep.theta, -raw[:, 1])  # theta = -angle
         np.testing.assert_allclose(ep.x, raw[:, 5])  # x = position
         np.testing.assert_allclose(ep.u, raw[:, 7])  # u = Q
         np.testing.assert_allclose(ep.fields["theta_dot"], -raw[:, 2])
-        assert ep.t_meas.size == raw.shape[0]
+        assert ep.t_meas.size == raw.shape[0] == ref_ep.t_meas.size
+        assert ep.t0_ns == ref_ep.t0_ns
+        np.testing.assert_allclose(ep.t_meas, ref_ep.t_meas, rtol=0, atol=2e-9)
+        for name in ("x", "theta", "u"):
+            np.testing.assert_array_equal(getattr(ep, name), getattr(ref_ep, name))
+        for name in ("x_dot", "theta_dot", "target_position"):
+            np.testing.assert_array_equal(ep.fields[name], ref_ep.fields[name])
+
+
+@needs_ini
+def test_written_back_csv_matches_the_original(tmp_path):
+    """Where the original CSVs are at hand (the project's shared data), ``write_ini_csv``
+    gives them back: the test above runs on the real recordings."""
+    src = BUNDLED / "test" / "Experiment-2500.mcap"
+    mine = np.genfromtxt(write_ini_csv(tmp_path / "a.csv", read_log(src)), delimiter=",", skip_header=2)
+    orig_path = INI / "Test" / "Experiment-2500.csv"
+    assert orig_path.read_text().splitlines()[1] == INI_HEADER
+    orig = np.genfromtxt(orig_path, delimiter=",", skip_header=2)
+    np.testing.assert_allclose(mine, orig, rtol=0, atol=1e-9)
 
 
 def test_bundled_ini_logs():
