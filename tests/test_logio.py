@@ -274,7 +274,10 @@ def test_garbage_in_a_damaged_uncompressed_chunk_is_dropped_not_raised(tmp_path)
 
 
 _CHILD = textwrap.dedent("""
-    import math, sys, time
+    import signal, sys, time
+    # A job started in the background by a shell without job control inherits SIGINT
+    # ignored, and Python then never raises KeyboardInterrupt: restore Ctrl-C's meaning.
+    signal.signal(signal.SIGINT, signal.default_int_handler)
     from s2r_sysid.logio.writer import LogWriter
     T0 = 1_700_000_000 * 10**9
     with LogWriter(sys.argv[1], rig={"track_half_length_m": 0.3}, flush_every_s=0.2) as w:
@@ -288,9 +291,24 @@ _CHILD = textwrap.dedent("""
             if k == 2000:
                 w.flush()
                 print(k, flush=True)
+            if k == 2025:  # 0.5 s of log time on: chunks closed since, one in progress
+                print("ready", flush=True)
             if k > 2000:
                 time.sleep(0.0005)
 """)
+
+
+def _read_lines(stream, n: int, timeout: float) -> list[str]:
+    """The first ``n`` lines of ``stream``; a hang guard only: fails after ``timeout`` s."""
+    import queue
+    import threading
+
+    q: queue.Queue = queue.Queue()
+    threading.Thread(target=lambda: [q.put(stream.readline()) for _ in range(n)], daemon=True).start()
+    try:
+        return [q.get(timeout=timeout) for _ in range(n)]
+    except queue.Empty:
+        pytest.fail(f"the writer process gave no sign of life within {timeout} s")
 
 
 @pytest.mark.parametrize("sig", [signal.SIGKILL, signal.SIGINT])
@@ -300,26 +318,25 @@ def test_killed_writer_loses_at_most_the_last_chunk(tmp_path, sig):
     proc = subprocess.Popen([sys.executable, "-c", _CHILD, str(path)], stdout=subprocess.PIPE,
                             stderr=subprocess.DEVNULL, env=env, text=True)
     try:
-        line = proc.stdout.readline()
-        assert line.strip() == "2000"
-        import time
-
-        time.sleep(0.3)
+        lines = _read_lines(proc.stdout, 2, timeout=300)
+        assert [ln.strip() for ln in lines] == ["2000", "ready"]
         proc.send_signal(sig)
-        proc.wait(timeout=20)
+        proc.wait(timeout=300)  # a hang guard: it ends at once
     finally:
         if proc.poll() is None:
             proc.kill()
+            proc.wait()
     log = read_log(path)
     n = log.messages.get(C.TOPIC_MEASUREMENT, 0)
-    assert n >= 2000
+    # chunks close every 0.2 s of log time (10 frames): at most those of the last one are lost
+    assert n >= 2025 if sig == signal.SIGINT else n >= 2025 - 11
     ep = log.episodes[0]
     np.testing.assert_allclose(np.diff(ep.t_meas), 0.02)
     np.testing.assert_allclose(ep.x, 0.001 * np.arange(n))
     if sig == signal.SIGKILL:
         assert log.recovered and not log.complete
     else:  # Ctrl-C: the context manager finishes the file
-        assert log.complete and not log.recovered
+        assert proc.returncode != 0 and log.complete and not log.recovered
 
 
 # --- validation -------------------------------------------------------------------
