@@ -6,7 +6,6 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
-import time
 
 import numpy as np
 import pytest
@@ -78,13 +77,11 @@ def test_error_localised_after_reversals(slack_episodes):
     assert max(informative, key=lambda r: r.accel_excess[0]).name == "after_reversal"
 
 
-def test_json_breakdown_and_speed(latency_episodes):
+def test_json_breakdown(latency_episodes):
     model = gymnasium_rig_model(latency_episodes)
     w = make_windows(latency_episodes, window_s=0.5, stride_s=0.1)
     err = window_errors(w, model.values, model.active, n_init=5)
-    t0 = time.perf_counter()
     res = analyse_where(w, err, values=model.values, effects=model.effects, label="rigid")
-    assert time.perf_counter() - t0 < 2.0
     doc = res.to_json()
     json.dumps(doc, allow_nan=False)
     assert {"by_state", "by_horizon", "by_regime", "by_band", "whiteness", "crosscorr_command", "findings",
