@@ -4,8 +4,6 @@ with the same windows and the same 0.3 s open-loop horizon."""
 
 from __future__ import annotations
 
-from pathlib import Path
-
 import pytest
 
 from s2r_sysid.diagnose.models import gymnasium_model, identified_model
@@ -13,9 +11,7 @@ from s2r_sysid.effects import default_catalogue
 from s2r_sysid.identify.fit import fit_episodes, read_episodes
 from s2r_sysid.identify.score import window_errors
 from s2r_sysid.identify.windows import make_windows
-
-ROOT = Path(__file__).resolve().parents[1]
-INI = ROOT / "logs" / "ini"
+from tests.conftest import BUNDLED_INI as INI
 
 
 @pytest.mark.slow

@@ -15,9 +15,9 @@ from s2r_sysid.logio import contract as C
 from s2r_sysid.logio.importers import CONTRADICTS, OK, ImportConfig, check_signs, run_import
 from s2r_sysid.logio.reader import read_log
 from s2r_sysid.rig.run import RigConfig, run_rig
+from tests.conftest import BUNDLED_INI as BUNDLED
 
 INI = Path(__file__).resolve().parents[2] / "shared" / "data" / "ini-cartpole"
-BUNDLED = Path(__file__).resolve().parents[1] / "logs" / "ini"
 needs_ini = pytest.mark.skipif(not INI.is_dir(), reason="../shared/data/ini-cartpole not present")
 
 

@@ -24,10 +24,10 @@ from s2r_sysid.logio import contract as C
 from s2r_sysid.logio.info import file_info, format_info, info_json
 from s2r_sysid.logio.reader import read_log
 from s2r_sysid.logio.writer import MAX_CHUNK_SIZE, LogWriter, available_compression
+from tests.conftest import REPO
 
 T0 = 1_700_000_000 * 10**9
 MS = 1_000_000
-REPO = Path(__file__).resolve().parents[1]
 
 
 def write_sample(path: Path, *, episodes: int = 3, frames: int = 500, period_ms: int = 20,

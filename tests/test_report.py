@@ -22,7 +22,7 @@ from s2r_sysid.diagnose.where import analyse_where
 from s2r_sysid.errors import S2RError
 from s2r_sysid.identify.score import window_errors
 from s2r_sysid.identify.windows import make_windows
-from tests.test_compare import TRUTH, simulate_episode
+from tests.conftest import TRUTH, simulate_episode
 
 PNG = b"\x89PNG\r\n\x1a\n"
 

@@ -15,7 +15,7 @@ from s2r_sysid.diagnose.where import analyse_where
 from s2r_sysid.errors import S2RError
 from s2r_sysid.identify.score import window_errors
 from s2r_sysid.identify.windows import make_windows
-from tests.test_compare import RIG, TRUTH, fit_result, simulate_episode
+from tests.conftest import RIG, TRUTH, fit_result, simulate_episode
 
 NOISE = (2e-4, 1e-3)
 

@@ -1,0 +1,93 @@
+"""Shared test helpers and session fixtures (import helpers with ``from tests.conftest
+import ...``; fixtures are found by pytest).
+
+* ``TRUTH``, ``RIG``, ``simulate_episode``, ``fit_result``: synthetic episodes of the
+  analytic model under random commands, and a ``FitResult`` holding given values;
+* ``REPO``, ``BUNDLED_INI``: the checkout and its bundled INI recordings;
+* ``small_log`` (session): a short valid virtual-rig log (MCAP) with a few episodes.
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from s2r_sysid.effects import default_catalogue
+from s2r_sysid.identify.result import FitResult, FitStatus, ParamEstimate, Rmse
+from s2r_sysid.logio.episode import Episode
+from s2r_sysid.sim import analytic
+from s2r_sysid.sim.ops import NUMPY
+
+REPO = Path(__file__).resolve().parents[1]
+BUNDLED_INI = REPO / "logs" / "ini"
+
+TRUTH = {"mass_cart": 0.6, "mass_pole": 0.1, "pole_length": 0.5, "force_max": 5.0}
+RIG = {"mass_cart_kg": "0.6", "mass_pole_kg": "0.1", "pole_length_m": "0.5", "force_max_n": "5.0",
+       "track_half_length_m": "0.5"}
+
+
+def simulate_episode(values=TRUTH, effects=(), *, duration=20.0, period=0.02, h=0.005, seed=0,
+                     theta0=math.pi, noise=(0.0, 0.0), rig=RIG, source="synthetic", index=0,
+                     amp=(0.3, 0.8), hold=(0.1, 0.4), slack_s=0.0, gravity=analytic.GRAVITY) -> Episode:
+    """An episode of the analytic model under random zero-order-hold commands (one per
+    frame, a random level plus a weak pull to the centre), RK4 at ``h`` s substeps.
+    ``latency`` is honoured in substeps; ``slack_s`` s after each command reversal the
+    motor pushes nothing (a backlash-like effect no catalogue model has)."""
+    cat = default_catalogue()
+    p = cat.params(values).with_effects(effects)
+    active = cat.active(effects)
+    rng = np.random.default_rng(seed)
+    n = int(round(duration / period)) + 1
+    sub = int(round(period / h))
+    lat = int(round(p["latency"] / h)) if "latency" in effects else 0
+    t = np.arange(n) * period
+    level, switch = 0.0, 0.0
+    last_sign, t_rev = 0.0, -1e9
+    state = (0.0, 0.0, float(theta0), 0.0)
+    u, xs, ths = np.zeros(n), np.zeros(n), np.zeros(n)
+    hist: list[float] = []
+    for k in range(n):
+        xs[k], ths[k] = state[0], state[2]
+        if t[k] >= switch:
+            level = rng.choice([-1.0, 1.0]) * rng.uniform(*amp)
+            switch = t[k] + rng.uniform(*hold)
+        u[k] = float(np.clip(level - 1.5 * state[0] - 0.5 * state[1], -1.0, 1.0))
+        if abs(u[k]) > 0.02:
+            if last_sign and np.sign(u[k]) != last_sign:
+                t_rev = t[k]
+            last_sign = np.sign(u[k])
+        um = float(analytic.command_map(NUMPY, np.array(u[k]), p, active))
+        if slack_s and t[k] - t_rev < slack_s:
+            um = 0.0
+        for _ in range(sub):
+            hist.append(um)
+            i = len(hist) - 1 - lat
+            state = analytic.rk4_step(NUMPY, state, p["force_max"] * (hist[i] if i >= 0 else 0.0), h, p, active,
+                                      gravity)
+    xm = xs + noise[0] * rng.standard_normal(n)
+    tm = ths + noise[1] * rng.standard_normal(n)
+    tm = (tm + math.pi) % (2 * math.pi) - math.pi
+    return Episode(source=source, index=index, t0_ns=0, t_cmd=t.copy(), u=u, t_meas=t.copy(), x=xm, theta=tm,
+                   rig=dict(rig))
+
+
+def fit_result(values, effects) -> FitResult:
+    """A minimal ``FitResult`` holding ``values`` (the other parameters nominal)."""
+    cat = default_catalogue()
+    pset = cat.params(values).with_effects(effects)
+    params = tuple(ParamEstimate(d.name, d.unit, pset[d.name], None, True, False, False, d.lower, d.upper, "fit")
+                   for d in cat.parameters)
+    return FitResult(FitStatus.CONVERGED, params, tuple(effects), Rmse(0.0, 0.0), None, ("test",), "test", 0.0, 0)
+
+
+@pytest.fixture(scope="session")
+def small_log(tmp_path_factory) -> Path:
+    """A few seconds of the ideal virtual rig (balance episodes, several chunks): a small
+    valid log to read, cut or mutate. Do not modify it: copy it first."""
+    from s2r_sysid.rig.run import RigConfig, run_rig
+
+    path = tmp_path_factory.mktemp("small_log") / "small.mcap"
+    return run_rig(RigConfig(out=path, preset="ideal", experiment="balance", duration=6.0, seed=3))
