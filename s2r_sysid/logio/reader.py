@@ -107,6 +107,10 @@ class Log:
 # --- record scanning ----------------------------------------------------------------
 
 
+#: log_time and publish_time are u64 in MCAP; the reader's times are int64 ns.
+_TIME_LIMIT = 2**63
+
+
 class _Bad(Exception):
     """A record at this offset is not intact."""
 
@@ -345,7 +349,9 @@ def _decode_all(path, topic, items: list) -> list:
 
 def _intact(path, topic, item) -> bool:
     """Is this message valid for its contract topic?"""
-    t, _, payload = item
+    t, pub, payload = item
+    if t >= _TIME_LIMIT or pub >= _TIME_LIMIT:
+        return False
     try:
         doc = _decode(path, topic, 0, t, payload)
         if topic == C.TOPIC_COMMAND:
@@ -384,8 +390,14 @@ def _rig(path: str, metadata: list, warnings: list) -> dict[str, str]:
 
 def _sorted(path: str, topic: str, items: list, warnings: list, out_of_order: dict) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """``(order, log_times, publish_times)``: items sorted by log_time (stable)."""
-    t = np.fromiter((it[0] for it in items), dtype=np.int64, count=len(items))
-    p = np.fromiter((it[1] for it in items), dtype=np.int64, count=len(items))
+    t = np.fromiter((it[0] for it in items), dtype=np.uint64, count=len(items))
+    p = np.fromiter((it[1] for it in items), dtype=np.uint64, count=len(items))
+    for what, v in (("log_time", t), ("publish_time", p)):
+        big = v >= np.uint64(_TIME_LIMIT)
+        if big.any():
+            i = int(np.argmax(big))
+            raise S2RError(f"{path}: {topic} message {i}: {what} {int(v[i])} ns is out of range (beyond 2^63 - 1)")
+    t, p = t.astype(np.int64), p.astype(np.int64)
     back = int(np.count_nonzero(np.diff(t) < 0)) if t.size > 1 else 0
     if back:
         out_of_order[topic] = back
