@@ -103,10 +103,16 @@ def test_single_effect_recovery(tmp_path_factory, effect, overrides, check):
     assert_ratios(out.values, truth)
 
 
-def test_combination_recovery_mujoco_data_analytic_fit(bench):
+@pytest.fixture(scope="module")
+def bench_fit(bench):
+    """The bench log fitted with every effect on (shared: one fit, several checks)."""
+    return fit_episodes(bench[1].episodes, effects="all", progress=None)
+
+
+def test_combination_recovery_mujoco_data_analytic_fit(bench, bench_fit):
     """The bench preset: viscous + dry friction, pivot damping, motor lag, latency."""
     _, log, truth = bench
-    out = fit_episodes(log.episodes, effects="all", progress=None)
+    out = bench_fit
     v = out.values
     assert_ratios(v, truth)
     for name in ("cart_viscous", "cart_coulomb", "pivot_damping"):
@@ -224,10 +230,9 @@ def test_cli_fit_bad_fix_is_one_line(clean, capsys):
     assert rc == 2 and err.count("\n") == 1 and "latency" in err and "[0, 1]" in err
 
 
-def test_fitted_model_reproduces_windows(bench):
+def test_fitted_model_reproduces_windows(bench_fit):
     """Open-loop predictions of the identified model stay within a few mm / mrad."""
-    _, log, _ = bench
-    out = fit_episodes(log.episodes, effects="all", progress=None, max_windows=80)
+    out = bench_fit
     w = out.problem.windows
     pred = predict(w, out.values, CAT.active(out.result.effects), out.states)
     err = np.where(w.mask[..., None], pred - w.y, np.nan)
