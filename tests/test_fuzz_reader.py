@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 
 from s2r_sysid.errors import S2RError
+from s2r_sysid.jsonio import write_json
 from s2r_sysid.logio.info import file_info, format_info, info_json
 from s2r_sysid.logio.reader import read_log
 from s2r_sysid.logio.writer import LogWriter
@@ -100,7 +101,7 @@ def _read_and_summarise(path) -> str:
         log = read_log(path)
         info = file_info(path, log=log)
         format_info(info)
-        json.dumps(info_json([info]))
+        json.loads(write_json(path.with_suffix(".json"), info_json([info])).read_text())  # as log info --json
         assert file_info(path).messages == info.messages  # the ``log info`` path reads it alike
         return "ok"
     except S2RError as exc:
