@@ -1,10 +1,11 @@
 #!/usr/bin/env bash
 # The installed package, as a user gets it: build the wheel, install it (not editable) into a
-# fresh virtual environment (with -c constraints.txt; pip's cache makes this quick after
-# `make setup`) and run `fit`, `compare` and `bench sim --quick` from a folder outside the
-# checkout, on a few of the bundled INI recordings (logs/ini/) copied there. Every MuJoCo
-# command needs the model the wheel ships. Called by `make check-wheel` and by CI after
-# `make test`. KEEP=1 keeps the work folder.
+# fresh virtual environment (-c constraints.txt; --no-compile: modules compile when first
+# imported; pip's cache makes the dependencies quick to install after `make setup`) and run
+# `fit`, `compare` and `bench sim --quick` from a folder outside the checkout, on a few of
+# the bundled INI recordings (logs/ini/) copied there. Every MuJoCo command needs the model
+# the wheel ships. Called by `make check-wheel` and by CI after `make test`. KEEP=1 keeps
+# the work folder.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 REPO=$PWD
@@ -47,7 +48,7 @@ ok "$(basename "$WHEEL") carries the MJCF model and the log schemas"
 
 echo "== install it into a fresh venv"
 quiet "$PYTHON" -m venv "$WORK/venv"
-quiet "$WORK/venv/bin/python" -m pip install -q --disable-pip-version-check -c "$REPO/constraints.txt" "$WHEEL"
+quiet "$WORK/venv/bin/python" -m pip install -q --no-compile --disable-pip-version-check -c "$REPO/constraints.txt" "$WHEEL"
 S2R="$WORK/venv/bin/s2r-sysid"
 mkdir -p "$WORK/run/logs"
 cp "$REPO"/logs/ini/test/Experiment-250[0-5].mcap "$REPO"/logs/ini/validate/Experiment-255[0-2].mcap "$WORK/run/logs/"
