@@ -14,9 +14,9 @@ setup: $(STAMP)
 example: $(STAMP)
 	bash scripts/example.sh
 
-# The test suite.
+# The test suite, one pytest worker per core (pytest-xdist; tests are spread as they finish).
 test: $(STAMP)
-	$(VENV)/bin/python -m pytest
+	$(VENV)/bin/python -m pytest -n auto --dist worksteal
 
 # The installed package: build the wheel, install it into a fresh venv, run fit, compare and
 # bench sim --quick from a folder outside the checkout (CI runs it after the tests).
