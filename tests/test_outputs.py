@@ -249,7 +249,7 @@ def test_the_library_never_imports_the_cli():
     root = Path(__file__).resolve().parents[1] / "s2r_sysid"
     bad = []
     for path in root.rglob("*.py"):
-        if (root / "cli") in path.parents:
+        if (root / "cli") in path.parents or path == root / "__main__.py":  # the entry points
             continue
         for node in ast.walk(ast.parse(path.read_text())):
             names = ([a.name for a in node.names] if isinstance(node, ast.Import) else

@@ -12,10 +12,13 @@ from s2r_sysid.errors import S2RError
 from s2r_sysid.identify.result import FitResult, FitStatus, MujocoCheck, ParamEstimate, Rmse, read_fit
 
 PARAM = ParamEstimate("latency", "s", 0.04, 0.001, True, False, False, 0.0, 0.3, "fit")
+#: A fit result holds every rigid-body parameter (read_fit refuses one without).
+RIGID = tuple(ParamEstimate(n, "", v, 0.01, True, False, False, 0.0, 100.0, "fit")
+              for n, v in (("mass_cart", 0.5), ("mass_pole", 0.1), ("pole_length", 0.5), ("force_max", 5.0)))
 
 
 def _result(**kw) -> FitResult:
-    return FitResult(FitStatus.CONVERGED, (PARAM,), ("latency",), Rmse(1e-3, 2e-3), None, ("a.mcap",), "casadi", 1.0, 3,
+    return FitResult(FitStatus.CONVERGED, RIGID + (PARAM,), ("latency",), Rmse(1e-3, 2e-3), None, ("a.mcap",), "casadi", 1.0, 3,
                      **kw)
 
 
@@ -52,7 +55,7 @@ def test_candidate_scores_are_named():
 
 def test_rmse_of_zero_reads_back_as_zero(tmp_path):
     """A perfect fit (RMSE 0.0, e.g. noiseless synthetic data) stays 0.0, not NaN."""
-    path = FitResult(FitStatus.CONVERGED, (PARAM,), ("latency",), Rmse(0.0, 0.0), Rmse(0.0, 1e-3), ("a.mcap",),
+    path = FitResult(FitStatus.CONVERGED, RIGID + (PARAM,), ("latency",), Rmse(0.0, 0.0), Rmse(0.0, 1e-3), ("a.mcap",),
                      "casadi", 1.0, 3).write(tmp_path / "identified.json")
     back = read_fit(path)
     assert back.train_rmse == Rmse(0.0, 0.0)

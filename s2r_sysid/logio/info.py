@@ -269,6 +269,8 @@ def run_info(config: InfoConfig) -> list[FileInfo]:
         try:
             info = file_info(existing_files([p], what="log")[0])
         except S2RError as exc:
+            if len(config.files) == 1:
+                raise
             print(f"s2r-sysid: error: {exc}", file=sys.stderr)
             failed.append(str(p))
             docs.append({"path": str(p), "error": str(exc)})
