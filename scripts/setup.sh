@@ -10,5 +10,6 @@ if [ ! -x "$VENV/bin/python" ]; then
   "$PYTHON" -m venv "$VENV"
 fi
 "$VENV/bin/python" -m pip install -q --upgrade pip
-"$VENV/bin/python" -m pip install -q -c constraints.txt -e ".[test]"
+# the train extra (stable-baselines3, CPU torch pinned by constraints.txt): make test trains a tiny policy
+"$VENV/bin/python" -m pip install -q -c constraints.txt -e ".[test,train]"
 "$VENV/bin/python" -c "import s2r_sysid, mujoco, casadi, mcap, gymnasium; print('s2r-sysid set up in', '$VENV')"
