@@ -113,6 +113,18 @@ def check_not_input(path: str | os.PathLike, inputs: Iterable[str | os.PathLike]
             raise S2RError(f"{_label(option, path)}: is an input{what}; an output must not overwrite an input")
 
 
+def _check_place(path, *, option: str | None, inputs, what: str) -> Path:
+    """The checks every output shares: a name, not a system folder, not an input."""
+    if not os.fspath(path):
+        raise S2RError(f"{option or 'output'}: empty {what} name")
+    p = Path(path)
+    system = _under_system_dir(p)
+    if system:
+        raise S2RError(f"{_label(option, path)}: {system} is not a place for output files")
+    check_not_input(p, inputs, option=option)
+    return p
+
+
 def check_output_file(path: str | os.PathLike, *, option: str | None = None,
                       inputs: Iterable[str | os.PathLike] = (), force: bool = False,
                       force_flag: str | None = None, keep_existing: bool = False,
@@ -124,14 +136,9 @@ def check_output_file(path: str | os.PathLike, *, option: str | None = None,
     recording (unless ``force``), any existing file when ``keep_existing`` (unless
     ``force``). ``force_flag``: the option that sets ``force`` (named in the message; a
     command without one says to remove the file). Returns ``Path(path)``."""
-    p = Path(path)
+    inputs = tuple(inputs)
+    p = _check_place(path, option=option, inputs=inputs, what="file")
     label = _label(option, path)
-    if not os.fspath(path):
-        raise S2RError(f"{option or 'output'}: empty file name")
-    system = _under_system_dir(p)
-    if system:
-        raise S2RError(f"{label}: {system} is not a place for output files")
-    check_not_input(p, inputs, option=option)
     if p.is_dir():
         raise S2RError(f"{label}: is a folder; give a file name")
     if p.exists() and not p.is_file():
@@ -151,14 +158,9 @@ def check_output_dir(path: str | os.PathLike, *, option: str | None = None,
                      keep_existing: bool = False) -> Path:
     """Check, before any work, that ``path`` can be (or be created as) an output folder
     into which the ``files`` (names) will be written; see ``check_output_file``."""
-    d = Path(path)
+    inputs = tuple(inputs)
+    d = _check_place(path, option=option, inputs=inputs, what="folder")
     label = _label(option, path)
-    if not os.fspath(path):
-        raise S2RError(f"{option or 'output'}: empty folder name")
-    system = _under_system_dir(d)
-    if system:
-        raise S2RError(f"{label}: {system} is not a place for output files")
-    check_not_input(d, inputs, option=option)
     if d.exists() and not d.is_dir():
         raise S2RError(f"{label}: is a file, not a folder")
     _probe(d if d.is_dir() else _nearest_folder(d, label), label)

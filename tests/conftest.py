@@ -91,3 +91,24 @@ def small_log(tmp_path_factory) -> Path:
 
     path = tmp_path_factory.mktemp("small_log") / "small.mcap"
     return run_rig(RigConfig(out=path, preset="ideal", experiment="balance", duration=6.0, seed=3))
+
+
+def write_foreign_mcap(path: Path, *, chunk_size: int, compression, n: int = 2000,
+                       t0: int = 1_700_000_000 * 10**9) -> Path:
+    """An MCAP written with the bare ``mcap`` writer (no episode topic, no rig metadata):
+    ``n`` measurements at 50 Hz, x = 1 mm per frame, theta 0.5 rad."""
+    import json
+
+    from mcap.writer import Writer
+
+    from s2r_sysid.logio import contract as C
+
+    with open(path, "wb") as f:
+        w = Writer(f, chunk_size=chunk_size, compression=compression)
+        w.start()
+        m = w.register_channel(C.TOPIC_MEASUREMENT, "json", 0)
+        for k in range(n):
+            t = t0 + k * 20 * 1_000_000
+            w.add_message(m, log_time=t, publish_time=t, data=json.dumps({"x": 0.001 * k, "theta": 0.5}).encode())
+        w.finish()
+    return path

@@ -25,7 +25,7 @@ from s2r_sysid.logio.info import file_info, format_info, info_json
 from s2r_sysid.logio.reader import read_log
 from s2r_sysid.logio.writer import MAX_CHUNK_SIZE, LogWriter, available_compression
 from s2r_sysid.outputs import partial_path
-from tests.conftest import REPO
+from tests.conftest import REPO, write_foreign_mcap
 
 T0 = 1_700_000_000 * 10**9
 MS = 1_000_000
@@ -255,15 +255,7 @@ def test_corrupted_length_field_resyncs(tmp_path, sample):
 
 
 def test_garbage_in_a_damaged_uncompressed_chunk_is_dropped_not_raised(tmp_path):
-    path = tmp_path / "plain.mcap"
-    with open(path, "wb") as f:
-        w = Writer(f, chunk_size=2000, compression=CompressionType.NONE)
-        w.start()
-        m = w.register_channel(C.TOPIC_MEASUREMENT, "json", 0)
-        for k in range(2000):
-            t = T0 + k * 20 * MS
-            w.add_message(m, log_time=t, publish_time=t, data=json.dumps({"x": 0.001 * k, "theta": 0.5}).encode())
-        w.finish()
+    path = write_foreign_mcap(tmp_path / "plain.mcap", chunk_size=2000, compression=CompressionType.NONE)
     data = bytearray(path.read_bytes())
     i = data.find(b'"x"', len(data) // 2)
     data[i:i + 3] = b'"#"'  # the chunk's CRC fails; its records are salvaged, one is garbage

@@ -21,6 +21,7 @@ from s2r_sysid.logio import contract as C
 from s2r_sysid.logio.info import file_info, format_info, info_json
 from s2r_sysid.logio.reader import read_log
 from s2r_sysid.logio.writer import LogWriter
+from tests.conftest import write_foreign_mcap
 
 T0 = 1_700_000_000 * 10**9
 MS = 1_000_000
@@ -120,15 +121,7 @@ def test_lost_messages_of_a_cut_chunk_are_its_messages_not_the_bytes_left(tmp_pa
 
 def test_a_cut_in_an_index_record_loses_no_messages(tmp_path):
     """Cut inside the message index that follows the last chunk: every message was read."""
-    path = tmp_path / "foreign.mcap"
-    with open(path, "wb") as f:
-        w = Writer(f, chunk_size=4000, compression=CompressionType.LZ4)
-        w.start()
-        m = w.register_channel(C.TOPIC_MEASUREMENT, "json", 0)
-        for k in range(2000):
-            t = T0 + k * 20 * MS
-            w.add_message(m, log_time=t, publish_time=t, data=json.dumps({"x": 0.001 * k, "theta": 0.5}).encode())
-        w.finish()
+    path = write_foreign_mcap(tmp_path / "foreign.mcap", chunk_size=4000, compression=CompressionType.LZ4)
     data = path.read_bytes()
     full = read_log(path)
     a, b, _ = _messages_per_chunk(path)[-1]
