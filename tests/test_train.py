@@ -369,3 +369,23 @@ def test_the_best_evaluated_weights_are_kept_ties_go_to_the_later():
     assert marks == [10, 20, 20, 40]
     assert float(prog.best[2]["weight"][0, 0]) == 40.0  # a copy, not the live weights
     assert prog.evals == [(10, 50.0), (20, 200.0), (30, 120.0), (40, 200.0)]
+
+
+def test_bench_transfer_quick_runs_the_whole_chain(tmp_path):
+    """rig run -> fit -> train -> evaluate, tiny: the table has the rows it trained."""
+    pytest.importorskip("stable_baselines3", reason="training needs the train extra (stable-baselines3)")
+    from s2r_sysid.randomize.transfer import BenchTransferConfig, run_bench_transfer
+
+    cfg = BenchTransferConfig(quick=True, rigs="ideal", policies="identified,identified+randomize-nopredictor",
+                              work=tmp_path / "w", json=tmp_path / "t.json")
+    res = run_bench_transfer(cfg, stream=None)
+    assert [(r.rig, r.policy) for r in res.rows] == [("ideal", "identified"),
+                                                     ("ideal", "identified+randomize-nopredictor")]
+    assert all(0.0 <= r.survival <= 1.0 and r.train_s > 0 for r in res.rows)
+    doc = json.loads((tmp_path / "t.json").read_text())
+    assert doc["fits"]["ideal"]["status"] in ("converged", "acceptable")
+    side = json.loads((tmp_path / "w" / "ideal" / "identified-randomize-nopredictor-0" / "policy.json").read_text())
+    assert side["observation"]["estimator"]["predictor"] == "none" and side["randomization"] is not None
+    assert "identified+randomize-nopredictor" in res.table()
+    with pytest.raises(S2RError, match="--policies"):
+        BenchTransferConfig(policies="nope")

@@ -49,6 +49,8 @@ def register(subparsers) -> None:
             p.add_argument("--seeds", type=int, default=3, help="training seeds per policy (default 3)")
             p.add_argument("--timesteps", type=int, default=100_000, help="training steps per policy")
             p.add_argument("--episodes", type=int, default=100, help="evaluation episodes per policy")
+            p.add_argument("--policies", default="gymnasium,nominal,identified,identified+randomize",
+                           help="which policies to train (also: identified+randomize-nopredictor)")
             p.add_argument("--work", type=Path, default=None, metavar="DIR",
                            help="keep logs, fits and policies here (default: a temporary folder)")
         p.set_defaults(func=_run_later, bench_name=name)
@@ -87,7 +89,7 @@ def _run_later(args) -> int:
     fields = {f.name for f in dataclasses.fields(config_cls)} if dataclasses.is_dataclass(config_cls) else set()
     given = {"json": args.json, "quick": args.quick, "seed": args.seed}
     given.update({k: getattr(args, k) for k in ("solver", "duration", "rigs", "seeds", "timesteps", "episodes",
-                                                 "work") if hasattr(args, k)})
+                                                 "work", "policies") if hasattr(args, k)})
     config = config_cls(**{k: v for k, v in given.items() if k in fields})
     result = run(config)
     if hasattr(result, "table"):

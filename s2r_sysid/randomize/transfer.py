@@ -25,6 +25,9 @@ import numpy as np
 from s2r_sysid.errors import S2RError
 
 POLICIES = ("gymnasium", "nominal", "identified", "identified+randomize")
+#: Also available: the randomised policy without the estimator's model predictor, to
+#: show what the prediction over the dead time and motor lag is worth.
+EXTRA_POLICIES = ("identified+randomize-nopredictor",)
 
 
 @dataclass(frozen=True)
@@ -39,6 +42,7 @@ class BenchTransferConfig:
     episode_s: float = 10.0
     duration: float = 240.0
     work: Path | None = None
+    policies: str = ",".join(POLICIES)
 
     def __post_init__(self):
         if self.quick:
@@ -51,9 +55,16 @@ class BenchTransferConfig:
 
         for r in self.rig_names:
             get_preset(r)
+        for p in self.policy_names:
+            if p not in POLICIES + EXTRA_POLICIES:
+                raise S2RError(f"--policies {p!r}: unknown; known: {', '.join(POLICIES + EXTRA_POLICIES)}")
         for name, v in (("--seeds", self.seeds), ("--timesteps", self.timesteps), ("--episodes", self.episodes)):
             if isinstance(v, bool) or not isinstance(v, int) or v < 1:
                 raise S2RError(f"{name} {v!r} must be an integer >= 1")
+
+    @property
+    def policy_names(self) -> tuple[str, ...]:
+        return tuple(p.strip() for p in self.policies.split(",") if p.strip())
 
     @property
     def rig_names(self) -> tuple[str, ...]:
@@ -85,7 +96,7 @@ class TransferResult:
                  f"{self.config.timesteps} training steps, {self.config.seeds} seed(s)",
                  f"{'rig':<8} {'policy':<22} {'survival per seed':<24} {'mean':>6} {'median s':>9} {'train s':>8}"]
         for rig in self.config.rig_names:
-            for pol in POLICIES:
+            for pol in self.config.policy_names:
                 rows = [r for r in self.rows if r.rig == rig and r.policy == pol]
                 if not rows:
                     continue
@@ -124,11 +135,12 @@ def run_bench_transfer(config: BenchTransferConfig, *, stream=sys.stderr) -> Tra
         params = work / rig / "fit" / "identified.json"
         for s in range(config.seeds):
             seed = config.seed + s
-            for pol in POLICIES:
+            for pol in config.policy_names:
                 out = work / rig / f"{pol.replace('+', '-')}-{seed}"
                 tc = TrainConfig(out=out, params=params if pol.startswith("identified") else None,
                                  model=None if pol.startswith("identified") else pol,
-                                 randomize=pol.endswith("randomize"), timesteps=config.timesteps, seed=seed,
+                                 randomize="randomize" in pol, timesteps=config.timesteps, seed=seed,
+                                 predictor="none" if pol.endswith("nopredictor") else "model",
                                  episode_s=config.episode_s, progress=False,
                                  checkpoint_every=max(config.timesteps, 1))
                 summary = train(tc, stream=None)
