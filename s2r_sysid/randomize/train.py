@@ -368,7 +368,7 @@ def train(config: TrainConfig, *, stream=sys.stderr) -> dict:
     if config.resume and resume_from is None:
         raise S2RError(f"--resume: no checkpoint in {ckpt_dir}")
     if not config.resume and (out / "policy.zip").exists():
-        raise S2RError(f"{out / 'policy.zip'} exists; choose another --out, or --resume a run")
+        raise S2RError(f"--out {out}: policy.zip exists there; choose another --out, or --resume that run")
     inputs = tuple(p for p in (config.params, config.dr) if p is not None)
     check_output_dir(out, option="--out", inputs=inputs, files=TRAIN_FILES)
     out.mkdir(parents=True, exist_ok=True)
