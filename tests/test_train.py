@@ -321,6 +321,13 @@ def test_train_refuses_bad_options_before_work(tmp_path):
 
     with pytest.raises(S2RError, match="--dr"):
         TrainConfig(out=tmp_path, dr=tmp_path / "x.json")
+    with pytest.raises(S2RError, match="--actions"):
+        TrainConfig(out=tmp_path / "never", actions=1)
+    assert not (tmp_path / "never").exists()
+    from s2r_sysid.deploy.evaluate import EvaluateConfig
+
+    with pytest.raises(S2RError, match="--rig 'nope'"):
+        EvaluateConfig(policy=tmp_path / "p.zip", rig="nope")
     with pytest.raises(S2RError, match="--timesteps"):
         TrainConfig(out=tmp_path, timesteps=0)
     with pytest.raises(S2RError, match="--params"):

@@ -28,10 +28,6 @@ def register(sub: argparse._SubParsersAction) -> None:
 def _run(args) -> int:
     from s2r_sysid.deploy.evaluate import EvaluateConfig, run_evaluate
 
-    if args.rig is not None:
-        from s2r_sysid.rig.presets import get_preset
-
-        get_preset(args.rig)
     config = EvaluateConfig(policy=Path(args.policy), rig=args.rig,
                             overrides=parse_assignments(args.set, what="--set"),
                             params=Path(args.params) if args.params else None, episodes=args.episodes,

@@ -55,6 +55,11 @@ class EvaluateConfig:
             raise S2RError("evaluate needs exactly one of --rig PRESET and --params identified.json")
         if self.overrides and self.rig is None:
             raise S2RError("--set needs --rig")
+        if self.rig is not None:
+            from s2r_sysid.rig.presets import PRESET_NAMES
+
+            if self.rig not in PRESET_NAMES:
+                raise S2RError(f"--rig {self.rig!r}: unknown rig preset; known: {', '.join(PRESET_NAMES)}")
         if isinstance(self.episodes, bool) or not isinstance(self.episodes, int) or not 1 <= self.episodes <= 100_000:
             raise S2RError(f"--episodes {self.episodes!r} must be an integer in [1, 100000]")
         if not (math.isfinite(self.duration) and 0 < self.duration <= 3600):

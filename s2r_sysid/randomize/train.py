@@ -108,6 +108,9 @@ class TrainConfig:
             raise S2RError(f"--episode-s {self.episode_s!r} must be in (0, 600] s")
         if self.dr is not None and not self.randomize:
             raise S2RError("--dr FILE needs --randomize")
+        from s2r_sysid.randomize.envs import action_levels
+
+        action_levels(self.actions)  # a one-line error for a bad --actions, before any work
 
 
 def resolve_model(config: TrainConfig) -> dict:
