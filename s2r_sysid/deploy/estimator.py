@@ -150,11 +150,10 @@ class Estimator:
 
     def reset(self) -> None:
         """Forget the past: a new episode."""
-        self._t0: float | None = None
-        self._prev: tuple[float, float, float] | None = None  # (t, x, theta unwrapped, raw)
-        self._raw_prev = 0.0
+        self._t0 = 0.0  # time of the episode's first frame
+        #: the previous frame: (t, x, theta as measured, theta unwrapped, theta drift-corrected)
+        self._prev: tuple[float, float, float, float, float] | None = None
         self._v = (0.0, 0.0)
-        self._t = None
         self._sent: deque = deque(maxlen=self.config.history or 1)  # newest last
         # commands the motor will see: (time it sees it, mapped value), oldest first
         self._pending: deque = deque()
@@ -168,23 +167,23 @@ class Estimator:
         t, x, theta = float(t), float(x), float(theta)
         if not (math.isfinite(t) and math.isfinite(x) and math.isfinite(theta)):
             raise S2RError(f"estimator: non-finite measurement t={t!r}, x={x!r}, theta={theta!r}")
-        if self._t is not None and t <= self._t:
-            raise S2RError(f"estimator: frame time {t!r} s is not after the previous one ({self._t!r} s)")
-        if self._t0 is None:
+        prev = self._prev
+        if prev is None:
             self._t0 = t
             th = theta
-        else:
-            th = self._prev[2] + math.remainder(theta - self._raw_prev, TWO_PI)
-        th_c = th - self._gyro * (t - self._t0)
-        if self._prev is None:
             v = (0.0, 0.0)
         else:
-            dt = t - self._prev[0]
-            dx, dth = (x - self._prev[1]) / dt, (th_c - self._prev_c) / dt
+            t_p, x_p, raw_p, th_p, th_c_p = prev
+            if t <= t_p:
+                raise S2RError(f"estimator: frame time {t!r} s is not after the previous one ({t_p!r} s)")
+            th = th_p + math.remainder(theta - raw_p, TWO_PI)
+        th_c = th - self._gyro * (t - self._t0)
+        if prev is not None:
+            dt = t - t_p
+            dx, dth = (x - x_p) / dt, (th_c - th_c_p) / dt
             a = self.config.velocity_smoothing
             v = (a * self._v[0] + (1 - a) * dx, a * self._v[1] + (1 - a) * dth)
-        self._prev, self._raw_prev, self._prev_c, self._v = (t, x, th), theta, th_c, v
-        self._t = t
+        self._prev, self._v = (t, x, theta, th, th_c), v
         s = (x, v[0], th_c, v[1])
         if self._predict:
             self._advance_motor(t)
@@ -201,7 +200,7 @@ class Estimator:
         u = float(u)
         if not (math.isfinite(u) and -1.0 <= u <= 1.0):
             raise S2RError(f"estimator: command u = {u!r} is outside [-1, 1]")
-        if self._t is None:
+        if self._prev is None:
             raise S2RError("estimator: record() before the first observe()")
         if self.config.history:
             self._sent.append(u)
@@ -209,7 +208,7 @@ class Estimator:
             mapped = u
             for e in self._cmd:
                 mapped = e.command(self._ops, mapped, self._p)
-            self._pending.append((self._t + self._latency, float(mapped)))
+            self._pending.append((self._prev[0] + self._latency, float(mapped)))
 
     # --- the predictor -------------------------------------------------------------------
 

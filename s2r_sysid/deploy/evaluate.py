@@ -126,11 +126,12 @@ def evaluate_on_rig(runner, preset: str, *, episodes: int, duration: float, seed
 def evaluate_on_model(runner, params_path, *, episodes: int, duration: float, seed: int) -> Evaluation:
     from s2r_sysid.diagnose.models import identified_model
     from s2r_sysid.identify.result import read_fit
+    from s2r_sysid.randomize.envs import physics_period
     from s2r_sysid.sim.env import CartPoleMuJoCoEnv
 
     fit = read_fit(params_path)
     spec = identified_model(fit)
-    env = CartPoleMuJoCoEnv(control_period=round(runner.control_period / 0.002) * 0.002, params=dict(spec.values),
+    env = CartPoleMuJoCoEnv(control_period=physics_period(runner.control_period), params=dict(spec.values),
                             effects=spec.effects, action_type="continuous",
                             track_half_length=fit.track_half_length, theta_threshold=FALL_ANGLE)
     rng = np.random.default_rng(seed)

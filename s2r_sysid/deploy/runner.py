@@ -167,11 +167,11 @@ def load_policy(path) -> PolicyRunner:
     except Exception as exc:  # a corrupt zip: SB3 raises many kinds
         raise S2RError(f"{p}: not a stable-baselines3 DQN policy ({type(exc).__name__}: {exc})") from None
     check_model_matches(spec, model.observation_space.shape, model.action_space.n, where=str(p))
-    return PolicyRunner(spec, _greedy(model))
+    return PolicyRunner(spec, greedy_policy(model))
 
 
-def _greedy(model):
-    """A fast greedy action: the Q-network's argmax (what ``model.predict`` does, without its
+def greedy_policy(model):
+    """``predict(obs) -> action``: a fast greedy action: the Q-network's argmax (what ``model.predict`` does, without its
     input checks, 10x faster per call)."""
     import torch
 

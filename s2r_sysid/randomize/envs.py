@@ -56,7 +56,11 @@ def action_levels(n: int) -> tuple[float, ...]:
     return tuple(float(v) for v in np.linspace(-1.0, 1.0, n))
 
 
-def _physics_period(period: float, timestep: float = 0.002) -> float:
+#: The MJCF's physics step, s: environment frame periods are whole numbers of it.
+PHYSICS_STEP = 0.002
+
+
+def physics_period(period: float, timestep: float = PHYSICS_STEP) -> float:
     """``period`` rounded to a whole number (>= 1) of physics steps."""
     return max(1, int(round(period / timestep))) * timestep
 
@@ -90,8 +94,8 @@ class RigObservationEnv(gym.Env):
     def _build(self, *, params, effects, control_period, sensor_noise, frame_jitter):
         from s2r_sysid.sim.env import CartPoleMuJoCoEnv
 
-        period = _physics_period(control_period)
-        jitter = min(frame_jitter, period - 0.002)
+        period = physics_period(control_period)
+        jitter = min(frame_jitter, period - PHYSICS_STEP)
         self._inner = CartPoleMuJoCoEnv(control_period=period, params=params, effects=effects,
                                         action_type="continuous", track_half_length=self.track_half_length,
                                         sensor_noise=(sensor_noise[0], 0.0, sensor_noise[1], 0.0),

@@ -281,23 +281,22 @@ def greedy_scorer(make_env, *, episodes: int, seed: int):
     """A function scoring a DQN's greedy policy: the mean episode length (frames) over
     ``episodes`` episodes of a fresh environment from ``make_env``, with fixed seeds (the
     same episodes at every evaluation)."""
-    import torch
+    from s2r_sysid.deploy.runner import greedy_policy
 
     env = make_env()
 
     def score(model) -> float:
-        q_net = model.q_net
+        predict = greedy_policy(model)
         lengths = []
-        with torch.no_grad():
-            for i in range(episodes):
-                obs, _ = env.reset(seed=seed + i)
-                n, done = 0, False
-                while not done:
-                    q = q_net(torch.as_tensor(obs, dtype=torch.float32).reshape(1, -1))
-                    obs, _, term, trunc, _ = env.step(int(q.argmax(dim=1)[0]))
-                    n += 1
-                    done = term or trunc
-                lengths.append(n)
+        for i in range(episodes):
+            obs, _ = env.reset(seed=seed + i)
+            n, done = 0, False
+            while not done:
+                obs, _, term, trunc, _ = env.step(predict(obs))
+                n += 1
+                done = term or trunc
+            lengths.append(n)
+        model.q_net.train()  # back to training mode for SB3
         return float(np.mean(lengths))
 
     return score
