@@ -1,0 +1,1 @@
+"""Study sweeps and the frame-period frontier."""
