@@ -449,6 +449,17 @@ def parse_pairs(items: Iterable[str] | None, *, what: str) -> dict[str, str]:
     return out
 
 
+def parse_floats(text: str, *, what: str, unit: str = "numbers", example: str = "0.1,0.5") -> tuple[float, ...]:
+    """Comma-separated numbers (at least one), with a one-line error naming ``what``."""
+    try:
+        out = tuple(float(v) for v in str(text).split(",") if v.strip())
+    except ValueError:
+        raise S2RError(f"{what} {text!r}: expected comma-separated {unit}, e.g. {example}") from None
+    if not out:
+        raise S2RError(f"{what} {text!r}: give at least one value")
+    return out
+
+
 def parse_assignments(items: Iterable[str], *, what: str = "--set") -> dict[str, float]:
     """Parse ``NAME=VALUE`` strings (comma-separated allowed) into a dict of floats."""
     out: dict[str, float] = {}

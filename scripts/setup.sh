@@ -10,6 +10,7 @@ if [ ! -x "$VENV/bin/python" ]; then
   "$PYTHON" -m venv "$VENV"
 fi
 "$VENV/bin/python" -m pip install -q --upgrade pip
-# the train extra (stable-baselines3, CPU torch pinned by constraints.txt): make test trains a tiny policy
-"$VENV/bin/python" -m pip install -q -c constraints.txt -e ".[test,train]"
+# the train extra (stable-baselines3, CPU torch pinned by constraints.txt): make test trains a tiny policy;
+# the ray extra (Ray Tune): make test runs a tiny study sweep on a local Ray instance
+"$VENV/bin/python" -m pip install -q -c constraints.txt -e ".[test,train,ray]"
 "$VENV/bin/python" -c "import s2r_sysid, mujoco, casadi, mcap, gymnasium; print('s2r-sysid set up in', '$VENV')"

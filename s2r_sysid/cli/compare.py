@@ -6,16 +6,11 @@ import argparse
 
 from s2r_sysid.cli.common import existing_files
 from s2r_sysid.errors import S2RError
+from s2r_sysid.params import parse_floats
 
 
 def _horizons(text: str) -> tuple[float, ...]:
-    try:
-        out = tuple(float(v) for v in str(text).split(",") if v.strip())
-    except ValueError:
-        raise S2RError(f"--horizons {text!r}: expected comma-separated seconds, e.g. 0.1,0.5,1") from None
-    if not out:
-        raise S2RError(f"--horizons {text!r}: give at least one horizon")
-    return out
+    return parse_floats(text, what="--horizons", unit="seconds", example="0.1,0.5,1")
 
 
 def register(sub: argparse._SubParsersAction) -> None:

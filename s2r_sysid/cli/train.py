@@ -1,5 +1,6 @@
 """``s2r-sysid train [--randomize] [--params identified.json | --model gymnasium|nominal]
-[--timesteps N] [--envs N] [--seed S] [--preset study|tuned] [--dr FILE] [--actions N] [--out DIR]``"""
+[--timesteps N] [--envs N] [--seed S] [--preset study|tuned] [--dr FILE] [--actions N]
+[--latency S] [--effects LIST] [--sensor-noise X,THETA] [--track-half-length M] [--hp NAME=VALUE] [--out DIR]``"""
 
 from __future__ import annotations
 
@@ -32,6 +33,17 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="score the greedy policy on fixed training-environment episodes this often and keep "
                         "the best (0: keep the last)")
     p.add_argument("--eval-episodes", type=int, default=10, help="episodes per evaluation (default 10)")
+    p.add_argument("--latency", type=float, default=None, metavar="S",
+                   help="actuator dead time, s, instead of the model's (0: none); the predictor knows it")
+    p.add_argument("--effects", default=None, metavar="LIST",
+                   help="effects switched on instead of the model's: all, none or names, at the model's values")
+    p.add_argument("--sensor-noise", default=None, metavar="X,THETA",
+                   help="Gaussian measurement noise std of x (m) and theta (rad) (without --randomize)")
+    p.add_argument("--track-half-length", type=float, default=None, metavar="M",
+                   help="cart travel each way, m, instead of the model's")
+    p.add_argument("--hp", action="append", default=[], metavar="NAME=VALUE",
+                   help="override a DQN hyperparameter of the preset (learning_rate, gamma, "
+                        "exploration_initial_eps, exploration_final_eps, exploration_fraction); repeatable")
     p.add_argument("--resume", action="store_true", help="continue from the last checkpoint in --out")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--out", default=None, metavar="DIR", help="output folder (default runs/train-<timestamp>/)")
@@ -39,6 +51,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def _run(args) -> int:
+    from s2r_sysid.params import parse_assignments, parse_floats
     from s2r_sysid.randomize.train import TrainConfig, default_train_dir, run_train
 
     config = TrainConfig(
@@ -48,6 +61,8 @@ def _run(args) -> int:
         dr=Path(args.dr) if args.dr else None, actions=args.actions, control_period=args.control_period,
         history=args.history, predictor=args.predictor, checkpoint_every=args.checkpoint_every,
         eval_every=args.eval_every, eval_episodes=args.eval_episodes,
-        resume=args.resume, progress=not args.no_progress)
+        resume=args.resume, progress=not args.no_progress, latency=args.latency, effects=args.effects,
+        sensor_noise=parse_floats(args.sensor_noise, what="--sensor-noise", example="0.001,0.002") if args.sensor_noise else None,
+        track_half_length=args.track_half_length, hyperparameters=parse_assignments(args.hp, what="--hp"))
     run_train(config)
     return 0

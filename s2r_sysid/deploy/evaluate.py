@@ -126,14 +126,30 @@ def evaluate_on_rig(runner, preset: str, *, episodes: int, duration: float, seed
 def evaluate_on_model(runner, params_path, *, episodes: int, duration: float, seed: int) -> Evaluation:
     from s2r_sysid.diagnose.models import identified_model
     from s2r_sysid.identify.result import read_fit
-    from s2r_sysid.randomize.envs import physics_period
-    from s2r_sysid.sim.env import CartPoleMuJoCoEnv
 
     fit = read_fit(params_path)
     spec = identified_model(fit)
-    env = CartPoleMuJoCoEnv(control_period=physics_period(runner.control_period), params=dict(spec.values),
-                            effects=spec.effects, action_type="continuous",
-                            track_half_length=fit.track_half_length, theta_threshold=FALL_ANGLE)
+    env = model_env(params=dict(spec.values), effects=spec.effects, control_period=runner.control_period,
+                    track_half_length=fit.track_half_length)
+    return evaluate_in_env(runner, env, episodes=episodes, duration=duration, seed=seed,
+                           harness=f"model {Path(params_path).name}")
+
+
+def model_env(*, params, effects, control_period: float, track_half_length: float | None,
+              sensor_noise: tuple[float, float] = (0.0, 0.0)):
+    """The MuJoCo cart-pole a runner is scored in: continuous commands at ``control_period``
+    (rounded to whole physics steps), a fall at 12 deg, Gaussian noise ``(x m, theta rad)``."""
+    from s2r_sysid.randomize.envs import physics_period
+    from s2r_sysid.sim.env import CartPoleMuJoCoEnv
+
+    return CartPoleMuJoCoEnv(control_period=physics_period(control_period), params=dict(params),
+                             effects=tuple(effects), action_type="continuous", track_half_length=track_half_length,
+                             sensor_noise=(sensor_noise[0], 0.0, sensor_noise[1], 0.0), theta_threshold=FALL_ANGLE)
+
+
+def evaluate_in_env(runner, env, *, episodes: int, duration: float, seed: int, harness: str) -> Evaluation:
+    """``episodes`` episodes of ``duration`` s of ``runner`` (``reset``, ``act(t, x, theta)``) in
+    a ``CartPoleMuJoCoEnv`` with continuous actions; episode seeds drawn from ``seed``."""
     rng = np.random.default_rng(seed)
     ends = []
     n_max = int(round(duration / env.control_period))
@@ -146,11 +162,11 @@ def evaluate_on_model(runner, params_path, *, episodes: int, duration: float, se
             obs, _, term, _, info = env.step(np.array([u]))
             if term:
                 s = info["state"]
-                reason = "fall" if abs(s[2]) > FALL_ANGLE else "track_limit"
+                reason = "fall" if abs(s[2]) > env.theta_threshold else "track_limit"
                 t = info["time"]
                 break
         ends.append(EpisodeEnd(reason, float(t)))
-    return Evaluation(f"model {Path(params_path).name}", duration, tuple(ends))
+    return Evaluation(harness, duration, tuple(ends))
 
 
 def run_evaluate(config: EvaluateConfig, *, stdout=None) -> Evaluation:

@@ -249,9 +249,12 @@ def make_sampler(values: Mapping[str, float], stds: Mapping[str, float | None], 
     return Sampler(tuple(spreads), float(control_period), d, tuple(n for n in cat.names if n in active))
 
 
-def sampler_from_fit(fit, *, control_period: float, distribution: Distribution, catalogue=None) -> Sampler:
-    """A sampler around an identified ``FitResult`` (its values and calibrated std)."""
-    return make_sampler(fit.values, {p.name: p.std for p in fit.params}, effects=fit.effects,
+def sampler_from_fit(fit, *, control_period: float, distribution: Distribution, catalogue=None,
+                     values: Mapping[str, float] | None = None, effects=None) -> Sampler:
+    """A sampler around an identified ``FitResult`` (its values and calibrated std);
+    ``values``/``effects`` replace the fit's (e.g. a latency set for a study)."""
+    return make_sampler(fit.values if values is None else values, {p.name: p.std for p in fit.params},
+                        effects=fit.effects if effects is None else effects,
                         control_period=control_period, distribution=distribution, catalogue=catalogue,
                         identifiable={p.name: p.identifiable for p in fit.params},
                         fixed=tuple(p.name for p in fit.params if p.fixed))

@@ -26,7 +26,7 @@ import math
 import sys
 import time
 from collections.abc import Mapping
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from types import MappingProxyType
 
@@ -80,6 +80,16 @@ class TrainConfig:
     eval_episodes: int = 10
     resume: bool = False
     progress: bool = True
+    #: Conditions of the study sweeps, over the model's own: actuator dead time, s (0: none);
+    #: Gaussian measurement noise std ``(x m, theta rad)`` (without ``--randomize``; with it
+    #: the randomisation file's ranges are drawn); travel each way, m.
+    latency: float | None = None
+    #: The effects switched on instead of the model's (``all``, ``none`` or names), at the model's values.
+    effects: str | tuple[str, ...] | None = None
+    sensor_noise: tuple[float, float] | None = None
+    track_half_length: float | None = None
+    #: Overrides of the preset's DQN hyperparameters (``HYPERPARAMETERS`` names).
+    hyperparameters: Mapping[str, float] = field(default_factory=dict)
 
     def __post_init__(self):
         if self.params is not None and self.model not in (None, "identified"):
@@ -108,13 +118,63 @@ class TrainConfig:
             raise S2RError(f"--episode-s {self.episode_s!r} must be in (0, 600] s")
         if self.dr is not None and not self.randomize:
             raise S2RError("--dr FILE needs --randomize")
+        if self.latency is not None and not (math.isfinite(self.latency) and 0 <= self.latency <= 5.0):
+            raise S2RError(f"--latency {self.latency!r} s must be in [0, 5] s")
+        if self.track_half_length is not None and not (
+                math.isfinite(self.track_half_length) and 0.05 <= self.track_half_length <= 10.0):
+            raise S2RError(f"--track-half-length {self.track_half_length!r} m must be in [0.05, 10] m")
+        if self.sensor_noise is not None:
+            noise = tuple(self.sensor_noise)
+            if len(noise) != 2 or not all(isinstance(v, (int, float)) and math.isfinite(v) and 0 <= v <= 1
+                                          for v in noise):
+                raise S2RError(f"--sensor-noise {self.sensor_noise!r} must be two stds X,THETA in [0, 1] (m, rad)")
+            object.__setattr__(self, "sensor_noise", tuple(float(v) for v in noise))
+        if self.effects is not None:
+            from s2r_sysid.effects import default_catalogue
+
+            object.__setattr__(self, "effects", default_catalogue().resolve(self.effects, what="--effects"))
+        object.__setattr__(self, "hyperparameters", MappingProxyType(check_hyperparameters(self.hyperparameters)))
         from s2r_sysid.randomize.envs import action_levels
 
         action_levels(self.actions)  # a one-line error for a bad --actions, before any work
 
 
+#: The DQN hyperparameters ``hyperparameters`` may override, with their allowed ranges.
+HYPERPARAMETERS: Mapping[str, tuple[float, float]] = MappingProxyType({
+    "learning_rate": (1e-8, 1.0), "gamma": (0.0, 1.0), "exploration_initial_eps": (0.0, 1.0),
+    "exploration_final_eps": (0.0, 1.0), "exploration_fraction": (0.0, 1.0)})
+
+
+def check_hyperparameters(overrides: Mapping) -> dict[str, float]:
+    """``overrides`` checked against ``HYPERPARAMETERS`` (one-line errors naming the value)."""
+    out = {}
+    for k, v in dict(overrides).items():
+        if k not in HYPERPARAMETERS:
+            raise S2RError(f"--hp {k}: unknown hyperparameter; known: {', '.join(HYPERPARAMETERS)}")
+        lo, hi = HYPERPARAMETERS[k]
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not (math.isfinite(v) and lo <= v <= hi):
+            raise S2RError(f"--hp {k}={v!r} must be a number in [{lo:g}, {hi:g}]")
+        out[k] = float(v)
+    return out
+
+
 def resolve_model(config: TrainConfig) -> dict:
-    """``{"name", "source", "params", "effects", "track_half_length", "fit"}`` of the config."""
+    """``{"name", "source", "params", "effects", "track_half_length", "fit"}`` of the config
+    (with its ``effects``, ``latency`` and ``track_half_length`` overrides applied)."""
+    from s2r_sysid.effects import default_catalogue
+
+    model = _base_model(config)
+    params = dict(model["params"])
+    effects = list(model["effects"] if config.effects is None else config.effects)
+    if config.latency is not None:
+        params["latency"] = float(config.latency)
+        effects = [e for e in effects if e != "latency"] + (["latency"] if config.latency > 0 else [])
+    effects = [n for n in default_catalogue().names if n in effects]
+    track = config.track_half_length if config.track_half_length is not None else model["track_half_length"]
+    return dict(model, params=params, effects=effects, track_half_length=track)
+
+
+def _base_model(config: TrainConfig) -> dict:
     from s2r_sysid.diagnose.models import GYMNASIUM_VALUES, nominal_model
     from s2r_sysid.effects import default_catalogue
 
@@ -172,14 +232,16 @@ def resolve_control_period(config: TrainConfig, model: dict) -> float:
 
 
 def make_sampler_for(config: TrainConfig, model: dict):
-    """The randomisation sampler of ``config`` (``None`` without ``--randomize``)."""
+    """The randomisation sampler of ``config`` (``None`` without ``--randomize``): around the
+    model's values (a fit's, with its std), overrides included."""
     from s2r_sysid.randomize.distribution import make_sampler, read_distribution, sampler_from_fit
 
     if not config.randomize:
         return None
     dist = read_distribution(config.dr)
     if model["fit"] is not None:
-        return sampler_from_fit(model["fit"], control_period=config.control_period, distribution=dist)
+        return sampler_from_fit(model["fit"], control_period=config.control_period, distribution=dist,
+                                values=model["params"], effects=model["effects"])
     return make_sampler(model["params"], {}, effects=model["effects"], control_period=config.control_period,
                         distribution=dist)
 
@@ -198,7 +260,8 @@ def make_env(config: TrainConfig, model: dict, *, sampler=None):
     return RigObservationEnv(params=model["params"], effects=model["effects"],
                              estimator=estimator_for(config, model), control_period=config.control_period,
                              levels=config.actions, track_half_length=model["track_half_length"],
-                             episode_s=config.episode_s, sampler=sampler)
+                             sensor_noise=config.sensor_noise or (0.0, 0.0), episode_s=config.episode_s,
+                             sampler=sampler)
 
 
 def _require_sb3():
@@ -375,7 +438,7 @@ def train(config: TrainConfig, *, stream=sys.stderr) -> dict:
     check_output_dir(out, option="--out", inputs=inputs, files=TRAIN_FILES)
     out.mkdir(parents=True, exist_ok=True)
     torch.set_num_threads(1)
-    hp = dict(PRESETS[config.preset])
+    hp = dict(PRESETS[config.preset], **config.hyperparameters)
     net = hp.pop("net_arch")
 
     def factory(i):
@@ -424,7 +487,7 @@ def train(config: TrainConfig, *, stream=sys.stderr) -> dict:
     import stable_baselines3
 
     levels = venv.envs[0].unwrapped.levels
-    training = {"preset": config.preset, "hyperparameters": dict(PRESETS[config.preset]),
+    training = {"preset": config.preset, "hyperparameters": dict(PRESETS[config.preset], **config.hyperparameters),
                 "timesteps": int(model.num_timesteps), "envs": config.envs, "seed": config.seed,
                 "episode_s": config.episode_s, "seconds": seconds, "episodes": len(curve),
                 "selected": selected,

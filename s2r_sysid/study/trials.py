@@ -1,0 +1,241 @@
+"""One study trial, and where trials run: a local process pool or Ray Tune.
+
+A ``Trial`` is plain data (JSON values only, so it travels to a Ray worker as is): the
+``train`` options of one DQN policy (``TrainConfig`` keyword values) and how it is scored,
+or a ``reference`` controller scored on the same model. ``run_trial`` trains in a
+temporary folder, loads the policy through the runner (``load_policy``, as a rig drives
+it) and scores it with ``deploy.evaluate.evaluate_in_env`` on the trial's model without
+randomisation; it returns a ``TrialResult``. The same trial with the same seed gives the
+same result wherever it runs (one torch thread, seeded SB3 and environments); only
+``train_s`` differs.
+
+``run_trials`` runs a list of trials:
+
+* ``workers=1``: in this process, one after the other;
+* otherwise a ``ProcessPoolExecutor`` of ``workers`` spawned processes (the default, one
+  per core);
+* ``ray="local"``: an in-process Ray instance with ``workers`` CPUs, each trial a Ray Tune
+  trial of one CPU; ``ray="ADDRESS"``: the user's cluster (``ray.init(address=...)``),
+  whose workers must have ``s2r-sysid`` installed and see the trials' input files.
+
+Finished trials are appended to ``progress`` (a JSON-lines file) as they finish, so an
+interrupted sweep keeps what it measured.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import sys
+import time
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import NamedTuple
+
+from s2r_sysid.errors import S2RError
+
+TRIAL_KINDS = ("dqn", "reference")
+
+
+class Trial(NamedTuple):
+    """One training-and-scoring run (JSON values only)."""
+
+    index: int
+    group: str  #: the setting's label, e.g. ``"delay 2, predictor"``
+    coords: Mapping  #: the setting's coordinates, e.g. ``{"delay_steps": 2, "observation": "predictor"}``
+    seed: int
+    kind: str  #: ``dqn`` or ``reference``
+    train: Mapping  #: ``TrainConfig`` keyword values (``out`` excluded)
+    episodes: int  #: scoring episodes
+    episode_s: float  #: scoring episode length, s
+    eval_seed: int  #: seed of the scoring episodes
+
+
+class TrialResult(NamedTuple):
+    """What one trial measured: survival of the scoring episodes, their balance times (s),
+    and for ``dqn`` the training curve ``[[timestep, episode length], ...]``."""
+
+    index: int
+    survival: float
+    balance_s: list
+    curve: list
+    timesteps: int
+    train_s: float
+
+    def comparable(self) -> tuple:
+        """Everything but the wall time."""
+        return self.index, self.survival, self.balance_s, self.curve, self.timesteps
+
+
+def _train_config(trial: Trial, out: Path):
+    from s2r_sysid.randomize.train import TrainConfig
+
+    kw = dict(trial.train)
+    for k in ("params", "dr"):
+        if kw.get(k) is not None:
+            kw[k] = Path(kw[k])
+    if kw.get("sensor_noise") is not None:
+        kw["sensor_noise"] = tuple(kw["sensor_noise"])
+    return TrainConfig(out=out, seed=trial.seed, progress=False, **kw)
+
+
+def scoring_env(config):
+    """The trial's model without randomisation, as ``evaluate_in_env`` scores in it."""
+    import dataclasses
+
+    from s2r_sysid.deploy.evaluate import model_env
+    from s2r_sysid.randomize.train import resolve_control_period, resolve_model
+
+    model = resolve_model(config)
+    period = resolve_control_period(config, model)
+    env = model_env(params=model["params"], effects=model["effects"], control_period=period,
+                    track_half_length=model["track_half_length"], sensor_noise=config.sensor_noise or (0.0, 0.0))
+    return env, model, dataclasses.replace(config, control_period=period)
+
+
+def run_trial(trial: Trial | Mapping) -> TrialResult:
+    """Train (``dqn``) or design (``reference``) and score one trial."""
+    import tempfile
+
+    from s2r_sysid.deploy.evaluate import evaluate_in_env
+
+    trial = Trial(**trial) if isinstance(trial, Mapping) else trial
+    if trial.kind not in TRIAL_KINDS:
+        raise S2RError(f"trial {trial.index}: kind {trial.kind!r}; expected one of {', '.join(TRIAL_KINDS)}")
+    with tempfile.TemporaryDirectory(prefix="s2r-trial-") as tmp:
+        config = _train_config(trial, Path(tmp) / "policy")
+        env, model, config = scoring_env(config)
+        curve, steps, seconds = [], 0, 0.0
+        if trial.kind == "reference":
+            from s2r_sysid.study.reference import ReferenceController
+
+            noise = config.sensor_noise or (0.0, 0.0)
+            runner = ReferenceController(params=model["params"], effects=model["effects"],
+                                         control_period=env.control_period, noise_x=max(noise[0], 1e-4),
+                                         noise_theta=max(noise[1], 1e-4))
+        else:
+            from s2r_sysid.deploy.runner import load_policy
+            from s2r_sysid.randomize.train import read_curve, train
+
+            summary = train(config, stream=None)
+            steps, seconds = int(summary["timesteps"]), float(summary["seconds"])
+            curve = [[r[0], r[2]] for r in read_curve(config.out / "curve.csv")]
+            runner = load_policy(config.out / "policy.zip")
+        ev = evaluate_in_env(runner, env, episodes=trial.episodes, duration=trial.episode_s, seed=trial.eval_seed,
+                             harness=trial.group)
+    return TrialResult(trial.index, ev.survival, [round(e.seconds, 4) for e in ev.ends], curve, steps, seconds)
+
+
+def _ray_trainable(config: dict) -> dict:
+    """A Ray Tune function trainable: one trial, its result as JSON text."""
+    return {"result": json.dumps(run_trial(config["trial"])._asdict())}
+
+
+def default_workers() -> int:
+    return max(1, len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1))
+
+
+def check_workers(workers: int) -> int:
+    if isinstance(workers, bool) or not isinstance(workers, int) or not 1 <= workers <= 1024:
+        raise S2RError(f"--workers {workers!r} must be an integer in [1, 1024]")
+    return workers
+
+
+def run_trials(trials: Sequence[Trial], *, workers: int, ray: str | None = None, progress: Path | None = None,
+               stream=sys.stderr) -> list[TrialResult]:
+    """Run ``trials``; results in trial order. ``ray``: ``None`` (process pool), ``"local"``
+    or a Ray cluster address."""
+    check_workers(workers)
+    trials = list(trials)
+    done: dict[int, TrialResult] = {}
+    t0 = time.perf_counter()
+
+    def finished(res: TrialResult) -> None:
+        done[res.index] = res
+        tr = next(t for t in trials if t.index == res.index)
+        if progress is not None:
+            with open(progress, "a") as f:
+                f.write(json.dumps({"trial": tr._asdict(), "result": res._asdict()}) + "\n")
+        if stream is not None:
+            how = f", trained {res.timesteps} steps in {res.train_s:.0f} s" if tr.kind == "dqn" else ""
+            print(f"[{len(done)}/{len(trials)} {time.perf_counter() - t0:6.0f} s] {tr.group}, {tr.kind} seed "
+                  f"{tr.seed}: survived {res.survival * 100:.0f}% of {len(res.balance_s)}{how}", file=stream,
+                  flush=True)
+
+    if ray is not None:
+        _run_ray(trials, address=ray, workers=workers, finished=finished)
+    elif workers == 1 or len(trials) <= 1:
+        for tr in trials:
+            finished(run_trial(tr))
+    else:
+        _run_pool(trials, workers=workers, finished=finished)
+    return [done[t.index] for t in trials]
+
+
+def _run_pool(trials, *, workers: int, finished) -> None:
+    import multiprocessing
+    from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+
+    pool = ProcessPoolExecutor(max_workers=min(workers, len(trials)), mp_context=multiprocessing.get_context("spawn"))
+    try:
+        pending = {pool.submit(run_trial, t._asdict()) for t in trials}
+        while pending:
+            ready, pending = wait(pending, return_when=FIRST_COMPLETED)
+            for f in ready:
+                finished(f.result())
+    except BaseException:
+        for p in list(getattr(pool, "_processes", {}).values()):  # stop running trials now, not after them
+            p.terminate()
+        pool.shutdown(wait=False, cancel_futures=True)
+        raise
+    pool.shutdown()
+
+
+def _run_ray(trials, *, address: str, workers: int, finished) -> None:
+    import tempfile
+
+    try:
+        import ray
+        from ray import tune
+    except ImportError:
+        raise S2RError("--ray needs Ray Tune: pip install 's2r-sysid[ray]'") from None
+    started = not ray.is_initialized()
+    if started:
+        kw = dict(include_dashboard=False, log_to_driver=False, configure_logging=False)
+        try:
+            if address == "local":
+                ray.init(num_cpus=workers, **kw)
+            else:
+                ray.init(address=address, **kw)
+        except ConnectionError as exc:
+            raise S2RError(f"--ray {address}: cannot connect to a Ray cluster there ({exc})") from None
+    try:
+        with tempfile.TemporaryDirectory(prefix="s2r-ray-") as storage:
+            tuner = tune.Tuner(tune.with_resources(_ray_trainable, {"cpu": 1}),
+                               param_space={"trial": tune.grid_search([dict(t._asdict()) for t in trials])},
+                               run_config=tune.RunConfig(storage_path=storage, name="s2r-study", verbose=0))
+            grid = tuner.fit()
+            for r in grid:
+                if r.error is not None:
+                    raise S2RError(f"Ray trial {r.config['trial']['group']!r} failed: {r.error}")
+            results = [TrialResult(**json.loads(r.metrics["result"])) for r in grid]
+    finally:
+        if started:
+            ray.shutdown()
+    for res in sorted(results, key=lambda r: r.index):
+        finished(res)
+
+
+def mean_ci(values: Sequence[float], *, level: float = 0.95) -> tuple[float, float]:
+    """Mean and half-width of the Student-t confidence interval (0 for one value)."""
+    import numpy as np
+    from scipy import stats
+
+    v = np.asarray(values, dtype=float)
+    if v.size == 0:
+        return math.nan, math.nan
+    if v.size == 1:
+        return float(v[0]), 0.0
+    half = float(stats.t.ppf(0.5 + level / 2, v.size - 1) * v.std(ddof=1) / math.sqrt(v.size))
+    return float(v.mean()), half
