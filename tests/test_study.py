@@ -93,6 +93,22 @@ def test_resolve_model_applies_latency_effects_and_track():
     assert m["params"]["motor_tau"] == nominal["params"]["motor_tau"]
 
 
+def test_train_command_takes_the_study_conditions(tmp_path):
+    out = tmp_path / "p"
+    assert main(["train", "--model", "nominal", "--timesteps", "300", "--eval-every", "0", "--no-progress",
+                 "--latency", "0.04", "--effects", "cart_viscous", "--sensor-noise", "0.001,0.002",
+                 "--track-half-length", "1.0", "--hp", "gamma=0.9", "--hp", "learning_rate=0.01",
+                 "--out", str(out)]) == 0
+    spec = json.loads((out / "policy.json").read_text())
+    assert spec["training"]["hyperparameters"]["gamma"] == 0.9
+    assert spec["training"]["hyperparameters"]["learning_rate"] == 0.01
+    assert spec["model"]["effects"] == ["cart_viscous", "latency"]
+    assert spec["model"]["track_half_length"] == 1.0 and spec["model"]["params"]["latency"] == 0.04
+    cfg = json.loads((out / "train.config.json").read_text())["config"]
+    assert cfg["sensor_noise"] == [0.001, 0.002] and cfg["hyperparameters"] == {"gamma": 0.9, "learning_rate": 0.01}
+    assert main(["train", "--model", "nominal", "--sensor-noise", "0.001", "--out", str(tmp_path / "q")]) == 2
+
+
 def test_mean_ci_is_the_student_t_interval():
     m, h = mean_ci([0.0, 1.0])
     assert m == 0.5 and h == pytest.approx(12.7062 * 0.5, rel=1e-4)

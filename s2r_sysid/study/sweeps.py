@@ -34,7 +34,7 @@ from __future__ import annotations
 import math
 import sys
 from collections.abc import Mapping
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from types import MappingProxyType
 from typing import NamedTuple
@@ -83,7 +83,6 @@ class StudyConfig:
     theta_noise: tuple[float, ...] = (0.002, 0.02)
     actions: int | None = None
     track_half_length: float | None = None
-    extra: Mapping = field(default_factory=dict)
 
     def __post_init__(self):
         from s2r_sysid.randomize.train import PRESETS

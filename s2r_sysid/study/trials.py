@@ -177,7 +177,10 @@ def _run_pool(trials, *, workers: int, finished) -> None:
     import multiprocessing
     from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 
-    pool = ProcessPoolExecutor(max_workers=min(workers, len(trials)), mp_context=multiprocessing.get_context("spawn"))
+    from s2r_sysid.interrupt import worker_init
+
+    pool = ProcessPoolExecutor(max_workers=min(workers, len(trials)), mp_context=multiprocessing.get_context("spawn"),
+                               initializer=worker_init)
     try:
         pending = {pool.submit(run_trial, t._asdict()) for t in trials}
         while pending:
@@ -194,6 +197,8 @@ def _run_pool(trials, *, workers: int, finished) -> None:
 
 def _run_ray(trials, *, address: str, workers: int, finished) -> None:
     import tempfile
+
+    from s2r_sysid.interrupt import check
 
     try:
         import ray
@@ -216,9 +221,11 @@ def _run_ray(trials, *, address: str, workers: int, finished) -> None:
                                param_space={"trial": tune.grid_search([dict(t._asdict()) for t in trials])},
                                run_config=tune.RunConfig(storage_path=storage, name="s2r-study", verbose=0))
             grid = tuner.fit()
+            check()  # Tune handles Ctrl-C itself and returns what it has: still an interruption
             for r in grid:
-                if r.error is not None:
-                    raise S2RError(f"Ray trial {r.config['trial']['group']!r} failed: {r.error}")
+                if r.error is not None or "result" not in (r.metrics or {}):
+                    raise S2RError(f"Ray trial {r.config['trial']['group']!r} (seed {r.config['trial']['seed']}) "
+                                   f"ended without a result: {r.error}")
             results = [TrialResult(**json.loads(r.metrics["result"])) for r in grid]
     finally:
         if started:
