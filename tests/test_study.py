@@ -30,8 +30,9 @@ def test_full_sweeps_cover_the_study_values(tmp_path):
     assert len([s for s in hyper if s.panel == "epsilon"]) == 3
     delay = settings(StudyConfig(study="delay", out=tmp_path))
     assert [(s.coords["observation"], s.coords["delay_steps"]) for s in delay] == \
-        [(o, k) for o in ("plain", "predictor") for k in range(7)]
-    assert {s.train["predictor"] for s in delay if s.coords["observation"] == "plain"} == {"none"}
+        [(o, k) for o in ("plain", "plain+commands", "predictor") for k in range(7)]
+    plain = [s.train for s in delay if s.coords["observation"] == "plain"]
+    assert {(t["predictor"], t["history"]) for t in plain} == {("none", 0)}  # the study's observation
     assert [s.train["latency"] for s in delay if s.coords["observation"] == "predictor"] == \
         pytest.approx([0.02 * k for k in range(7)])
     track = settings(StudyConfig(study="track", out=tmp_path))
@@ -54,7 +55,7 @@ def test_settings_equal_to_the_base_share_their_trials(tmp_path):
 
 def test_quick_keeps_the_ends_and_the_frontier_corners(tmp_path):
     quick = StudyConfig(study="delay", out=tmp_path, quick=True)
-    assert [s.coords["delay_steps"] for s in settings(quick)] == [0, 6, 0, 6]
+    assert [s.coords["delay_steps"] for s in settings(quick)] == [0, 6] * 3
     assert quick.seeds == 1 and quick.timesteps <= 1000
     f = StudyConfig(study="frontier", out=tmp_path, quick=True)
     assert f.periods == (0.02, 0.4) and f.theta_noise == (0.002, 0.02)
@@ -145,6 +146,25 @@ def test_progress_keeps_every_finished_trial(tmp_path):
     assert [d["result"]["survival"] for d in lines] == [r.survival for r in results]
 
 
+def test_reuse_takes_identical_trials_and_runs_only_the_new_ones(tmp_path):
+    from s2r_sysid.study.trials import read_progress
+
+    first = tmp_path / "first.jsonl"
+    old = run_trials([_tiny_trial(0)], workers=1, progress=first, stream=None)
+    # the same trial under another index and label, plus a new one
+    trials = [_tiny_trial(1, latency=0.04), _tiny_trial(0)._replace(index=0, group="renamed")]
+    trials = [trials[0]._replace(index=0), trials[1]._replace(index=1)]
+    second = tmp_path / "second.jsonl"
+    new = run_trials(trials, workers=1, progress=second, reuse=read_progress(first), stream=None)
+    assert new[1].comparable()[1:] == old[0].comparable()[1:] and new[1].train_s == old[0].train_s
+    assert new[0].train_s != old[0].train_s
+    assert len(second.read_text().splitlines()) == 2
+    bad = tmp_path / "bad.jsonl"
+    bad.write_text("{}\n")
+    with pytest.raises(S2RError, match="line 1 is not a trial record"):
+        read_progress(bad)
+
+
 def test_the_process_pool_gives_the_same_results_as_one_process():
     trials = [_tiny_trial(0), _tiny_trial(1, latency=0.04)]
     one = run_trials(trials, workers=1, stream=None)
@@ -168,7 +188,7 @@ def test_every_sweep_runs_quick_from_the_command_line(tmp_path, study):
     assert main(["study", study, "--quick", "--workers", "1", "--out", str(out)]) == 0
     doc = json.loads((out / "study.json").read_text())
     assert doc["format"] == "s2r-study/1" and doc["study"] == study
-    n = {"hyper": 6, "delay": 4, "noise": 2, "track": 2, "final": 2}[study]
+    n = {"hyper": 6, "delay": 6, "noise": 2, "track": 2, "final": 3}[study]
     assert len(doc["groups"]) == n
     for g in doc["groups"]:
         assert 0.0 <= g["survival"]["mean"] <= 1.0 and len(g["curve"]["mean"]) == 20

@@ -1,5 +1,5 @@
 """``s2r-sysid study frontier|hyper|delay|noise|track|final [--seeds N] [--ray ADDRESS|local]
-[--quick] [--out DIR] [--json FILE]``"""
+[--quick] [--out DIR] [--json FILE] [--reuse TRIALS.JSONL]``"""
 
 from __future__ import annotations
 
@@ -42,6 +42,8 @@ def register(sub: argparse._SubParsersAction) -> None:
         s.add_argument("--quick", action="store_true", help="a tiny sweep: first and last values, 1000 steps")
         s.add_argument("--out", default=None, metavar="DIR", help="output folder (default runs/study-<name>-<time>/)")
         s.add_argument("--json", default=None, metavar="FILE", help="also write the result JSON here")
+        s.add_argument("--reuse", default=None, metavar="TRIALS.JSONL",
+                       help="take identical trials from an earlier (or interrupted) run's trials.jsonl")
         if name == "frontier":
             s.add_argument("--params", default=None, metavar="FILE",
                            help="identified.json (s2r-fit/1): the truth (default: models/cartpole.xml)")
@@ -70,6 +72,7 @@ def _run(args) -> int:
     config = StudyConfig(study=args.study, out=Path(args.out) if args.out else default_study_dir(args.study),
                          seeds=args.seeds, seed=args.seed, timesteps=args.timesteps, episodes=args.episodes,
                          preset=args.preset, workers=args.workers, ray=args.ray, quick=args.quick,
-                         json=Path(args.json) if args.json else None, **extra)
+                         json=Path(args.json) if args.json else None,
+                         reuse=Path(args.reuse) if args.reuse else None, **extra)
     run_study(config)
     return 0

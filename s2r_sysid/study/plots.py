@@ -45,7 +45,7 @@ def plot_sweep(path: Path, doc: dict) -> Path:
             ax.fill_between(x, m - h, m + h, color=line.get_color(), alpha=0.2, linewidth=0)
         ax.set_title(f"{doc['study']}: {panel}")
         ax.set_xlabel("training step")
-        ax.set_ylabel(f"steps balanced per episode ({period * 1000:g} ms)")
+        ax.set_ylabel(f"steps balanced per training episode ({period * 1000:g} ms)")
         ax.legend(fontsize=7, loc="upper left")
     n = len(doc["groups"][0]["seeds"]) if doc["groups"] else 0
     fig.suptitle(f"DQN ({doc['preset']} preset), mean and 95% CI over {n} seed(s)", fontsize=9)
@@ -53,10 +53,13 @@ def plot_sweep(path: Path, doc: dict) -> Path:
 
 
 def plot_delay_survival(path: Path, doc: dict) -> Path:
-    """The headline: survival of the greedy policy against the delay, plain observation and
-    model-based predictor (mean and 95% CI over seeds)."""
+    """The headline: survival of the greedy policy against the delay, per observation (the
+    study's plain one, with the last commands, the model-based predictor; mean and 95% CI
+    over seeds)."""
+    labels = {"plain": "plain observation (the study)", "plain+commands": "plain + last 3 commands",
+              "predictor": "model-based predictor"}
     fig, (ax,) = _figure(1, width=6.0)
-    for obs, marker in (("plain", "o"), ("predictor", "s")):
+    for obs, marker in (("plain", "o"), ("plain+commands", "^"), ("predictor", "s")):
         gs = sorted((g for g in doc["groups"] if g["coords"].get("observation") == obs),
                     key=lambda g: g["coords"]["delay_steps"])
         if not gs:
@@ -64,10 +67,9 @@ def plot_delay_survival(path: Path, doc: dict) -> Path:
         k = [g["coords"]["delay_steps"] for g in gs]
         m = _arr([g["survival"]["mean"] for g in gs]) * 100
         h = _arr([g["survival"]["ci95"] for g in gs]) * 100
-        ax.errorbar(k, m, yerr=h, marker=marker, capsize=3,
-                    label="plain observation (the study)" if obs == "plain" else "model-based predictor")
+        ax.errorbar(k, m, yerr=h, marker=marker, capsize=3, label=labels[obs])
     ax.set_xlabel("delay, steps of 20 ms")
-    ax.set_ylabel("10 s episodes balanced, %")
+    ax.set_ylabel(f"{doc['config']['episode_s']:g} s episodes balanced, %")
     ax.set_ylim(-5, 105)
     ax.legend(loc="lower left")
     n = len(doc["groups"][0]["seeds"]) if doc["groups"] else 0
@@ -92,6 +94,7 @@ def plot_frontier(path: Path, doc: dict) -> Path:
         ax.set_title(f"latency {'one frame' if lat else 'none'}, theta noise {noise * 1000:g} mrad", fontsize=9)
         ax.set_xlabel("frame period, ms")
         ax.set_ylim(-5, 105)
-    axes[0].set_ylabel(f"{pts[0]['episodes']} episodes of 10 s balanced, %" if pts else "%")
+    axes[0].set_ylabel(f"{pts[0]['episodes']} episodes of {doc['config']['episode_s']:g} s balanced, %"
+                       if pts else "%")
     axes[0].legend(fontsize=7, loc="lower left")
     return _save(fig, path)

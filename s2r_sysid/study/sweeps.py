@@ -13,16 +13,18 @@ hyper    learning rate 1e-1 ... 1e-5; gamma 0.05, 0.5, 0.99; epsilon start/end (
          (0.9, 0.05), (0.5, 0.01); around the ``study`` preset (lr 1e-4, gamma 0.5,
          epsilon 0.9 -> 0.05)
 delay    0-6 steps of delay (the command acts k frames late: the same loop delay as an
-         observation k frames old), twice: the study's plain observation (estimated state,
-         no prediction) and the model-based predictor of ``train`` (``--predictor model``)
+         observation k frames old), with each observation of ``OBSERVATIONS``: the study's
+         plain one (the estimated state), the same with the last 3 commands, and
+         ``train``'s model-based predictor (``--predictor model``)
 noise    Gaussian noise std 0, 0.01, 0.02, 0.05 on both measurements (m and rad)
 track    track half-length 2.4, 1.2, 0.6, 0.3 m
-final    the study's final policy: 1 step of delay, 0.05 noise, a 0.6 m track; plain
-         observation and predictor
+final    the study's final policy: 1 step of delay, 0.05 noise, a 0.6 m track; with each
+         observation
 =======  ===================================================================================
 
-The base: 2 command levels (bang-bang), 3 past commands in the observation, the plain
-observation, the ``tuned`` preset (``--preset``; ``hyper`` sweeps around ``study``).
+The base: 2 command levels (bang-bang), the study's plain observation (the state estimated
+from measured x and theta: differenced velocities, no command history, no prediction), the
+``tuned`` preset (``--preset``; ``hyper`` sweeps around ``study``).
 Outputs in ``--out``: ``study.json`` (``s2r-study/1``), ``<sweep>.png`` (steps balanced per
 training episode over training steps, mean and 95% confidence band over seeds; the delay
 sweep also ``delay-survival.png``, the headline), ``trials.jsonl`` (each trial as it
@@ -76,6 +78,8 @@ class StudyConfig:
     ray: str | None = None
     quick: bool = False
     json: Path | None = None
+    #: ``trials.jsonl`` of an earlier run: identical trials are taken from it, not run again.
+    reuse: Path | None = None
     #: frontier only: the truth (``identified.json``; default the nominal MJCF), frame
     #: periods (s), theta noise levels (rad), command levels, track half-length (m).
     params: Path | None = None
@@ -129,14 +133,19 @@ class StudyConfig:
 
 
 #: The study's base: CartPole-v1's constants at 20 ms frames, bang-bang, plain observation.
-BASE = MappingProxyType(dict(model="gymnasium", control_period=0.02, actions=2, history=3, predictor="none"))
+BASE = MappingProxyType(dict(model="gymnasium", control_period=0.02, actions=2, history=0, predictor="none"))
 LEARNING_RATES = (1e-1, 1e-2, 1e-3, 1e-4, 1e-5)
 GAMMAS = (0.05, 0.5, 0.99)
 EPSILONS = ((1.0, 0.05), (0.9, 0.05), (0.5, 0.01))
 DELAYS = tuple(range(7))
 NOISES = (0.0, 0.01, 0.02, 0.05)
 TRACKS = (2.4, 1.2, 0.6, 0.3)
-OBSERVATIONS = (("plain", "none"), ("predictor", "model"))
+#: What the policy sees: ``plain`` the study's (the estimated state, no command history, no
+#: prediction); ``plain+commands`` also the last 3 commands sent; ``predictor`` ``train``'s
+#: default (the state predicted over the dead time by the model, and the last 3 commands).
+OBSERVATIONS = MappingProxyType({"plain": {"predictor": "none", "history": 0},
+                                 "plain+commands": {"predictor": "none", "history": 3},
+                                 "predictor": {"predictor": "model", "history": 3}})
 
 
 def settings(config: StudyConfig) -> list[Setting]:
@@ -159,10 +168,10 @@ def settings(config: StudyConfig) -> list[Setting]:
                                                                   "exploration_final_eps": b},
                                {"hyperparameters": {"exploration_initial_eps": a, "exploration_final_eps": b}}))
     elif config.study == "delay":
-        for name, pred in OBSERVATIONS:
+        for name, obs in OBSERVATIONS.items():
             for k in ends(DELAYS):
                 out.append(Setting(name, f"delay {k}", {"delay_steps": k, "observation": name},
-                                   {"latency": k * period, "predictor": pred}))
+                                   dict(obs, latency=k * period)))
     elif config.study == "noise":
         for s in ends(NOISES):
             out.append(Setting("noise", f"noise {s:g}", {"noise": s}, {"sensor_noise": (s, s)}))
@@ -170,10 +179,9 @@ def settings(config: StudyConfig) -> list[Setting]:
         for h in ends(TRACKS):
             out.append(Setting("track", f"track {h:g} m", {"track_half_length_m": h}, {"track_half_length": h}))
     elif config.study == "final":
-        for name, pred in OBSERVATIONS:
+        for name, obs in OBSERVATIONS.items():
             out.append(Setting("final", f"final, {name}", {"observation": name},
-                               {"latency": period, "sensor_noise": (0.05, 0.05), "track_half_length": 0.6,
-                                "predictor": pred}))
+                               dict(obs, latency=period, sensor_noise=(0.05, 0.05), track_half_length=0.6)))
     else:
         raise S2RError(f"study {config.study!r} has no sweep settings")
     return out
@@ -261,7 +269,7 @@ def run_study(config: StudyConfig, *, stream=None) -> dict:
     from s2r_sysid.outputs import check_output_dir, check_output_file
 
     out = Path(config.out)
-    inputs = tuple(p for p in (config.params,) if p is not None)
+    inputs = tuple(p for p in (config.params, config.reuse) if p is not None)
     for name in ("study.json", "frontier.json", "trials.jsonl"):  # hours of trials: never overwritten
         if (out / name).exists():
             raise S2RError(f"--out {out}: {name} of an earlier study exists there; choose another --out")
@@ -275,6 +283,9 @@ def run_study(config: StudyConfig, *, stream=None) -> dict:
     else:
         sets = settings(config)
         trials, members = trials_for(config, sets)
+    from s2r_sysid.study.trials import read_progress, run_trials
+
+    reuse = read_progress(config.reuse) if config.reuse is not None else None
     out.mkdir(parents=True, exist_ok=True)
     progress = out / "trials.jsonl"
     if stream is not None:
@@ -284,9 +295,8 @@ def run_study(config: StudyConfig, *, stream=None) -> dict:
     import time
 
     t0 = time.perf_counter()
-    from s2r_sysid.study.trials import run_trials
-
-    results = run_trials(trials, workers=config.workers, ray=config.ray, progress=progress, stream=stream)
+    results = run_trials(trials, workers=config.workers, ray=config.ray, progress=progress, reuse=reuse,
+                         stream=stream)
     wall = time.perf_counter() - t0
     from s2r_sysid.study import plots
 

@@ -19,7 +19,8 @@ same result wherever it runs (one torch thread, seeded SB3 and environments); on
   whose workers must have ``s2r-sysid`` installed and see the trials' input files.
 
 Finished trials are appended to ``progress`` (a JSON-lines file) as they finish, so an
-interrupted sweep keeps what it measured.
+interrupted sweep keeps what it measured; ``study --reuse DIR/trials.jsonl`` takes the
+results of identical trials from such a file instead of running them again.
 """
 
 from __future__ import annotations
@@ -142,14 +143,46 @@ def check_workers(workers: int) -> int:
     return workers
 
 
+def trial_key(trial: Trial | Mapping) -> str:
+    """What a trial's result depends on (not its index or labels), as canonical JSON."""
+    d = dict(trial._asdict() if isinstance(trial, Trial) else trial)
+    for k in ("index", "group", "coords"):
+        d.pop(k, None)
+    return json.dumps(json.loads(json.dumps(d)), sort_keys=True)
+
+
+def read_progress(path: Path) -> dict[str, TrialResult]:
+    """The finished trials of a ``trials.jsonl`` by ``trial_key`` (``--reuse``)."""
+    found = {}
+    try:
+        lines = Path(path).read_text().splitlines()
+    except OSError as exc:
+        raise S2RError(f"--reuse {path}: cannot read it ({exc.strerror})") from None
+    for n, line in enumerate(lines, 1):
+        if not line.strip():
+            continue
+        try:
+            d = json.loads(line)
+            found[trial_key(d["trial"])] = TrialResult(**d["result"])
+        except (ValueError, KeyError, TypeError):
+            raise S2RError(f"--reuse {path}: line {n} is not a trial record of study trials.jsonl") from None
+    return found
+
+
 def run_trials(trials: Sequence[Trial], *, workers: int, ray: str | None = None, progress: Path | None = None,
-               stream=sys.stderr) -> list[TrialResult]:
+               reuse: Mapping[str, TrialResult] | None = None, stream=sys.stderr) -> list[TrialResult]:
     """Run ``trials``; results in trial order. ``ray``: ``None`` (process pool), ``"local"``
-    or a Ray cluster address."""
+    or a Ray cluster address. ``reuse``: results of identical trials already run
+    (``read_progress``); those trials are not run again."""
     check_workers(workers)
     trials = list(trials)
     done: dict[int, TrialResult] = {}
     t0 = time.perf_counter()
+    reused = {}
+    for t in trials:
+        r = (reuse or {}).get(trial_key(t))
+        if r is not None:
+            reused[t.index] = r._replace(index=t.index)
 
     def finished(res: TrialResult) -> None:
         done[res.index] = res
@@ -163,13 +196,16 @@ def run_trials(trials: Sequence[Trial], *, workers: int, ray: str | None = None,
                   f"{tr.seed}: survived {res.survival * 100:.0f}% of {len(res.balance_s)}{how}", file=stream,
                   flush=True)
 
-    if ray is not None:
-        _run_ray(trials, address=ray, workers=workers, finished=finished)
-    elif workers == 1 or len(trials) <= 1:
-        for tr in trials:
+    for r in reused.values():
+        finished(r)
+    todo = [t for t in trials if t.index not in reused]
+    if todo and ray is not None:
+        _run_ray(todo, address=ray, workers=workers, finished=finished)
+    elif todo and (workers == 1 or len(todo) == 1):
+        for tr in todo:
             finished(run_trial(tr))
-    else:
-        _run_pool(trials, workers=workers, finished=finished)
+    elif todo:
+        _run_pool(todo, workers=workers, finished=finished)
     return [done[t.index] for t in trials]
 
 
