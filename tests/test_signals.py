@@ -175,3 +175,17 @@ def test_rig_run_interrupted_keeps_the_old_log_and_a_partial_one(log, tmp_path, 
     assert out.read_bytes() == before  # the good log was not replaced by an unfinished run
     kept = read_log(partial)  # and what was simulated can be read
     assert kept.messages["/cartpole/measurement"] > 1000
+
+
+def test_study_stops_its_trials_and_keeps_the_finished_ones(tmp_path, command):
+    out = tmp_path / "study"
+    # 21 trials of a few seconds: the first finishes long before the last
+    cmd = command("study", "delay", "--seeds", "1", "--timesteps", "1500", "--episodes", "1", "--workers", "2",
+                  "--out", out)
+    cmd.wait_for(lambda: (out / "trials.jsonl").exists() and (out / "trials.jsonl").read_text().count("\n") >= 1,
+                 "a finished trial in trials.jsonl")
+    rc = cmd.interrupt(signal.SIGINT)
+    assert rc == 130, cmd.err.decode()
+    assert not (out / "study.json").exists() and not (out / "delay.png").exists()
+    assert (out / "trials.jsonl").read_text().count("\n") >= 1  # what was measured is kept
+    assert cmd.group_gone()  # no trial process left behind

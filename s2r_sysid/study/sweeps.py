@@ -107,6 +107,13 @@ class StudyConfig:
             if isinstance(v, bool) or not isinstance(v, int) or not lo <= v <= hi:
                 raise S2RError(f"{name} {v!r} must be an integer in [{lo}, {hi}]")
         check_workers(self.workers)
+        if self.ray is not None:
+            import importlib.util
+
+            if not self.ray.strip():
+                raise S2RError("--ray '': give a Ray cluster address, or local")
+            if importlib.util.find_spec("ray") is None:  # before any work, not after it
+                raise S2RError("--ray needs Ray Tune: pip install 's2r-sysid[ray]'")
         if not (math.isfinite(self.episode_s) and 0 < self.episode_s <= 600):
             raise S2RError(f"--episode-s {self.episode_s!r} must be in (0, 600] s")
         if self.preset is not None and self.preset not in PRESETS:

@@ -213,8 +213,9 @@ def _run_pool(trials, *, workers: int, finished) -> None:
     import multiprocessing
     from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 
-    from s2r_sysid.interrupt import worker_init
+    from s2r_sysid.interrupt import kill_pool, worker_init
 
+    # spawn, not fork: a trial imports torch, which must not inherit a forked parent's threads
     pool = ProcessPoolExecutor(max_workers=min(workers, len(trials)), mp_context=multiprocessing.get_context("spawn"),
                                initializer=worker_init)
     try:
@@ -224,9 +225,7 @@ def _run_pool(trials, *, workers: int, finished) -> None:
             for f in ready:
                 finished(f.result())
     except BaseException:
-        for p in list(getattr(pool, "_processes", {}).values()):  # stop running trials now, not after them
-            p.terminate()
-        pool.shutdown(wait=False, cancel_futures=True)
+        kill_pool(pool)  # running trials stop now, not when they end
         raise
     pool.shutdown()
 
@@ -251,23 +250,37 @@ def _run_ray(trials, *, address: str, workers: int, finished) -> None:
                 ray.init(address=address, **kw)
         except ConnectionError as exc:
             raise S2RError(f"--ray {address}: cannot connect to a Ray cluster there ({exc})") from None
+    reported: set[int] = set()
+
+    class Report(tune.Callback):
+        """Each trial's result as it arrives (progress lines, ``trials.jsonl``)."""
+
+        def on_trial_result(self, iteration, trials, trial, result, **info):
+            if "result" in result:
+                res = TrialResult(**json.loads(result["result"]))
+                if res.index not in reported:
+                    reported.add(res.index)
+                    finished(res)
+
     try:
         with tempfile.TemporaryDirectory(prefix="s2r-ray-") as storage:
             tuner = tune.Tuner(tune.with_resources(_ray_trainable, {"cpu": 1}),
                                param_space={"trial": tune.grid_search([dict(t._asdict()) for t in trials])},
-                               run_config=tune.RunConfig(storage_path=storage, name="s2r-study", verbose=0))
+                               run_config=tune.RunConfig(storage_path=storage, name="s2r-study", verbose=0,
+                                                         callbacks=[Report()]))
             grid = tuner.fit()
             check()  # Tune handles Ctrl-C itself and returns what it has: still an interruption
             for r in grid:
                 if r.error is not None or "result" not in (r.metrics or {}):
                     raise S2RError(f"Ray trial {r.config['trial']['group']!r} (seed {r.config['trial']['seed']}) "
                                    f"ended without a result: {r.error}")
-            results = [TrialResult(**json.loads(r.metrics["result"])) for r in grid]
+                res = TrialResult(**json.loads(r.metrics["result"]))
+                if res.index not in reported:
+                    reported.add(res.index)
+                    finished(res)
     finally:
         if started:
             ray.shutdown()
-    for res in sorted(results, key=lambda r: r.index):
-        finished(res)
 
 
 def mean_ci(values: Sequence[float], *, level: float = 0.95) -> tuple[float, float]:
