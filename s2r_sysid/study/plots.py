@@ -36,13 +36,15 @@ def plot_sweep(path: Path, doc: dict) -> Path:
     panels = list(dict.fromkeys(g["panel"] for g in doc["groups"]))
     fig, axes = _figure(len(panels))
     period = doc["base"]["control_period"]
+    top = doc["config"]["episode_s"] / period  # the longest episode, frames
     for ax, panel in zip(axes, panels):
         for g in (g for g in doc["groups"] if g["panel"] == panel):
             c = g["curve"]
             x, m, h = _arr(c["step"]), _arr(c["mean"]), _arr(c["ci95"])
             s = g["survival"]
             (line,) = ax.plot(x, m, "-", label=f"{g['label']} (survival {s['mean'] * 100:.0f}%)")
-            ax.fill_between(x, m - h, m + h, color=line.get_color(), alpha=0.2, linewidth=0)
+            ax.fill_between(x, np.clip(m - h, 0, top), np.clip(m + h, 0, top), color=line.get_color(), alpha=0.15,
+                            linewidth=0)
         ax.set_title(f"{doc['study']}: {panel}")
         ax.set_xlabel("training step")
         ax.set_ylabel(f"steps balanced per training episode ({period * 1000:g} ms)")
@@ -59,21 +61,24 @@ def plot_delay_survival(path: Path, doc: dict) -> Path:
     labels = {"plain": "plain observation (the study)", "plain+commands": "plain + last 3 commands",
               "predictor": "model-based predictor"}
     fig, (ax,) = _figure(1, width=6.0)
-    for obs, marker in (("plain", "o"), ("plain+commands", "^"), ("predictor", "s")):
+    for obs, marker, dx in (("plain", "o", -0.1), ("plain+commands", "^", 0.0), ("predictor", "s", 0.1)):
         gs = sorted((g for g in doc["groups"] if g["coords"].get("observation") == obs),
                     key=lambda g: g["coords"]["delay_steps"])
         if not gs:
             continue
-        k = [g["coords"]["delay_steps"] for g in gs]
+        k = [g["coords"]["delay_steps"] + dx for g in gs]  # side by side
         m = _arr([g["survival"]["mean"] for g in gs]) * 100
         h = _arr([g["survival"]["ci95"] for g in gs]) * 100
-        ax.errorbar(k, m, yerr=h, marker=marker, capsize=3, label=labels[obs])
+        lo, hi = m - np.clip(m - h, 0, 100), np.clip(m + h, 0, 100) - m
+        bar = ax.errorbar(k, m, yerr=[lo, hi], marker=marker, capsize=3, label=labels[obs])
+        seeds = [(g["coords"]["delay_steps"] + dx, v * 100) for g in gs for v in g["survival"]["per_seed"]]
+        ax.plot([a for a, _ in seeds], [b for _, b in seeds], marker, ms=3, alpha=0.35, color=bar[0].get_color())
     ax.set_xlabel("delay, steps of 20 ms")
     ax.set_ylabel(f"{doc['config']['episode_s']:g} s episodes balanced, %")
     ax.set_ylim(-5, 105)
-    ax.legend(loc="lower left")
+    ax.legend(loc="upper right", fontsize=8)
     n = len(doc["groups"][0]["seeds"]) if doc["groups"] else 0
-    ax.set_title(f"DQN under delay: mean and 95% CI over {n} seed(s)", fontsize=10)
+    ax.set_title(f"DQN under delay: mean, 95% CI (clipped to 0-100%) and each of {n} seed(s)", fontsize=9)
     return _save(fig, path)
 
 
@@ -90,7 +95,8 @@ def plot_frontier(path: Path, doc: dict) -> Path:
         ax.plot(t, [p["survival_reference"] * 100 for p in sel], "k--s", label="LQR + Kalman (truth)")
         m = _arr([p["survival_policy"] for p in sel]) * 100
         h = _arr([p["survival_policy_ci95"] for p in sel]) * 100
-        ax.errorbar(t, m, yerr=h, marker="o", capsize=3, label="DQN, randomised")
+        ax.errorbar(t, m, yerr=[m - np.clip(m - h, 0, 100), np.clip(m + h, 0, 100) - m], marker="o", capsize=3,
+                    label="DQN, randomised (mean, 95% CI)")
         ax.set_title(f"latency {'one frame' if lat else 'none'}, theta noise {noise * 1000:g} mrad", fontsize=9)
         ax.set_xlabel("frame period, ms")
         ax.set_ylim(-5, 105)
