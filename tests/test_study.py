@@ -249,3 +249,21 @@ def test_frontier_points_use_their_own_randomisation(tmp_path):
     # the same scoring episodes for the policy and the reference of a point
     assert len({u.eval_seed for u in trials if u.coords == t.coords}) == 1
     assert np.unique([u.eval_seed for u in trials]).size == 8
+
+
+def test_trials_are_scored_by_the_evaluate_loop(monkeypatch):
+    """One scoring loop: `evaluate --params` and every study trial call
+    deploy.evaluate.evaluate_in_env."""
+    from s2r_sysid.deploy import evaluate
+
+    calls = []
+    real = evaluate.evaluate_in_env
+
+    def spy(runner, env, **kw):
+        calls.append(type(runner).__name__)
+        return real(runner, env, **kw)
+
+    monkeypatch.setattr(evaluate, "evaluate_in_env", spy)
+    run_trial(Trial(0, "ref", {}, 0, "reference", dict(model="gymnasium"), 1, 0.5, 1))
+    run_trial(_tiny_trial())
+    assert calls == ["ReferenceController", "PolicyRunner"]
