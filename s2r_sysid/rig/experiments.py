@@ -138,18 +138,24 @@ def linearise(params: Mapping[str, float], effects: Sequence) -> tuple[np.ndarra
     return a, b
 
 
+def zoh(a: np.ndarray, b: np.ndarray, tau: float) -> tuple[np.ndarray, np.ndarray]:
+    """Zero-order-hold discretisation over ``tau`` s: ``(e^{A tau}, int_0^tau e^{As} ds B)``."""
+    from scipy.linalg import expm
+
+    n, m = a.shape[0], b.shape[1]
+    blk = np.zeros((n + m, n + m))
+    blk[:n, :n] = a
+    blk[:n, n:] = b
+    e = expm(blk * tau)
+    return e[:n, :n], e[:n, n:]
+
+
 def lqr_gain(params: Mapping[str, float], effects: Sequence, period: float) -> np.ndarray:
     """Discrete LQR gain ``K`` (u = -K s, u normalised) at frame period ``period`` s."""
-    from scipy.linalg import expm, solve_discrete_are
+    from scipy.linalg import solve_discrete_are
 
     a, b = linearise(params, effects)
-    b = b * float(params["force_max"])
-    n = a.shape[0]
-    m = np.zeros((n + 1, n + 1))
-    m[:n, :n] = a
-    m[:n, n:] = b
-    e = expm(m * period)
-    ad, bd = e[:n, :n], e[:n, n:]
+    ad, bd = zoh(a, b * float(params["force_max"]), period)
     q = np.diag([1 / 0.2**2, 1 / 1.0**2, 1 / 0.05**2, 1 / 1.0**2])
     r = np.array([[1 / 0.5**2]])
     try:

@@ -30,6 +30,7 @@ from collections.abc import Mapping, Sequence
 import numpy as np
 
 from s2r_sysid.errors import S2RError
+from s2r_sysid.rig.experiments import linearise, zoh
 
 #: Frame periods the design accepts, s.
 PERIOD_RANGE = (0.002, 2.0)
@@ -68,8 +69,6 @@ def continuous_model(params: Mapping[str, float], effects: Sequence) -> tuple[np
     """Continuous ``(A, B)`` at upright rest, input the normalised command ``u``; state
     ``(x, x_dot, theta, theta_dot)`` plus the motor force ``F`` N when ``motor_lag`` is
     among ``effects`` (``Effect`` objects)."""
-    from s2r_sysid.rig.experiments import linearise
-
     a, b = linearise(params, effects)
     fmax = float(params["force_max"])
     if not any(e.name == "motor_lag" for e in effects):
@@ -98,26 +97,14 @@ def split_delay(latency: float, period: float) -> tuple[int, float]:
     return d, f
 
 
-def _zoh(a: np.ndarray, b: np.ndarray, tau: float) -> tuple[np.ndarray, np.ndarray]:
-    """``(e^{A tau}, int_0^tau e^{As} ds B)``."""
-    from scipy.linalg import expm
-
-    n, m = a.shape[0], b.shape[1]
-    blk = np.zeros((n + m, n + m))
-    blk[:n, :n] = a
-    blk[:n, n:] = b
-    e = expm(blk * tau)
-    return e[:n, :n], e[:n, n:]
-
-
 def delayed_discretisation(a: np.ndarray, b: np.ndarray, period: float, latency: float):
     """``(Phi, Gamma0, Gamma1, d, f)`` of the ZOH model with dead time ``latency``:
     ``s_{k+1} = Phi s_k + Gamma1 u_{k-d-1} + Gamma0 u_{k-d}``."""
     d, f = split_delay(latency, period)
-    phi, _ = _zoh(a, b, period)
-    e_rest, gamma0 = _zoh(a, b, period - f)
+    phi, _ = zoh(a, b, period)
+    e_rest, gamma0 = zoh(a, b, period - f)
     if f > 0.0:
-        _, g_f = _zoh(a, b, f)
+        _, g_f = zoh(a, b, f)
         gamma1 = e_rest @ g_f
     else:
         gamma1 = np.zeros_like(gamma0)
@@ -204,7 +191,7 @@ class ReferenceController:
         # a force disturbance (N, held over a frame) on the cart, beside any motor-force state
         b_w = np.zeros((n, 1))
         b_w[:4] = b[:4] / float(p["force_max"]) if n == 4 else a[:4, 4:5]
-        _, g_w = _zoh(a, b_w, period)
+        _, g_w = zoh(a, b_w, period)
         qn = FORCE_NOISE_N**2 * (g_w @ g_w.T) + STATE_NOISE_VAR * np.eye(n)
         rn = np.diag([max(nx, 1e-6) ** 2, max(nth, 1e-6) ** 2])
         try:
