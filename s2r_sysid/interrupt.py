@@ -83,13 +83,15 @@ def worker_init() -> None:
 def kill_pool(pool) -> None:
     """Stop a ``ProcessPoolExecutor`` now: cancel what has not started, kill the workers."""
     procs = list((getattr(pool, "_processes", None) or {}).values())
-    pool.shutdown(wait=False, cancel_futures=True)
     for p in procs:
         with contextlib.suppress(Exception):
             p.kill()
     for p in procs:
         with contextlib.suppress(Exception):
             p.join(timeout=5)
+    # the workers are gone: the pool's manager thread sees it and ends, so waiting is short;
+    # without the wait, interpreter exit tries to wake that thread through a closed pipe
+    pool.shutdown(wait=True, cancel_futures=True)
 
 
 __all__ = ["SIGNALS", "check", "handle_signals", "kill_pool", "received", "requested", "worker_init"]

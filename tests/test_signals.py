@@ -157,6 +157,7 @@ def test_diagnose_stops_its_workers_on_sigterm(log, tmp_path, command):
     cmd.wait_for_text("diagnose: step 1")  # the candidate fits run in the worker processes
     rc = cmd.interrupt(signal.SIGTERM)
     assert rc == 130, cmd.err.decode()
+    assert "Traceback" not in cmd.err.decode()
     assert not out.exists() and not (tmp_path / "report" / "report.md").exists()
     assert cmd.group_gone()  # no worker left behind
 
@@ -186,6 +187,7 @@ def test_study_stops_its_trials_and_keeps_the_finished_ones(tmp_path, command):
                  "a finished trial in trials.jsonl")
     rc = cmd.interrupt(signal.SIGINT)
     assert rc == 130, cmd.err.decode()
+    assert "Traceback" not in cmd.err.decode()
     assert not (out / "study.json").exists() and not (out / "delay.png").exists()
     assert (out / "trials.jsonl").read_text().count("\n") >= 1  # what was measured is kept
     assert cmd.group_gone()  # no trial process left behind

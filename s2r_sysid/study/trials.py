@@ -144,11 +144,15 @@ def check_workers(workers: int) -> int:
 
 
 def trial_key(trial: Trial | Mapping) -> str:
-    """What a trial's result depends on (not its index or labels), as canonical JSON."""
-    d = dict(trial._asdict() if isinstance(trial, Trial) else trial)
+    """What a trial's result depends on (not its index or labels), as canonical JSON; a
+    randomisation file counts by its content, not by where it lies."""
+    d = json.loads(json.dumps(dict(trial._asdict() if isinstance(trial, Trial) else trial)))
     for k in ("index", "group", "coords"):
         d.pop(k, None)
-    return json.dumps(json.loads(json.dumps(d)), sort_keys=True)
+    dr = d.get("train", {}).get("dr")
+    if dr is not None and Path(dr).is_file():
+        d["train"]["dr"] = json.loads(Path(dr).read_text())
+    return json.dumps(d, sort_keys=True)
 
 
 def read_progress(path: Path) -> dict[str, TrialResult]:
