@@ -271,10 +271,15 @@ def summarise(config: StudyConfig, sets: list[Setting], trials, members, results
 def run_study(config: StudyConfig, *, stream=None) -> dict:
     """``s2r-sysid study ...``: checks the outputs, runs the trials, writes the results;
     progress and the table go to ``stream`` (default ``sys.stderr``)."""
-    stream = sys.stderr if stream is None else stream
+    import time
+
     from s2r_sysid.jsonio import write_config, write_json
     from s2r_sysid.outputs import check_output_dir, check_output_file
+    from s2r_sysid.study import plots
+    from s2r_sysid.study.frontier import frontier_trials, summarise_frontier
+    from s2r_sysid.study.trials import read_progress, run_trials
 
+    stream = sys.stderr if stream is None else stream
     out = Path(config.out)
     inputs = tuple(p for p in (config.params, config.reuse) if p is not None)
     for name in ("study.json", "frontier.json", "trials.jsonl"):  # hours of trials: never overwritten
@@ -283,38 +288,26 @@ def run_study(config: StudyConfig, *, stream=None) -> dict:
     check_output_dir(out, option="--out", inputs=inputs, files=STUDY_FILES)
     if config.json is not None:
         check_output_file(config.json, option="--json", inputs=inputs)
+    reuse = read_progress(config.reuse) if config.reuse is not None else None  # before anything is written
     if config.study == "frontier":
-        from s2r_sysid.study.frontier import frontier_trials, summarise_frontier
-
         trials, layout = frontier_trials(config, out)
     else:
         sets = settings(config)
         trials, members = trials_for(config, sets)
-    from s2r_sysid.study.trials import read_progress, run_trials
-
-    reuse = read_progress(config.reuse) if config.reuse is not None else None
     out.mkdir(parents=True, exist_ok=True)
-    progress = out / "trials.jsonl"
-    if stream is not None:
-        where = f"Ray ({config.ray})" if config.ray else ("this process" if config.workers == 1 else
-                                                          f"a pool of {config.workers} processes")
-        print(f"study {config.study}: {len(trials)} trials on {where}", file=stream, flush=True)
-    import time
-
+    where = f"Ray ({config.ray})" if config.ray else ("this process" if config.workers == 1 else
+                                                      f"a pool of {config.workers} processes")
+    print(f"study {config.study}: {len(trials)} trials on {where}", file=stream, flush=True)
     t0 = time.perf_counter()
-    results = run_trials(trials, workers=config.workers, ray=config.ray, progress=progress, reuse=reuse,
-                         stream=stream)
+    results = run_trials(trials, workers=config.workers, ray=config.ray, progress=out / "trials.jsonl",
+                         reuse=reuse, stream=stream)
     wall = time.perf_counter() - t0
-    from s2r_sysid.study import plots
-
     if config.study == "frontier":
-        doc = summarise_frontier(config, trials, layout, results)
-        doc["wall_s"] = wall
+        doc = dict(summarise_frontier(config, trials, layout, results), wall_s=wall)
         write_json(out / "frontier.json", doc)
         plots.plot_frontier(out / "frontier.png", doc)
     else:
-        doc = summarise(config, sets, trials, members, results)
-        doc["wall_s"] = wall
+        doc = dict(summarise(config, sets, trials, members, results), wall_s=wall)
         write_json(out / "study.json", doc)
         plots.plot_sweep(out / f"{config.study}.png", doc)
         if config.study == "delay":
@@ -322,9 +315,8 @@ def run_study(config: StudyConfig, *, stream=None) -> dict:
     if config.json is not None:
         write_json(config.json, doc)
     write_config(out / "study.config.json", config, command=f"study {config.study}")
-    if stream is not None:
-        print(format_summary(doc), file=stream)
-        print(f"study {config.study}: {len(trials)} trials in {wall:.0f} s; results in {out}", file=stream)
+    print(format_summary(doc), file=stream)
+    print(f"study {config.study}: {len(trials)} trials in {wall:.0f} s; results in {out}", file=stream)
     return doc
 
 
