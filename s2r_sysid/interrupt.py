@@ -80,18 +80,4 @@ def worker_init() -> None:
     signal.signal(signal.SIGTERM, signal.SIG_DFL)
 
 
-def kill_pool(pool) -> None:
-    """Stop a ``ProcessPoolExecutor`` now: cancel what has not started, kill the workers."""
-    procs = list((getattr(pool, "_processes", None) or {}).values())
-    for p in procs:
-        with contextlib.suppress(Exception):
-            p.kill()
-    for p in procs:
-        with contextlib.suppress(Exception):
-            p.join(timeout=5)
-    # the workers are gone: the pool's manager thread sees it and ends, so waiting is short;
-    # without the wait, interpreter exit tries to wake that thread through a closed pipe
-    pool.shutdown(wait=True, cancel_futures=True)
-
-
-__all__ = ["SIGNALS", "check", "handle_signals", "kill_pool", "received", "requested", "worker_init"]
+__all__ = ["SIGNALS", "check", "handle_signals", "received", "requested", "worker_init"]

@@ -42,18 +42,15 @@ test over the paired per-window errors gives ``p < alpha`` (default 0.01).
 
 from __future__ import annotations
 
-import multiprocessing as mp
 import pickle
 import sys
 from collections.abc import Mapping, Sequence
-from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field, replace
 from typing import NamedTuple
 
 import numpy as np
 from scipy.stats import wilcoxon
 
-from s2r_sysid import interrupt
 from s2r_sysid.effects import Catalogue, default_catalogue
 from s2r_sysid.errors import S2RError
 from s2r_sysid.identify.options import FitOptions
@@ -61,6 +58,7 @@ from s2r_sysid.identify.problem import soft_l1
 from s2r_sysid.identify.score import window_errors
 from s2r_sysid.identify.windows import ProblemSizeError, WindowSet, frame_statistics, make_windows
 from s2r_sysid.logio.episode import Episode
+from s2r_sysid.processes import ProcessPool
 
 BASES = ("rigid", "gymnasium_rig")
 
@@ -321,8 +319,7 @@ def _run_task(task: _Task):
 def _pool(workers: int):
     if workers <= 1:
         return None
-    return ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("fork"),
-                               initializer=interrupt.worker_init)
+    return ProcessPool(workers, context="fork")
 
 
 def _warm_start(cat: Catalogue, effects: Sequence[str], current: Mapping[str, float], new: str,
@@ -406,8 +403,7 @@ def forward_selection(episodes: Sequence[Episode], *, heldout: Sequence[Episode]
         if pool is None:
             results = [(j, _run_task(t)) for j, t in tasks]
         else:
-            futures = [(j, pool.submit(_run_task, t)) for j, t in tasks]
-            results = [(j, fu.result()) for j, fu in futures]
+            results = [(tasks[i][0], r) for i, r in pool.imap_unordered(_run_task, [t for _, t in tasks])]
         out = []
         for j, (effects, _, _) in enumerate(jobs):
             rs = sorted((r for jj, r in results if jj == j), key=lambda r: r.fold)
@@ -526,12 +522,12 @@ def forward_selection(episodes: Sequence[Episode], *, heldout: Sequence[Episode]
                                                         scale, crit, evaluate_many, say)
     except BaseException:  # Ctrl-C, SIGTERM or an error: do not wait for the running fits
         if pool is not None:
-            interrupt.kill_pool(pool)
+            pool.kill()
             pool = None
         raise
     finally:
         if pool is not None:
-            pool.shutdown()
+            pool.close()
     return Selection(base_eval, current, tuple(steps), evaluations, scale, fold_list, crit, horizon, bool(heldout),
                      alternatives)
 

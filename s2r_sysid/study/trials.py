@@ -12,8 +12,8 @@ same result wherever it runs (one torch thread, seeded SB3 and environments); on
 ``run_trials`` runs a list of trials:
 
 * ``workers=1``: in this process, one after the other;
-* otherwise a ``ProcessPoolExecutor`` of ``workers`` spawned processes (the default, one
-  per core);
+* otherwise a ``processes.ProcessPool`` of ``workers`` spawned processes (the default, one
+  per core), which Ctrl-C stops at once;
 * ``ray="local"``: an in-process Ray instance with ``workers`` CPUs, each trial a Ray Tune
   trial of one CPU; ``ray="ADDRESS"``: the user's cluster (``ray.init(address=...)``),
   whose workers must have ``s2r-sysid`` installed and see the trials' input files.
@@ -214,24 +214,12 @@ def run_trials(trials: Sequence[Trial], *, workers: int, ray: str | None = None,
 
 
 def _run_pool(trials, *, workers: int, finished) -> None:
-    import multiprocessing
-    from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
-
-    from s2r_sysid.interrupt import kill_pool, worker_init
+    from s2r_sysid.processes import ProcessPool
 
     # spawn, not fork: a trial imports torch, which must not inherit a forked parent's threads
-    pool = ProcessPoolExecutor(max_workers=min(workers, len(trials)), mp_context=multiprocessing.get_context("spawn"),
-                               initializer=worker_init)
-    try:
-        pending = {pool.submit(run_trial, t._asdict()) for t in trials}
-        while pending:
-            ready, pending = wait(pending, return_when=FIRST_COMPLETED)
-            for f in ready:
-                finished(f.result())
-    except BaseException:
-        kill_pool(pool)  # running trials stop now, not when they end
-        raise
-    pool.shutdown()
+    with ProcessPool(min(workers, len(trials)), context="spawn") as pool:
+        for _, result in pool.imap_unordered(run_trial, [t._asdict() for t in trials]):
+            finished(result)
 
 
 def _run_ray(trials, *, address: str, workers: int, finished) -> None:
