@@ -2,7 +2,7 @@
 # The installed package, as a user gets it: build the wheel, install it (not editable) into a
 # fresh virtual environment (-c constraints.txt; --no-compile: modules compile when first
 # imported; pip's cache makes the dependencies quick to install after `make setup`) and run
-# `fit`, `compare` and `bench sim --quick` from a folder outside the checkout, on a few of
+# `fit`, `compare`, `render` and `bench sim --quick` from a folder outside the checkout, on a few of
 # the bundled INI recordings (logs/ini/) copied there. Every MuJoCo command needs the model
 # the wheel ships. Called by `make check-wheel` and by CI after `make test`. KEEP=1 keeps
 # the work folder.
@@ -83,6 +83,13 @@ assert d["format"] == "s2r-compare/1"
 assert {"gymnasium", "gymnasium_rig", "nominal", "identified"} <= set(d["models"]), list(d["models"])
 EOF
 ok "compare scored gymnasium, gymnasium_rig, nominal (the shipped MJCF) and identified"
+
+echo "== s2r-sysid render (offscreen, the identified model over a recording)"
+quiet "$S2R" render logs/Experiment-2550.mcap --params fit/identified.json --overlay --size 160x120 --duration 1 \
+    --out overlay.mp4 > render.txt
+cat render.txt
+[ -s overlay.mp4 ] || { echo "wheel: render wrote no overlay.mp4" >&2; exit 1; }
+ok "render wrote an mp4 with the wheel's model and ffmpeg"
 
 echo "== s2r-sysid bench sim --quick"
 quiet "$S2R" bench sim --quick --json bench.json

@@ -222,7 +222,8 @@ def test_identified_values_and_effects():
     ({"params": {"mass_kart": 1.0}}, "mass_kart"),
     ({"effects": "backlash"}, "backlash"),
     ({"track_half_length": 100.0}, "track_half_length"),
-    ({"render_mode": "human"}, "render"),
+    ({"render_mode": "vr"}, "render_mode"),
+    ({"render_mode": "rgb_array", "render_width": 5000}, "5000x480"),
 ])
 def test_bad_knobs_give_one_line_errors(kwargs, match):
     with pytest.raises(S2RError, match=match) as exc:

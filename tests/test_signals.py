@@ -191,3 +191,13 @@ def test_study_stops_its_trials_and_keeps_the_finished_ones(tmp_path, command):
     assert not (out / "study.json").exists() and not (out / "delay.png").exists()
     assert (out / "trials.jsonl").read_text().count("\n") >= 1  # what was measured is kept
     assert cmd.group_gone()  # no trial process left behind
+
+
+def test_render_stops_and_leaves_no_video(log, tmp_path, command):
+    out = tmp_path / "video.mp4"
+    cmd = command("render", log, "--size", "320x240", "--out", out)  # 40 s of log: 2000 frames
+    cmd.wait_for_text("render: 250/")
+    rc = cmd.interrupt(signal.SIGINT)
+    assert rc == 130, cmd.err.decode()
+    assert "Traceback" not in cmd.err.decode()
+    assert list(tmp_path.iterdir()) == []  # no video, no temporary file, no config

@@ -21,7 +21,8 @@ from s2r_sysid.errors import S2RError
 from s2r_sysid.interrupt import handle_signals, received
 
 #: Subcommand modules, in the order ``--help`` lists them.
-COMMAND_MODULES = ("demo", "log", "rig", "fit", "compare", "diagnose", "train", "evaluate", "study", "bench")
+COMMAND_MODULES = ("demo", "log", "rig", "fit", "compare", "diagnose", "train", "evaluate", "study", "render",
+                   "bench")
 
 
 def build_parser() -> argparse.ArgumentParser:

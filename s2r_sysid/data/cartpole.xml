@@ -26,7 +26,9 @@
   <visual>
     <!-- offscreen buffer for OSMesa/EGL video renders, px -->
     <global offwidth="1280" offheight="720"/>
+    <!-- no shadow map: software rendering (OSMesa) costs about 5x more with shadows -->
     <quality shadowsize="0"/>
+    <headlight ambient="0.3 0.3 0.3" diffuse="0.5 0.5 0.5"/>
   </visual>
 
   <custom>

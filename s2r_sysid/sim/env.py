@@ -18,6 +18,7 @@ import numpy as np
 from gymnasium import spaces
 
 from s2r_sysid.errors import S2RError
+from s2r_sysid.render.backend import has_display
 from s2r_sysid.sim.registration import ENTRY_POINT, ENV_ID, MAX_EPISODE_STEPS, register_envs  # noqa: F401
 
 #: Pole angle beyond which an episode terminates, rad (12 degrees, as CartPole-v1).
@@ -33,6 +34,7 @@ THETA_DOT_RANGE = 50.0
 _FRAME_BLOCK = 1024
 
 OBS_CHANNELS = ("x", "x_dot", "theta", "theta_dot")
+RENDER_MODES = ("rgb_array", "human")
 
 
 def _noise_stds(sensor_noise) -> tuple[float, float, float, float]:
@@ -120,19 +122,29 @@ class CartPoleMuJoCoEnv(gym.Env):
     | `theta_threshold`   | float (rad)              | 12 deg      | termination angle                                         |
     | `frame_jitter`      | float (s)                | 0.0         | each frame lasts control_period +- U(jitter), whole steps |
     | `model_path`        | path or None             | None        | MJCF file (default models/cartpole.xml)                   |
+    | `render_width`      | int (px)                 | 640         | picture width of render_mode "rgb_array"                  |
+    | `render_height`     | int (px)                 | 480         | picture height of render_mode "rgb_array"                 |
+
+    ``render_mode`` follows Gymnasium: ``None`` (default), ``"rgb_array"`` (``render()``
+    returns a ``(render_height, render_width, 3)`` uint8 picture of the true state, drawn
+    offscreen by ``mujoco.Renderer``: OSMesa or EGL without a display, see
+    ``s2r_sysid.render.backend``; at most the model's ``offwidth`` x ``offheight``, 1280 x 720
+    in ``models/cartpole.xml``) or ``"human"`` (the MuJoCo viewer; needs a display).
+    ``s2r-sysid render`` makes videos of logs and policies.
 
     ## Version History
 
     * v0: Initial version.
     """
 
-    metadata = {"render_modes": [], "render_fps": 50}
+    metadata = {"render_modes": list(RENDER_MODES), "render_fps": 50}
 
     def __init__(self, *, control_period: float = 0.02, latency_steps: int = 0, latency_s: float | None = None,
                  sensor_noise: float | Sequence[float] = 0.0, track_half_length: float | None = None,
                  action_type: str = "discrete", params=None, effects: str | Sequence[str] = "all",
                  catalogue=None, sensors: Sequence = (), theta_threshold: float = THETA_THRESHOLD,
-                 model_path=None, frame_jitter: float = 0.0, render_mode: str | None = None):
+                 model_path=None, frame_jitter: float = 0.0, render_mode: str | None = None,
+                 render_width: int = 640, render_height: int = 480):
         import mujoco
 
         from s2r_sysid.effects import default_catalogue
@@ -142,9 +154,19 @@ class CartPoleMuJoCoEnv(gym.Env):
         from s2r_sysid.sim.ops import NUMPY
         from s2r_sysid.sim.rollout import CHAIN_EFFECTS, can_collide, complete_params, sensor_chain_for
 
+        if render_mode not in (None, *RENDER_MODES):
+            raise S2RError(f"render_mode = {render_mode!r}; expected None, {', '.join(map(repr, RENDER_MODES))}")
+        if render_mode == "human" and not has_display():
+            raise S2RError("render_mode = 'human' needs a display (DISPLAY and WAYLAND_DISPLAY are not set); "
+                           "use render_mode='rgb_array' or s2r-sysid render for videos")
         if render_mode is not None:
-            raise S2RError(f"render_mode = {render_mode!r}: this environment has no render modes")
-        self.render_mode = None
+            from s2r_sysid.render.view import check_size
+
+            check_size(render_width, render_height, option="render_width x render_height")
+        self.render_mode = render_mode
+        self.render_width, self.render_height = int(render_width), int(render_height)
+        self._view = None
+        self._viewer = None
         if action_type not in ("discrete", "continuous"):
             raise S2RError(f"action_type = {action_type!r}; expected 'discrete' or 'continuous'")
         if isinstance(latency_steps, bool) or not isinstance(latency_steps, (int, np.integer)) \
@@ -194,7 +216,9 @@ class CartPoleMuJoCoEnv(gym.Env):
         self.track_half_length = mjm.read_track_half_length(model)
         self.theta_threshold = float(theta_threshold)
         self.action_type = action_type
-        self.metadata = {"render_modes": [], "render_fps": 1.0 / cp}
+        # the modes this machine can show: "human" only where a display exists
+        modes = [m for m in RENDER_MODES if m != "human" or has_display()]
+        self.metadata = {"render_modes": modes, "render_fps": 1.0 / cp}
         noise = tuple(GaussianNoise(ch, s) for ch, s in zip(OBS_CHANNELS, _noise_stds(sensor_noise)) if s > 0)
         self.sensor_chain = sensor_chain_for(p, names, noise + tuple(sensors))
         # effects at their off value vanish: skip their hooks
@@ -318,5 +342,32 @@ class CartPoleMuJoCoEnv(gym.Env):
         return obs, reward, terminated, False, {"state": s, "time": self.time}
 
     def render(self):
-        gym.logger.warn("CartPoleMuJoCo-v0 has no render modes; use s2r_sysid.render for videos")
-        return None
+        """``"rgb_array"``: a ``(render_height, render_width, 3)`` uint8 picture of the true
+        state (``s2r_sysid.render.CartPoleView``); ``"human"``: the MuJoCo viewer shows it;
+        ``None``: a warning, as in Gymnasium."""
+        if self.render_mode is None:
+            gym.logger.warn("You are calling render method without specifying any render mode. You can specify "
+                            'the render_mode at initialization, e.g. gym.make("s2r_sysid/CartPoleMuJoCo-v0", '
+                            'render_mode="rgb_array")')
+            return None
+        if self.render_mode == "human":
+            if self._viewer is None:
+                import mujoco.viewer
+
+                self._viewer = mujoco.viewer.launch_passive(self.model, self.data)
+            self._viewer.sync()
+            return None
+        if self._view is None:
+            from s2r_sysid.render.view import CartPoleView
+
+            self._view = CartPoleView(self.model, width=self.render_width, height=self.render_height)
+        return self._view.picture(self.data)
+
+    def close(self):
+        if self._view is not None:
+            self._view.close()
+            self._view = None
+        if self._viewer is not None:
+            self._viewer.close()
+            self._viewer = None
+        super().close()
