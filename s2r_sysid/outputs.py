@@ -171,7 +171,8 @@ def check_output_dir(path: str | os.PathLike, *, option: str | None = None,
     return d
 
 
-def _file_mode(target: Path) -> int:
+def file_mode(target: Path) -> int:
+    """The permission bits a new output at ``target`` gets: the old file's, else the umask's."""
     try:
         return os.stat(target).st_mode & 0o7777
     except OSError:
@@ -195,7 +196,7 @@ def atomic_write(path: str | os.PathLike, mode: str = "w", *, encoding: str | No
             yield f
             f.flush()
             os.fsync(f.fileno())
-        os.chmod(tmp, _file_mode(target))
+        os.chmod(tmp, file_mode(target))
         os.replace(tmp, target)
         done = True
     finally:

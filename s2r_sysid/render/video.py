@@ -82,6 +82,9 @@ class VideoWriter:
             first.save(self._tmp, format="GIF", save_all=True, append_images=rest, loop=0,
                        duration=max(20, int(round(1000.0 / self.fps))), optimize=False)
             self._frames = []
+        from s2r_sysid.outputs import file_mode
+
+        os.chmod(self._tmp, file_mode(self.path))  # mkstemp made it private
         os.replace(self._tmp, self.path)
         return self.path
 
