@@ -6,6 +6,8 @@
 #   make -C firmware sim      the self-test build (streams SIM_FRAMES frames by itself, then
 #                             stops the CPU), run under simavr; its UART output is on stderr
 #                             (sim-elf: only build it, as build/s2r_uno_sim.elf)
+#   make -C firmware sim-script   the same with a scripted host (s2r_uno/sim_script.h) that
+#                             sends commands: ACK/ERR/EVENT replies, U, the watchdog, run mode
 #   make -C firmware flash    avrdude to an Uno on $(PORT)
 #
 # BUILD=/some/dir puts every output there (the pytest tests build into their own tmp dirs).
@@ -36,7 +38,7 @@ AVR_FLAGS := -mmcu=$(MCU) -DF_CPU=$(F_CPU) -Os -std=gnu++11 -Wall -Wextra \
              -I$(PROTO) $(CFLAGS_EXTRA)
 AVR_LDFLAGS := -mmcu=$(MCU) -Wl,--gc-sections -lm
 
-.PHONY: all size test sim sim-elf flash clean
+.PHONY: all size test sim sim-elf sim-script sim-script-elf flash clean
 
 all: $(BUILD)/s2r_uno.hex size
 
@@ -67,7 +69,16 @@ $(BUILD)/sim/s2r_protocol.o: $(PROTO)/s2r_protocol.cpp $(HEADERS) | $(BUILD)/sim
 $(BUILD)/s2r_uno_sim.elf: $(BUILD)/sim/s2r_uno.o $(BUILD)/sim/s2r_protocol.o
 	$(AVR_CXX) $^ -o $@ $(AVR_LDFLAGS)
 
+# the same with a scripted host (s2r_uno/sim_script.h) instead of the auto start
+$(BUILD)/script/s2r_uno.o: $(SKETCH) $(SRC_DIR)/s2r_uno/sim_script.h $(HEADERS) | $(BUILD)/script
+	$(AVR_CXX) $(AVR_FLAGS) -DS2R_SELFTEST_AT_BOOT=1 -DS2R_SIM_SCRIPT=1 -x c++ -c $< -o $@
+$(BUILD)/s2r_uno_script.elf: $(BUILD)/script/s2r_uno.o $(BUILD)/sim/s2r_protocol.o
+	$(AVR_CXX) $^ -o $@ $(AVR_LDFLAGS)
+
 sim-elf: $(BUILD)/s2r_uno_sim.elf
+sim-script-elf: $(BUILD)/s2r_uno_script.elf
+sim-script: $(BUILD)/s2r_uno_script.elf
+	$(TIMEOUT) $(SIMAVR) -m $(MCU) -f 16000000 $<
 
 sim: $(BUILD)/s2r_uno_sim.elf
 	$(TIMEOUT) $(SIMAVR) -m $(MCU) -f 16000000 $<
@@ -83,7 +94,7 @@ test: $(BUILD)/test_vectors
 flash: $(BUILD)/s2r_uno.hex
 	$(AVRDUDE) -p m328p -c arduino -P $(PORT) -b 115200 -D -U flash:w:$<:i
 
-$(BUILD) $(BUILD)/run $(BUILD)/sim:
+$(BUILD) $(BUILD)/run $(BUILD)/sim $(BUILD)/script:
 	mkdir -p $@
 
 clean:

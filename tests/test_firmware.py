@@ -202,3 +202,59 @@ def test_selftest_watchdog_stops_the_motor_once(selftest_run):
     start = before[0].t_us - SIM_PERIOD_MS * 1000
     assert 500000 - 200 <= events[0].t_us - start <= 500000 + 200, events[0].t_us - start
     assert before[-1].t_us < events[0].t_us <= after[0].t_us
+
+
+def test_scripted_host_under_simavr(tmp_path):
+    """The command handling, with the scripted host of firmware/s2r_uno/sim_script.h: the
+    replies in order, U applied in the next frame, the watchdog, SELFTEST 0 (no sensors
+    under simavr: flags 2, 4, 8 and empty values), STOP."""
+    need("make", "avr-g++", "simavr")
+    elf = tmp_path / "build" / "s2r_uno_script.elf"
+    make(tmp_path, str(elf))
+    r = subprocess.run(["simavr", "-m", "atmega328p", "-f", "16000000", str(elf)], capture_output=True,
+                       text=True, errors="replace", timeout=120)
+    assert r.returncode == 0, f"simavr: {r.returncode}\n{r.stderr[-2000:]}"
+    msgs = [parse_line(line, direction="device") for line in uart_lines(r.stderr)]
+
+    def key(m):
+        if isinstance(m, Hello):
+            return ("HELLO", m.mode)
+        if isinstance(m, Event):
+            return ("EVENT", m.name)
+        return (type(m).__name__.upper(), *m)
+
+    replies = [key(m) for m in msgs if not isinstance(m, Frame)]
+    assert replies == [
+        ("HELLO", "selftest"), ("ACK", 1, "PING"), ("ERR", 2, "state"), ("ACK", 3, "PERIOD"),
+        ("EVENT", "ZEROED"), ("ACK", 4, "ZERO"), ("EVENT", "STARTED"), ("ACK", 5, "START"),
+        ("ACK", 7, "DEADBAND"), ("ERR", None, "checksum"), ("ERR", 9, "range"), ("ERR", 10, "unknown_type"),
+        ("HELLO", "selftest"), ("ACK", 11, "HELLO"), ("ERR", None, "no_checksum"), ("ERR", None, "too_long"),
+        ("EVENT", "WATCHDOG"), ("ACK", 15, "SELFTEST"), ("HELLO", "run"), ("ACK", 16, "HELLO"),
+        ("EVENT", "STOPPED"), ("ACK", 18, "STOP"), ("ERR", 19, "state"),
+    ], replies
+
+    frames = [m for m in msgs if isinstance(m, Frame)]
+    assert [f.seq for f in frames] == list(range(len(frames)))
+    assert np.all(np.abs(np.diff([f.t_us for f in frames]) - 50000) <= 200)  # PERIOD,3,50
+    started = next(m for m in msgs if isinstance(m, Event) and m.name == "STARTED")
+    assert abs(frames[0].t_us - started.t_us - 50000) <= 200
+    stopped = next(m for m in msgs if isinstance(m, Event) and m.name == "STOPPED")
+    assert msgs.index(stopped) > msgs.index(frames[-1]) and frames[-1].t_us < stopped.t_us
+    wd = next(m for m in msgs if isinstance(m, Event) and m.name == "WATCHDOG")
+    assert 640000 <= wd.t_us <= 642000, wd  # U,6 at 140 ms + 500 ms
+    selftest_off = msgs.index(next(m for m in msgs if isinstance(m, Ack) and m.command == "SELFTEST"))
+    for f in frames:
+        i = msgs.index(f)
+        if f.t_us < 140000:  # before U,6
+            assert (f.u, f.cmd_seq, f.flags) == (0, 0, 0x60), f
+        elif f.t_us < wd.t_us:  # U,6 applied; in self-test the motor pins stay low (u echoes it)
+            assert (f.u, f.cmd_seq, f.flags) == (350, 6, 0x60), f
+        elif f.t_us < 800000:  # the watchdog stopped the motor: u 0, flag 10, frames go on
+            assert (f.u, f.cmd_seq, f.flags) == (0, 6, 0x30), f
+        elif i < selftest_off:
+            raise AssertionError(f"no frame expected between U,14 and SELFTEST,15,0: {f}")
+        else:  # run mode: no US-100 nor MPU6050 under simavr
+            assert f.flags == 0x4E, f
+            assert (f.range_neg, f.range_pos, f.gyro, f.ax, f.ay, f.az, f.x, f.theta) == (None,) * 8, f
+            assert (f.u, f.cmd_seq) == ((500, 17) if f.t_us > 900000 else (0, 14)), f
+    assert any(f.flags == 0x4E for f in frames) and any(f.u == 350 for f in frames)

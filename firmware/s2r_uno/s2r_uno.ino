@@ -25,6 +25,8 @@
 // Compile-time options (make CFLAGS_EXTRA=... or the Makefile's sim target):
 //   S2R_SELFTEST_AT_BOOT=1  start in self-test mode and start streaming by itself, send
 //                           S2R_SIM_FRAMES frames, then stop the CPU (cli; sleep): for simavr in CI
+//   S2R_SIM_SCRIPT=1        (with S2R_SELFTEST_AT_BOOT=1) no auto start: a scripted host
+//                           (sim_script.h) sends commands instead; the CPU stops after it
 //   S2R_TRACK_SPAN_MM       the calibrated span: range_neg + range_pos with the cart anywhere
 //   S2R_GYRO_AXIS, S2R_GYRO_SIGN   which MPU6050 gyro axis is the hinge axis (0 x, 1 y, 2 z), and
 //                           its sign so that gyro > 0 when theta grows
@@ -49,6 +51,9 @@
 #endif
 #ifndef S2R_SELFTEST_AT_BOOT
 #define S2R_SELFTEST_AT_BOOT 0
+#endif
+#ifndef S2R_SIM_SCRIPT
+#define S2R_SIM_SCRIPT 0
 #endif
 #ifndef S2R_SIM_FRAMES
 #define S2R_SIM_FRAMES 20
@@ -701,6 +706,17 @@ void check_watchdog(uint32_t now) {
 
 #if S2R_SELFTEST_AT_BOOT
 uint16_t g_sim_frames = 0;
+
+// The end of a simavr run: let the UART finish, then sleep with interrupts off (simavr exits).
+void sim_halt() {
+    while (!tx_idle()) {
+    }
+    cli();
+    sleep_mode();
+}
+#endif
+#if S2R_SIM_SCRIPT
+#include "sim_script.h"
 #endif
 
 void setup_device() {
@@ -721,13 +737,20 @@ void setup_device() {
     selftest_begin(now);
 #endif
     send_hello();
-#if S2R_SELFTEST_AT_BOOT
+#if S2R_SELFTEST_AT_BOOT && !S2R_SIM_SCRIPT
     start(clock_us());  // no host in CI: stream at once
 #endif
 }
 
 void loop_device() {
     uint32_t now = clock_us();
+#if S2R_SIM_SCRIPT
+    if (sim_script_poll(now)) {
+        g.started = false;
+        motor_update();
+        sim_halt();
+    }
+#endif
     poll_rx(now);
     now = clock_us();
     check_watchdog(now);
@@ -736,14 +759,11 @@ void loop_device() {
         if ((int32_t)(now - g.next_frame_at) >= 0)  // late by a whole period: skip ahead
             g.next_frame_at = now + (uint32_t)g.period_ms * 1000UL;
         send_frame(now);
-#if S2R_SELFTEST_AT_BOOT
+#if S2R_SELFTEST_AT_BOOT && !S2R_SIM_SCRIPT
         if (++g_sim_frames >= S2R_SIM_FRAMES) {
             g.started = false;
             motor_update();
-            while (!tx_idle()) {
-            }
-            cli();
-            sleep_mode();  // simavr ends the run here
+            sim_halt();
         }
 #endif
         return;
