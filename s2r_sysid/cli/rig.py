@@ -1,7 +1,8 @@
-"""``s2r-sysid rig run``: the virtual rig."""
+"""``s2r-sysid rig run``: the virtual rig; ``rig serve``: the virtual rig as an ``s2r-serial/1`` device."""
 
 from __future__ import annotations
 
+import sys
 from collections import Counter
 from pathlib import Path
 
@@ -41,6 +42,27 @@ def _run(args) -> int:
     return 0
 
 
+def _serve(args) -> int:
+    from s2r_sysid.rig.serve import ServeConfig, serve_in_thread
+
+    config = ServeConfig(args.preset, seed=args.seed, noise=args.noise, drop=args.drop,
+                         disconnect_after=args.disconnect_after, speed=args.speed, port=args.port)
+    handle = serve_in_thread(config)
+    try:
+        print(f"serving preset {config.preset} on {handle.path}", flush=True)
+        while handle.running:
+            handle.join(0.2)  # short joins: Ctrl-C and SIGTERM arrive between them
+    except KeyboardInterrupt:
+        handle.stop()
+        stats = handle.join(5.0)
+        if stats is not None:
+            print(f"rig serve: {stats.summary()}", file=sys.stderr, flush=True)
+        raise
+    stats = handle.join()
+    print(f"rig serve: {stats.summary()}", file=sys.stderr, flush=True)
+    return 0
+
+
 def register(subparsers) -> None:
     p = subparsers.add_parser("rig", help="the virtual rig: simulate a physical cart-pole, write logs",
                               description="A simulated physical rig that writes s2r-log/1 logs.")
@@ -67,3 +89,22 @@ def register(subparsers) -> None:
     r.add_argument("--out", required=True, metavar="FILE.mcap", help="output log")
     r.add_argument("--force", action="store_true", help="replace an existing file at --out")
     r.set_defaults(func=_run)
+
+    s = sub.add_parser("serve", help="the virtual rig as a serial device (s2r-serial/1) on a pty",
+                       description="Serve a preset rig as an s2r-serial/1 device: on a new pseudo-terminal "
+                                   "(--pty, the default; its /dev/pts path is printed) or an existing serial "
+                                   "port (--port). Runs until Ctrl-C, SIGTERM, the peer hanging up, or "
+                                   "--disconnect-after. Times in the protocol are simulated time (--speed).")
+    s.add_argument("--preset", required=True, choices=PRESET_NAMES, help="the rig")
+    where = s.add_mutually_exclusive_group()
+    where.add_argument("--pty", action="store_true", help="serve on a new pseudo-terminal (default)")
+    where.add_argument("--port", metavar="DEV", help="serve on this existing serial device")
+    s.add_argument("--seed", type=int, default=0, metavar="N", help="random seed (physics, sensors, line faults)")
+    s.add_argument("--noise", type=float, default=0.0, metavar="RATE",
+                   help="probability per line sent of corrupting it (and RATE/10 of a burst of garbage bytes)")
+    s.add_argument("--drop", type=float, default=0.0, metavar="RATE", help="probability per frame of not sending it")
+    s.add_argument("--disconnect-after", type=float, default=None, metavar="S",
+                   help="close the line S s (wall time) after the first START")
+    s.add_argument("--speed", type=float, default=1.0, metavar="X",
+                   help="simulated seconds per wall second, in (0, 100]")
+    s.set_defaults(func=_serve)
