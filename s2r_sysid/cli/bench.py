@@ -1,8 +1,9 @@
-"""``s2r-sysid bench sim|fit|diagnose|transfer|render [--json FILE]``: speed benchmarks.
+"""``s2r-sysid bench sim|fit|diagnose|transfer|render|deploy [--json FILE]``: speed benchmarks.
 
 ``sim`` runs ``s2r_sysid.sim.bench.run_bench_sim``. ``fit`` and ``diagnose`` dispatch to
 ``s2r_sysid.identify.bench.run_bench_fit``, ``s2r_sysid.diagnose.bench.run_bench_diagnose``,
-``s2r_sysid.randomize.transfer.run_bench_transfer`` and ``s2r_sysid.render.bench.run_bench_render``
+``s2r_sysid.randomize.transfer.run_bench_transfer``, ``s2r_sysid.render.bench.run_bench_render`` and
+``s2r_sysid.deploy.bench.run_bench_deploy``
 (imported when asked for). Their config is the module's ``BenchFitConfig`` /
 ``BenchDiagnoseConfig``, built from the options it has fields for (``json``, ``quick``,
 ``seed``; ``fit`` also ``--solver casadi|scipy|mujoco|A,B|all`` and ``--duration S``);
@@ -24,6 +25,7 @@ LATER_BENCHES = {
     "diagnose": ("s2r_sysid.diagnose.bench", "run_bench_diagnose", "BenchDiagnoseConfig"),
     "transfer": ("s2r_sysid.randomize.transfer", "run_bench_transfer", "BenchTransferConfig"),
     "render": ("s2r_sysid.render.bench", "run_bench_render", "BenchRenderConfig"),
+    "deploy": ("s2r_sysid.deploy.bench", "run_bench_deploy", "BenchDeployConfig"),
 }
 
 

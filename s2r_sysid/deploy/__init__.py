@@ -2,7 +2,11 @@
 
 ``load_policy(path) -> PolicyRunner`` (``reset()``, ``control_period``, ``act(t, x, theta)
 -> u``) is the one runner every harness uses: the Pi runtime, ``s2r-sysid evaluate`` and
-outside tools. The Arduino firmware and the serial protocol arrive with a later issue.
+outside tools; ``load_policy("lqr:identified.json")`` is the model-based LQR baseline.
+
+* ``protocol``: the serial protocol ``s2r-serial/1`` (``docs/serial-protocol.md``);
+* ``runtime``: ``s2r-sysid deploy`` and ``record`` on the rig's computer (``docs/deploy.md``);
+* ``bench``: ``s2r-sysid bench deploy``.
 """
 
 from s2r_sysid.deploy.estimator import Estimator, EstimatorConfig

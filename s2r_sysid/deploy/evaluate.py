@@ -172,15 +172,22 @@ def evaluate_in_env(runner, env, *, episodes: int, duration: float, seed: int, h
 def run_evaluate(config: EvaluateConfig, *, stdout=None) -> Evaluation:
     import sys
 
-    from s2r_sysid.deploy.runner import load_policy, sidecar_path
+    from s2r_sysid.deploy.runner import LQR_PREFIX, load_policy, sidecar_path
     from s2r_sysid.jsonio import write_config, write_json
     from s2r_sysid.outputs import check_output_file, sidecar
 
-    inputs = (config.policy, sidecar_path(config.policy)) + ((config.params,) if config.params else ())
+    lqr = str(config.policy).startswith(LQR_PREFIX)
+    inputs = ((Path(str(config.policy)[len(LQR_PREFIX):]),) if lqr else (config.policy, sidecar_path(config.policy))) \
+        + ((config.params,) if config.params else ())
     if config.json is not None:  # checked before any work
         check_output_file(config.json, option="--json", inputs=inputs)
         check_output_file(sidecar(config.json), option="--json", inputs=inputs)
-    runner = load_policy(config.policy)
+    period = None
+    if lqr and config.rig is not None:  # the LQR is designed for the rig's frame period
+        from s2r_sysid.rig.presets import get_preset
+
+        period = get_preset(config.rig).clock.period
+    runner = load_policy(config.policy, control_period=period)
     if config.rig is not None:
         ev = evaluate_on_rig(runner, config.rig, episodes=config.episodes, duration=config.duration,
                              seed=config.seed, overrides=config.overrides)

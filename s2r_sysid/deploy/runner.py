@@ -145,9 +145,20 @@ def check_model_matches(spec: PolicySpec, observation_shape, n_actions, *, where
                        f"{len(spec.levels)} levels")
 
 
-def load_policy(path) -> PolicyRunner:
+#: ``load_policy("lqr:identified.json")``: the model-based baseline
+LQR_PREFIX = "lqr:"
+LQR_DEFAULT_PERIOD = 0.02
+
+
+def load_policy(path, *, control_period: float | None = None):
     """The runner of ``policy.zip`` at ``path`` (``policy.json`` beside it). Trusted files only:
-    stable-baselines3 unpickles parts of the zip."""
+    stable-baselines3 unpickles parts of the zip.
+
+    ``"lqr:identified.json"``: instead, a discrete LQR with a steady-state Kalman filter
+    designed on that identified model (``study.reference.ReferenceController``), at
+    ``control_period`` s (default 0.02): a model-based baseline with the same runner API."""
+    if str(path).startswith(LQR_PREFIX):
+        return lqr_policy(str(path)[len(LQR_PREFIX):], control_period=control_period or LQR_DEFAULT_PERIOD)
     p = Path(path)
     if p.is_dir():
         p = p / "policy.zip"
@@ -168,6 +179,29 @@ def load_policy(path) -> PolicyRunner:
         raise S2RError(f"{p}: not a stable-baselines3 DQN policy ({type(exc).__name__}: {exc})") from None
     check_model_matches(spec, model.observation_space.shape, model.action_space.n, where=str(p))
     return PolicyRunner(spec, greedy_policy(model))
+
+
+def policy_track_half_length(path) -> float | None:
+    """The track half length (m) the policy at ``path`` was made for, if it says."""
+    if str(path).startswith(LQR_PREFIX):
+        from s2r_sysid.identify.result import read_fit
+
+        return read_fit(str(path)[len(LQR_PREFIX):]).track_half_length
+    p = Path(path)
+    side = sidecar_path(p / "policy.zip" if p.is_dir() else p)
+    value = PolicySpec.read(side).model.get("track_half_length") if side.is_file() else None
+    return float(value) if value is not None else None
+
+
+def lqr_policy(params_path, *, control_period: float):
+    """The LQR + Kalman runner of an identified model (``identified.json``)."""
+    from s2r_sysid.diagnose.models import identified_model
+    from s2r_sysid.identify.result import read_fit
+    from s2r_sysid.study.reference import ReferenceController
+
+    fit = read_fit(params_path)
+    spec = identified_model(fit)
+    return ReferenceController(params=dict(spec.values), effects=spec.effects, control_period=control_period)
 
 
 def greedy_policy(model):

@@ -9,6 +9,10 @@
   dither; an episode ends at a fall (|theta| > the preset's fall angle) or at the track
   limit switch, then the rig resets.
 * ``mixed``: alternating blocks of ``swing`` (20 s) and ``balance`` (20 s).
+* ``step``: as ``swing``, but the excitation is a square wave: +-amplitude (the middle of
+  the preset's swing amplitudes), switched every ``STEP_S`` s.
+* ``chirp``: as ``swing``, but the excitation is a sine sweeping from ``CHIRP_HZ[0]`` to
+  ``CHIRP_HZ[1]`` Hz (linear in frequency) over ``CHIRP_S`` s, then again.
 
 Controllers see only measured frames; velocities come from differencing them, as on a
 real rig.
@@ -26,7 +30,12 @@ from s2r_sysid.errors import S2RError
 from s2r_sysid.sim import analytic
 from s2r_sysid.sim.ops import NUMPY
 
-EXPERIMENTS = ("swing", "balance", "mixed")
+EXPERIMENTS = ("swing", "balance", "mixed", "step", "chirp")
+#: experiments whose episodes start hanging under an excitation and a PD position hold
+EXCITATIONS = ("swing", "step", "chirp")
+STEP_S = 1.5  # s between the steps' switches
+CHIRP_HZ = (0.2, 3.0)
+CHIRP_S = 20.0
 
 #: Block lengths of the ``mixed`` experiment, s of log time.
 MIXED_BLOCK_S = {"swing": 20.0, "balance": 20.0}
@@ -115,6 +124,50 @@ class SwingController:
         prefer = -ahead if abs(ahead) > 0.35 * self.h else 0.0
         u = self.prbs.value(t, prefer=prefer) - self.kp * x - self.kd * x_dot
         return max(-1.0, min(1.0, u))
+
+
+class StepController:
+    """A square wave of +-``amplitude`` switched every ``switch_s`` s, plus the PD hold."""
+
+    def __init__(self, *, amplitude: float, switch_s: float, gains: tuple[float, float]):
+        self.amp = float(amplitude)
+        self.switch = float(switch_s)
+        self.kp, self.kd = gains
+
+    def __call__(self, t: float, x: float, x_dot: float, theta: float, theta_dot: float) -> float:
+        level = self.amp if int(math.floor(t / self.switch)) % 2 == 0 else -self.amp
+        return max(-1.0, min(1.0, level - self.kp * x - self.kd * x_dot))
+
+
+class ChirpController:
+    """``amplitude * sin(phase)``, the frequency sweeping linearly over ``hz`` in
+    ``sweep_s`` s (then again), plus the PD hold."""
+
+    def __init__(self, *, amplitude: float, hz: tuple[float, float], sweep_s: float, gains: tuple[float, float]):
+        self.amp = float(amplitude)
+        self.f0, self.f1 = (float(f) for f in hz)
+        self.sweep = float(sweep_s)
+        self.kp, self.kd = gains
+
+    def __call__(self, t: float, x: float, x_dot: float, theta: float, theta_dot: float) -> float:
+        tau = t % self.sweep
+        phase = 2 * math.pi * (self.f0 * tau + 0.5 * (self.f1 - self.f0) / self.sweep * tau**2)
+        return max(-1.0, min(1.0, self.amp * math.sin(phase) - self.kp * x - self.kd * x_dot))
+
+
+def excitation(kind: str, rng: np.random.Generator, *, track_half_length: float, amplitude: tuple[float, float],
+               switch_s: tuple[float, float], gains: tuple[float, float]):
+    """The controller of an excitation experiment (``EXCITATIONS``): ``u = c(t, x, x_dot,
+    theta, theta_dot)``; ``rig run`` and ``record`` use the same ones."""
+    if kind == "swing":
+        return SwingController(rng, track_half_length=track_half_length, amplitude=amplitude, switch_s=switch_s,
+                               gains=gains)
+    if kind == "step":
+        return StepController(amplitude=0.5 * (amplitude[0] + amplitude[1]), switch_s=STEP_S, gains=gains)
+    if kind == "chirp":
+        return ChirpController(amplitude=0.5 * (amplitude[0] + amplitude[1]), hz=CHIRP_HZ, sweep_s=CHIRP_S,
+                               gains=gains)
+    raise S2RError(f"--experiment {kind!r}: not an excitation; known: {', '.join(EXCITATIONS)}")
 
 
 def linearise(params: Mapping[str, float], effects: Sequence) -> tuple[np.ndarray, np.ndarray]:

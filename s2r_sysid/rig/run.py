@@ -175,7 +175,7 @@ class _Episode:
 
     def _initial(self, kind: str):
         r = self.rng_init
-        if kind == "swing":
+        if kind in X.EXCITATIONS:
             return (float(r.uniform(-0.02, 0.02)), math.pi + float(r.normal(0.0, 0.05)), 0.0,
                     float(r.normal(0.0, 0.05)))
         return (float(r.uniform(-0.1, 0.1)) * self.h, float(r.uniform(-0.08, 0.08)), 0.0,
@@ -183,10 +183,9 @@ class _Episode:
 
     def _controller(self, kind: str):
         p = self.preset
-        if kind == "swing":
-            return X.SwingController(self.rng_ctrl, track_half_length=self.h,
-                                     amplitude=p.swing_amplitude, switch_s=p.swing_switch_s,
-                                     gains=self.hold)
+        if kind in X.EXCITATIONS:
+            return X.excitation(kind, self.rng_ctrl, track_half_length=self.h, amplitude=p.swing_amplitude,
+                                switch_s=p.swing_switch_s, gains=self.hold)
         return X.BalanceController(self.gain, self.rng_ctrl, dither=p.dither)
 
     def _sense(self, real, j: int, x: float, theta: float, theta_dot: float):

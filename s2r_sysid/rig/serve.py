@@ -18,9 +18,10 @@ state (a fresh balance start as ``rig run`` draws it: x within 10% of the track,
 within 0.08 rad); the physics does not run. ``START`` starts the physics from that state
 (the frame counter, ``cmd_seq`` and the sensor chain's drift start from 0), streams frames
 and enables the motor at u = 0; ``STOP`` turns the motor off, stops the frames and holds a
-new start state. ``ZERO`` makes the reported theta 0 now: while stopped it zeroes on the
-held state's angle, while started on the angle of the last frame (within one period of
-"now"). A ``U`` is applied at once, between frames, after deadband compensation
+new start state. ``ZERO`` sets the angle's zero: while stopped, the operator is taken to
+hold the pole upright, so the zero is the true vertical (the released start state then
+shows its true small angle); while started, the zero is the angle of the last frame
+(within one period of "now"). A ``U`` is applied at once, between frames, after deadband compensation
 (``motor_u``, ``motor_history``); a frame's ``u`` echoes the last ``U`` command's value
 (0 when stopped or after the watchdog).
 
@@ -618,9 +619,9 @@ class VirtualDevice:
         elif self._started:
             self._zero = self._last_theta if self._last_theta is not None else float(self.engine.state()[2])
         else:
-            held = self._held if self._held is not None else self._draw_start()
-            self._held = held
-            self._zero = held[1]
+            # the operator holds the pole upright for ZERO and lets go at START: the
+            # angle's zero is the true vertical, whatever angle the release then has
+            self._zero = 0.0
         self._event(now, "ZEROED")
         self._ack(msg)
 
