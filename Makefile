@@ -4,7 +4,7 @@ STAMP := $(VENV)/.installed
 
 .PHONY: example test check-wheel setup clean
 
-$(STAMP): pyproject.toml constraints.txt scripts/setup.sh
+$(STAMP): pyproject.toml constraints.txt scripts/setup.sh scripts/system-packages.sh
 	VENV=$(VENV) bash scripts/setup.sh
 	touch $(STAMP)
 

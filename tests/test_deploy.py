@@ -194,3 +194,38 @@ def test_ctrl_c_stops_the_motor_and_keeps_a_readable_log(device, truth_fit, tmp_
     assert "Traceback" not in err
     assert _ends(log) == ["interrupted"]
     assert _motor_stopped(dev)
+
+
+def test_frames_that_wait_behind_a_slow_runner_are_skipped_and_counted(device, tmp_path):
+    dev = device()
+
+    def factory():
+        def act(t, x, theta):
+            time.sleep(0.05)  # 2.5 frames of 20 ms
+            return 0.0
+
+        return act
+
+    res = run_episodes(_config(dev.path, tmp_path / "slow.mcap", policy="x", duration=1.0, angle_limit=3.0),
+                       factory, control_period=0.02, kind="balance", rig={"track_half_length_m": 0.3},
+                       balance=True, stream=None)
+    c = res.counts
+    assert c.skipped > 10 and c.commands < c.frames / 2
+    assert c.commands + c.skipped + len(res.episodes) == c.frames  # every frame: acted on, skipped, or the end
+    assert read_log(res.log).messages["/cartpole/measurement"] == c.frames  # skipped frames are still logged
+
+
+def test_a_trained_policy_runs_through_its_runner(device, tmp_path):
+    pytest.importorskip("stable_baselines3", reason="training needs the train extra (stable-baselines3)")
+    from s2r_sysid.randomize.train import TrainConfig, run_train
+
+    run_train(TrainConfig(out=tmp_path / "policy", model="nominal", timesteps=600, seed=0, progress=False),
+              stream=None)
+    dev = device()
+    res = run_deploy(_config(dev.path, tmp_path / "dqn.mcap", policy=str(tmp_path / "policy" / "policy.zip"),
+                             duration=1.0), stream=None)
+    assert res.episodes[0].reason in ("end_of_run", "fall", "track_limit")
+    assert res.counts.commands > 0
+    log = read_log(res.log)
+    assert set(log.episodes[0].u) <= {-1.0, 1.0}  # the policy's bang-bang levels
+    assert _motor_stopped(dev)
