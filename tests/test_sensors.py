@@ -140,3 +140,25 @@ def test_study_preset_sensor_chain():
     assert np.median(err) <= 0.0011 and err.max() > 0.01  # whole mm, with spikes
     drift = np.polyfit(t, out["theta"], 1)[0]
     assert drift == pytest.approx(params["gyro_bias"], abs=0.01)
+
+
+def test_a_stream_realises_the_chain_one_frame_at_a_time():
+    from s2r_sysid.effects.sensors import GyroDrift, Quantise, RandomWalk, SensorChain
+
+    t = np.arange(0, 4000) * 0.01
+    # deterministic models: the stream and the whole-series realisation agree exactly
+    chain = SensorChain((GyroDrift("theta", 0.02), Quantise("x", 0.001)))
+    whole = chain.realise(t, np.random.default_rng(0)).corrupt({"x": np.full(t.size, 0.1234), "theta": np.zeros(t.size)})
+    stream = chain.stream(np.random.default_rng(0))
+    one = [stream.corrupt({"x": 0.1234, "theta": 0.0}, float(tk)) for tk in t]
+    assert np.allclose([o["theta"] for o in one], whole["theta"]) and np.allclose([o["x"] for o in one], whole["x"])
+    # a random walk carries on from frame to frame: its spread grows as sqrt(t), as the whole series' does
+    walk = SensorChain((RandomWalk("theta", 0.01),))
+    ends = []
+    for seed in range(200):
+        s = walk.stream(np.random.default_rng(seed))
+        ends.append([s.corrupt({"theta": 0.0}, float(tk))["theta"] for tk in (0.0, 1.0, 4.0)])
+    std = np.std(np.array(ends), axis=0)
+    assert std[0] == 0.0 and 0.008 < std[1] < 0.012 and 0.016 < std[2] < 0.024
+    s.reset()
+    assert s.corrupt({"theta": 0.0}, 0.0)["theta"] == 0.0  # a new episode starts the walk again

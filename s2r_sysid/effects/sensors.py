@@ -97,6 +97,14 @@ class RandomWalk:
     def corrupt(self, values, draws, index):
         return values if draws is None else values + draws[index]
 
+    def advance(self, state, dt: float, rng):
+        """One frame of the walk ``dt`` s after the last (``SensorChain.stream``):
+        ``(new state, draws for that frame)``."""
+        walk = 0.0 if state is None else state
+        if self.density > 0:
+            walk += float(rng.normal()) * self.density * float(np.sqrt(max(dt, 0.0)))
+        return walk, np.array([walk])
+
 
 @dataclass(frozen=True)
 class Quantise:
@@ -197,6 +205,42 @@ class SensorChain:
     def apply(self, t, values: Mapping[str, np.ndarray], rng: np.random.Generator) -> dict[str, np.ndarray]:
         """Corrupt whole series at once."""
         return self.realise(t, rng).corrupt(values)
+
+    def stream(self, rng: np.random.Generator) -> Stream:
+        """The chain realised one frame at a time, for a device that learns its frame
+        times only as they come (``rig serve``)."""
+        return Stream(self, rng)
+
+
+class Stream:
+    """``SensorChain.stream``: ``corrupt(values, t)`` for one frame at ``t`` (s since the
+    episode start, increasing). Each model draws for that one frame; a model with an
+    ``advance(state, dt, rng)`` method (``RandomWalk``) carries its state from frame to
+    frame. ``reset()`` starts a new episode."""
+
+    def __init__(self, chain: SensorChain, rng: np.random.Generator):
+        self.chain = chain
+        self.rng = rng
+        self.reset()
+
+    def reset(self) -> None:
+        self._state: list = [None] * len(self.chain.models)
+        self._t: float | None = None
+
+    def corrupt(self, values: Mapping[str, float], t: float) -> dict[str, float]:
+        out = dict(values)
+        dt = 0.0 if self._t is None else max(t - self._t, 0.0)
+        self._t = t
+        ta = np.array([t])
+        for i, m in enumerate(self.chain.models):
+            advance = getattr(m, "advance", None)
+            if advance is not None:
+                self._state[i], draws = advance(self._state[i], dt, self.rng)
+            else:
+                draws = m.draw(ta, self.rng)
+            if m.channel in out:
+                out[m.channel] = float(np.asarray(m.corrupt(out[m.channel], draws, 0)))
+        return out
 
 
 @dataclass(frozen=True)

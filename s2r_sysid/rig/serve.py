@@ -73,7 +73,6 @@ from s2r_sysid.deploy.protocol import (
     split_line,
 )
 from s2r_sysid.effects import builtin_catalogue
-from s2r_sysid.effects.sensors import RandomWalk
 from s2r_sysid.errors import S2RError, check_range
 from s2r_sysid.rig.engine import ENGINES, command_map, make_engine
 from s2r_sysid.rig.presets import get_preset, resolve_truth
@@ -173,39 +172,6 @@ class _Hangup(Exception):
     """The peer closed the line."""
 
 
-class _FrameSensor:
-    """The preset's sensor chain, one frame at a time (``Realisation.corrupt`` needs all
-    frame times in advance; a device does not know them). Models draw in chain order per
-    frame; a ``RandomWalk`` keeps its running sum (its one-frame draw would restart at 0)."""
-
-    def __init__(self, chain, rng: np.random.Generator):
-        self.models = tuple(chain.models)
-        self.rng = rng
-        self.reset()
-
-    def reset(self) -> None:
-        self.walk = [0.0] * len(self.models)
-        self.t_prev: float | None = None
-
-    def corrupt(self, values: dict[str, float], t: float) -> dict[str, float]:
-        """``values`` at ``t`` (s since START) through the chain."""
-        out = dict(values)
-        ta = np.array([t])
-        dt = 0.0 if self.t_prev is None else max(t - self.t_prev, 0.0)
-        self.t_prev = t
-        for i, m in enumerate(self.models):
-            if isinstance(m, RandomWalk):
-                if m.density > 0:
-                    self.walk[i] += float(self.rng.normal()) * m.density * math.sqrt(dt)
-                if m.channel in out:
-                    out[m.channel] = out[m.channel] + self.walk[i]
-                continue
-            draws = m.draw(ta, self.rng)
-            if m.channel in out:
-                out[m.channel] = float(np.asarray(m.corrupt(out[m.channel], draws, 0)))
-        return out
-
-
 def _clamp_int(v: float | None, lo_hi: tuple[int, int]) -> int | None:
     if v is None or not math.isfinite(v):
         return None
@@ -243,7 +209,7 @@ class VirtualDevice:
         seeds = np.random.SeedSequence(self.config.seed).spawn(5)
         self._rng_init, rng_sensor, self._rng_clock, self._rng_noise, self._rng_drop = (
             np.random.default_rng(s) for s in seeds)
-        self._sensor = _FrameSensor(self.chain, rng_sensor)
+        self._sensor = self.chain.stream(rng_sensor)
         self._wall0 = time.monotonic()
         self._started = False
         self._selftest = False
