@@ -266,3 +266,33 @@ def test_sensing_latency_shows_an_older_state(tmp_path, monkeypatch):
     # same seed, same start: frame 1 (t = 0.02 s) shows the pole at 0.007 s, nearer the start
     assert b.rig["sensing_latency_s"] == "0.013"
     assert abs(b.theta[1] - b.theta[0]) < abs(a.theta[1] - a.theta[0])
+
+
+def _spring_force(ops, s, p):
+    return -p["cable_stiffness"] * s[0]
+
+
+def test_a_plug_in_force_acts_on_both_engines_alike(tmp_path):
+    """A plug-in effect has no MJCF realisation; the MuJoCo engine applies its force
+    through qfrc_applied, so both engines simulate the same rig."""
+    from s2r_sysid.effects import builtin_catalogue
+    from s2r_sysid.effects.base import Effect, EffectKind
+    from s2r_sysid.logio.reader import read_log
+    from s2r_sysid.params import Parameter
+
+    spring = Effect("cable_spring", EffectKind.DYNAMICS, "a cable pulling the cart to the centre",
+                    (Parameter("cable_stiffness", "N/m", 0.0, 0.0, 100.0, "stiffness", effect="cable_spring",
+                               off_value=0.0),),
+                    cart_force=_spring_force)
+    cat = builtin_catalogue().with_effect(spring)
+    x = {}
+    for engine, k in (("mujoco", 20.0), ("analytic", 20.0), ("mujoco", 0.0)):
+        cfg = RigConfig(out=tmp_path / f"{engine}-{k:g}.mcap", preset="ideal", experiment="swing", duration=6.0,
+                        seed=4, engine=engine, catalogue=cat, effects="cable_spring",
+                        overrides={"cable_stiffness": k})
+        x[engine, k] = read_log(run_rig(cfg)).episodes[0].x
+    n = min(len(v) for v in x.values())
+    same = np.sqrt(np.mean((x["mujoco", 20.0][:n] - x["analytic", 20.0][:n]) ** 2))
+    without = np.sqrt(np.mean((x["mujoco", 20.0][:n] - x["mujoco", 0.0][:n]) ** 2))
+    assert without > 0.01  # the spring matters (m)
+    assert same < 0.1 * without, (same, without)

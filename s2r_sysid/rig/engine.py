@@ -68,6 +68,11 @@ class MujocoEngine:
         self.effects = cat.active(active)
         self.params = dict(params)
         self._adr = joint_addresses(self.model)
+        # plug-in effects (not built in) have no MJCF realisation: their cart force and pivot
+        # torque are applied through qfrc_applied at every substep, from the analytic terms
+        builtin = set(builtin_catalogue().names)
+        self._plugins = tuple(e for e in self.effects if e.name not in builtin
+                              and (e.cart_force is not None or e.pivot_torque is not None))
 
     def reset(self, x: float, theta: float, x_dot: float = 0.0, theta_dot: float = 0.0) -> None:
         """New episode at time 0: state set, motor at rest, command history 0."""
@@ -89,7 +94,15 @@ class MujocoEngine:
         self.data.ctrl[0] = u_motor
 
     def step(self) -> None:
-        mujoco.mj_step(self.model, self.data, nstep=self.substeps)
+        if not self._plugins:
+            mujoco.mj_step(self.model, self.data, nstep=self.substeps)
+        else:
+            d, adr = self.data, self._adr
+            for _ in range(self.substeps):
+                f_cart, tau = analytic.generalized_forces(MATH, adr.get(d), self.params, self._plugins)
+                d.qfrc_applied[adr.x_dot] = 0.0 if f_cart is None else float(f_cart)
+                d.qfrc_applied[adr.theta_dot] = 0.0 if tau is None else float(tau)
+                mujoco.mj_step(self.model, d)
         self.k += 1
 
 

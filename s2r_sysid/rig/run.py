@@ -33,7 +33,7 @@ from pathlib import Path
 
 import numpy as np
 
-from s2r_sysid.effects import builtin_catalogue
+from s2r_sysid.effects import Catalogue, builtin_catalogue
 from s2r_sysid.errors import S2RError
 from s2r_sysid.logio.writer import LogWriter
 from s2r_sysid.rig import experiments as X
@@ -71,6 +71,9 @@ class RigConfig:
     metadata_error: float = 0.0
     #: replace an existing file at ``out`` (``--force``); without it, one is refused
     force: bool = False
+    #: the truth's effect catalogue (default: the built-in one); plug-in effects in it can be
+    #: switched on with ``effects``/``overrides`` (the MuJoCo engine applies their forces)
+    catalogue: Catalogue | None = field(default=None, compare=False, repr=False)
 
     def __post_init__(self):
         object.__setattr__(self, "out", Path(self.out))
@@ -301,7 +304,7 @@ def simulate(config: RigConfig) -> RigResult:
 
     wall0 = time.perf_counter()
     preset = get_preset(config.preset)
-    cat = builtin_catalogue()
+    cat = config.catalogue or builtin_catalogue()
     truth, active = resolve_truth(preset, overrides=config.overrides, effects=config.effects, catalogue=cat)
     check_output_file(config.out, option="--out", force=config.force, force_flag="--force", keep_existing=True)
     effects = cat.active(active)
