@@ -18,6 +18,13 @@ windows; ``h`` is matched to the node times within half a frame):
 
 Models are ranked by the mean of their x and theta NRMSE at the reference horizon
 (``REFERENCE_HORIZON`` s, or the longest horizon below it that holds a node).
+
+The black-box anchor (``--model arx --train LOGS...``; ``compare_models(arx_train=...)``):
+a ridge ARX predictor of x and theta (``diagnose.arx``) fitted on the training logs alone
+(orders and penalty by cross-validation on them), scored on the same windows and
+horizons as the physical models, open loop from the measured first ``n_init`` intervals
+of each window: what the data alone can predict. The training logs must not be among
+the scored ones. Its JSON entry carries an ``arx`` key (orders, lambda, coefficients).
 """
 
 from __future__ import annotations
@@ -154,6 +161,8 @@ class ModelScore:
     diverged_windows: int = 0
     spec: ModelSpec | None = field(default=None, repr=False, compare=False)
     errors: WindowErrors | None = field(default=None, repr=False, compare=False)
+    #: the fitted black-box model (``diagnose.arx.ArxModel``) of the ``arx`` row
+    black_box: object | None = field(default=None, repr=False, compare=False)
 
     @property
     def fit_x(self) -> tuple[float, ...]:
@@ -186,6 +195,8 @@ class ModelScore:
         if self.spec is not None:
             doc["params"] = dict(self.spec.values)
             doc["gravity"] = self.spec.gravity
+        if self.black_box is not None:
+            doc["arx"] = self.black_box.to_json()
         return doc
 
 
@@ -327,9 +338,12 @@ def score_errors(windows: WindowSet, errors: WindowErrors, horizons: Sequence[fl
 def compare_models(episodes: Sequence[Episode], models: Sequence[ModelSpec], *,
                    horizons: Sequence[float] = DEFAULT_HORIZONS, stride_s: float | None = 0.5,
                    n_init: int | None = None, reference_horizon: float = REFERENCE_HORIZON,
-                   max_windows: int | None = 2000, min_windows: int = MIN_WINDOWS) -> CompareResult:
+                   max_windows: int | None = 2000, min_windows: int = MIN_WINDOWS,
+                   arx_train: Sequence[Episode] = (), arx_options=None) -> CompareResult:
     """Score every model on the same windows (see module doc). ``stride_s``: one window
-    every so many s (None: back to back); ``max_windows``: evenly spaced subset beyond it."""
+    every so many s (None: back to back); ``max_windows``: evenly spaced subset beyond it;
+    ``arx_train``: training episodes of the black-box ``arx`` row (``diagnose.arx``; none:
+    no ARX), never the scored ``episodes``; ``arx_options``: its ``ArxOptions``."""
     if not episodes:
         raise S2RError("no episodes to compare on: the logs hold no measurements")
     if not models:
@@ -338,6 +352,8 @@ def compare_models(episodes: Sequence[Episode], models: Sequence[ModelSpec], *,
     dup = sorted({n for n in names if names.count(n) > 1})
     if dup:
         raise S2RError(f"model {dup[0]!r} given twice")
+    if arx_train and "arx" in names:
+        raise S2RError("--model arx: a model named 'arx' is already compared")
     hs = tuple(sorted({float(h) for h in horizons}))
     if not hs or hs[0] <= 0 or not all(math.isfinite(h) for h in hs) or hs[-1] > 10.0:
         raise S2RError(f"--horizons {', '.join(f'{h:g}' for h in horizons)}: horizons must be in (0, 10] s")
@@ -375,23 +391,36 @@ def compare_models(episodes: Sequence[Episode], models: Sequence[ModelSpec], *,
 
     notes = [n for n in (metadata_coverage(episodes),) if n]
     scores = []
-    for spec in models:
-        with np.errstate(all="ignore"):
-            errs = window_errors(windows, spec.values, spec.active, n_init=n_i, gravity=spec.gravity)
+
+    def add(name, note, effects, errs, *, spec=None, black_box=None):
         errs, n_div = _clean_errors(errs, windows)
         if n_div:
-            notes.append(f"model {spec.name} diverged in {n_div} window(s) (errors clipped at {DIVERGED:g})")
+            notes.append(f"model {name} diverged in {n_div} window(s) (errors clipped at {DIVERGED:g})")
         s = score_errors(windows, errs, hs, period=period)
         scores.append(ModelScore(
-            name=spec.name, note=spec.note, effects=tuple(spec.effects), horizons_s=hs,
+            name=name, note=note, effects=tuple(effects), horizons_s=hs,
             rmse_x=tuple(float(v) for v in s["rmse"][:, 0]), rmse_theta=tuple(float(v) for v in s["rmse"][:, 1]),
             nrmse_x=tuple(float(v) for v in s["nrmse"][:, 0]),
             nrmse_theta=tuple(float(v) for v in s["nrmse"][:, 1]),
             kstep_t=tuple(float(v) for v in s["kstep_t"]),
             kstep_rmse_x=tuple(float(v) for v in s["kstep"][:, 0]),
             kstep_rmse_theta=tuple(float(v) for v in s["kstep"][:, 1]),
-            diverged_windows=n_div, spec=spec, errors=errs,
+            diverged_windows=n_div, spec=spec, errors=errs, black_box=black_box,
         ))
+
+    for spec in models:
+        with np.errstate(all="ignore"):
+            errs = window_errors(windows, spec.values, spec.active, n_init=n_i, gravity=spec.gravity)
+        add(spec.name, spec.note, spec.effects, errs, spec=spec)
+    if arx_train:
+        from s2r_sysid.diagnose.arx import fit_arx
+
+        scored = {id(ep) for ep in episodes}
+        if any(id(ep) in scored for ep in arx_train):
+            raise S2RError("--train: the ARX's training episodes include scored ones; give logs it is not scored on")
+        check_same_rig(list(arx_train) + list(episodes))
+        arx = fit_arx(arx_train, n_init=n_i, horizons=hs, options=arx_options, period=period)
+        add(arx.name, arx.note, (), arx.window_errors(windows, n_init=n_i), black_box=arx)
     empty = [h for i, h in enumerate(hs) if not math.isfinite(scores[0].rmse_x[i])]
     if empty:
         notes.append(f"horizon{'s' if len(empty) > 1 else ''} {', '.join(f'{h:g}' for h in empty)} s "
@@ -491,10 +520,26 @@ class CompareConfig:
     max_windows: int | None = 2000
     #: ``--force``: go on when a log fails a data check (``logio.checks``)
     force: bool = False
+    #: ``--model arx``: add the black-box ARX anchor, fitted on ``train``
+    arx: bool = False
+    #: ``--train``: the logs the ARX is fitted on (never the scored ``logs``)
+    train: tuple[str, ...] = ()
 
     def __post_init__(self):  # documented ranges, checked before any work
         for h in self.horizons:
             check_range("--horizons", h, low=0.0, high=10.0, low_open=True, unit="s")
+        if self.arx and not self.train:
+            raise S2RError("--model arx: the ARX is fitted on training logs: give them with --train LOGS...")
+        if self.train and not self.arx:
+            raise S2RError(f"--train {self.train[0]}: only --model arx uses training logs; add --model arx")
+        if self.train:
+            from pathlib import Path as _P
+
+            scored = {_P(p).resolve() for p in self.logs}
+            both = [p for p in self.train if _P(p).resolve() in scored]
+            if both:
+                raise S2RError(f"--train {both[0]}: is also a scored log; the ARX must be scored on logs it was "
+                               "not fitted on")
 
 
 def run_compare(config: CompareConfig, *, stdout=None) -> CompareResult:
@@ -509,7 +554,8 @@ def run_compare(config: CompareConfig, *, stdout=None) -> CompareResult:
     stdout = stdout if stdout is not None else sys.stdout
     if not config.logs:
         raise S2RError("no log files given")
-    inputs = config.logs + tuple(p for p in (config.params,) if p) + tuple(p for _, p in config.models)
+    inputs = (config.logs + tuple(p for p in (config.params,) if p) + tuple(p for _, p in config.models)
+              + tuple(config.train))
     if config.json:
         check_output_file(config.json, option="--json", inputs=inputs)
         check_output_file(sidecar(config.json), option="--json", inputs=inputs)
@@ -527,8 +573,13 @@ def run_compare(config: CompareConfig, *, stdout=None) -> CompareResult:
             raise S2RError(f"--model {name}={path}: a model named {name!r} is already compared")
         names.add(name)
         models = models + (identified_model(path, name=name),)
+    train = ()
+    if config.arx:
+        train = tuple(read_episodes(config.train, force=config.force))
+        if not train:
+            raise S2RError(f"--train {config.train[0]}: the training logs hold no episode with measurements")
     result = compare_models(episodes, models, horizons=config.horizons, stride_s=config.stride_s,
-                            n_init=config.n_init, max_windows=config.max_windows)
+                            n_init=config.n_init, max_windows=config.max_windows, arx_train=train)
     if config.plots:
         paths = write_plots(result, config.plots)
         result = dataclasses.replace(result, plots=tuple(str(p) for p in paths))

@@ -18,7 +18,19 @@ the held-out NRMSE averaged over x and theta at ``horizon_s`` (see
 ``diagnose.select``). Extensions: ``remaining`` (the "where" breakdown of the final
 model: what stays unexplained), ``steps``, ``criterion``, ``selected``, ``base``,
 ``horizon_s``, ``metric``, ``folds``, ``logs``, ``heldout_logs``, ``seconds``; per effect
-``params_std``, ``improvement``, ``p_value``, ``step``.
+``params_std``, ``improvement``, ``p_value``, ``step``; ``arx``: the black-box reference,
+what the data alone can predict (``diagnose.arx``: a ridge ARX fitted on each fold's
+training logs, orders by cross-validation inside them, scored on that fold's held-out
+windows open loop from their measured first frames)::
+
+    "arx": {"heldout_error": float,            # the same held-out NRMSE as heldout_error
+            "horizons_s": [float, ...],         # horizons up to horizon_s
+            "rmse_x": [...], "rmse_theta": [...],            # ARX, m and rad, per horizon
+            "final": {"rmse_x": [...], "rmse_theta": [...]}, # the final model, same windows
+            "base": {"rmse_x": [...], "rmse_theta": [...]},
+            "models": [ArxModel.to_json(), ...], "note": str}   # one model per fold
+
+or ``{"error": str}`` when the training logs are too short for it.
 """
 
 from __future__ import annotations
@@ -74,6 +86,8 @@ class Diagnosis:
     logs: tuple[str, ...]
     heldout_logs: tuple[str, ...]
     seconds: float
+    #: the black-box ARX reference (see the module doc's ``arx`` key), or None
+    arx: dict | None = None
 
     @property
     def selected(self) -> tuple[str, ...]:
@@ -114,6 +128,7 @@ class Diagnosis:
             "seconds": self.seconds,
             "final_params": self.selection.final.mean_values(),
             "alternatives": {e: {f: a._asdict() for f, a in alts.items()} for e, alts in sel.alternatives.items()},
+            **({"arx": self.arx} if self.arx is not None else {}),
         }
 
 
@@ -163,6 +178,55 @@ def _joined(ev, folds) -> tuple[WindowSet, WindowErrors]:
     return windows, joined
 
 
+ARX_NOTE = ("what the data alone can predict: a black-box ridge ARX of x and theta fitted on each fold's training "
+            "logs (orders and lambda by cross-validation inside them), simulated open loop from the measured "
+            "first frames of the same held-out windows")
+
+
+def arx_reference(sel, *, horizons: Sequence[float] | None = None) -> dict:
+    """The ``arx`` key: the ARX (fitted per fold on its training episodes only) against
+    the base and final models on the selection's held-out windows."""
+    from s2r_sysid.diagnose.arx import fit_arx
+    from s2r_sysid.diagnose.compare import DEFAULT_HORIZONS, score_errors
+    from s2r_sysid.diagnose.select import window_mean_nrmse
+    from s2r_sysid.identify.score import windows_init_intervals
+
+    if horizons is None:
+        horizons = [h for h in DEFAULT_HORIZONS if h < sel.horizon - 1e-9] + [sel.horizon]
+    hs = tuple(sorted({float(h) for h in horizons}))
+    try:
+        models, errs = [], []
+        for fold in sel.folds:
+            n_i = windows_init_intervals(fold.test)
+            period = float(np.median(np.diff(fold.test.t, axis=1)))
+            m = fit_arx(fold.train, n_init=n_i, horizons=hs, period=period)
+            models.append(m)
+            errs.append(m.window_errors(fold.test, n_init=n_i))
+    except S2RError as exc:
+        return {"error": str(exc), "note": ARX_NOTE}
+    windows, joined = _joined_errors(sel.folds, errs)
+    period = float(np.median(np.diff(windows.t, axis=1)))
+
+    def rm(e):
+        sc = score_errors(windows, e, hs, period=period)["rmse"]
+        return [float(v) for v in sc[:, 0]], [float(v) for v in sc[:, 1]]
+
+    e = joined.error
+    sq, cnt = np.nansum(e**2, axis=1), np.sum(np.isfinite(e), axis=1)
+    ax, at = rm(joined)
+    fx, ft = rm(_joined(sel.final, sel.folds)[1])
+    bx, bt = rm(_joined(sel.base, sel.folds)[1])
+    return {"heldout_error": window_mean_nrmse(sq, cnt, sel.scale), "horizons_s": list(hs),
+            "rmse_x": ax, "rmse_theta": at, "final": {"rmse_x": fx, "rmse_theta": ft},
+            "base": {"rmse_x": bx, "rmse_theta": bt}, "models": [m.to_json() for m in models], "note": ARX_NOTE}
+
+
+def _joined_errors(folds, errs) -> tuple[WindowSet, WindowErrors]:
+    windows = WindowSet.concat([f.test for f in folds])
+    return windows, WindowErrors(np.concatenate([e.error for e in errs]), np.concatenate([e.t_rel for e in errs]),
+                                 np.concatenate([e.states0 for e in errs]))
+
+
 def diagnose_episodes(episodes: Sequence[Episode], *, heldout: Sequence[Episode] = (), base: str = "rigid",
                       catalogue: Catalogue | None = None, candidates: Sequence[str] | None = None,
                       horizon: float = 0.5, folds: int = 2, min_improvement: float = 0.05, alpha: float = 0.01,
@@ -197,9 +261,10 @@ def diagnose_episodes(episodes: Sequence[Episode], *, heldout: Sequence[Episode]
     wf, ef = _joined(sel.final, sel.folds)
     remaining = analyse_where(wf, ef, values=sel.final.values[0], effects=sel.final.effects, label="final",
                               catalogue=cat, track_half_length=thl)
+    arx = arx_reference(sel)
     return Diagnosis(sel, _ranking(sel, cat), where, remaining, base,
                      tuple(sorted({e.source for e in episodes})), tuple(sorted({e.source for e in heldout})),
-                     time.perf_counter() - t0)
+                     time.perf_counter() - t0, arx=arx)
 
 
 # --- the command ------------------------------------------------------------------------
@@ -253,7 +318,24 @@ def summary_text(d: Diagnosis) -> str:
                      f"{r.heldout_error_with:9.4f} {100 * r.improvement:6.1f}% {r.p_value:8.2g}  {ps}")
     lines.append("what remains unexplained (final model):")
     lines += [f"  - {f.text}" for f in d.remaining.findings[:4]]
+    lines += arx_lines(d.arx)
     return "\n".join(lines)
+
+
+def arx_lines(arx: dict | None) -> list[str]:
+    """The summary's lines on the black-box ARX reference."""
+    if not arx:
+        return []
+    if "error" in arx:
+        return [f"black-box ARX reference: not fitted: {arx['error']}"]
+    m = arx["models"][0]
+    out = [f"against a black-box ARX (what the data alone can predict; na={m['na']}, nb={m['nb']}, "
+           f"lambda={m['lambda']:g}, {m['coefficients']} coefficients): held-out NRMSE {arx['heldout_error']:.4f}",
+           f"  {'horizon s':>9s} {'ARX x mm':>9s} {'final x mm':>10s} {'ARX th mrad':>11s} {'final th mrad':>13s}"]
+    for i, h in enumerate(arx["horizons_s"]):
+        out.append(f"  {h:9g} {1000 * arx['rmse_x'][i]:9.2f} {1000 * arx['final']['rmse_x'][i]:10.2f} "
+                   f"{1000 * arx['rmse_theta'][i]:11.1f} {1000 * arx['final']['rmse_theta'][i]:13.1f}")
+    return out
 
 
 def write_diagnosis_report(d: Diagnosis, out_dir) -> tuple[Path, Path]:

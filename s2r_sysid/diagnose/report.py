@@ -291,6 +291,28 @@ def compare_section(result, *, title: str = "Models against the real data", figu
                                          tuple(rows)), tuple(figures))
 
 
+def arx_section(arx: Mapping, *, final_error=None,
+                title: str = "Against a black-box ARX predictor") -> Section:
+    """The ``arx`` key of ``s2r-diagnosis/1``: what the data alone can predict, against the
+    final and base models at each horizon on the same held-out windows."""
+    if "error" in arx:
+        return Section(title, (str(arx.get("note", "")), f"The ARX was not fitted: {arx['error']}"))
+    models = arx.get("models") or []
+    desc = "; ".join(f"na={m['na']}, nb={m['nb']}, lambda={m['lambda']:g}, {m['coefficients']} coefficients"
+                     for m in models[:3])
+    paras = [str(arx.get("note", "")) + ".",
+             f"ARX per fold: {desc}. Held-out NRMSE: ARX {_num(arx.get('heldout_error'), 4)}, final model "
+             f"{_num(final_error, 4)}."]
+    rows = []
+    for i, h in enumerate(arx.get("horizons_s") or []):
+        fin, base = arx.get("final") or {}, arx.get("base") or {}
+        rows.append((f"{h:g}", _num(arx["rmse_x"][i] * 1000), _num(fin["rmse_x"][i] * 1000),
+                     _num(base["rmse_x"][i] * 1000), _num(arx["rmse_theta"][i] * 1000),
+                     _num(fin["rmse_theta"][i] * 1000), _num(base["rmse_theta"][i] * 1000)))
+    return Section(title, tuple(paras), Table(("horizon s", "ARX x mm", "final x mm", "base x mm", "ARX θ mrad",
+                                                "final θ mrad", "base θ mrad"), tuple(rows)))
+
+
 def diagnosis_steps(doc: Mapping) -> list[tuple[str, float]]:
     """``[(label, held-out error), ...]`` of an ``s2r-diagnosis/1`` doc: the base model,
     then every significant step (``+ effect``, ``- effect`` for a removal)."""
@@ -371,6 +393,8 @@ def diagnosis_report(out_dir, doc: Mapping, *, remaining=None, steps: Sequence[t
     if remaining is not None:
         sections.append(where_section(remaining, title="What remains unexplained", figures=figs.get("remaining", ()),
                                       max_findings=None, lead=("The same breakdown for the final model:",)))
+    if doc.get("arx"):
+        sections.append(arx_section(doc["arx"], final_error=final))
     if doc.get("metric"):
         method = [str(doc["metric"]) + "."]
         if isinstance(doc.get("horizon_s"), (int, float)):
