@@ -44,6 +44,11 @@
     <numeric name="s2r_deadband" data="0.05"/>        <!-- dimensionless, of |u| -->
     <numeric name="s2r_motor_tau" data="0.03"/>       <!-- s, first-order motor lag -->
     <numeric name="s2r_gyro_bias" data="0"/>          <!-- rad/s, integrated-gyro drift -->
+    <numeric name="s2r_pole_com_ratio" data="1"/>     <!-- com distance / (L/2); 1: uniform rod -->
+    <numeric name="s2r_pole_gyration_ratio" data="1"/> <!-- I_com / (m L^2/12); 1: uniform rod -->
+    <numeric name="s2r_theta_offset" data="0"/>       <!-- rad, angle-sensor zero offset -->
+    <numeric name="s2r_motor_asymmetry" data="0"/>    <!-- gain force_max (1 + a sign u) -->
+    <numeric name="s2r_back_emf" data="0"/>           <!-- s/m, 1/v_max (no-load speed) -->
     <numeric name="s2r_track_half_length" data="0.3"/> <!-- m, cart centre travel each way -->
   </custom>
 
@@ -90,8 +95,10 @@
         <!-- theta: rad, 0 upright, + toward +x; damping: half of pivot_damping N m s/rad
              (the other half on the tendon hinge_passive, as for the slider) -->
         <joint name="hinge" type="hinge" axis="0 1 0" damping="0.0005"/>
-        <!-- uniform rod of mass_pole kg and full length pole_length m pivoted at one end:
-             centre of mass at L/2, inertia m L^2/12 about it (kg m^2) -->
+        <!-- the pole's inertial: mass_pole kg, full length pole_length m, pivoted at one end.
+             Uniform rod (effect pole_inertia off): centre of mass at L/2, inertia m L^2/12
+             about it (kg m^2); pole_inertia moves the centre of mass to
+             pole_com_ratio L/2 and scales the inertia by pole_gyration_ratio -->
         <inertial pos="0 0 0.25" mass="0.1" diaginertia="0.00208333 0.00208333 1e-6"/>
         <geom name="pole_rod" type="capsule" fromto="0 0 0 0 0 0.5" size="0.01" material="mat_pole" contype="0" conaffinity="0"/>
         <!-- IMU on the pole, 0.05 m above the pivot -->
@@ -116,7 +123,10 @@
   </tendon>
 
   <actuator>
-    <!-- DC motor and driver: normalised command u in [-1, 1]; force N = force_max * act;
+    <!-- DC motor and driver: normalised command u in [-1, 1] (ctrlrange 1.5: room for the
+         stronger direction of motor_asymmetry); force N = force_max * act; back_emf adds
+         biastype="affine" (biasprm[2] = force_max back_emf), forcerange and as much slider
+         damping: the force is clipped to the drive's speed-dependent limit;
          first-order filter dact/dt = (ctrl - act)/dynprm[0] (exact integration, actearly:
          a step's force uses the activation at its end); delay s: native MuJoCo dead time,
          linear interpolation of the ctrl history. The semi-implicit Euler step is read as
@@ -125,7 +135,7 @@
          and motor_tau 0.03 s, delay = 0.02 + 0.001 + (0.03 - filter group delay) s and
          dynprm = motor_tau; without motor lag the filter (timestep / ln 3) stands for the
          half step and delay = latency. -->
-    <general name="motor" joint="slider" ctrlrange="-1 1" ctrllimited="true"
+    <general name="motor" joint="slider" ctrlrange="-1.5 1.5" ctrllimited="true"
              gainprm="5" biastype="none" dyntype="filterexact" dynprm="0.03" actearly="true"
              delay="0.021988889711847075" nsample="13" interp="linear"/>
   </actuator>

@@ -24,7 +24,22 @@ name                unit       meaning
                                ``sign(u) (|u| - deadband) / (1 - deadband)``
 ``motor_tau``       s          ``dF/dt = (force_max u_eff - F) / motor_tau``
 ``gyro_bias``       rad/s      ``theta_measured = theta + gyro_bias (t - episode start)``
+``pole_com_ratio``  1          centre-of-mass distance from the pivot over the uniform
+                               rod's ``L/2`` (effect ``pole_inertia``; off: 1)
+``pole_gyration_    1          inertia about the centre of mass over the uniform rod's
+ratio``                        ``mass_pole L^2/12`` (effect ``pole_inertia``; off: 1)
+``theta_offset``    rad        ``theta_measured = theta + theta_offset`` (constant zero
+                               offset of the angle sensor; off: 0)
+``motor_asymmetry`` 1          force gain ``force_max (1 + motor_asymmetry sign(u))``:
+                               ``u_eff -> u_eff (1 + motor_asymmetry sign(u_eff))``
+``back_emf``        s/m        ``1 / v_max``, the no-load speed: the delivered force is
+                               clipped to ``[-force_max (1 - a + back_emf x_dot),
+                               force_max (1 + a - back_emf x_dot)]`` (``a`` =
+                               ``motor_asymmetry`` if active, else 0; off: 0)
 ==================  =========  ======================================================
+
+Each effect at its off value is exactly the model without it (``pole_inertia`` at ratios
+1, 1 is the uniform rod bit for bit).
 
 Conventions: x = 0 at track centre, positive where u > 0 pushes the cart; theta = 0
 upright, positive when the pole's tip leans toward +x, +-pi hanging.
@@ -126,14 +141,25 @@ def _write_cart_mass(spec, value, params):
     _element(spec.body, "cart", "body").mass = value
 
 
+def _pole_ratios(params) -> tuple[float, float]:
+    """``(pole_com_ratio, pole_gyration_ratio)`` of ``params`` (1, 1 if absent: the
+    uniform rod)."""
+    return float(params.get("pole_com_ratio", 1.0)), float(params.get("pole_gyration_ratio", 1.0))
+
+
 def _write_pole(spec, value, params):
-    """Pole body: uniform rod, mass m, length L: com at L/2, inertia m L^2/12 (kg m^2)."""
+    """Pole body's ``inertial``: mass m; centre of mass at ``pole_com_ratio L/2``; inertia
+    ``pole_gyration_ratio m L^2/12`` about it (kg m^2); both ratios 1 (or absent): the
+    uniform rod of length L. The rod geom and the tip site keep the full length L."""
     m, length = params["mass_pole"], params["pole_length"]
+    ratio_com, ratio_gyr = _pole_ratios(params)
     body = _element(spec.body, "pole", "body")
     body.mass = m
-    body.ipos = [0.0, 0.0, length / 2]
+    body.ipos = [0.0, 0.0, length / 2 if ratio_com == 1.0 else ratio_com * length / 2]
     i_com = m * length**2 / 12.0
-    body.inertia = [i_com, i_com, max(1e-9, 1e-3 * i_com)]
+    if ratio_gyr != 1.0:
+        i_com = max(1e-9, ratio_gyr * i_com)
+    body.inertia = [i_com, i_com, max(1e-9, 1e-3 * m * length**2 / 12.0)]
     rod = spec.geom("pole_rod")
     if rod is not None:
         rod.fromto = [0, 0, 0, 0, 0, length]
@@ -143,10 +169,49 @@ def _write_pole(spec, value, params):
 
 
 def _write_force_max(spec, value, params):
+    _write_motor(spec, params)
+
+
+def _write_motor(spec, params):
+    """The motor's gain, its back-EMF envelope and the slider's viscous damping, written
+    together (``force_max``, ``cart_viscous``, ``motor_asymmetry`` and ``back_emf`` share
+    them; each of their writers writes all, so the order does not matter; a parameter
+    missing from ``params`` counts as off).
+
+    Spec. Gain ``force_max`` on the activation (the lagged, mapped command). With
+    ``back_emf`` ``k`` > 0 the delivered force is ``clip(F, -force_max (1 - a + k v),
+    force_max (1 + a - k v))``: MuJoCo clips the actuator's whole force ``gain act +
+    bias`` to ``forcerange``, so ``biastype="affine"`` with ``biasprm[2] = force_max k``
+    (``+force_max k v``), ``forcerange = [-force_max (1 - a), force_max (1 + a)]`` and
+    ``force_max k`` more slider damping (``-force_max k v``, split like ``cart_viscous``)
+    give exactly that envelope; below it the two velocity terms cancel (to the half step
+    by which the explicit bias velocity ``v(t_k - h/2)`` leads the damping's midpoint
+    ``v(t_k)``). Without back-EMF the file's bias and force limit are left as they are (the shipped
+    model has neither)."""
+    import mujoco
+
+    fmax = float(params["force_max"])
+    k = float(params.get("back_emf", 0.0))
+    a = float(params.get("motor_asymmetry", 0.0))
     act = _element(spec.actuator, "motor", "actuator")
     gain = list(act.gainprm)
-    gain[0] = value
+    gain[0] = fmax
     act.gainprm = gain
+    if k > 0.0:
+        bias = [0.0] * len(act.biasprm)
+        bias[2] = fmax * k
+        act.biastype = mujoco.mjtBias.mjBIAS_AFFINE
+        act.biasprm = bias
+        act.forcelimited = mujoco.mjtLimited.mjLIMITED_TRUE
+        act.forcerange = [-fmax * (1.0 - a), fmax * (1.0 + a)]
+    if spec.joint("slider") is not None and ("cart_viscous" in params or k > 0.0):
+        visc = float(params.get("cart_viscous", 0.0))
+        _write_split_damping(spec, "slider", visc if k == 0.0 else visc + fmax * k)
+
+
+def _write_motor_param(spec, value, params):
+    """``motor_asymmetry``/``back_emf``: see ``_write_motor``."""
+    _write_motor(spec, params)
 
 
 def _set_damping(joint, value):
@@ -187,7 +252,9 @@ def _passive_tendon(spec, joint_name: str):
 
 
 def _write_cart_viscous(spec, value, params):
-    _write_split_damping(spec, "slider", value)
+    """Viscous cart friction, with the back-EMF's share of the slider damping: see
+    ``_write_motor``."""
+    _write_motor(spec, params)
 
 
 #: Dry friction in MuJoCo: ``(share of cart_coulomb, slope factor)`` of each clipped-linear
@@ -199,10 +266,15 @@ COULOMB_PIECES = ((0.53249486, 1.22271872), (0.46750514, 0.50559578))
 
 def slider_inverse_mass(params) -> float:
     """``(M^-1)_xx`` (1/kg) of the cart-pole at the upright reference pose: MuJoCo's
-    ``dof_invweight0`` of the slider for the uniform rod of ``_write_pole``."""
+    ``dof_invweight0`` of the slider for the pole of ``_write_pole``."""
     m, length = params["mass_pole"], params["pole_length"]
-    pivot = m * length**2 / 3.0
-    return pivot / ((params["mass_cart"] + m) * pivot - (m * length / 2.0) ** 2)
+    ratio_com, ratio_gyr = _pole_ratios(params)
+    if ratio_com == 1.0 and ratio_gyr == 1.0:
+        pivot = m * length**2 / 3.0
+        return pivot / ((params["mass_cart"] + m) * pivot - (m * length / 2.0) ** 2)
+    com = ratio_com * length / 2.0
+    pivot = m * com**2 + ratio_gyr * m * length**2 / 12.0
+    return pivot / ((params["mass_cart"] + m) * pivot - (m * com) ** 2)
 
 
 def _write_cart_coulomb(spec, value, params):
@@ -304,6 +376,20 @@ EFFECT_PARAMETERS: tuple[Parameter, ...] = (
               effect="motor_lag", off_value=0.0, scale=0.05, mjcf=_write_motor_tau),
     Parameter("gyro_bias", "rad/s", 0.0, -0.5, 0.5, "integrated-gyro angle drift rate",
               effect="gyro_bias", off_value=0.0, scale=0.01),
+    Parameter("pole_com_ratio", "1", 1.0, 0.1, 2.0,
+              "pole centre-of-mass distance from the pivot over the uniform rod's L/2",
+              effect="pole_inertia", off_value=1.0, scale=0.2, mjcf=_write_pole),
+    Parameter("pole_gyration_ratio", "1", 1.0, 0.0, 12.0,
+              "pole inertia about its centre of mass over the uniform rod's m L^2/12",
+              effect="pole_inertia", off_value=1.0, scale=0.5, mjcf=_write_pole),
+    Parameter("theta_offset", "rad", 0.0, -0.3, 0.3, "constant zero offset of the angle sensor",
+              effect="theta_offset", off_value=0.0, scale=0.01),
+    Parameter("motor_asymmetry", "1", 0.0, -0.5, 0.5,
+              "relative force-gain difference of the two directions: gain force_max (1 + a sign u)",
+              effect="motor_asymmetry", off_value=0.0, scale=0.05, mjcf=_write_motor_param),
+    Parameter("back_emf", "s/m", 0.0, 0.0, 20.0,
+              "1/v_max: motor force falls by force_max back_emf per m/s of cart speed, at the drive's limit",
+              effect="back_emf", off_value=0.0, scale=0.5, mjcf=_write_motor_param),
 )
 
 #: The canonical parameters, in their contract order.

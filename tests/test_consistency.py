@@ -21,7 +21,11 @@ Each effect alone, at a typical strength, moves both realisations the same way: 
 change it makes to x(t) and theta(t) agrees within 1% of its size at dt = 0.2 ms (0.1-0.2%
 observed) and within 5% at 2 ms (up to 2.2% observed) for viscous friction, pivot damping,
 motor lag, latency (also a fraction of a MuJoCo step: MuJoCo interpolates its ctrl history
-linearly, the analytic model averages the delayed zero-order hold) and deadband; gyro drift is the same sensor model in both (exact). Dry
+linearly, the analytic model averages the delayed zero-order hold), deadband, a non-uniform
+pole (``pole_inertia``) and the motor asymmetry; gyro drift and the angle offset are the same
+sensor transform in both (exact). The back-EMF envelope agrees within 1% / 5% on saturated
+commands (0.2% / 2% observed), alone and with motor lag, latency, asymmetry and viscous
+friction. Dry
 friction agrees within 15% (4-7% observed, at any dt): the analytic one is regularised
 with tanh(v / 0.01 m/s), MuJoCo's frictionloss is near-ideal stiction.
 """
@@ -95,14 +99,24 @@ EFFECTS = {
     "deadband": ("deadband", 0.2, 0.01, 0.05),
     "cart_coulomb": ("cart_coulomb", 0.5, 0.15, 0.15),
     "gyro_bias": ("gyro_bias", 0.02, 1e-9, 1e-9),
+    # extended effects: the pole's inertial (0.07%/0.7% observed), the command map on ctrl
+    # (0.01%/0.05%), the same sensor transform (exact); back_emf acts only at the drive's
+    # limit and is checked on saturated commands below
+    "pole_inertia": ({"pole_com_ratio": 1.3, "pole_gyration_ratio": 2.0}, None, 0.01, 0.05),
+    "theta_offset": ("theta_offset", 0.04, 1e-9, 1e-9),
+    "motor_asymmetry": ("motor_asymmetry", 0.15, 0.01, 0.05),
 }
+
+
+def _with(base, param, value):
+    return base.replace(**(param if isinstance(param, dict) else {param: value}))
 
 
 @pytest.fixture(scope="module", params=[FINE_DT, SHIPPED_DT], ids=["dt0.2ms", "dt2ms"])
 def effect_runs(request):
     """Element 0: no effect; element i: effect i alone (the rest at their off values)."""
     x0, u = _scenarios()["hanging_driven"]
-    sets = [RIGID] + [RIGID.replace(**{p: v}) for p, v, _, _ in EFFECTS.values()]
+    sets = [RIGID] + [_with(RIGID, p, v) for p, v, _, _ in EFFECTS.values()]
     mj = rollout_batch(sets, x0=x0, controls=u, control_period=PERIOD, effects="all", timestep=request.param,
                        track_half_length=TRACK, nthread=2)
     an = rollout_analytic(sets, x0=x0, controls=u, control_period=PERIOD, effects="all", substep=RK4_H)
@@ -127,3 +141,39 @@ def test_each_effect_moves_both_models_the_same_way(effect_runs, index, label):
         rel = np.abs(d_mj - d_an).max() / size
         assert rel <= tol, f"{effect}: {ch} change differs by {rel:.3f} of its size {size:.3g} (tol {tol})"
     assert moved > 0.01, f"{effect} hardly moves the model ({moved:.3g}); test scenario too weak"
+
+
+#: back_emf, alone and with the effects it combines with (the envelope bounds the lagged
+#: force; the asymmetry sets each direction's stall force): params -> relative tolerance
+#: at the fine and the shipped timestep (observed 0.18-0.2% and 1.8-2.0%).
+BACK_EMF = {
+    "back_emf": {"back_emf": 1.5},
+    "back_emf+motor_asymmetry": {"back_emf": 1.5, "motor_asymmetry": 0.15},
+    "back_emf+motor_lag": {"back_emf": 1.5, "motor_tau": 0.05},
+    "back_emf+cart_viscous": {"back_emf": 1.5, "cart_viscous": 2.0},
+    "back_emf+latency": {"back_emf": 1.5, "latency": 0.04},
+}
+
+
+@pytest.mark.parametrize("dt, tol", [(FINE_DT, 0.01), (SHIPPED_DT, 0.05)], ids=["dt0.2ms", "dt2ms"])
+def test_back_emf_moves_both_models_the_same_way(dt, tol):
+    """Bang-bang commands (|u| = 1) from hanging: the drive is at its speed-dependent
+    limit much of the time. Each set against the same set without back_emf."""
+    t = np.arange(100) * PERIOD
+    x0, u = np.array([0.0, 0.0, np.pi - 0.2, 0.0]), np.sign(np.cos(2 * np.pi * t))
+    sets = []
+    for values in BACK_EMF.values():
+        on = RIGID.replace(**values)
+        sets += [on.replace(back_emf=0.0), on]
+    mj = rollout_batch(sets, x0=x0, controls=u, control_period=PERIOD, effects="all", timestep=dt,
+                       track_half_length=TRACK, nthread=2)
+    an = rollout_analytic(sets, x0=x0, controls=u, control_period=PERIOD, effects="all", substep=RK4_H)
+    for k, label in enumerate(BACK_EMF):
+        off, on = 2 * k, 2 * k + 1
+        for ch in ("x", "theta"):
+            d_an = an.measured[ch][on] - an.measured[ch][off]
+            d_mj = mj.measured[ch][on] - mj.measured[ch][off]
+            size = np.abs(d_an).max()
+            assert size > 0.1, f"{label}: back_emf hardly moves {ch} ({size:.3g}); scenario too weak"
+            rel = np.abs(d_mj - d_an).max() / size
+            assert rel <= tol, f"{label}: {ch} change differs by {rel:.4f} of its size {size:.3g} (tol {tol})"

@@ -74,7 +74,8 @@ def test_required_elements(model):
     assert model.jnt_type[model.joint("slider").id] == mujoco.mjtJoint.mjJNT_SLIDE
     assert model.jnt_type[model.joint("hinge").id] == mujoco.mjtJoint.mjJNT_HINGE
     assert model.jnt_limited[model.joint("slider").id]
-    assert tuple(model.actuator_ctrlrange[0]) == (-1.0, 1.0)
+    # +-1.5: room for the stronger direction of motor_asymmetry (logged u is in [-1, 1])
+    assert tuple(model.actuator_ctrlrange[0]) == (-1.5, 1.5)
 
 
 def _data(model, x=0.0, theta=0.0, x_dot=0.0, theta_dot=0.0):

@@ -19,7 +19,7 @@ from s2r_sysid.sim.rollout import rollout_analytic, rollout_batch
 
 #: Parameters with a model field that ``read_field`` reads back.
 FIELD_PARAMS = ("mass_cart", "mass_pole", "pole_length", "force_max", "cart_viscous", "cart_coulomb",
-                "pivot_damping", "latency", "motor_tau")
+                "pivot_damping", "latency", "motor_tau", "pole_com_ratio", "pole_gyration_ratio", "back_emf")
 
 
 def _random_set(rng: np.random.Generator) -> ParameterSet:
@@ -37,9 +37,11 @@ def test_round_trip_through_mjspec(tmp_path, seed):
     m = mjm.build_model(p)
     for name in FIELD_PARAMS:
         assert math.isclose(mjm.read_field(m, name), p[name], rel_tol=1e-12, abs_tol=1e-15), name
-    # the pole is a uniform rod: inertia about the pivot m L^2 / 3
-    assert math.isclose(mjm.pole_inertia_about_pivot(m), p["mass_pole"] * p["pole_length"] ** 2 / 3,
-                        rel_tol=1e-9)
+    # the pole's inertia about the pivot: m l^2 + I_com, l = pole_com_ratio L/2,
+    # I_com = pole_gyration_ratio m L^2/12 (the uniform rod's m L^2/3 at ratios 1)
+    mp, length = p["mass_pole"], p["pole_length"]
+    j_pivot = mp * (p["pole_com_ratio"] * length / 2) ** 2 + p["pole_gyration_ratio"] * mp * length**2 / 12
+    assert math.isclose(mjm.pole_inertia_about_pivot(m), j_pivot, rel_tol=1e-9)
     act = m.actuator("motor").id
     assert m.actuator_history[act, 0] >= math.ceil(p["latency"] / m.opt.timestep)
     # through a file: MjSpec.to_xml writes 6 significant digits (relative error <= 5e-6)

@@ -5,6 +5,7 @@ from s2r_sysid.effects.base import Catalogue, Effect, EffectKind
 from s2r_sysid.effects.builtin import (
     BUILTIN_EFFECTS,
     COULOMB_VELOCITY_SCALE,
+    EXTENDED_EFFECTS,
     REQUIRED_EFFECTS,
     builtin_catalogue,
     deadband_map,
@@ -13,5 +14,5 @@ from s2r_sysid.effects.builtin import (
 
 __all__ = [
     "BUILTIN_EFFECTS", "COULOMB_VELOCITY_SCALE", "Catalogue", "Effect", "EffectKind",
-    "REQUIRED_EFFECTS", "builtin_catalogue", "deadband_map", "default_catalogue",
+    "EXTENDED_EFFECTS", "REQUIRED_EFFECTS", "builtin_catalogue", "deadband_map", "default_catalogue",
 ]

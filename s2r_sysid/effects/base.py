@@ -7,6 +7,8 @@ says how it enters each realisation of the model:
 * the analytic model (numpy and casadi alike, through an ``ops`` namespace):
   ``cart_force(ops, state, p)`` N and ``pivot_torque(ops, state, p)`` N m add
   generalised forces; ``command(ops, u, p)`` maps the normalised command before the motor;
+  ``motor_force(ops, force, state, p)`` maps the motor's force (N, after its lag) to the
+  force it delivers to the cart at ``state`` (e.g. the back-EMF limit);
   ``measure(ops, theta, x, t, p)`` maps the true state to what the sensors report
   (``t`` is time since episode start, s);
 * the MuJoCo model, through each parameter's ``mjcf`` writer (``s2r_sysid.params``), or
@@ -44,6 +46,7 @@ class EffectKind(enum.Enum):
 ForceFn = Callable[[Any, tuple, Any], Any]
 CommandFn = Callable[[Any, Any, Any], Any]
 MeasureFn = Callable[[Any, Any, Any, Any, Any], tuple]
+MotorForceFn = Callable[[Any, Any, tuple, Any], Any]
 
 
 @dataclass(frozen=True)
@@ -58,6 +61,9 @@ class Effect:
     pivot_torque: ForceFn | None = field(default=None, repr=False, compare=False)
     command: CommandFn | None = field(default=None, repr=False, compare=False)
     measure: MeasureFn | None = field(default=None, repr=False, compare=False)
+    #: ``motor_force(ops, force, state, p)``: the force (N) the motor delivers to the cart
+    #: when its lagged command force is ``force`` N at ``state``.
+    motor_force: MotorForceFn | None = field(default=None, repr=False, compare=False)
     #: True for effects the simulators implement natively (motor_lag, latency).
     structural: bool = False
     #: Realistic strengths for injection tests: ``{param: (low, high)}``.

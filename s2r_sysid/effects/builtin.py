@@ -1,4 +1,4 @@
-"""The built-in effect catalogue: the seven required effects.
+"""The built-in effect catalogue: the seven required effects and four extended ones.
 
 ==================  ========  ====================================================
 effect              kind      term (analytic model; MuJoCo realisation)
@@ -15,7 +15,24 @@ effect              kind      term (analytic model; MuJoCo realisation)
 ``deadband``        actuator  ``u_eff = sign(u) max(|u| - db, 0) / (1 - db)``
                               (applied to ctrl before MuJoCo)
 ``gyro_bias``       sensor    ``theta_meas = theta + gyro_bias * t`` (sensor model)
+``pole_inertia``    dynamics  centre of mass ``l = pole_com_ratio L/2``, inertia
+                              ``pole_gyration_ratio m L^2/12`` about it (the pole's
+                              ``inertial``: ``ipos``, ``diaginertia``)
+``theta_offset``    sensor    ``theta_meas = theta + theta_offset`` (same transform
+                              around ``mujoco.rollout``)
+``motor_asymmetry`` actuator  ``u_eff -> u_eff (1 + a sign(u_eff))`` (applied to ctrl;
+                              ``ctrlrange`` +-1.5 leaves room for it)
+``back_emf``        actuator  delivered force clipped to ``force_max [-(1 - a) - k v,
+                              (1 + a) - k v]`` (``biastype="affine"`` + ``forcerange``
+                              + as much slider damping: exact)
 ==================  ========  ====================================================
+
+``pole_inertia`` is the one effect in the rigid-body equations themselves
+(``s2r_sysid.sim.analytic.pole_geometry``). On (x, theta) data it is *not identifiable*
+apart from ``mass_pole``/``pole_length``: the equations see the pole only through
+``m l`` and ``J_pivot``, and the uniform rod of length ``L' = 3 J_pivot / (2 m l)`` and
+mass ``m' = 2 m l / L'`` (cart mass ``M + m - m'``) has the same two numbers; it matters
+when the length and mass are fixed to measured values (``--fix``/priors).
 
 The analytic dry friction is regularised with a tanh of velocity scale
 ``COULOMB_VELOCITY_SCALE`` so the CasADi fit has derivatives; it holds the cart nearly
@@ -68,6 +85,34 @@ def _gyro_measure(ops, x, theta, t, p):
     return x, theta + p["gyro_bias"] * t
 
 
+def _theta_offset_measure(ops, x, theta, t, p):
+    return x, theta + p["theta_offset"]
+
+
+def _asymmetry_command(ops, u, p):
+    """Force gain ``force_max (1 + motor_asymmetry)`` for u > 0, ``(1 - motor_asymmetry)``
+    for u < 0 (continuous at 0)."""
+    return u * (1.0 + p["motor_asymmetry"] * ops.sign(u))
+
+
+def back_emf_limits(ops, v, p, asymmetry=0.0):
+    """``(lower, upper)`` force N the drive can deliver at cart speed ``v`` m/s: the
+    stall force of each direction, ``force_max (1 +- asymmetry)``, less the back-EMF
+    ``force_max back_emf v``; zero at the no-load speed ``(1 +- asymmetry) / back_emf``."""
+    fmax = p["force_max"]
+    emf = fmax * p["back_emf"] * v
+    return -fmax * (1.0 - asymmetry) - emf, fmax * (1.0 + asymmetry) - emf
+
+
+def _back_emf_force(ops, force, s, p):
+    # the asymmetry's stall forces bound the envelope when motor_asymmetry is active: its
+    # parameter is then in p (the fit and the simulators pass every parameter, off ones
+    # at their off value 0)
+    a = p["motor_asymmetry"] if "motor_asymmetry" in p else 0.0
+    lower, upper = back_emf_limits(ops, s[1], p, a)
+    return ops.fmin(ops.fmax(force, lower), upper)
+
+
 BUILTIN_EFFECTS: tuple[Effect, ...] = (
     Effect(
         "cart_viscous", EffectKind.DYNAMICS, "viscous friction on the cart",
@@ -109,13 +154,41 @@ BUILTIN_EFFECTS: tuple[Effect, ...] = (
         measure=_gyro_measure,
         typical={"gyro_bias": (0.01, 0.04)},
     ),
+    Effect(
+        "pole_inertia", EffectKind.DYNAMICS,
+        "non-uniform pole: centre-of-mass distance and inertia about it free",
+        (_param("pole_com_ratio"), _param("pole_gyration_ratio")),
+        typical={"pole_com_ratio": (1.2, 1.5), "pole_gyration_ratio": (1.5, 2.5)},
+    ),
+    Effect(
+        "theta_offset", EffectKind.SENSOR, "constant zero offset of the angle sensor",
+        (_param("theta_offset"),),
+        measure=_theta_offset_measure,
+        typical={"theta_offset": (0.02, 0.06)},
+    ),
+    Effect(
+        "motor_asymmetry", EffectKind.ACTUATOR, "different force gain for each direction",
+        (_param("motor_asymmetry"),),
+        command=_asymmetry_command,
+        typical={"motor_asymmetry": (0.08, 0.2)},
+    ),
+    Effect(
+        "back_emf", EffectKind.ACTUATOR, "motor force falls off with cart speed up to a no-load speed",
+        (_param("back_emf"),),
+        motor_force=_back_emf_force,
+        typical={"back_emf": (1.0, 2.5)},
+    ),
 )
 
-REQUIRED_EFFECTS: tuple[str, ...] = tuple(e.name for e in BUILTIN_EFFECTS)
+#: The seven effects of the original catalogue (the bench fits exactly these).
+REQUIRED_EFFECTS: tuple[str, ...] = tuple(e.name for e in BUILTIN_EFFECTS[:7])
+#: The effects added for real rigs (issue 9).
+EXTENDED_EFFECTS: tuple[str, ...] = tuple(e.name for e in BUILTIN_EFFECTS[7:])
 
 
 def builtin_catalogue() -> Catalogue:
-    """The seven required effects, without plug-ins."""
+    """The built-in effects (``REQUIRED_EFFECTS`` then ``EXTENDED_EFFECTS``), without
+    plug-ins."""
     return Catalogue(BUILTIN_EFFECTS)
 
 

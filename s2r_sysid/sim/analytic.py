@@ -1,13 +1,16 @@
 """The analytic cart-pole: rigid body plus catalogue effects, written once over ``ops``.
 
-Equations (uniform rod of mass m, length L, pivot at the cart; l = L/2, J = m L^2/3):
+Equations (pole of mass m, length L, pivot at the cart; the uniform rod has its centre of
+mass at l = L/2 and J = m L^2/3 about the pivot; with ``pole_inertia`` active
+l = pole_com_ratio L/2 and J = m l^2 + pole_gyration_ratio m L^2/12):
 
     (M + m) x'' + m l cos(th) th'' - m l sin(th) th'^2 = F + f_cart(x', ...)
     m l cos(th) x'' + J th''       - m g l sin(th)     = tau_pivot(th', ...)
 
 solved in the operation order of Gymnasium's ``CartPoleEnv`` (so the frictionless case
-reproduces it bit for bit). ``F`` N is the motor force; ``f_cart`` and ``tau_pivot`` are
-the sums of the active effects' ``cart_force`` and ``pivot_torque`` terms.
+reproduces it bit for bit). ``F`` N is the motor force after the active effects'
+``motor_force`` hooks (``back_emf``); ``f_cart`` and ``tau_pivot`` are the sums of the
+active effects' ``cart_force`` and ``pivot_torque`` terms.
 
 State: ``(x m, x_dot m/s, theta rad, theta_dot rad/s)``; with ``motor_lag`` active the
 simulators carry the motor force ``F`` N as a fifth state.
@@ -38,13 +41,41 @@ def generalized_forces(ops, state, p, effects: Sequence[Effect]):
     return f_cart, tau
 
 
+def has_pole_inertia(effects: Sequence[Effect]) -> bool:
+    return any(e.name == "pole_inertia" for e in effects)
+
+
+def pole_geometry(p, effects: Sequence[Effect] = ()):
+    """``(com distance l m, J_pivot / (m l^2))`` of the pole: the uniform rod's ``L/2`` and
+    ``4/3`` unless ``pole_inertia`` is active, then ``l = pole_com_ratio L/2`` and
+    ``J_pivot / (m l^2) = 1 + I_com / (m l^2) = (3 r^2 + g) / (3 r^2)`` with
+    ``I_com = pole_gyration_ratio m L^2/12`` (``r``, ``g`` the two ratios; at 1, 1 both
+    are bit for bit the uniform rod's)."""
+    length = p["pole_length"] / 2.0
+    if not has_pole_inertia(effects):
+        return length, 4.0 / 3.0
+    r = p["pole_com_ratio"]
+    r2 = 3.0 * r * r
+    return length * r, (r2 + p["pole_gyration_ratio"]) / r2
+
+
+def motor_output(ops, state, force, p, effects: Sequence[Effect]):
+    """The force (N) the motor delivers to the cart at ``state`` from its (lagged) command
+    force ``force`` N: the active effects' ``motor_force`` hooks in catalogue order."""
+    for e in effects:
+        if e.motor_force is not None:
+            force = e.motor_force(ops, force, state, p)
+    return force
+
+
 def accelerations(ops, state, force, p, effects: Sequence[Effect] = (), gravity: float = GRAVITY):
     """``(x_ddot m/s^2, theta_ddot rad/s^2)`` for motor force ``force`` N."""
     _, _, theta, theta_dot = state
     f_cart, tau = generalized_forces(ops, state, p, effects)
+    force = motor_output(ops, state, force, p, effects)
     masspole = p["mass_pole"]
     total_mass = masspole + p["mass_cart"]
-    length = p["pole_length"] / 2.0
+    length, inertia_ratio = pole_geometry(p, effects)
     polemass_length = masspole * length
     sintheta = ops.sin(theta)
     costheta = ops.cos(theta)
@@ -54,7 +85,7 @@ def accelerations(ops, state, force, p, effects: Sequence[Effect] = (), gravity:
     num = gravity * sintheta - costheta * temp
     if tau is not None:
         num = num + tau / polemass_length
-    thetaacc = num / (length * (4.0 / 3.0 - masspole * costheta**2 / total_mass))
+    thetaacc = num / (length * (inertia_ratio - masspole * costheta**2 / total_mass))
     xacc = temp - polemass_length * thetaacc * costheta / total_mass
     return xacc, thetaacc
 

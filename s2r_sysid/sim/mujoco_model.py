@@ -6,8 +6,8 @@
 ParameterSet (from its ``s2r_<name>`` custom numerics, which every written model has).
 
 Effects are switched on and off through their parameters (an effect that is off has its
-parameters at their off value); deadband and gyro bias have no MJCF field and are applied
-around the simulation (``s2r_sysid.sim.rollout``).
+parameters at their off value); deadband, motor asymmetry, gyro bias and theta offset have
+no MJCF field and are applied around the simulation (``s2r_sysid.sim.rollout``).
 """
 
 from __future__ import annotations
@@ -276,12 +276,20 @@ def read_field(model: mujoco.MjModel, name: str) -> float | None:
         return float(model.body_mass[cart])
     if name == "mass_pole":
         return float(model.body_mass[pole])
+    tip = _site_z(model, "pole_tip")
     if name == "pole_length":
-        return float(2.0 * model.body_ipos[pole][2])
+        return float(2.0 * model.body_ipos[pole][2]) if tip is None else tip
+    if name == "pole_com_ratio" and tip is not None:
+        return float(2.0 * model.body_ipos[pole][2] / tip)
+    if name == "pole_gyration_ratio" and tip is not None:
+        return float(model.body_inertia[pole][1] / (model.body_mass[pole] * tip**2 / 12.0))
     if name == "force_max":
         return float(model.actuator_gainprm[act, 0])
-    if name == "cart_viscous":
-        return float(model.dof_damping[slider]) + _tendon_field(model, "slider", model.tendon_damping)
+    emf = float(model.actuator_biasprm[act, 2]) if model.actuator_biastype[act] == mujoco.mjtBias.mjBIAS_AFFINE else 0.0
+    if name == "back_emf":
+        return emf / float(model.actuator_gainprm[act, 0])
+    if name == "cart_viscous":  # less the back-EMF's share of the slider damping (params._write_motor)
+        return float(model.dof_damping[slider]) + _tendon_field(model, "slider", model.tendon_damping) - emf
     if name == "cart_coulomb":
         return float(model.dof_frictionloss[slider]) + _tendon_field(model, "slider", model.tendon_frictionloss)
     if name == "pivot_damping":
@@ -293,6 +301,13 @@ def read_field(model: mujoco.MjModel, name: str) -> float | None:
             delay, tau = timing_from_actuator(delay, tau, float(model.opt.timestep))
         return delay if name == "latency" else tau
     return None
+
+
+def _site_z(model: mujoco.MjModel, name: str) -> float | None:
+    try:
+        return float(model.site(name).pos[2])
+    except KeyError:
+        return None
 
 
 def _tendon_field(model: mujoco.MjModel, joint: str, field) -> float:

@@ -16,14 +16,16 @@ Both realisations take the same inputs and return the same ``RolloutResult``:
 * ``force0``: optional motor force (N) at ``t = 0`` when ``motor_lag`` is active; by
   default the exact first-order response to ``u_prior`` (0 without it).
 
-How the catalogue effects are realised in MuJoCo: ``deadband`` and any user effect's
-``command`` hook map the commands before they become ``ctrl`` (then clipped to
-[-1, 1], the actuator's ``ctrlrange``; the analytic model clips the same way);
+How the catalogue effects are realised in MuJoCo: ``deadband``, ``motor_asymmetry`` and
+any user effect's ``command`` hook map the commands before they become ``ctrl`` (then clipped to
++-1.5, the actuator's ``ctrlrange``; the analytic model clips the same way);
 ``latency`` is the actuator's native ``delay``: its history buffer is part of the
 ``mjSTATE_FULLPHYSICS`` initial state (``mjSTATE_HISTORY``), and is filled from
 ``u_prior`` with ``mujoco.mj_initCtrlHistory``; ``motor_lag`` is
 ``dyntype=filterexact`` (``act``, set from ``force0``); the frictions and damping are
-joint ``damping``/``frictionloss``; ``gyro_bias`` is the sensor model ``GyroDrift``
+joint ``damping``/``frictionloss``; ``back_emf`` is the actuator's affine velocity bias,
+``forcerange`` and slider damping (``s2r_sysid.params._write_motor``); ``pole_inertia`` the
+pole's ``inertial``; ``theta_offset`` its ``measure`` hook; ``gyro_bias`` is the sensor model ``GyroDrift``
 (``s2r_sysid.effects.sensors.chain_from_effects``) on the ``theta`` channel. User
 ``measure`` hooks, then user sensor models (``sensors``), follow.
 
@@ -245,10 +247,16 @@ class _Batch:
         return {k: v[:, None] for k, v in self.p.items()}
 
 
+#: The actuator's ``ctrlrange`` (models/cartpole.xml): +-1.5, room for ``motor_asymmetry``'s
+#: stronger direction (gain up to 1.5 at |u| = 1).
+CTRL_LIMIT = 1.5
+
+
 def effective_commands(u: np.ndarray, p_col: Mapping[str, np.ndarray], active: Sequence[Effect]) -> np.ndarray:
-    """Commands after the active effects' ``command`` hooks (deadband ...), clipped to
-    [-1, 1] (the actuator's ``ctrlrange``)."""
-    return np.clip(np.asarray(analytic.command_map(NUMPY, u, p_col, active), dtype=float), -1.0, 1.0)
+    """Commands after the active effects' ``command`` hooks (deadband, motor asymmetry
+    ...), clipped to +-``CTRL_LIMIT`` (the actuator's ``ctrlrange``; logged commands are
+    in [-1, 1] and the built-in maps keep them within it)."""
+    return np.clip(np.asarray(analytic.command_map(NUMPY, u, p_col, active), dtype=float), -CTRL_LIMIT, CTRL_LIMIT)
 
 
 def _prepare(plist: Sequence[ParameterSet], *, x0, controls, control_period, effects: tuple[str, ...],
@@ -377,7 +385,7 @@ def _rng(seed) -> np.random.Generator:
 
 def _check_mujoco_realisable(active: Sequence[Effect]) -> None:
     for e in active:
-        if (e.cart_force is not None or e.pivot_torque is not None) and not any(
+        if (e.cart_force is not None or e.pivot_torque is not None or e.motor_force is not None) and not any(
                 p.mjcf is not None for p in e.parameters):
             raise S2RError(
                 f"effect {e.name!r} adds a force but none of its parameters has an MJCF writer; "
