@@ -18,7 +18,8 @@ Both realisations take the same inputs and return the same ``RolloutResult``:
 
 How the catalogue effects are realised in MuJoCo: ``deadband``, ``motor_asymmetry`` and
 any user effect's ``command`` hook map the commands before they become ``ctrl`` (then clipped to
-+-1.5, the actuator's ``ctrlrange``; the analytic model clips the same way);
+[-1, 1]; with ``motor_asymmetry`` to +-1.5, the actuator's ``ctrlrange``; the analytic
+model clips the same way);
 ``latency`` is the actuator's native ``delay``: its history buffer is part of the
 ``mjSTATE_FULLPHYSICS`` initial state (``mjSTATE_HISTORY``), and is filled from
 ``u_prior`` with ``mujoco.mj_initCtrlHistory``; ``motor_lag`` is
@@ -253,9 +254,13 @@ CTRL_LIMIT = 1.5
 
 
 def effective_commands(u: np.ndarray, p_col: Mapping[str, np.ndarray], active: Sequence[Effect]) -> np.ndarray:
-    """Commands after the active effects' ``command`` hooks (deadband, motor asymmetry
-    ...), clipped to +-``CTRL_LIMIT`` (the actuator's ``ctrlrange``; logged commands are
-    in [-1, 1] and the built-in maps keep them within it)."""
+    """Commands after the active effects' ``command`` hooks (deadband ...), clipped to
+    [-1, 1] (the driver's input range). With ``motor_asymmetry`` active the command is
+    clipped to [-1, 1] first and the mapped one to +-``CTRL_LIMIT`` (the actuator's
+    ``ctrlrange``), so the stronger direction keeps its gain at |u| = 1."""
+    if not any(e.name == "motor_asymmetry" for e in active):
+        return np.clip(np.asarray(analytic.command_map(NUMPY, u, p_col, active), dtype=float), -1.0, 1.0)
+    u = np.clip(np.asarray(u, dtype=float), -1.0, 1.0)
     return np.clip(np.asarray(analytic.command_map(NUMPY, u, p_col, active), dtype=float), -CTRL_LIMIT, CTRL_LIMIT)
 
 
