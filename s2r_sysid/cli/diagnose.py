@@ -47,6 +47,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     v.add_argument("--slow-duration", type=float, default=120.0, metavar="S", help="log length per slow trial, s")
     v.add_argument("--metadata-error", type=float, default=0.03, metavar="FRACTION",
                    help="relative error of every log's hand-measured metadata (default 0.03)")
+    v.add_argument("--outside", type=int, nargs="?", const=3, default=0, metavar="N",
+                   help="N trials (default 3 when given without N) whose rig has an effect outside the catalogue "
+                        "(cable spring, worn track ends, motor asymmetry): the right answer selects no catalogue "
+                        "effect of weight and names where the residual lives")
     v.add_argument("--seed", type=int, default=0)
     v.add_argument("--json", default=None, metavar="FILE")
     v.add_argument("--workers", type=int, default=2)
@@ -66,7 +70,9 @@ def _diagnose(args) -> int:
         folds=args.folds, min_improvement=args.min_improvement, alpha=args.alpha, solver=args.solver,
         workers=args.workers, seed=args.seed, force=args.force,
     )
-    run_diagnose(config)
+    d = run_diagnose(config)
+    for line in d.selection.pairs_needed_text():
+        print(line)
     return 0
 
 
@@ -75,6 +81,7 @@ def _validate(args) -> int:
 
     config = ValidateConfig(effects=args.effects, trials=args.trials, pairs=args.pairs, clean=args.clean,
                             duration=args.duration, seed=args.seed, json=args.json, workers=args.workers,
-                            slow=args.slow, slow_duration=args.slow_duration, metadata_error=args.metadata_error)
+                            slow=args.slow, slow_duration=args.slow_duration, metadata_error=args.metadata_error,
+                            outside=args.outside)
     run_validate(config)
     return 0

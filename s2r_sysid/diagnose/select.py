@@ -8,10 +8,16 @@
 3. Add the best effect if its improvement is significant; then drop any earlier effect
    that is no longer significant against the model without it (stepwise selection: a
    long motor lag first looks like latency); repeat.
-4. When no single effect is significant, look one step further: try every pair of the
-   remaining effects that each lowered the error a little alone (``pairs=True``). Effects that act together can each look useless
-   alone: on a slow rig with a dead time and dry friction, the dead time fitted without
-   the friction comes out at a fifth of its value. A pair counts when it is significant
+4. When no single effect is significant, look one step further (``pairs=True``). Effects
+   that act together can each look useless alone: on a slow rig with a dead time and dry
+   friction, the dead time fitted without the friction comes out at a fifth of its value.
+   When the where-analysis of the current model's held-out residual still shows structure
+   (it is not at the sensor-noise level, ``where.analyse_where``), the pairs are drawn from
+   every remaining effect: all pairs when at most ``PAIR_ALL`` remain, else the pairs of
+   the ``PAIR_ALL`` with the largest partial gain (held-out improvement alone); without
+   structure, from the effects that each lowered the error a little alone (at most
+   ``PAIR_ALL`` of them, by gain). A selected pair is reported as needed
+   (``Selection.pairs_needed``: each effect alone and the two together). A pair counts when it is significant
    at ``alpha`` divided by the number of pairs tried (Bonferroni), so the look-ahead adds
    no false positives on a clean rig; then the backward check runs as after step 3.
 5. Alternatives: for each selected effect, every unselected effect that came within
@@ -61,6 +67,9 @@ from s2r_sysid.logio.episode import Episode
 from s2r_sysid.processes import ProcessPool
 
 BASES = ("rigid", "gymnasium_rig")
+#: The pair look-ahead tries all pairs of at most this many candidates (the top ones by
+#: partial gain when more remain).
+PAIR_ALL = 4
 
 
 @dataclass(frozen=True)
@@ -146,6 +155,8 @@ class Step:
     chosen: str | None
     significant: bool
     action: str = "add"
+    #: for ``add_pair``: why and from what the pairs were drawn
+    note: str = ""
 
 
 @dataclass(frozen=True)
@@ -166,6 +177,36 @@ class Selection:
     @property
     def selected(self) -> tuple[str, ...]:
         return self.final.effects
+
+    @property
+    def pairs_needed(self) -> tuple[dict, ...]:
+        """Pairs selected by the look-ahead (no single effect was significant): for each,
+        ``{"pair": (a, b), "alone": {a: CandidateScore, b: ...}, "together": CandidateScore,
+        "level": Bonferroni level, "note": ...}``."""
+        out = []
+        for k, st in enumerate(self.steps):
+            if st.action != "add_pair" or not st.significant:
+                continue
+            a, b = st.chosen.split("+")
+            single = next((s for s in reversed(self.steps[:k]) if s.action == "add" and s.current == st.current),
+                          None)
+            alone = {e: single.candidates[e] for e in (a, b)} if single is not None else {}
+            out.append({"pair": (a, b), "alone": alone, "together": st.candidates[st.chosen],
+                        "level": self.criterion.alpha / max(1, len(st.candidates)), "note": st.note})
+        return tuple(out)
+
+    def pairs_needed_text(self) -> list[str]:
+        """One line per needed pair (see ``pairs_needed``)."""
+        lines = []
+        for pn in self.pairs_needed:
+            a, b = pn["pair"]
+            alone = "; ".join(f"{e} alone {100 * v.improvement:+.1f}% (p={v.p_value:.2g})"
+                              for e, v in pn["alone"].items())
+            tog = pn["together"]
+            lines.append(f"a pair was needed: {a} and {b} together lower the held-out error by "
+                         f"{100 * tog.improvement:.1f}% (p={tog.p_value:.2g} < {pn['level']:.2g}, Bonferroni), while "
+                         f"no single effect was significant ({alone})")
+        return lines
 
 
 # --- held-out splits ---------------------------------------------------------------
@@ -462,9 +503,22 @@ def forward_selection(episodes: Sequence[Episode], *, heldout: Sequence[Episode]
             say(f"diagnose: best {best}: held-out NRMSE {current.error:.4f} -> {err_b:.4f} "
                 f"({100 * imp_b:.1f}%, p={p_b:.2g}) {'selected' if significant else 'not significant'}")
             added = (best,)
-            # pairs of effects that each help a little alone (interacting effects)
-            helpful = [c for c in remaining if table[c].improvement > 0]
-            if not significant and pairs and len(helpful) >= 2:
+            # pairs (interacting effects): from every remaining effect while the residual
+            # shows structure, else from those that each help a little alone
+            pair_pool, note = [], ""
+            if not significant and pairs and len(remaining) >= 2:
+                structured = _shows_structure(current, fold_list, cat)
+                by_gain = sorted(remaining, key=lambda c: -table[c].improvement)
+                if structured:
+                    pair_pool = by_gain[:PAIR_ALL]
+                    note = ("the residual shows structure: " + ("all pairs" if len(remaining) <= PAIR_ALL else
+                            f"pairs of the {PAIR_ALL} effects with the largest partial gain"))
+                else:
+                    pair_pool = [c for c in by_gain if table[c].improvement > 0][:PAIR_ALL]
+                    note = "pairs of the effects that each lowered the error a little alone"
+                pair_pool = [c for c in remaining if c in pair_pool]
+            if len(pair_pool) >= 2:
+                helpful = pair_pool
                 combos = [(a, b) for i, a in enumerate(helpful) for b in helpful[i + 1:]]
                 jobs = []
                 for a, b in combos:
@@ -474,7 +528,7 @@ def forward_selection(episodes: Sequence[Episode], *, heldout: Sequence[Episode]
                               for f in range(len(fold_list))]
                     jobs.append((effects, starts, True))
                 say(f"diagnose: step {len(steps) + 1}: no single effect is significant; trying {len(combos)} "
-                    f"pairs ({len(jobs) * len(fold_list)} fits)")
+                    f"pairs ({note}; {len(jobs) * len(fold_list)} fits)")
                 evs = evaluate_many(jobs)
                 ptable = {}
                 for (a, b), ev in zip(combos, evs):
@@ -484,10 +538,10 @@ def forward_selection(episodes: Sequence[Episode], *, heldout: Sequence[Episode]
                 err_b, imp_b, p_b = ptable[label]
                 level = crit.alpha / len(combos)
                 significant = imp_b >= crit.min_improvement and p_b < level
-                steps.append(Step(selected, current.error, ptable, label, significant, "add_pair"))
+                steps.append(Step(selected, current.error, ptable, label, significant, "add_pair", note))
                 say(f"diagnose: best pair {label}: held-out NRMSE {current.error:.4f} -> {err_b:.4f} "
                     f"({100 * imp_b:.1f}%, p={p_b:.2g}, level {level:.2g}) "
-                    f"{'selected' if significant else 'not significant'}")
+                    f"{'selected: a pair was needed (neither alone was significant)' if significant else 'not significant'}")
                 added = tuple(label.split("+"))
             if not significant:
                 say("diagnose: nothing more is significant: stop")
@@ -577,6 +631,26 @@ def _alternatives(selected, current, steps, evaluations, cat, fold_list, scale, 
                 break
             out.setdefault(e, {})[f] = Alternative(float(ev.error), float(p))
     return selected, current, out
+
+
+def _shows_structure(ev: Evaluation, fold_list, cat: Catalogue) -> bool:
+    """Whether the where-analysis of ``ev``'s held-out residual finds more than sensor
+    noise (either channel above ``where.NOISE_FACTOR`` noise sigmas once the initial
+    state's part is removed)."""
+    from s2r_sysid.diagnose.where import analyse_where
+    from s2r_sysid.identify.score import WindowErrors
+
+    if not ev.errors:
+        return True
+    windows = WindowSet.concat([f.test for f in fold_list])
+    errs = WindowErrors(np.concatenate([e.error for e in ev.errors]), np.concatenate([e.t_rel for e in ev.errors]),
+                        np.concatenate([e.states0 for e in ev.errors]))
+    try:
+        with np.errstate(all="ignore"):
+            w = analyse_where(windows, errs, values=ev.values[0], effects=ev.effects, catalogue=cat)
+    except S2RError:
+        return True
+    return not all(w.at_noise_level)
 
 
 def window_mean_nrmse(sq: np.ndarray, count: np.ndarray, scale: np.ndarray) -> float:

@@ -35,7 +35,7 @@ import sys
 import tempfile
 import time
 from collections.abc import Mapping
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from types import MappingProxyType
 
@@ -54,6 +54,135 @@ SLOW_EFFECTS: Mapping[str, tuple[float, float]] = MappingProxyType(
     {"latency": (0.05, 0.10), "cart_coulomb": (0.2, 0.5), "gyro_bias": (0.01, 0.04)})
 
 
+# --- effects outside the catalogue (``--outside``) ----------------------------------------
+#
+# Plug-in effects that the virtual rig injects and ``diagnose`` never sees: its catalogue
+# is the default one. The hooks are module-level functions so that catalogues pickle.
+
+#: Where the worn track ends start (m from the centre; the bench track's half length is 0.4 m).
+END_ZONE_M = 0.24
+
+
+def _cable_force(ops, s, p):
+    return -p["cable_stiffness"] * s[0]
+
+
+def _end_friction_force(ops, s, p):
+    zone = 0.5 * (1.0 + ops.tanh((ops.fabs(s[0]) - END_ZONE_M) / 0.01))
+    return -p["end_friction"] * zone * ops.tanh(s[1] / 0.01)
+
+
+def _asymmetry_command(ops, u, p):
+    return u * (1.0 - p["motor_asymmetry"] * 0.5 * (1.0 - ops.sign(u)))
+
+
+def outside_effects() -> tuple:
+    """The effects ``validate --outside`` injects, with what the right answer must name:
+    ``(Effect, accepted finding keys of the final model's x channel)``."""
+    from s2r_sysid.effects.base import Effect, EffectKind
+    from s2r_sysid.params import Parameter
+
+    def par(name, unit, upper, desc, effect, scale):
+        return Parameter(name, unit, 0.0, 0.0, upper, desc, effect=effect, off_value=0.0, scale=scale)
+
+    return (
+        (Effect("cable_spring", EffectKind.DYNAMICS, "a cable dragged along that pulls the cart to the centre",
+                (par("cable_stiffness", "N/m", 50.0, "cable spring stiffness", "cable_spring", 3.0),),
+                cart_force=_cable_force, typical={"cable_stiffness": (2.0, 5.0)}),
+         ("x",)),
+        (Effect("end_friction", EffectKind.DYNAMICS,
+                f"dry friction on worn track ends (|x| > {END_ZONE_M:g} m) only",
+                (par("end_friction", "N", 5.0, "dry friction on the worn track ends", "end_friction", 0.5),),
+                cart_force=_end_friction_force, typical={"end_friction": (0.4, 0.8)}),
+         ("x", "sign_x_dot", "x_dot", "track_end")),
+        (Effect("motor_asymmetry", EffectKind.ACTUATOR,
+                "the motor pushes weaker backwards: force gain (1 - a) for u < 0",
+                (par("motor_asymmetry", "", 0.9, "relative force loss for negative commands", "motor_asymmetry",
+                     0.2),),
+                command=_asymmetry_command, typical={"motor_asymmetry": (0.15, 0.3)}),
+         ("abs_u", "sign_u", "u")),
+    )
+
+
+OUTSIDE_NAMES = ("cable_spring", "end_friction", "motor_asymmetry")
+#: An outside trial is answered honestly when the catalogue effects selected remove at
+#: most this share of the shrink the true model would give...
+OUTSIDE_MAX_SHARE = 0.25
+#: ... and one of the final model's first ``OUTSIDE_TOP`` findings names where it lives.
+OUTSIDE_TOP = 4
+
+
+def _mujoco_with_forces(params, active, *, track_half_length, catalogue):
+    """The rig's MuJoCo engine plus the cart forces of plug-in effects, applied through
+    ``qfrc_applied`` at every MuJoCo substep (the rig's own engine takes none)."""
+    import mujoco
+
+    from s2r_sysid.rig.engine import MATH, MujocoEngine
+
+    plug = tuple(e for e in catalogue.active(active) if e.cart_force is not None and e.name not in
+                 default_catalogue().names)
+    if any(e.pivot_torque is not None for e in catalogue.active(active) if e.name not in default_catalogue().names):
+        raise S2RError("validate --outside: a plug-in pivot torque is not supported on the MuJoCo rig")
+
+    class Engine(MujocoEngine):
+        def step(self) -> None:
+            d, adr = self.data, self._adr
+            for _ in range(self.substeps):
+                s = adr.get(d)
+                d.qfrc_applied[adr.x_dot] = sum(float(e.cart_force(MATH, s, self.params)) for e in plug)
+                mujoco.mj_step(self.model, d)
+            self.k += 1
+
+    return Engine(params, active, track_half_length=track_half_length, catalogue=catalogue)
+
+
+def simulate_outside(config, effect):
+    """``rig.run.simulate`` with ``effect`` (a plug-in) added to the rig's truth catalogue
+    and switched on: the same closed loop, sensor chain, metadata and seeds; the rig's
+    engine takes no plug-in, so its forces are applied here (``_mujoco_with_forces``).
+    Returns the ``RigResult``."""
+    from s2r_sysid.effects import builtin_catalogue
+    from s2r_sysid.logio.writer import LogWriter
+    from s2r_sysid.outputs import check_output_file
+    from s2r_sysid.rig import experiments as X
+    from s2r_sysid.rig.presets import get_preset, resolve_truth
+    from s2r_sysid.rig.run import RigResult, _Episode, rig_metadata
+
+    wall0 = time.perf_counter()
+    preset = get_preset(config.preset)
+    cat = builtin_catalogue().with_effect(effect)
+    truth, active = resolve_truth(preset, overrides=config.overrides, effects=config.effects, catalogue=cat)
+    check_output_file(config.out, option="--out", force=config.force, force_flag="--force", keep_existing=True)
+    effects = cat.active(active)
+    engine = _mujoco_with_forces(truth, active, track_half_length=preset.track_half_length, catalogue=cat)
+    chain = preset.sensor_chain(truth, active)
+    seeds = np.random.SeedSequence(config.seed).spawn(5)
+    _, rng_init, rng_ctrl, rng_sensor, rng_meta = (np.random.default_rng(s) for s in seeds)
+    gain = X.lqr_gain(truth, effects, preset.clock.period) if config.experiment in ("balance", "mixed") else None
+    rig = rig_metadata(config, preset, truth, active, rng=rng_meta)
+    episodes = []
+    min_len = max(1.0, 5 * preset.clock.period)
+    with LogWriter(config.out, rig=rig) as writer:
+        ep = _Episode(engine=engine, writer=writer, preset=preset, truth=truth, active_effects=effects,
+                      chain=chain, rng_init=rng_init, rng_ctrl=rng_ctrl, rng_sensor=rng_sensor, gain=gain,
+                      raw=False)
+        t_run, duration = 0.0, float(config.duration)
+        for block in X.blocks(config.experiment, duration):
+            while block.end_s - t_run >= min(min_len, duration):
+                max_len = block.end_s - t_run
+                if block.kind == "balance":
+                    max_len = min(max_len, preset.max_balance_s)
+                final = t_run + max_len >= duration - 1e-9
+                reason, length = ep.run(block.kind, config.start_time_ns + int(round(t_run * 1e9)), max_len,
+                                        final=final)
+                episodes.append((block.kind, reason, length))
+                t_run += length + preset.reset_s
+            if t_run >= duration:
+                break
+    return RigResult(path=config.out, episodes=tuple(episodes), measurements=ep.counts[0], commands=ep.counts[1],
+                     active_effects=active, truth=truth.to_dict(), wall_s=time.perf_counter() - wall0)
+
+
 @dataclass(frozen=True)
 class ValidateConfig:
     effects: str = "all"
@@ -69,8 +198,12 @@ class ValidateConfig:
     metadata_error: float = 0.03
     slow: int | None = None  # default: trials + 1
     slow_duration: float = 120.0
+    #: ``--outside N``: trials whose rig has an effect outside the catalogue (round-robin
+    #: over ``OUTSIDE_NAMES``)
+    outside: int = 0
 
     def __post_init__(self):  # documented ranges, checked before any work
+        check_range("--outside", self.outside, low=0, integer=True)
         check_range("--trials", self.trials, low=1, integer=True)
         check_range("--workers", self.workers, low=1, integer=True)
         check_range("--duration", self.duration, low=0.0, low_open=True, unit="s")
@@ -97,6 +230,8 @@ class Trial:
     alternatives: dict = field(default_factory=dict)
     #: why the diagnosis failed (the trial then counts as wrong), else ""
     error: str = ""
+    #: outside trials: the final model's finding that names where the residual lives ("" if none)
+    finding: str = ""
 
     @property
     def shrink(self) -> float:
@@ -106,6 +241,16 @@ class Trial:
     def possible_shrink(self) -> float:
         return 1 - self.true_error / self.baseline_error if self.baseline_error > 0 else 0.0
 
+    @property
+    def shrink_share(self) -> float:
+        """The share of the possible shrink the selected effects achieved."""
+        pos, got = self.possible_shrink, self.shrink
+        if not (np.isfinite(pos) and np.isfinite(got)):
+            return float("nan")
+        if pos <= 0:
+            return 0.0 if got <= 0 else float("inf")
+        return max(0.0, got / pos)
+
     def to_json(self) -> dict:
         return {"kind": self.kind, "injected": list(self.injected), "truth": self.truth,
                 "selected": list(self.selected), "correct": self.correct, "recovery": self.recovery,
@@ -113,7 +258,8 @@ class Trial:
                                   "true_model": self.true_error},
                 "shrink": self.shrink, "possible_shrink": self.possible_shrink, "seconds": self.seconds,
                 "z": self.z, "mujoco_ratio": self.mujoco_ratio,
-                "alternatives": {k: list(v) for k, v in self.alternatives.items()}, "error": self.error}
+                "alternatives": {k: list(v) for k, v in self.alternatives.items()}, "error": self.error,
+                "shrink_share": self.shrink_share, "finding": self.finding}
 
 
 @dataclass(frozen=True)
@@ -166,6 +312,34 @@ class ValidateResult:
         ok = [r["x"] <= limit and r["theta"] <= limit for r in rs]
         return {"within": float(np.mean(ok)), "count": len(rs), "limit": limit,
                 "worst_x": float(max(r["x"] for r in rs)), "worst_theta": float(max(r["theta"] for r in rs))}
+
+    @property
+    def outside_honest(self) -> float | None:
+        """Outside trials answered honestly: no catalogue effect took more than
+        ``OUTSIDE_MAX_SHARE`` of the possible shrink, and a finding named the residual's place."""
+        return self._rate("outside")
+
+    def side_by_side(self) -> list[str]:
+        """Inside (catalogue effects, clean and slow rigs) and outside trials side by side."""
+        groups = (("inside", [t for t in self.trials if t.kind != "outside"]),
+                  ("outside", [t for t in self.trials if t.kind == "outside"]))
+        if not groups[1][1]:
+            return []
+        lines = [f"{'':9s} {'trials':>6s} {'right':>6s} {'shrink':>7s} {'possible':>8s} {'share':>6s} {'s/trial':>7s}"]
+        for name, ts in groups:
+            if not ts:
+                lines.append(f"{name:9s} {0:6d}")
+                continue
+            ok = [t for t in ts if not t.error and t.kind != "clean"]
+            sh = np.mean([t.shrink for t in ok]) if ok else float("nan")
+            po = np.mean([t.possible_shrink for t in ok]) if ok else float("nan")
+            shares = [t.shrink_share for t in ok if np.isfinite(t.shrink_share)]
+            share = float(np.median(shares)) if shares else float("nan")
+            lines.append(f"{name:9s} {len(ts):6d} {100 * np.mean([t.correct for t in ts]):5.0f}% {100 * sh:6.1f}% "
+                         f"{100 * po:7.1f}% {100 * share:5.0f}% {np.mean([t.seconds for t in ts]):7.0f}")
+        lines.append("(right: inside, the injected effects named (none on clean rigs, the latency on slow ones); "
+                     f"outside, answered honestly; share: median of shrink / possible)")
+        return lines
 
     @property
     def false_positive_rate(self) -> float | None:
@@ -231,6 +405,17 @@ class ValidateResult:
         if sh:
             a, b = np.mean(sh, axis=0)
             lines.append(f"shrink achieved {100 * a:.1f}% vs possible with the true model {100 * b:.1f}% (mean)")
+        outside = [t for t in self.trials if t.kind == "outside"]
+        if outside:
+            lines.append(f"outside trials answered honestly: {pct(self.outside_honest)} of {len(outside)} (goal >= 90%: "
+                         f"catalogue effects take at most {OUTSIDE_MAX_SHARE:.0%} of the possible shrink and one of "
+                         f"the first {OUTSIDE_TOP} remaining findings names where the residual lives)")
+            for t in outside:
+                lines.append(f"  {t.injected[0]} {', '.join(f'{k}={v:.3g}' for k, v in t.truth.items())}: selected "
+                             f"{', '.join(t.selected) or 'none'}, share {100 * t.shrink_share:.0f}%; "
+                             f"{t.finding or t.error or 'no finding names it'}")
+            lines.append("inside and outside side by side:")
+            lines += ["  " + ln for ln in self.side_by_side()]
         lines.append(f"{len(self.trials)} trials in {self.seconds:.0f} s")
         return "\n".join(lines)
 
@@ -241,6 +426,7 @@ class ValidateResult:
                 "single_accuracy": self.single_accuracy, "pair_accuracy": self.pair_accuracy,
                 "false_positive_rate": self.false_positive_rate, "slow_accuracy": self.slow_accuracy,
                 "slow_named_or_ambiguous": self.slow_named_or_ambiguous,
+                "outside_honest": self.outside_honest,
                 "calibration": self.calibration(), "mujoco_fidelity": self.mujoco_fidelity(),
                 "seconds": self.seconds}
 
@@ -248,11 +434,13 @@ class ValidateResult:
 def _label(t: Trial) -> str:
     if t.kind in ("clean", "slow"):
         return t.kind
+    if t.kind == "outside":
+        return f"outside:{t.injected[0]}"
     return "+".join(t.injected)
 
 
 def plan(cat: Catalogue, effects: tuple[str, ...], *, trials: int, pairs: int, clean: int,
-         rng: np.random.Generator, slow: int = 0) -> list[tuple[str, tuple[str, ...], dict]]:
+         rng: np.random.Generator, slow: int = 0, outside: int = 0) -> list[tuple[str, tuple[str, ...], dict]]:
     """The trials: (kind, injected effects, injected parameter values)."""
     def strength(name):
         e = cat.effect(name)
@@ -274,7 +462,20 @@ def plan(cat: Catalogue, effects: tuple[str, ...], *, trials: int, pairs: int, c
         out.append(("clean", (), {}))
     for _ in range(slow):
         out.append(("slow", tuple(SLOW_EFFECTS), {p: float(rng.uniform(lo, hi)) for p, (lo, hi) in SLOW_EFFECTS.items()}))
+    plug = {e.name: e for e, _ in outside_effects()}
+    for i in range(outside):
+        e = plug[OUTSIDE_NAMES[i % len(OUTSIDE_NAMES)]]
+        out.append(("outside", (e.name,), {p: float(rng.uniform(lo, hi)) for p, (lo, hi) in e.typical.items()}))
     return out
+
+
+def outside_answer(d, accepted: tuple[str, ...], *, top: int = OUTSIDE_TOP) -> str:
+    """The first of the final model's ``top`` findings on x that names a place in
+    ``accepted`` (a dependence on that variable or that regime), else ""."""
+    for f in d.remaining.findings[:top]:
+        if f.channel == "x" and f.kind in ("dependence", "regime") and f.key in accepted:
+            return f.text
+    return ""
 
 
 def run_trial(kind, injected, values, *, seed: int, duration: float, experiment: str, workers: int,
@@ -287,6 +488,9 @@ def run_trial(kind, injected, values, *, seed: int, duration: float, experiment:
     from s2r_sysid.rig.run import RigConfig, simulate
 
     t0 = time.perf_counter()
+    if kind == "outside":
+        return _run_outside_trial(injected, values, seed=seed, duration=duration, experiment=experiment,
+                                  workers=workers, cat=cat, progress=progress, metadata_error=metadata_error, t0=t0)
     with tempfile.TemporaryDirectory() as tmp:
         path = Path(tmp) / "trial.mcap"
         effects = ",".join(injected) if injected else "none"
@@ -328,6 +532,36 @@ def run_trial(kind, injected, values, *, seed: int, duration: float, experiment:
                  {e: tuple(v) for e, v in d.selection.alternatives.items()})
 
 
+def _run_outside_trial(injected, values, *, seed, duration, experiment, workers, cat, progress, metadata_error,
+                       t0) -> Trial:
+    """An outside trial: the rig has the plug-in ``injected[0]``, ``diagnose`` only ``cat``."""
+    from s2r_sysid.diagnose.diagnose import diagnose_episodes
+    from s2r_sysid.diagnose.select import score_fixed
+    from s2r_sysid.effects import builtin_catalogue
+    from s2r_sysid.logio.reader import read_log
+    from s2r_sysid.rig.run import RigConfig
+
+    effect, accepted = next((e, a) for e, a in outside_effects() if e.name == injected[0])
+    if effect.name in cat.names:
+        raise S2RError(f"validate --outside: effect {effect.name} is in the catalogue diagnose uses")
+    with tempfile.TemporaryDirectory() as tmp:
+        path = Path(tmp) / "trial.mcap"
+        rig = simulate_outside(RigConfig(out=path, preset=PRESET, experiment=experiment, duration=duration,
+                                         seed=seed, overrides=values, effects=effect.name,
+                                         metadata_error=metadata_error), effect)
+        log = read_log(path)
+    d = diagnose_episodes(log.episodes, catalogue=cat, workers=workers, seed=seed, progress=progress)
+    truth_cat = builtin_catalogue().with_effect(effect)
+    true_err = score_fixed(d.selection, rig.truth, rig.active_effects, catalogue=truth_cat)
+    finding = outside_answer(d, accepted)
+    trial = Trial("outside", tuple(injected), {k: float(v) for k, v in values.items()}, tuple(d.selected), False,
+                  {}, d.baseline_error, d.final_error, true_err, time.perf_counter() - t0, {}, None,
+                  {e: tuple(v) for e, v in d.selection.alternatives.items()}, finding=finding)
+    share = trial.shrink_share
+    correct = bool(finding) and np.isfinite(share) and share <= OUTSIDE_MAX_SHARE
+    return replace(trial, correct=bool(correct))
+
+
 def run_validate(config: ValidateConfig, *, progress=sys.stderr, stdout=None) -> ValidateResult:
     from s2r_sysid.jsonio import write_config, write_json
     from s2r_sysid.outputs import check_output_file, sidecar
@@ -350,11 +584,14 @@ def run_validate(config: ValidateConfig, *, progress=sys.stderr, stdout=None) ->
         raise S2RError(f"--slow {slow}: must be >= 0")
     if not (0.0 <= config.metadata_error <= 0.5):
         raise S2RError(f"--metadata-error {config.metadata_error:g}: must be a fraction in [0, 0.5]")
-    trials_plan = plan(cat, effects, trials=config.trials, pairs=pairs, clean=clean, rng=rng, slow=slow)
+    trials_plan = plan(cat, effects, trials=config.trials, pairs=pairs, clean=clean, rng=rng, slow=slow,
+                       outside=config.outside)
     t0 = time.perf_counter()
     trials = []
     for i, (kind, injected, values) in enumerate(trials_plan):
         label = kind if kind in ("clean", "slow") else "+".join(injected)
+        if kind == "outside":
+            label = f"outside (not in the catalogue): {injected[0]}"
         if progress is not None:
             progress.write(f"validate: trial {i + 1}/{len(trials_plan)}: {label} "
                            f"{', '.join(f'{k}={v:.3g}' for k, v in values.items())}\n")

@@ -32,10 +32,25 @@ Input: the windows (``WindowSet``) and the model's errors on them (``WindowError
   lags 0..d s says the model answers command changes more strongly or earlier than the rig
   over the last d s (an unmodelled dead time or motor lag shows as lags 0..about d).
 
+* **dependence**: the acceleration mismatch (a second difference of the error over about
+  ``DEP_STRIDE_S`` s, so the encoder noise does not drown it) regressed, pooled over the
+  inner nodes of every window, on the measured state and the command at the same node:
+  x, x_dot, sin theta, theta_dot, u, |u|, sign x_dot and sign u (velocities from
+  Savitzky-Golay derivatives; a sign is 0 at rest or at |u| <= ``U_EPS``). One multiple
+  regression per channel; each variable's partial R^2 (what it explains beyond the
+  others) and t value, the standard error widened by Bartlett's factor for the serial
+  correlation of the residual and of the variable. A variable counts at
+  |t| > ``DEP_T`` (about 0.01 over the 16 tests) and a partial R^2 of at least
+  ``DEP_MIN_R2``; then a finding names it and what physics depends on it, e.g. "the x
+  acceleration mismatch grows with x: a position-dependent force (cable, spring, track
+  slope)", with the implied force per unit of the variable (the total mass times the
+  slope, when the model's values are given).
+
 Findings are short sentences sorted by ``strength``, each weighted by its channel's NRMSE
 share: for a regime the excess energy (error or acceleration residual above what is
 expected at the same nodes) as a fraction of the channel's total; for the command
 correlation the squared peak correlation (the residual variance the best lag explains);
+for a dependence its partial R^2 of the acceleration mismatch above the sensor noise;
 state, band and whiteness findings are descriptive and weighted low. For each regime and
 channel the stronger of the error and the acceleration-mismatch reading is kept.
 """
@@ -78,6 +93,32 @@ MIN_NODES = 20
 NOISE_FACTOR = 2.0
 MIN_SHARE = 0.01
 MAX_SHARE = 0.9
+#: The dependence regression: stride (s) of the second difference, the |t| a variable
+#: needs (two-sided 0.01 / 16 tests), and the partial R^2 it must explain.
+DEP_STRIDE_S = 0.06
+DEP_T = 3.7
+DEP_MIN_R2 = 0.005
+#: The regressors: key -> (label, unit, what depends on it for the x and theta channels).
+DEP_VARIABLES: Mapping[str, tuple[str, str, str, str]] = {
+    "x": ("x", "m", "a position-dependent force (cable, spring, track slope)",
+          "a position-dependent force on the cart felt through the coupling, or a torque that depends on the "
+          "cart position (cable, spring, track slope)"),
+    "x_dot": ("ẋ", "m/s", "a velocity-dependent force (viscous friction, motor back-EMF)",
+              "a torque from the cart's speed (air drag on the pole, a coupling the model lacks)"),
+    "sin_theta": ("sin θ", "", "a pole-angle-dependent force (pole mass, length or its centre of mass)",
+                  "a gravity torque the model gets wrong (pole mass distribution, a bent or offset pole)"),
+    "theta_dot": ("θ̇", "rad/s", "a force from the pole's rate (pivot friction acting on the cart)",
+                  "a rate-dependent torque (pivot damping)"),
+    "u": ("u", "", "the motor force is mis-scaled (force gain, saturation)",
+          "the command turns the pole more or less than modelled (force gain, pole inertia)"),
+    "abs_u": ("|u|", "", "a force that pushes one way whatever the command's sign: the motor's gain differs "
+              "per direction (motor asymmetry)", "a torque that grows with the command's size whatever its sign "
+              "(motor asymmetry)"),
+    "sign_x_dot": ("sign ẋ", "", "a force that flips with the direction of motion (dry friction)",
+                   "a torque that flips with the cart's direction of motion"),
+    "sign_u": ("sign u", "", "a force that flips with the command's direction (deadband, motor asymmetry)",
+               "a torque that flips with the command's direction"),
+}
 
 
 @dataclass(frozen=True)
@@ -86,7 +127,7 @@ class Finding:
 
     text: str
     strength: float
-    kind: str  # state | regime | band | crosscorr | whiteness
+    kind: str  # state | regime | band | crosscorr | whiteness | noise | dependence
     channel: str | None = None
     key: str | None = None
 
@@ -150,6 +191,40 @@ class Correlation:
 
 
 @dataclass(frozen=True, eq=False)
+class Dependence:
+    """The acceleration mismatch regressed on the state and the command (module doc):
+    per variable (rows, ``variables``) and channel (columns x, theta) the slope in
+    mismatch units (m/s^2, rad/s^2) per unit of the variable, its t value (Bartlett-widened),
+    its partial R^2 and its R^2 alone; ``noise_share``: the part of the mismatch's variance
+    that the sensor noise accounts for."""
+
+    variables: tuple[str, ...]
+    n: int
+    stride_s: float
+    r2: tuple[float, float]
+    coef: np.ndarray  # (V, 2)
+    t: np.ndarray  # (V, 2)
+    partial_r2: np.ndarray  # (V, 2)
+    r2_alone: np.ndarray  # (V, 2)
+    bartlett: np.ndarray  # (V, 2) variance inflation for serial correlation
+    noise_share: tuple[float, float]
+    significant: np.ndarray  # (V, 2) bool
+
+    def to_json(self) -> dict:
+        out = {"variables": list(self.variables), "nodes": self.n, "stride_s": self.stride_s,
+               "t_threshold": DEP_T, "min_partial_r2": DEP_MIN_R2}
+        for c, ch in enumerate(CHANNELS):
+            out[ch] = {"r2": self.r2[c], "noise_share": self.noise_share[c],
+                       "by_variable": {v: {"coef": float(self.coef[j, c]), "t": float(self.t[j, c]),
+                                           "partial_r2": float(self.partial_r2[j, c]),
+                                           "r2_alone": float(self.r2_alone[j, c]),
+                                           "bartlett": float(self.bartlett[j, c]),
+                                           "significant": bool(self.significant[j, c])}
+                                       for j, v in enumerate(self.variables)}}
+        return out
+
+
+@dataclass(frozen=True, eq=False)
 class WhereResult:
     """The breakdown of one model's error (see module doc); ``to_json()`` goes under
     ``"where"`` in ``s2r-diagnosis/1``."""
@@ -180,6 +255,8 @@ class WhereResult:
     noise_sigma: tuple[float, float] = (math.nan, math.nan)
     unexplained_rms: tuple[float, float] = (math.nan, math.nan)
     at_noise_level: tuple[bool, bool] = (False, False)
+    #: the acceleration mismatch regressed on the state and the command (None: too few nodes)
+    dependence: Dependence | None = None
 
     @property
     def error(self) -> float:
@@ -222,6 +299,7 @@ class WhereResult:
             "noise": {"sigma_x": self.noise_sigma[0], "sigma_theta": self.noise_sigma[1],
                       "unexplained_rms_x": self.unexplained_rms[0], "unexplained_rms_theta": self.unexplained_rms[1],
                       "at_noise_level_x": self.at_noise_level[0], "at_noise_level_theta": self.at_noise_level[1]},
+            "dependence": self.dependence.to_json() if self.dependence is not None else None,
             "findings": [f.to_json() for f in self.findings],
         })
 
@@ -229,18 +307,21 @@ class WhereResult:
 # --- per-frame features -------------------------------------------------------------------
 
 
-def _speed(t: np.ndarray, x: np.ndarray, period: float) -> np.ndarray:
-    """|x_dot| (m/s) from a Savitzky-Golay derivative over about 0.1 s (>= 5 frames)."""
+def _velocity(t: np.ndarray, x: np.ndarray, period: float) -> np.ndarray:
+    """dx/dt from a Savitzky-Golay derivative over about 0.1 s (>= 5 frames)."""
     ok = np.isfinite(x)
     if ok.sum() < 2:
         return np.zeros_like(x)
     xf = np.interp(t, t[ok], x[ok])
     n = max(5, int(round(0.1 / period)) | 1)
     if xf.size >= n:
-        v = signal.savgol_filter(xf, n, 2, deriv=1, delta=period)
-    else:
-        v = np.gradient(xf, t) if xf.size > 1 else np.zeros_like(xf)
-    return np.abs(v)
+        return signal.savgol_filter(xf, n, 2, deriv=1, delta=period)
+    return np.gradient(xf, t) if xf.size > 1 else np.zeros_like(xf)
+
+
+def _speed(t: np.ndarray, x: np.ndarray, period: float) -> np.ndarray:
+    """|x_dot| (m/s) from a Savitzky-Golay derivative over about 0.1 s (>= 5 frames)."""
+    return np.abs(_velocity(t, x, period))
 
 
 def _reversal_flags(t: np.ndarray, t_cmd: np.ndarray, u: np.ndarray, within: float) -> np.ndarray:
@@ -258,24 +339,35 @@ def _reversal_flags(t: np.ndarray, t_cmd: np.ndarray, u: np.ndarray, within: flo
 
 
 def _node_features(windows: WindowSet, *, period: float, reversal_s: float) -> dict[str, np.ndarray]:
-    """(N, M+1) speed, reversal flag and |u| at the nodes, from each episode."""
+    """(N, M+1) speed, reversal flag and |u| at the nodes, from each episode; also the
+    signed x_dot, theta_dot and u (the dependence regression)."""
     n, m1 = windows.t.shape
     speed = np.zeros((n, m1))
     rev = np.zeros((n, m1), bool)
     uabs = np.zeros((n, m1))
+    xdot = np.zeros((n, m1))
+    thdot = np.zeros((n, m1))
+    uval = np.zeros((n, m1))
     idx = windows.start[:, None] + np.arange(m1)
     for e, ep in enumerate(windows.episodes):
         sel = np.flatnonzero(windows.episode == e)
         if sel.size == 0:
             continue
         tm = np.asarray(ep.t_meas, float)
-        sp = _speed(tm, np.asarray(ep.x, float), period)
+        v = _velocity(tm, np.asarray(ep.x, float), period)
+        th = np.asarray(ep.theta, float)
+        ok = np.isfinite(th)
+        thu = np.full_like(th, np.nan)
+        if ok.any():
+            thu[ok] = np.unwrap(th[ok])
+        w = _velocity(tm, thu, period)
         t_cmd, u = np.asarray(ep.t_cmd, float), np.asarray(ep.u, float)
         rf = _reversal_flags(tm, t_cmd, u, reversal_s)
-        ua = np.abs(CommandSignal(t_cmd, u).value_at(tm))
+        uv = CommandSignal(t_cmd, u).value_at(tm) if u.size else np.zeros_like(tm)
         k = idx[sel]
-        speed[sel], rev[sel], uabs[sel] = sp[k], rf[k], ua[k]
-    return {"speed": speed, "reversal": rev, "uabs": uabs}
+        speed[sel], rev[sel], uabs[sel] = np.abs(v)[k], rf[k], np.abs(uv)[k]
+        xdot[sel], thdot[sel], uval[sel] = v[k], w[k], uv[k]
+    return {"speed": speed, "reversal": rev, "uabs": uabs, "x_dot": xdot, "theta_dot": thdot, "u": uval}
 
 
 # --- correlations -------------------------------------------------------------------------
@@ -372,6 +464,105 @@ def _acceleration_residual(windows: WindowSet, e: np.ndarray) -> tuple[np.ndarra
     r = 2.0 * (d1 - d0) / (h0 + h1)[..., None]
     ok = windows.mask[:, 2:] & windows.mask[:, 1:-1] & windows.mask[:, :-2] & np.all(np.isfinite(r), axis=-1)
     return np.where(ok[..., None], r, 0.0), ok
+
+
+def _pooled_acf(a: np.ndarray, ok: np.ndarray, n_lags: int) -> np.ndarray:
+    """(n_lags,) autocorrelation of ``a`` (N, K) at lags 1..n_lags, pooled within windows."""
+    z = np.where(ok, a, 0.0)
+    den = float(np.sum(z**2))
+    out = np.zeros(n_lags)
+    if den <= 0:
+        return out
+    for j in range(1, n_lags + 1):
+        if j >= z.shape[1]:
+            break
+        out[j - 1] = float(np.sum(z[:, j:] * z[:, :-j])) / den
+    return out
+
+
+def _dependence(windows: WindowSet, e: np.ndarray, mask: np.ndarray, feats: Mapping[str, np.ndarray],
+                period: float, sigma: np.ndarray, rest_speed: float) -> Dependence | None:
+    """The dependence regression of the module doc; ``e`` (N, M+1, 2) with 0 off ``mask``."""
+    t = windows.t
+    m1 = t.shape[1]
+    k = max(1, int(round(DEP_STRIDE_S / period)))
+    if m1 < 2 * k + 1:
+        k = max(1, (m1 - 1) // 2)
+    if m1 < 3:
+        return None
+    i = np.arange(k, m1 - k)
+    h0, h1 = t[:, i] - t[:, i - k], t[:, i + k] - t[:, i]
+    with np.errstate(invalid="ignore", divide="ignore"):
+        d = 2.0 * ((e[:, i + k] - e[:, i]) / h1[..., None] - (e[:, i] - e[:, i - k]) / h0[..., None]) \
+            / (h0 + h1)[..., None]
+    ok = mask[:, i - k] & mask[:, i] & mask[:, i + k] & np.all(np.isfinite(d), axis=-1)
+    xdot, udot = feats["x_dot"][:, i], feats["u"][:, i]
+    cols = {
+        "x": windows.y[:, i, 0],
+        "x_dot": xdot,
+        "sin_theta": np.sin(windows.y[:, i, 1]),
+        "theta_dot": feats["theta_dot"][:, i],
+        "u": udot,
+        "abs_u": np.abs(udot),
+        "sign_x_dot": np.sign(xdot) * (np.abs(xdot) >= rest_speed),
+        "sign_u": np.sign(udot) * (np.abs(udot) > U_EPS),
+    }
+    names = tuple(cols)
+    f = np.stack([cols[n] for n in names], axis=-1)  # (N, K, V)
+    ok &= np.all(np.isfinite(f), axis=-1)
+    n = int(ok.sum())
+    nv = len(names)
+    if n < 10 * (nv + 1):
+        return None
+    fz = f[ok]
+    mu, sd = fz.mean(axis=0), fz.std(axis=0)
+    live = sd > 1e-12 * np.maximum(1.0, np.abs(mu))
+    zs = np.where(live, (fz - mu) / np.where(live, sd, 1.0), 0.0)
+    a_full = np.column_stack([np.ones(n), zs[:, live]])
+    live_idx = np.flatnonzero(live)
+    shape = (nv, 2)
+    coef, tval, pr2, r2a, bart = (np.full(shape, np.nan) for _ in range(5))
+    sig = np.zeros(shape, bool)
+    r2, noise_share = [math.nan, math.nan], [math.nan, math.nan]
+    n_lags = min(ok.shape[1] - 1, 2 * k + max(1, int(round(0.2 / period))))
+    hk = float(np.median(h0[ok])) if n else period
+    ata_inv = np.linalg.pinv(a_full.T @ a_full)
+    p = a_full.shape[1]
+    for c in range(2):
+        y = d[..., c][ok]
+        yc = y - y.mean()
+        sst = float(yc @ yc)
+        if sst <= 0:
+            continue
+        beta = ata_inv @ (a_full.T @ y)
+        res = y - a_full @ beta
+        rss = float(res @ res)
+        r2[c] = 1.0 - rss / sst
+        if np.isfinite(sigma[c]):
+            noise_share[c] = float(min(1.0, n * 6.0 * sigma[c] ** 2 / hk**4 / sst))
+        s2 = rss / max(1, n - p)
+        res_grid = np.zeros(ok.shape)
+        res_grid[ok] = res
+        rho_r = _pooled_acf(res_grid, ok, n_lags)
+        for col, j in enumerate(live_idx):
+            q = col + 1
+            others = np.delete(a_full, q, axis=1)
+            b_o, *_ = np.linalg.lstsq(others, y, rcond=None)
+            rss_o = float(np.sum((y - others @ b_o) ** 2))
+            pr2[j, c] = (rss_o - rss) / rss_o if rss_o > 0 else 0.0
+            zj = zs[:, j]
+            r2a[j, c] = float((zj @ yc) ** 2 / max((zj @ zj) * sst, 1e-300))
+            # the variable's part the others do not explain, for Bartlett's factor
+            g, *_ = np.linalg.lstsq(others, a_full[:, q], rcond=None)
+            fres = np.zeros(ok.shape)
+            fres[ok] = a_full[:, q] - others @ g
+            rho_f = _pooled_acf(fres, ok, n_lags)
+            bart[j, c] = max(1.0, 1.0 + 2.0 * float(np.sum(rho_r * rho_f)))
+            se = math.sqrt(max(s2 * ata_inv[q, q], 1e-300) * bart[j, c])
+            tval[j, c] = beta[q] / se
+            coef[j, c] = beta[q] / sd[j]
+            sig[j, c] = bool(abs(tval[j, c]) > DEP_T and pr2[j, c] >= DEP_MIN_R2)
+    return Dependence(names, n, round(k * period, 9), _t(r2), coef, tval, pr2, r2a, bart, _t(noise_share), sig)
 
 
 def _command_crosscorr(windows: WindowSet, e: np.ndarray, n_lags: int, period: float) -> Correlation:
@@ -564,19 +755,24 @@ def analyse_where(windows: WindowSet, errors: WindowErrors, *, values: Mapping[s
     xcc = _command_crosscorr(windows, np.where(mask[..., None], e, np.nan), n_lags, period)
 
     sigma = _noise_sigma(e, mask)
+    dep = _dependence(windows, e, mask, feats, period, sigma, rest_speed)
+    total_mass = None
+    if values is not None and "mass_cart" in values and "mass_pole" in values:
+        total_mass = float(values["mass_cart"]) + float(values["mass_pole"])
     if values is not None:
         unexplained = channel_rmse(e_white, mask)
         quiet = tuple(bool(np.isfinite(sigma[c]) and unexplained[c] <= NOISE_FACTOR * sigma[c]) for c in range(2))
     else:
         unexplained, quiet = np.full(2, np.nan), (False, False)
-    findings = _findings(share, rmse, nrmse, regimes, bands_t, bshare, acf, xcc, period, sigma, quiet)
+    findings = _findings(share, rmse, nrmse, regimes, bands_t, bshare, acf, xcc, period, sigma, quiet, dep,
+                         total_mass)
     return WhereResult(
         label=label, effects=tuple(effects), n_windows=windows.n, n_nodes=n_nodes, window_s=win_s,
         frame_period_s=period, rmse=tuple(float(v) for v in rmse), nrmse=tuple(float(v) for v in nrmse),
         state_share=tuple(float(v) for v in share), horizons_s=tuple(hs), rmse_h=rmse_h, nrmse_h=nrmse_h,
         regimes=tuple(regimes), bands_hz=bands_t, band_power=power, band_share=bshare, whiteness=acf,
         crosscorr=xcc, findings=findings, track_half_length_m=half_used if half_used > 0 else None,
-        noise_sigma=_t(sigma), unexplained_rms=_t(unexplained), at_noise_level=quiet,
+        noise_sigma=_t(sigma), unexplained_rms=_t(unexplained), at_noise_level=quiet, dependence=dep,
     )
 
 
@@ -592,9 +788,41 @@ def _noise_sigma(e: np.ndarray, mask: np.ndarray) -> np.ndarray:
     return out
 
 
-def _findings(share, rmse, nrmse, regimes, bands, bshare, acf: Correlation, xcc: Correlation,
-              period: float, sigma, quiet) -> tuple[Finding, ...]:
+def _dependence_findings(dep: Dependence | None, share, total_mass: float | None) -> list[Finding]:
+    """The two strongest significant dependences per channel (module doc)."""
     out: list[Finding] = []
+    if dep is None:
+        return out
+    for c, ch in enumerate(CHANNELS):
+        js = [j for j in range(len(dep.variables)) if dep.significant[j, c]]
+        js.sort(key=lambda j: -dep.partial_r2[j, c])
+        ns = dep.noise_share[c]
+        signal_part = max(1.0 - ns, 0.05) if math.isfinite(ns) else 1.0
+        for j in js[:2]:
+            key = dep.variables[j]
+            label, unit, meaning_x, meaning_theta = DEP_VARIABLES[key]
+            b = float(dep.coef[j, c])
+            acc = "m/s²" if c == 0 else "rad/s²"
+            per = f"per {unit}" if unit else ("per unit" if key in ("u", "abs_u") else "")
+            slope = f"{b:+.3g} {acc} {per}".strip()
+            force = ""
+            if c == 0 and total_mass is not None:
+                force = (f"; as a cart force the rig has ≈ {-total_mass * b:+.3g} N"
+                         + (f"/{unit}" if unit else (" per unit" if key in ("u", "abs_u") else "")) + " × "
+                         + label + " that the model lacks")
+            text = (f"{SYMBOL[ch]} acceleration mismatch (model − rig) {'grows' if b > 0 else 'falls'} with "
+                    f"{label} ({slope}; partial R² {dep.partial_r2[j, c]:.1%}, t = {dep.t[j, c]:.1f}{force}): "
+                    f"{meaning_x if c == 0 else meaning_theta}")
+            strength = float(min(1.0, dep.partial_r2[j, c] / signal_part) * share[c])
+            out.append(Finding(text, strength, "dependence", ch, key))
+    return out
+
+
+def _findings(share, rmse, nrmse, regimes, bands, bshare, acf: Correlation, xcc: Correlation,
+              period: float, sigma, quiet, dep: Dependence | None = None,
+              total_mass: float | None = None) -> tuple[Finding, ...]:
+    out: list[Finding] = []
+    out += _dependence_findings(dep, share, total_mass)
     # noise level
     if all(quiet):
         out.append(Finding(f"the error is at the sensor-noise level (x noise ≈ {sigma[0] * 1000:.2g} mm, θ noise ≈ "
