@@ -5,13 +5,10 @@ from __future__ import annotations
 
 import io
 
-import numpy as np
 import pytest
 
-from s2r_sysid.diagnose import validate as V
 from s2r_sysid.effects import builtin_catalogue
 from s2r_sysid.effects.base import Effect, EffectKind
-from s2r_sysid.errors import S2RError
 from s2r_sysid.params import Parameter
 from s2r_sysid.rig.run import RigConfig
 
@@ -50,9 +47,10 @@ def _log(tmp_path_factory, name, *, effects, overrides, duration=30.0, seed=3, p
     from s2r_sysid.rig.run import simulate
 
     path = tmp_path_factory.mktemp(name) / f"{name}.mcap"
+    cat = builtin_catalogue().with_effect(plug) if plug is not None else None
     cfg = RigConfig(out=path, preset="bench", experiment=experiment, duration=duration, seed=seed,
-                    overrides=overrides, effects=effects)
-    res = V.simulate_outside(cfg, plug) if plug is not None else simulate(cfg)
+                    overrides=overrides, effects=effects, catalogue=cat)
+    res = simulate(cfg)
     return res, read_log(path).episodes
 
 

@@ -123,3 +123,33 @@ def test_mismatched_errors_rejected(clean_episodes):
     err = window_errors(w, model.values, model.active)
     with pytest.raises(S2RError, match="do not match"):
         analyse_where(w.subset(np.arange(3)), err)
+
+
+def test_a_cable_spring_shows_as_a_dependence_on_x(tmp_path):
+    """An effect outside the catalogue (a 3 N/m cable spring on the bench rig) leaves an x
+    acceleration mismatch that grows with x; the where-analysis names x, and the force
+    it implies has the spring's sign and size."""
+    from s2r_sysid.diagnose.models import ModelSpec
+    from s2r_sysid.diagnose.validate import outside_effects
+    from s2r_sysid.effects import builtin_catalogue
+    from s2r_sysid.logio.reader import read_log
+    from s2r_sysid.rig.presets import get_preset, resolve_truth
+    from s2r_sysid.rig.run import RigConfig, run_rig
+
+    spring = next(e for e, _ in outside_effects() if e.name == "cable_spring")
+    preset = get_preset("bench")
+    truth, active = resolve_truth(preset)
+    cfg = RigConfig(out=tmp_path / "cable.mcap", preset="bench", experiment="mixed", duration=40.0, seed=5,
+                    catalogue=builtin_catalogue().with_effect(spring), effects=",".join(active + ("cable_spring",)),
+                    overrides={"cable_stiffness": 3.0})
+    episodes = read_log(run_rig(cfg)).episodes
+    model = ModelSpec("truth_without_spring", dict(truth), active)  # every effect but the spring, exactly
+    res = _where(episodes, model)
+    dep = [f for f in res.findings if f.kind == "dependence" and f.channel == "x"]
+    assert dep and "grows with x" in dep[0].text and "position-dependent force" in dep[0].text, \
+        [f.text for f in res.findings]
+    # the same analysis of the true model (spring included) finds no dependence on x
+    cat = builtin_catalogue().with_effect(spring)
+    with_spring = ModelSpec("truth", {**dict(truth), "cable_stiffness": 3.0}, active + ("cable_spring",), catalogue=cat)
+    ok = _where(episodes, with_spring, catalogue=cat)
+    assert not any(f.kind == "dependence" and f.channel == "x" and "with x" in f.text for f in ok.findings)

@@ -56,8 +56,9 @@ SLOW_EFFECTS: Mapping[str, tuple[float, float]] = MappingProxyType(
 
 # --- effects outside the catalogue (``--outside``) ----------------------------------------
 #
-# Plug-in effects that the virtual rig injects and ``diagnose`` never sees: its catalogue
-# is the default one. The hooks are module-level functions so that catalogues pickle.
+# Effects that the virtual rig injects and ``diagnose`` never sees: plug-ins defined here
+# (their hooks module-level functions, so that catalogues pickle), and catalogue effects
+# removed from the catalogue ``diagnose`` may use for the trial.
 
 #: Where the worn track ends start (m from the centre; the bench track's half length is 0.4 m).
 END_ZONE_M = 0.24
@@ -72,13 +73,11 @@ def _end_friction_force(ops, s, p):
     return -p["end_friction"] * zone * ops.tanh(s[1] / 0.01)
 
 
-def _asymmetry_command(ops, u, p):
-    return u * (1.0 - p["motor_asymmetry"] * 0.5 * (1.0 - ops.sign(u)))
-
-
 def outside_effects() -> tuple:
     """The effects ``validate --outside`` injects, with what the right answer must name:
-    ``(Effect, accepted finding keys of the final model's x channel)``."""
+    ``(Effect, accepted finding keys of the final model's x channel)``. ``motor_asymmetry``
+    is the catalogue's own, taken out of ``diagnose``'s catalogue for the trial."""
+    from s2r_sysid.effects import builtin_catalogue
     from s2r_sysid.effects.base import Effect, EffectKind
     from s2r_sysid.params import Parameter
 
@@ -95,12 +94,7 @@ def outside_effects() -> tuple:
                 (par("end_friction", "N", 5.0, "dry friction on the worn track ends", "end_friction", 0.5),),
                 cart_force=_end_friction_force, typical={"end_friction": (0.4, 0.8)}),
          ("x", "sign_x_dot", "x_dot", "track_end")),
-        (Effect("motor_asymmetry", EffectKind.ACTUATOR,
-                "the motor pushes weaker backwards: force gain (1 - a) for u < 0",
-                (par("motor_asymmetry", "", 0.9, "relative force loss for negative commands", "motor_asymmetry",
-                     0.2),),
-                command=_asymmetry_command, typical={"motor_asymmetry": (0.15, 0.3)}),
-         ("abs_u", "sign_u", "u")),
+        (builtin_catalogue().effect("motor_asymmetry"), ("abs_u", "sign_u", "u")),
     )
 
 
@@ -110,77 +104,6 @@ OUTSIDE_NAMES = ("cable_spring", "end_friction", "motor_asymmetry")
 OUTSIDE_MAX_SHARE = 0.25
 #: ... and one of the final model's first ``OUTSIDE_TOP`` findings names where it lives.
 OUTSIDE_TOP = 4
-
-
-def _mujoco_with_forces(params, active, *, track_half_length, catalogue):
-    """The rig's MuJoCo engine plus the cart forces of plug-in effects, applied through
-    ``qfrc_applied`` at every MuJoCo substep (the rig's own engine takes none)."""
-    import mujoco
-
-    from s2r_sysid.rig.engine import MATH, MujocoEngine
-
-    plug = tuple(e for e in catalogue.active(active) if e.cart_force is not None and e.name not in
-                 default_catalogue().names)
-    if any(e.pivot_torque is not None for e in catalogue.active(active) if e.name not in default_catalogue().names):
-        raise S2RError("validate --outside: a plug-in pivot torque is not supported on the MuJoCo rig")
-
-    class Engine(MujocoEngine):
-        def step(self) -> None:
-            d, adr = self.data, self._adr
-            for _ in range(self.substeps):
-                s = adr.get(d)
-                d.qfrc_applied[adr.x_dot] = sum(float(e.cart_force(MATH, s, self.params)) for e in plug)
-                mujoco.mj_step(self.model, d)
-            self.k += 1
-
-    return Engine(params, active, track_half_length=track_half_length, catalogue=catalogue)
-
-
-def simulate_outside(config, effect):
-    """``rig.run.simulate`` with ``effect`` (a plug-in) added to the rig's truth catalogue
-    and switched on: the same closed loop, sensor chain, metadata and seeds; the rig's
-    engine takes no plug-in, so its forces are applied here (``_mujoco_with_forces``).
-    Returns the ``RigResult``."""
-    from s2r_sysid.effects import builtin_catalogue
-    from s2r_sysid.logio.writer import LogWriter
-    from s2r_sysid.outputs import check_output_file
-    from s2r_sysid.rig import experiments as X
-    from s2r_sysid.rig.presets import get_preset, resolve_truth
-    from s2r_sysid.rig.run import RigResult, _Episode, rig_metadata
-
-    wall0 = time.perf_counter()
-    preset = get_preset(config.preset)
-    cat = builtin_catalogue().with_effect(effect)
-    truth, active = resolve_truth(preset, overrides=config.overrides, effects=config.effects, catalogue=cat)
-    check_output_file(config.out, option="--out", force=config.force, force_flag="--force", keep_existing=True)
-    effects = cat.active(active)
-    engine = _mujoco_with_forces(truth, active, track_half_length=preset.track_half_length, catalogue=cat)
-    chain = preset.sensor_chain(truth, active)
-    seeds = np.random.SeedSequence(config.seed).spawn(5)
-    _, rng_init, rng_ctrl, rng_sensor, rng_meta = (np.random.default_rng(s) for s in seeds)
-    gain = X.lqr_gain(truth, effects, preset.clock.period) if config.experiment in ("balance", "mixed") else None
-    rig = rig_metadata(config, preset, truth, active, rng=rng_meta)
-    episodes = []
-    min_len = max(1.0, 5 * preset.clock.period)
-    with LogWriter(config.out, rig=rig) as writer:
-        ep = _Episode(engine=engine, writer=writer, preset=preset, truth=truth, active_effects=effects,
-                      chain=chain, rng_init=rng_init, rng_ctrl=rng_ctrl, rng_sensor=rng_sensor, gain=gain,
-                      raw=False)
-        t_run, duration = 0.0, float(config.duration)
-        for block in X.blocks(config.experiment, duration):
-            while block.end_s - t_run >= min(min_len, duration):
-                max_len = block.end_s - t_run
-                if block.kind == "balance":
-                    max_len = min(max_len, preset.max_balance_s)
-                final = t_run + max_len >= duration - 1e-9
-                reason, length = ep.run(block.kind, config.start_time_ns + int(round(t_run * 1e9)), max_len,
-                                        final=final)
-                episodes.append((block.kind, reason, length))
-                t_run += length + preset.reset_s
-            if t_run >= duration:
-                break
-    return RigResult(path=config.out, episodes=tuple(episodes), measurements=ep.counts[0], commands=ep.counts[1],
-                     active_effects=active, truth=truth.to_dict(), wall_s=time.perf_counter() - wall0)
 
 
 @dataclass(frozen=True)
@@ -338,7 +261,7 @@ class ValidateResult:
             lines.append(f"{name:9s} {len(ts):6d} {100 * np.mean([t.correct for t in ts]):5.0f}% {100 * sh:6.1f}% "
                          f"{100 * po:7.1f}% {100 * share:5.0f}% {np.mean([t.seconds for t in ts]):7.0f}")
         lines.append("(right: inside, the injected effects named (none on clean rigs, the latency on slow ones); "
-                     f"outside, answered honestly; share: median of shrink / possible)")
+                     "outside, answered honestly; share: median of shrink / possible)")
         return lines
 
     @property
@@ -539,19 +462,20 @@ def _run_outside_trial(injected, values, *, seed, duration, experiment, workers,
     from s2r_sysid.diagnose.select import score_fixed
     from s2r_sysid.effects import builtin_catalogue
     from s2r_sysid.logio.reader import read_log
-    from s2r_sysid.rig.run import RigConfig
+    from s2r_sysid.rig.run import RigConfig, simulate
 
     effect, accepted = next((e, a) for e, a in outside_effects() if e.name == injected[0])
-    if effect.name in cat.names:
-        raise S2RError(f"validate --outside: effect {effect.name} is in the catalogue diagnose uses")
+    builtin = builtin_catalogue()
+    truth_cat = builtin if effect.name in builtin.names else builtin.with_effect(effect)
+    if effect.name in cat.names:  # a catalogue effect: diagnose may not use it for this trial
+        cat = cat.without(effect.name)
     with tempfile.TemporaryDirectory() as tmp:
         path = Path(tmp) / "trial.mcap"
-        rig = simulate_outside(RigConfig(out=path, preset=PRESET, experiment=experiment, duration=duration,
-                                         seed=seed, overrides=values, effects=effect.name,
-                                         metadata_error=metadata_error), effect)
+        rig = simulate(RigConfig(out=path, preset=PRESET, experiment=experiment, duration=duration, seed=seed,
+                                 overrides=values, effects=effect.name, metadata_error=metadata_error,
+                                 catalogue=truth_cat))
         log = read_log(path)
     d = diagnose_episodes(log.episodes, catalogue=cat, workers=workers, seed=seed, progress=progress)
-    truth_cat = builtin_catalogue().with_effect(effect)
     true_err = score_fixed(d.selection, rig.truth, rig.active_effects, catalogue=truth_cat)
     finding = outside_answer(d, accepted)
     trial = Trial("outside", tuple(injected), {k: float(v) for k, v in values.items()}, tuple(d.selected), False,

@@ -130,6 +130,12 @@ class Catalogue:
         """A new catalogue with ``effect`` added (the original is unchanged)."""
         return Catalogue(self.effects + (effect,), self.rigid)
 
+    def without(self, *names: str) -> Catalogue:
+        """A new catalogue without the effects ``names`` (each must be in it)."""
+        for n in names:
+            self.effect(n)
+        return Catalogue(tuple(e for e in self.effects if e.name not in names), self.rigid)
+
     def nominal(self) -> ParameterSet:
         return ParameterSet(self.parameters)
 
