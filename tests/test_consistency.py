@@ -38,6 +38,9 @@ import pytest
 from s2r_sysid.effects import builtin_catalogue
 from s2r_sysid.sim.rollout import rollout_analytic, rollout_batch
 
+#: every catalogue effect switched on, the opt-in ones (not in "all") too
+EVERY = builtin_catalogue().names
+
 PERIOD = 0.02
 FINE_DT = 0.0002
 SHIPPED_DT = 0.002
@@ -117,9 +120,9 @@ def effect_runs(request):
     """Element 0: no effect; element i: effect i alone (the rest at their off values)."""
     x0, u = _scenarios()["hanging_driven"]
     sets = [RIGID] + [_with(RIGID, p, v) for p, v, _, _ in EFFECTS.values()]
-    mj = rollout_batch(sets, x0=x0, controls=u, control_period=PERIOD, effects="all", timestep=request.param,
+    mj = rollout_batch(sets, x0=x0, controls=u, control_period=PERIOD, effects=EVERY, timestep=request.param,
                        track_half_length=TRACK, nthread=2)
-    an = rollout_analytic(sets, x0=x0, controls=u, control_period=PERIOD, effects="all", substep=RK4_H)
+    an = rollout_analytic(sets, x0=x0, controls=u, control_period=PERIOD, effects=EVERY, substep=RK4_H)
     return request.param, mj, an
 
 
@@ -165,9 +168,9 @@ def test_back_emf_moves_both_models_the_same_way(dt, tol):
     for values in BACK_EMF.values():
         on = RIGID.replace(**values)
         sets += [on.replace(back_emf=0.0), on]
-    mj = rollout_batch(sets, x0=x0, controls=u, control_period=PERIOD, effects="all", timestep=dt,
+    mj = rollout_batch(sets, x0=x0, controls=u, control_period=PERIOD, effects=EVERY, timestep=dt,
                        track_half_length=TRACK, nthread=2)
-    an = rollout_analytic(sets, x0=x0, controls=u, control_period=PERIOD, effects="all", substep=RK4_H)
+    an = rollout_analytic(sets, x0=x0, controls=u, control_period=PERIOD, effects=EVERY, substep=RK4_H)
     for k, label in enumerate(BACK_EMF):
         off, on = 2 * k, 2 * k + 1
         for ch in ("x", "theta"):

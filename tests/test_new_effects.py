@@ -1,4 +1,4 @@
-"""The extended effects (issue 9): pole_inertia, theta_offset, motor_asymmetry, back_emf.
+"""The extended effects (issue 14): pole_inertia, theta_offset, motor_asymmetry, back_emf.
 
 Each at its off value is exactly the model without it; each does what its equation says;
 numpy and casadi evaluate the same expressions. MuJoCo against the analytic model:

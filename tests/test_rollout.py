@@ -41,7 +41,7 @@ def test_result_shapes_and_nodes():
     for ch, k in (("x", 0), ("x_dot", 1), ("theta", 2), ("theta_dot", 3)):
         assert np.allclose(res.measured[ch], res.states[:, :, k], atol=1e-12)
     assert np.allclose(res.measured["gyro"], res.states[:, :, 3], atol=1e-9)
-    assert res.effects == CAT.names
+    assert res.effects == CAT.all_names  # "all": the opt-in effects only when named
 
 
 def test_chunked_equals_one_call(monkeypatch):

@@ -18,7 +18,10 @@ the held-out NRMSE averaged over x and theta at ``horizon_s`` (see
 ``diagnose.select``). Extensions: ``remaining`` (the "where" breakdown of the final
 model: what stays unexplained), ``steps``, ``criterion``, ``selected``, ``base``,
 ``horizon_s``, ``metric``, ``folds``, ``logs``, ``heldout_logs``, ``seconds``; per effect
-``params_std``, ``improvement``, ``p_value``, ``step``; ``arx``: the black-box reference,
+``params_std``, ``improvement``, ``p_value``, ``step``; per step ``note`` (an ``add_pair``
+step: why pairs were tried and from which effects); ``pairs_needed``: each pair the
+look-ahead selected when no single effect was significant, with a sentence saying so;
+``arx``: the black-box reference,
 what the data alone can predict (``diagnose.arx``: a ridge ARX fitted on each fold's
 training logs, orders by cross-validation inside them, scored on that fold's held-out
 windows open loop from their measured first frames)::
@@ -107,7 +110,8 @@ class Diagnosis:
         for k, st in enumerate(sel.steps):
             steps.append({"step": k + 1, "action": st.action, "model": list(st.current),
                           "error_before": st.error_before, "best": st.chosen, "significant": st.significant,
-                          "candidates": {c: v._asdict() for c, v in st.candidates.items()}})
+                          "candidates": {c: v._asdict() for c, v in st.candidates.items()},
+                          **({"note": st.note} if st.note else {})})
         shrink = (self.baseline_error - self.final_error) / self.baseline_error if self.baseline_error > 0 else 0.0
         return {
             "format": FORMAT,
@@ -129,6 +133,8 @@ class Diagnosis:
             "final_params": self.selection.final.mean_values(),
             "alternatives": {e: {f: a._asdict() for f, a in alts.items()} for e, alts in sel.alternatives.items()},
             **({"arx": self.arx} if self.arx is not None else {}),
+            "pairs_needed": [{"pair": list(pn["pair"]), "text": text}
+                             for pn, text in zip(sel.pairs_needed, sel.pairs_needed_text())],
         }
 
 

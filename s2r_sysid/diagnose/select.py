@@ -406,7 +406,7 @@ def forward_selection(episodes: Sequence[Episode], *, heldout: Sequence[Episode]
     # plain dicts, so episodes travel to worker processes
     episodes = [replace(e, rig=dict(e.rig), fields=dict(e.fields)) for e in episodes]
     heldout = [replace(e, rig=dict(e.rig), fields=dict(e.fields)) for e in heldout]
-    cands = tuple(cat.resolve(list(candidates))) if candidates is not None else cat.names
+    cands = tuple(cat.resolve(list(candidates))) if candidates is not None else cat.all_names
     period = frame_statistics(list(episodes) + list(heldout))[0]
     horizon = max(horizon, 4 * period)
     opts = fit_options or selection_fit_options(solver=solver, window_s=window_s, max_windows=max_windows,

@@ -68,6 +68,9 @@ class Effect:
     structural: bool = False
     #: Realistic strengths for injection tests: ``{param: (low, high)}``.
     typical: dict[str, tuple[float, float]] = field(default_factory=dict, compare=False)
+    #: False: an opt-in effect, left out of ``all`` (``--effects all``, ``diagnose``'s
+    #: candidates) and used only when named, e.g. ``--effects all,NAME``.
+    in_all: bool = True
 
     def __post_init__(self):
         if not self.name.isidentifier():
@@ -103,6 +106,11 @@ class Catalogue:
     @property
     def names(self) -> tuple[str, ...]:
         return tuple(e.name for e in self.effects)
+
+    @property
+    def all_names(self) -> tuple[str, ...]:
+        """What ``all`` means: every effect but the opt-in ones (``Effect.in_all``)."""
+        return tuple(e.name for e in self.effects if e.in_all)
 
     @property
     def parameters(self) -> tuple[Parameter, ...]:
@@ -144,13 +152,14 @@ class Catalogue:
         return ParameterSet(self.parameters, dict(values or {}), source=source)
 
     def resolve(self, spec: str | Iterable[str] | None, *, what: str = "--effects") -> tuple[str, ...]:
-        """Parse ``all``, ``none`` or ``a,b`` into effect names in catalogue order."""
+        """Parse ``all``, ``none`` or ``a,b`` into effect names in catalogue order
+        (``all``: ``all_names``; ``all,NAME``: those and NAME, e.g. an opt-in effect)."""
         if spec is None:
             return ()
         if isinstance(spec, str):
             s = spec.strip()
             if s == "all":
-                return self.names
+                return self.all_names
             if s == "none":
                 return ()
             items = [x.strip() for x in s.split(",") if x.strip()]
@@ -164,8 +173,8 @@ class Catalogue:
                 raise S2RError(f"{what}: unknown effect {it!r}; known: all, none, {', '.join(self.names)}")
         if "none" in items and len(items) > 1:
             raise S2RError(f"{what} {','.join(items)}: 'none' cannot be combined with other effects")
-        if "all" in items:  # all,NAME: every effect (NAME, e.g. a plug-in's, is in all already)
-            return self.names
+        if "all" in items:  # all,NAME: every effect in all, and NAME (an opt-in one)
+            return tuple(n for n in self.names if n in self.all_names or n in items)
         return tuple(n for n in self.names if n in items)
 
     def active(self, names: Iterable[str]) -> tuple[Effect, ...]:

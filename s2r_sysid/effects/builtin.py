@@ -159,12 +159,18 @@ BUILTIN_EFFECTS: tuple[Effect, ...] = (
         "non-uniform pole: centre-of-mass distance and inertia about it free",
         (_param("pole_com_ratio"), _param("pole_gyration_ratio")),
         typical={"pole_com_ratio": (1.2, 1.5), "pole_gyration_ratio": (1.5, 2.5)},
+        # opt-in: with pole_length and mass_pole free it is a uniform rod of another length
+        # and mass (not identifiable); name it when the pole length is fixed or known
+        in_all=False,
     ),
     Effect(
         "theta_offset", EffectKind.SENSOR, "constant zero offset of the angle sensor",
         (_param("theta_offset"),),
         measure=_theta_offset_measure,
         typical={"theta_offset": (0.02, 0.06)},
+        # opt-in: it trades off against gyro_bias, and on the INI data it stood in for a
+        # missing torque and made held-out prediction worse (docs/results-ini.md)
+        in_all=False,
     ),
     Effect(
         "motor_asymmetry", EffectKind.ACTUATOR, "different force gain for each direction",
@@ -182,7 +188,8 @@ BUILTIN_EFFECTS: tuple[Effect, ...] = (
 
 #: The seven effects of the original catalogue (the bench fits exactly these).
 REQUIRED_EFFECTS: tuple[str, ...] = tuple(e.name for e in BUILTIN_EFFECTS[:7])
-#: The effects added for real rigs (issue 9).
+#: The effects added for real rigs (issue 14); ``pole_inertia`` and ``theta_offset`` are
+#: opt-in (not in ``all``).
 EXTENDED_EFFECTS: tuple[str, ...] = tuple(e.name for e in BUILTIN_EFFECTS[7:])
 
 
