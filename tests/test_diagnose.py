@@ -11,7 +11,7 @@ import pytest
 from s2r_sysid.cli import main
 from s2r_sysid.diagnose.diagnose import diagnose_episodes
 from s2r_sysid.diagnose.validate import ValidateConfig, run_validate
-from s2r_sysid.effects import EXTENDED_EFFECTS, REQUIRED_EFFECTS
+from s2r_sysid.effects import EXTENDED_EFFECTS, REQUIRED_EFFECTS, default_catalogue
 from s2r_sysid.errors import S2RError
 from s2r_sysid.logio.reader import read_log
 from s2r_sysid.rig.run import RigConfig, simulate
@@ -41,7 +41,10 @@ def test_diagnose_names_the_injected_effect(latency_log, tmp_path, capsys):
     assert doc["selected"] == ["latency"]
     assert doc["heldout_error"]["final"] < 0.5 * doc["heldout_error"]["baseline"]
     names = [e["name"] for e in doc["effects"]]
-    assert names[0] == "latency" and sorted(names) == sorted(REQUIRED_EFFECTS + EXTENDED_EFFECTS)
+    # every candidate of "all": the seven and the extended ones but the opt-in pole_inertia and theta_offset
+    assert names[0] == "latency" and sorted(names) == sorted(default_catalogue().all_names)
+    assert set(default_catalogue().all_names) == set(REQUIRED_EFFECTS + EXTENDED_EFFECTS) - {"pole_inertia",
+                                                                                              "theta_offset"}
     for e in doc["effects"]:
         assert set(e) >= {"name", "selected", "params", "heldout_error_without", "heldout_error_with"}
         assert e["selected"] == (e["name"] == "latency")

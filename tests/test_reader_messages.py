@@ -239,8 +239,10 @@ def test_effects_all_plus_a_plugin_name(monkeypatch):
     monkeypatch.setattr(builtin.metadata, "entry_points", lambda group=None: [EP()])
     cat = default_catalogue()
     assert "cart_drag" in cat.names
-    assert cat.resolve("all,cart_drag") == cat.names
-    assert cat.resolve("cart_drag,all") == cat.names
+    assert cat.resolve("all,cart_drag") == cat.all_names  # a plug-in is in "all" already
+    assert cat.resolve("cart_drag,all") == cat.all_names
+    assert "cart_drag" in cat.all_names and "pole_inertia" not in cat.all_names
+    assert cat.resolve("all,pole_inertia") == tuple(n for n in cat.names if n in cat.all_names + ("pole_inertia",))
     assert cat.resolve("latency, cart_drag") == ("latency", "cart_drag")
     with pytest.raises(S2RError, match="'none' cannot be combined"):
         cat.resolve("none,latency")
