@@ -60,8 +60,10 @@ SLOW_EFFECTS: Mapping[str, tuple[float, float]] = MappingProxyType(
 # (their hooks module-level functions, so that catalogues pickle), and catalogue effects
 # removed from the catalogue ``diagnose`` may use for the trial.
 
-#: Where the worn track ends start (m from the centre; the bench track's half length is 0.4 m).
-END_ZONE_M = 0.24
+#: Where the worn part of the track starts (m from the centre; the bench track's half length
+#: is 0.4 m). At 0.24 m the cart of a mixed run seldom got there: the true model shrank the
+#: error by -0.1%, nothing to find; at 0.12 m it acts on about half of the motion.
+END_ZONE_M = 0.12
 
 
 def _cable_force(ops, s, p):
@@ -90,8 +92,8 @@ def outside_effects() -> tuple:
                 cart_force=_cable_force, typical={"cable_stiffness": (2.0, 5.0)}),
          ("x",)),
         (Effect("end_friction", EffectKind.DYNAMICS,
-                f"dry friction on worn track ends (|x| > {END_ZONE_M:g} m) only",
-                (par("end_friction", "N", 5.0, "dry friction on the worn track ends", "end_friction", 0.5),),
+                f"dry friction on the worn outer track (|x| > {END_ZONE_M:g} m) only",
+                (par("end_friction", "N", 5.0, "dry friction on the worn outer track", "end_friction", 0.5),),
                 cart_force=_end_friction_force, typical={"end_friction": (0.4, 0.8)}),
          ("x", "sign_x_dot", "x_dot", "track_end")),
         (builtin_catalogue().effect("motor_asymmetry"), ("abs_u", "sign_u", "u")),
