@@ -95,7 +95,7 @@ def outside_effects() -> tuple:
                 f"dry friction on the worn outer track (|x| > {END_ZONE_M:g} m) only",
                 (par("end_friction", "N", 5.0, "dry friction on the worn outer track", "end_friction", 0.5),),
                 cart_force=_end_friction_force, typical={"end_friction": (0.4, 0.8)}),
-         ("x", "sign_x_dot", "x_dot", "track_end")),
+         ("x", "sign_x_dot", "x_dot", "abs_x_sign_x_dot", "track_end")),
         (builtin_catalogue().effect("motor_asymmetry"), ("abs_u", "sign_u", "u")),
     )
 

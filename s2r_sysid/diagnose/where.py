@@ -35,12 +35,13 @@ Input: the windows (``WindowSet``) and the model's errors on them (``WindowError
 * **dependence**: the acceleration mismatch (a second difference of the error over about
   ``DEP_STRIDE_S`` s, so the encoder noise does not drown it) regressed, pooled over the
   inner nodes of every window, on the measured state and the command at the same node:
-  x, x_dot, sin theta, theta_dot, u, |u|, sign x_dot and sign u (velocities from
+  x, x_dot, sin theta, theta_dot, u, |u|, sign x_dot, sign u and |x| sign x_dot (a
+  position-dependent friction) (velocities from
   Savitzky-Golay derivatives; a sign is 0 at rest or at |u| <= ``U_EPS``). One multiple
   regression per channel; each variable's partial R^2 (what it explains beyond the
   others) and t value, the standard error widened by Bartlett's factor for the serial
   correlation of the residual and of the variable. A variable counts at
-  |t| > ``DEP_T`` (about 0.01 over the 16 tests) and a partial R^2 of at least
+  |t| > ``DEP_T`` (about 0.01 over the 18 tests) and a partial R^2 of at least
   ``DEP_MIN_R2``; then a finding names it and what physics depends on it, e.g. "the x
   acceleration mismatch grows with x: a position-dependent force (cable, spring, track
   slope)", with the implied force per unit of the variable (the total mass times the
@@ -94,7 +95,7 @@ NOISE_FACTOR = 2.0
 MIN_SHARE = 0.01
 MAX_SHARE = 0.9
 #: The dependence regression: stride (s) of the second difference, the |t| a variable
-#: needs (two-sided 0.01 / 16 tests), and the partial R^2 it must explain.
+#: needs (two-sided 0.01 / 18 tests), and the partial R^2 it must explain.
 DEP_STRIDE_S = 0.06
 DEP_T = 3.7
 DEP_MIN_R2 = 0.005
@@ -118,6 +119,8 @@ DEP_VARIABLES: Mapping[str, tuple[str, str, str, str]] = {
                    "a torque that flips with the cart's direction of motion"),
     "sign_u": ("sign u", "", "a force that flips with the command's direction (deadband, motor asymmetry)",
                "a torque that flips with the command's direction"),
+    "abs_x_sign_x_dot": ("|x| sign ẋ", "m", "a friction that grows toward the track's ends (a worn or dirty "
+                         "track, a dragging cable)", "a torque from a friction that depends on the cart position"),
 }
 
 
@@ -506,6 +509,7 @@ def _dependence(windows: WindowSet, e: np.ndarray, mask: np.ndarray, feats: Mapp
         "abs_u": np.abs(udot),
         "sign_x_dot": np.sign(xdot) * (np.abs(xdot) >= rest_speed),
         "sign_u": np.sign(udot) * (np.abs(udot) > U_EPS),
+        "abs_x_sign_x_dot": np.abs(windows.y[:, i, 0]) * np.sign(xdot) * (np.abs(xdot) >= rest_speed),
     }
     names = tuple(cols)
     f = np.stack([cols[n] for n in names], axis=-1)  # (N, K, V)
