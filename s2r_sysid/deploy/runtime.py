@@ -146,7 +146,8 @@ class RuntimeResult(NamedTuple):
         med, p99 = self.latency_quantiles()
         ends = ", ".join(f"{e.reason} after {e.seconds:.1f} s" for e in self.episodes) or "none"
         bad = ", ".join(f"{k} {v}" for k, v in c.bad_by_reason.items() if v) or "none"
-        return (f"{len(self.episodes)} episode(s): {ends}\n"
+        lost = f"stopped early: {self.error}\n" if self.error else ""
+        return (f"{lost}{len(self.episodes)} episode(s): {ends}\n"
                 f"frames {c.frames} (acted on {c.frames - c.skipped}, skipped {c.skipped}), dropped {c.dropped}, "
                 f"bad lines {c.bad_lines} ({bad}), commands {c.commands}, device errors {c.device_errors}, "
                 f"watchdog {c.watchdog_events}\n"

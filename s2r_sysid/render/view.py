@@ -72,12 +72,10 @@ def _rod_length(fromto) -> float:
 
 def _framing_camera(model: mujoco.MjModel, aspect: float) -> mujoco.MjvCamera:
     """A free camera at -y looking at the track centre, fitting track and pole."""
-    hinge = model.joint("hinge").id
     slider = model.joint("slider").id
     track = float(np.max(np.abs(model.jnt_range[slider]))) if model.jnt_limited[slider] else 1.0
     pole = model.geom("pole_rod")
     length = float(2 * pole.size[1]) if pole.type == mujoco.mjtGeom.mjGEOM_CAPSULE else 0.5
-    del hinge
     half_w = track + 0.12 + 0.3 * length  # stops and a leaning pole
     half_h = length + 0.08
     fovy = math.radians(float(model.vis.global_.fovy))
