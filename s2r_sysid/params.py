@@ -36,6 +36,11 @@ ratio``                        ``mass_pole L^2/12`` (effect ``pole_inertia``; of
                                clipped to ``[-force_max (1 - a + back_emf x_dot),
                                force_max (1 + a - back_emf x_dot)]`` (``a`` =
                                ``motor_asymmetry`` if active, else 0; off: 0)
+``angle_bow``       1          ``theta_measured = theta + angle_bow sin(theta)``: an angle
+                               sensor exact upright and hanging, bowed between (a
+                               potentiometer's taper or loaded divider; effect
+                               ``angle_nonlinearity``; |angle_bow| < 1 keeps it
+                               monotonic; off: 0)
 ==================  =========  ======================================================
 
 Each effect at its off value is exactly the model without it (``pole_inertia`` at ratios
@@ -390,6 +395,9 @@ EFFECT_PARAMETERS: tuple[Parameter, ...] = (
     Parameter("back_emf", "s/m", 0.0, 0.0, 20.0,
               "1/v_max: motor force falls by force_max back_emf per m/s of cart speed, at the drive's limit",
               effect="back_emf", off_value=0.0, scale=0.5, mjcf=_write_motor_param),
+    Parameter("angle_bow", "1", 0.0, -0.5, 0.5,
+              "bow of the angle sensor: theta_measured = theta + angle_bow sin(theta), exact upright and hanging",
+              effect="angle_nonlinearity", off_value=0.0, scale=0.05),
 )
 
 #: The canonical parameters, in their contract order.

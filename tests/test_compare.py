@@ -167,3 +167,31 @@ def test_cli_errors_are_one_line(tmp_path, capsys):
     assert err.startswith("s2r-sysid: error:") and "\n" not in err
     with pytest.raises(S2RError, match="no log files"):
         run_compare(CompareConfig(logs=()))
+
+
+def test_theta_on_the_circle_does_not_count_whole_turns(clean_episodes):
+    """A prediction a whole turn ahead is where the pole is: the circle RMSE ignores the
+    2 pi, the plain RMSE counts it; an error of a half turn and more wraps to its rest."""
+    import numpy as np
+
+    from s2r_sysid.diagnose.compare import score_errors
+    from s2r_sysid.identify.score import WindowErrors
+
+    res = compare_models(clean_episodes, standard_models(clean_episodes), horizons=(0.5, 1.0))
+    w = res.windows
+    e = np.where(np.repeat(w.mask[..., None], 2, axis=-1), 0.0, np.nan)
+    t_rel = w.t - w.t[:, :1]
+    late = t_rel > 0.5
+    e[..., 1] = np.where(late & w.mask, 2 * np.pi + 0.01, e[..., 1])  # a turn and 10 mrad ahead
+    s = score_errors(w, WindowErrors(e, t_rel, np.zeros((w.n, 4))), (0.5, 1.0), period=res.frame_period_s)
+    share = np.sum(late & w.mask) / np.sum(w.mask)
+    assert s["rmse_theta_circle"][0] == 0.0 and s["rmse"][0, 1] == 0.0  # nothing before 0.5 s
+    assert s["rmse_theta_circle"][1] == pytest.approx(0.01 * math.sqrt(share), rel=1e-6)
+    assert s["rmse"][1, 1] == pytest.approx((2 * np.pi + 0.01) * math.sqrt(share), rel=1e-6)
+    e[..., 1] = np.where(late & w.mask, -3 * np.pi / 2, e[..., 1])  # three quarters back: a quarter ahead
+    s = score_errors(w, WindowErrors(e, t_rel, np.zeros((w.n, 4))), (0.5, 1.0), period=res.frame_period_s)
+    assert s["rmse_theta_circle"][1] == pytest.approx(np.pi / 2 * math.sqrt(share), rel=1e-6)
+    # the scores carry it; up to a half turn of error it is the plain RMSE
+    best = res.model("gymnasium_rig")
+    assert best.rmse_theta_circle == pytest.approx(best.rmse_theta, rel=1e-12)
+    assert res.to_json()["models"]["gymnasium"]["rmse_theta_circle"] == list(res.model("gymnasium").rmse_theta_circle)

@@ -108,6 +108,8 @@ EFFECTS = {
     "pole_inertia": ({"pole_com_ratio": 1.3, "pole_gyration_ratio": 2.0}, None, 0.01, 0.05),
     "theta_offset": ("theta_offset", 0.04, 1e-9, 1e-9),
     "motor_asymmetry": ("motor_asymmetry", 0.15, 0.01, 0.05),
+    # the same sensor transform, of each model's own true angle (0.04% at 0.2 ms observed)
+    "angle_nonlinearity": ("angle_bow", -0.12, 0.01, 0.05),
 }
 
 

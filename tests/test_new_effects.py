@@ -1,4 +1,5 @@
-"""The extended effects (issue 14): pole_inertia, theta_offset, motor_asymmetry, back_emf.
+"""The extended effects (issue 14): pole_inertia, theta_offset, motor_asymmetry, back_emf,
+angle_nonlinearity.
 
 Each at its off value is exactly the model without it; each does what its equation says;
 numpy and casadi evaluate the same expressions. MuJoCo against the analytic model:
@@ -26,11 +27,12 @@ def _acc(p, names, state, force):
 
 
 def test_catalogue_names_and_off_values():
-    assert EXTENDED_EFFECTS == ("pole_inertia", "theta_offset", "motor_asymmetry", "back_emf")
+    assert EXTENDED_EFFECTS == ("pole_inertia", "theta_offset", "motor_asymmetry", "back_emf",
+                                "angle_nonlinearity")
     assert CAT.names == REQUIRED_EFFECTS + EXTENDED_EFFECTS
     off = {d.name: d.off_value for d in CAT.parameters if d.effect in EXTENDED_EFFECTS}
     assert off == {"pole_com_ratio": 1.0, "pole_gyration_ratio": 1.0, "theta_offset": 0.0,
-                   "motor_asymmetry": 0.0, "back_emf": 0.0}
+                   "motor_asymmetry": 0.0, "back_emf": 0.0, "angle_bow": 0.0}
 
 
 def test_off_values_are_exactly_the_current_model():
@@ -94,6 +96,23 @@ def test_theta_offset_is_constant_and_inverted_at_window_start():
         true = measured_to_true(NUMPY, (0.0, 0.0, 0.3, 1.0), t, p, eff)
         assert true[2] == pytest.approx(0.3 - 0.046 - 0.003 * t, abs=1e-12)
         assert true[3] == pytest.approx(1.0 - 0.003, abs=1e-9)
+
+
+def test_angle_bow_is_exact_upright_and_hanging_and_bowed_between():
+    a = -0.14
+    p = BASE.replace(angle_bow=a)
+    eff = CAT.active(("angle_nonlinearity",))
+    for th in (0.0, np.pi, -np.pi, 2 * np.pi):
+        assert analytic.measure(NUMPY, 0.1, th, 0.0, p, eff)[1] == pytest.approx(th, abs=1e-12)
+    th = np.linspace(-7.0, 7.0, 141)
+    x, thm = analytic.measure(NUMPY, 0.1, th, 2.0, p, eff)
+    assert x == 0.1
+    assert np.allclose(thm, th + a * np.sin(th), rtol=0, atol=1e-15)
+    assert analytic.measure(NUMPY, 0.0, np.pi / 2, 0.0, p, eff)[1] == pytest.approx(np.pi / 2 - 0.14)  # reads short
+    assert np.all(np.diff(thm) > 0)  # monotonic: |angle_bow| < 1
+    # the window-start inversion is first order: off by at most about angle_bow^2
+    true = measured_to_true(NUMPY, (0.0, 0.0, thm, np.zeros_like(thm)), 0.0, p, eff)
+    assert np.max(np.abs(true[2] - th)) < 1.5 * a**2
 
 
 def test_motor_asymmetry_gain_per_direction():

@@ -12,34 +12,36 @@ from s2r_sysid.effects.base import Effect, EffectKind
 from s2r_sysid.params import Parameter
 from s2r_sysid.rig.run import RigConfig
 
-# --- dry friction, and two springs that explain it only together -------------------------
+# --- dry friction, and two candidates that explain it only together ----------------------
 #
-# The rig has dry friction c tanh(v / 0.01). Candidate A is a spring whose anchor moves
-# S0 ahead of the cart's motion, -k_a (x + S0 tanh(v / 0.01)); candidate B a plain spring
-# -k_b x. Position and the sign of the velocity are nearly orthogonal (x and v are in
-# quadrature), so either spring alone explains about S0^2 / var(x) of the friction (~1%);
-# together, k_a = -k_b = c / S0, they are the friction exactly.
+# The rig has dry friction c tanh(v / 0.01). Candidate A is half a dry friction welded to a
+# constant push K times as strong, -a (tanh(v / 0.01) + K); candidate B the same half with
+# the push the other way, -b (tanh(v / 0.01) - K). Alone, any friction a candidate adds
+# comes with a steady push of K a that drives the cart off its swing, so alone it can
+# explain little of the friction; together, a = b = c / 2, the pushes cancel and the
+# frictions add up to the rig's exactly. (A spring in place of the push would not do: a
+# spring alone mimics about 10% of a dry friction's effect on these swings.)
 
-S0 = 0.0005
+K = 10.0
 V_S = 0.01
 
 
-def _spring_a(ops, s, p):
-    return -p["spring_a"] * (s[0] + S0 * ops.tanh(s[1] / V_S))
+def _half_a(ops, s, p):
+    return -p["half_a"] * (ops.tanh(s[1] / V_S) + K)
 
 
-def _spring_b(ops, s, p):
-    return -p["spring_b"] * s[0]
+def _half_b(ops, s, p):
+    return -p["half_b"] * (ops.tanh(s[1] / V_S) - K)
 
 
-def _par(name, unit, low, high, effect):
-    return Parameter(name, unit, 0.0, low, high, name, effect=effect, off_value=0.0, scale=500.0)
+def _par(name, unit, low, high, effect, scale=500.0):
+    return Parameter(name, unit, 0.0, low, high, name, effect=effect, off_value=0.0, scale=scale)
 
 
-SPRING_A = Effect("spring_a", EffectKind.DYNAMICS, "a spring anchored S0 ahead of the motion",
-                  (_par("spring_a", "N/m", -2000.0, 2000.0, "spring_a"),), cart_force=_spring_a)
-SPRING_B = Effect("spring_b", EffectKind.DYNAMICS, "a spring to the centre",
-                  (_par("spring_b", "N/m", -2000.0, 2000.0, "spring_b"),), cart_force=_spring_b)
+HALF_A = Effect("half_a", EffectKind.DYNAMICS, "half a dry friction and a steady push toward -x",
+                (_par("half_a", "N", -2.0, 2.0, "half_a", 0.2),), cart_force=_half_a)
+HALF_B = Effect("half_b", EffectKind.DYNAMICS, "half a dry friction and a steady push toward +x",
+                (_par("half_b", "N", -2.0, 2.0, "half_b", 0.2),), cart_force=_half_b)
 
 
 def _log(tmp_path_factory, name, *, effects, overrides, duration=30.0, seed=3, plug=None, experiment="swing"):
@@ -58,26 +60,26 @@ def test_pair_needed_when_neither_alone_is_significant(tmp_path_factory):
     from s2r_sysid.diagnose.select import forward_selection
 
     _, episodes = _log(tmp_path_factory, "dry", effects="cart_coulomb", overrides={"cart_coulomb": 0.3})
-    cat = builtin_catalogue().with_effect(SPRING_A).with_effect(SPRING_B)
+    cat = builtin_catalogue().with_effect(HALF_A).with_effect(HALF_B)
     out = io.StringIO()
-    sel = forward_selection(episodes, catalogue=cat, candidates=("spring_a", "spring_b"), workers=2, seed=0,
+    sel = forward_selection(episodes, catalogue=cat, candidates=("half_a", "half_b"), workers=2, seed=0,
                             progress=out)
     single = sel.steps[0]
     print(out.getvalue())
-    for name in ("spring_a", "spring_b"):
+    for name in ("half_a", "half_b"):
         c = single.candidates[name]
         print(f"{name} alone: improvement {100 * c.improvement:+.2f}%, p={c.p_value:.3g}")
         assert not (c.improvement >= 0.05 and c.p_value < 0.01), (name, c)
-    assert set(sel.selected) == {"spring_a", "spring_b"}
+    assert set(sel.selected) == {"half_a", "half_b"}
     (pn,) = sel.pairs_needed
     tog = pn["together"]
     print(f"together: improvement {100 * tog.improvement:+.2f}%, p={tog.p_value:.3g}, level {pn['level']:.3g}")
     assert tog.improvement >= 0.05 and tog.p_value < pn["level"]
     assert "a pair was needed" in out.getvalue()
-    assert sel.pairs_needed_text()[0].startswith("a pair was needed: spring_a and spring_b together")
+    assert sel.pairs_needed_text()[0].startswith("a pair was needed: half_a and half_b together")
     assert "structure" in pn["note"]
     vals = sel.final.mean_values()
-    # the two springs' positions cancel, leaving the friction: k_a S0 ~ 0.3 N
-    print("fitted", {k: vals[k] for k in ("spring_a", "spring_b")})
-    assert vals["spring_a"] * S0 == pytest.approx(0.3, rel=0.35)
-    assert vals["spring_a"] == pytest.approx(-vals["spring_b"], rel=0.2)
+    # the pushes cancel, the halves add up to the rig's friction: a = b ~ 0.3 / 2 N
+    print("fitted", {k: vals[k] for k in ("half_a", "half_b")})
+    assert vals["half_a"] + vals["half_b"] == pytest.approx(0.3, rel=0.35)
+    assert vals["half_a"] == pytest.approx(vals["half_b"], rel=0.1)

@@ -296,3 +296,21 @@ def test_a_plug_in_force_acts_on_both_engines_alike(tmp_path):
     without = np.sqrt(np.mean((x["mujoco", 20.0][:n] - x["mujoco", 0.0][:n]) ** 2))
     assert without > 0.01  # the spring matters (m)
     assert same < 0.1 * without, (same, without)
+
+
+def test_a_sensor_effect_bends_the_logged_angle_only(tmp_path):
+    """The rig applies the catalogue's sensor hooks (here ``angle_nonlinearity``) to the
+    true angle before its sensor chain: the same swing, logged through a bowed sensor."""
+    from s2r_sysid.logio.reader import read_log
+
+    logs = {}
+    for name, effects, over in (("plain", "none", {}), ("bowed", "angle_nonlinearity", {"angle_bow": -0.14})):
+        cfg = RigConfig(out=tmp_path / f"{name}.mcap", preset="ideal", experiment="swing", duration=6.0,
+                        seed=4, effects=effects, overrides=over)
+        logs[name] = read_log(run_rig(cfg)).episodes[0]
+    plain, bowed = logs["plain"], logs["bowed"]
+    assert np.array_equal(plain.x, bowed.x)  # the physics is the same
+    th = plain.theta_unwrapped
+    assert np.ptp(th) > 1.0
+    assert np.allclose(bowed.theta_unwrapped, th - 0.14 * np.sin(th), atol=1e-6)
+    assert np.max(np.abs(bowed.theta_unwrapped - th)) > 0.05

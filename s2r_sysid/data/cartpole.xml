@@ -49,6 +49,7 @@
     <numeric name="s2r_theta_offset" data="0"/>       <!-- rad, angle-sensor zero offset -->
     <numeric name="s2r_motor_asymmetry" data="0"/>    <!-- gain force_max (1 + a sign u) -->
     <numeric name="s2r_back_emf" data="0"/>           <!-- s/m, 1/v_max (no-load speed) -->
+    <numeric name="s2r_angle_bow" data="0"/>          <!-- 1, theta_meas = theta + angle_bow sin(theta) -->
     <numeric name="s2r_track_half_length" data="0.3"/> <!-- m, cart centre travel each way -->
   </custom>
 

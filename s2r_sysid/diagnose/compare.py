@@ -11,6 +11,10 @@ Metrics, for each horizon ``h`` (nodes at most ``h`` s into their window, pooled
 windows; ``h`` is matched to the node times within half a frame):
 
 * RMSE of x (m) and theta (rad);
+* RMSE of theta on the circle (rad): each error wrapped to [-pi, pi), so a pole
+  predicted a whole turn ahead counts where it is. It parts from the plain theta RMSE
+  only once a prediction has swung over the top the wrong way, which past about 1 s of
+  open loop is what the plain theta RMSE mostly counts (turns, not the pole's place);
 * NRMSE ``||y - y_hat|| / ||y - mean(y)||`` per channel, where ``mean(y)`` is each
   window's own mean over the nodes scored, and the fit % of MATLAB's ``compare``,
   ``100 (1 - NRMSE)`` (100: perfect; 0: no better than the window mean; may be negative);
@@ -159,6 +163,8 @@ class ModelScore:
     kstep_rmse_x: tuple[float, ...]
     kstep_rmse_theta: tuple[float, ...]
     diverged_windows: int = 0
+    #: RMSE of theta wrapped to [-pi, pi) per horizon, rad (module doc)
+    rmse_theta_circle: tuple[float, ...] = ()
     spec: ModelSpec | None = field(default=None, repr=False, compare=False)
     errors: WindowErrors | None = field(default=None, repr=False, compare=False)
     #: the fitted black-box model (``diagnose.arx.ArxModel``) of the ``arx`` row
@@ -176,7 +182,9 @@ class ModelScore:
     def at(self, horizon: float) -> dict[str, float]:
         """The metrics at one of the horizons."""
         i = _index(self.horizons_s, horizon)
-        return {"rmse_x": self.rmse_x[i], "rmse_theta": self.rmse_theta[i], "nrmse_x": self.nrmse_x[i],
+        return {"rmse_x": self.rmse_x[i], "rmse_theta": self.rmse_theta[i],
+                "rmse_theta_circle": self.rmse_theta_circle[i] if self.rmse_theta_circle else math.nan,
+                "nrmse_x": self.nrmse_x[i],
                 "nrmse_theta": self.nrmse_theta[i], "fit_x": self.fit_x[i], "fit_theta": self.fit_theta[i]}
 
     def to_json(self) -> dict:
@@ -184,6 +192,7 @@ class ModelScore:
             "horizons_s": list(self.horizons_s),
             "rmse_x": list(self.rmse_x),
             "rmse_theta": list(self.rmse_theta),
+            "rmse_theta_circle": list(self.rmse_theta_circle),
             "fit_percent": {"x": list(self.fit_x), "theta": list(self.fit_theta)},
             "nrmse": {"x": list(self.nrmse_x), "theta": list(self.nrmse_theta)},
             "kstep": {"k": list(range(1, len(self.kstep_t) + 1)), "t_s": list(self.kstep_t),
@@ -285,6 +294,8 @@ class CompareResult:
 
         block("RMSE x (mm), open loop, nodes up to the horizon", lambda m: m.rmse_x, 1000.0, "{:.2f}")
         block("RMSE theta (mrad)", lambda m: m.rmse_theta, 1000.0, "{:.1f}")
+        block("RMSE theta on the circle (mrad; errors wrapped to a half turn: whole turns not counted)",
+              lambda m: m.rmse_theta_circle, 1000.0, "{:.1f}")
         block("fit % x (MATLAB compare: 100 (1 - NRMSE))", lambda m: m.fit_x, 1.0, "{:.1f}")
         block("fit % theta", lambda m: m.fit_theta, 1.0, "{:.1f}")
         ranked = []
@@ -315,8 +326,10 @@ def _subsample(windows: WindowSet, max_windows: int | None) -> WindowSet:
 
 def score_errors(windows: WindowSet, errors: WindowErrors, horizons: Sequence[float], *,
                  period: float) -> dict[str, np.ndarray]:
-    """RMSE, NRMSE (per horizon) and k-step RMSE of one model's errors."""
-    rm, nr = [], []
+    """RMSE, NRMSE, theta RMSE on the circle (per horizon) and k-step RMSE of one
+    model's errors."""
+    rm, nr, circ = [], [], []
+    wrapped = np.remainder(errors.error[..., 1:2] + np.pi, 2.0 * np.pi) - np.pi
     longest = max(horizons)
     for h in horizons:
         # the longest horizon is the window length: every node, whatever the frame jitter
@@ -324,15 +337,18 @@ def score_errors(windows: WindowSet, errors: WindowErrors, horizons: Sequence[fl
         if not np.any(sel & (errors.t_rel > 0)):
             rm.append(np.full(2, np.nan))
             nr.append(np.full(2, np.nan))
+            circ.append(np.nan)
             continue
         rm.append(channel_rmse(errors.error, sel))
+        circ.append(channel_rmse(wrapped, sel)[0])
         nr.append(channel_nrmse(windows, errors.error, sel))
     e2 = np.where(windows.mask[..., None], errors.error, 0.0) ** 2
     cnt = windows.mask.sum(axis=0)[1:]
     with np.errstate(invalid="ignore", divide="ignore"):
         ks = np.sqrt(e2.sum(axis=0)[1:] / cnt[:, None])
     kt = np.median(errors.t_rel[:, 1:], axis=0)
-    return {"rmse": np.array(rm), "nrmse": np.array(nr), "kstep": ks, "kstep_t": kt}
+    return {"rmse": np.array(rm), "nrmse": np.array(nr), "rmse_theta_circle": np.array(circ), "kstep": ks,
+            "kstep_t": kt}
 
 
 def compare_models(episodes: Sequence[Episode], models: Sequence[ModelSpec], *,
@@ -405,6 +421,7 @@ def compare_models(episodes: Sequence[Episode], models: Sequence[ModelSpec], *,
             kstep_t=tuple(float(v) for v in s["kstep_t"]),
             kstep_rmse_x=tuple(float(v) for v in s["kstep"][:, 0]),
             kstep_rmse_theta=tuple(float(v) for v in s["kstep"][:, 1]),
+            rmse_theta_circle=tuple(float(v) for v in s["rmse_theta_circle"]),
             diverged_windows=n_div, spec=spec, errors=errs, black_box=black_box,
         ))
 

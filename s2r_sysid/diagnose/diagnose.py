@@ -214,17 +214,15 @@ def arx_reference(sel, *, horizons: Sequence[float] | None = None) -> dict:
     period = float(np.median(np.diff(windows.t, axis=1)))
 
     def rm(e):
-        sc = score_errors(windows, e, hs, period=period)["rmse"]
-        return [float(v) for v in sc[:, 0]], [float(v) for v in sc[:, 1]]
+        sc = score_errors(windows, e, hs, period=period)
+        return {"rmse_x": [float(v) for v in sc["rmse"][:, 0]], "rmse_theta": [float(v) for v in sc["rmse"][:, 1]],
+                "rmse_theta_circle": [float(v) for v in sc["rmse_theta_circle"]]}
 
     e = joined.error
     sq, cnt = np.nansum(e**2, axis=1), np.sum(np.isfinite(e), axis=1)
-    ax, at = rm(joined)
-    fx, ft = rm(_joined(sel.final, sel.folds)[1])
-    bx, bt = rm(_joined(sel.base, sel.folds)[1])
-    return {"heldout_error": window_mean_nrmse(sq, cnt, sel.scale), "horizons_s": list(hs),
-            "rmse_x": ax, "rmse_theta": at, "final": {"rmse_x": fx, "rmse_theta": ft},
-            "base": {"rmse_x": bx, "rmse_theta": bt}, "models": [m.to_json() for m in models], "note": ARX_NOTE}
+    return {"heldout_error": window_mean_nrmse(sq, cnt, sel.scale), "horizons_s": list(hs), **rm(joined),
+            "final": rm(_joined(sel.final, sel.folds)[1]), "base": rm(_joined(sel.base, sel.folds)[1]),
+            "models": [m.to_json() for m in models], "note": ARX_NOTE}
 
 
 def _joined_errors(folds, errs) -> tuple[WindowSet, WindowErrors]:

@@ -308,9 +308,13 @@ def arx_section(arx: Mapping, *, final_error=None,
         fin, base = arx.get("final") or {}, arx.get("base") or {}
         rows.append((f"{h:g}", _num(arx["rmse_x"][i] * 1000), _num(fin["rmse_x"][i] * 1000),
                      _num(base["rmse_x"][i] * 1000), _num(arx["rmse_theta"][i] * 1000),
-                     _num(fin["rmse_theta"][i] * 1000), _num(base["rmse_theta"][i] * 1000)))
+                     _num(fin["rmse_theta"][i] * 1000), _num(base["rmse_theta"][i] * 1000),
+                     *(_num(d.get("rmse_theta_circle", [math.nan] * (i + 1))[i] * 1000) for d in (arx, fin))))
+    paras.append("θ on the circle: each θ error wrapped to half a turn, so a pole predicted a whole turn "
+                 "ahead counts where it is (see compare).")
     return Section(title, tuple(paras), Table(("horizon s", "ARX x mm", "final x mm", "base x mm", "ARX θ mrad",
-                                                "final θ mrad", "base θ mrad"), tuple(rows)))
+                                                "final θ mrad", "base θ mrad", "ARX θ circle mrad",
+                                                "final θ circle mrad"), tuple(rows)))
 
 
 def diagnosis_steps(doc: Mapping) -> list[tuple[str, float]]:

@@ -1,4 +1,4 @@
-"""The built-in effect catalogue: the seven required effects and four extended ones.
+"""The built-in effect catalogue: the seven required effects and five extended ones.
 
 ==================  ========  ====================================================
 effect              kind      term (analytic model; MuJoCo realisation)
@@ -25,6 +25,8 @@ effect              kind      term (analytic model; MuJoCo realisation)
 ``back_emf``        actuator  delivered force clipped to ``force_max [-(1 - a) - k v,
                               (1 + a) - k v]`` (``biastype="affine"`` + ``forcerange``
                               + as much slider damping: exact)
+``angle_nonlin-     sensor    ``theta_meas = theta + angle_bow sin(theta)`` (same
+earity``                      transform around ``mujoco.rollout``)
 ==================  ========  ====================================================
 
 ``pole_inertia`` is the one effect in the rigid-body equations themselves
@@ -87,6 +89,12 @@ def _gyro_measure(ops, x, theta, t, p):
 
 def _theta_offset_measure(ops, x, theta, t, p):
     return x, theta + p["theta_offset"]
+
+
+def _angle_bow_measure(ops, x, theta, t, p):
+    """An angle sensor calibrated upright and hanging, bowed between: ``angle_bow < 0``
+    reads a mid-swing pole short of its true angle."""
+    return x, theta + p["angle_bow"] * ops.sin(theta)
 
 
 def _asymmetry_command(ops, u, p):
@@ -183,6 +191,13 @@ BUILTIN_EFFECTS: tuple[Effect, ...] = (
         (_param("back_emf"),),
         motor_force=_back_emf_force,
         typical={"back_emf": (1.0, 2.5)},
+    ),
+    Effect(
+        "angle_nonlinearity", EffectKind.SENSOR,
+        "angle sensor exact upright and hanging, bowed between (potentiometer taper)",
+        (_param("angle_bow"),),
+        measure=_angle_bow_measure,
+        typical={"angle_bow": (-0.15, -0.06)},
     ),
 )
 

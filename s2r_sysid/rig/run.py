@@ -39,6 +39,9 @@ from s2r_sysid.logio.writer import LogWriter
 from s2r_sysid.rig import experiments as X
 from s2r_sysid.rig.engine import ENGINES, command_map, make_engine
 from s2r_sysid.rig.presets import LIMIT_SWITCH_MARGIN, PRESET_NAMES, RigPreset, get_preset, resolve_truth
+from s2r_sysid.sim import analytic
+from s2r_sysid.sim.ops import NUMPY
+from s2r_sysid.sim.rollout import measure_hooks
 
 #: Default log epoch: 2023-11-14T22:13:20Z, in ns (no wall-clock time enters a file).
 DEFAULT_START_NS = 1_700_000_000 * 10**9
@@ -162,6 +165,7 @@ class _Episode:
         self.preset = preset
         self.truth = truth
         self.effects = active_effects
+        self.hooks = measure_hooks(active_effects)  # sensor effects on the true x, theta
         self.chain = chain
         self.rng_init = rng_init
         self.rng_ctrl = rng_ctrl
@@ -191,9 +195,13 @@ class _Episode:
                                 switch_s=p.swing_switch_s, gains=self.hold)
         return X.BalanceController(self.gain, self.rng_ctrl, dither=p.dither)
 
-    def _sense(self, real, j: int, x: float, theta: float, theta_dot: float):
-        """Measured ``(x, theta wrapped, fields)`` of frame ``j`` for the true state."""
+    def _sense(self, real, j: int, t: float, x: float, theta: float, theta_dot: float):
+        """Measured ``(x, theta wrapped, fields)`` of frame ``j`` (``t`` s into the episode)
+        for the true state: the catalogue's sensor hooks (e.g. ``angle_nonlinearity``),
+        then the sensor chain."""
         p = self.preset
+        if self.hooks:
+            x, theta = (float(v) for v in analytic.measure(NUMPY, x, theta, t, self.truth, self.hooks))
         if p.sensing == "sonar_gyro":
             c = p.cart_range_offset
             vals = {"x": x, "theta": theta, "range_neg": x + self.h + c, "range_pos": self.h + c - x,
@@ -260,7 +268,7 @@ class _Episode:
                     sx = hx[j0] + a * (hx[j0 + 1] - hx[j0])
                     sth = hth[j0] + a * (hth[j0 + 1] - hth[j0])
                     sw = hw[j0] + a * (hw[j0 + 1] - hw[j0])
-                xm, thm, fields = self._sense(real, j, sx, sth, sw)
+                xm, thm, fields = self._sense(real, j, tf, sx, sth, sw)
                 t_meas_ns = t_start_ns + int(round(tf * 1e9))
                 w.measurement(t_meas_ns, xm, thm, **fields)
                 self.counts[0] += 1

@@ -76,6 +76,9 @@ from s2r_sysid.effects import builtin_catalogue
 from s2r_sysid.errors import S2RError, check_range
 from s2r_sysid.rig.engine import ENGINES, command_map, make_engine
 from s2r_sysid.rig.presets import get_preset, resolve_truth
+from s2r_sysid.sim import analytic
+from s2r_sysid.sim.ops import NUMPY
+from s2r_sysid.sim.rollout import measure_hooks
 
 try:
     from s2r_sysid import __version__ as FIRMWARE
@@ -189,6 +192,7 @@ class VirtualDevice:
         cat = builtin_catalogue()
         self.truth, self.active = resolve_truth(p, catalogue=cat)
         self.effects = cat.active(self.active)
+        self.hooks = measure_hooks(self.effects)  # sensor effects on the true x, theta
         self.engine = make_engine(config.engine, self.truth, self.active, track_half_length=p.track_half_length,
                                   catalogue=cat)
         self.chain = p.sensor_chain(self.truth, self.active)
@@ -429,6 +433,8 @@ class VirtualDevice:
 
     def _sensor_fields(self, t_ep: float):
         x, th, thd = self._state_at(t_ep)
+        if self.hooks:
+            x, th = (float(v) for v in analytic.measure(NUMPY, x, th, t_ep, self.truth, self.hooks))
         p = self.preset
         c = self.range_offset
         if p.sensing == "sonar_gyro":

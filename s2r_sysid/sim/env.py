@@ -152,7 +152,7 @@ class CartPoleMuJoCoEnv(gym.Env):
         from s2r_sysid.sim import analytic
         from s2r_sysid.sim import mujoco_model as mjm
         from s2r_sysid.sim.ops import NUMPY
-        from s2r_sysid.sim.rollout import CHAIN_EFFECTS, can_collide, complete_params, sensor_chain_for
+        from s2r_sysid.sim.rollout import can_collide, complete_params, measure_hooks, sensor_chain_for
 
         if render_mode not in (None, *RENDER_MODES):
             raise S2RError(f"render_mode = {render_mode!r}; expected None, {', '.join(map(repr, RENDER_MODES))}")
@@ -225,7 +225,7 @@ class CartPoleMuJoCoEnv(gym.Env):
         active = tuple(e for e in cat.active(names)
                        if any(p[d.name] != d.off_value for d in e.parameters))
         self._command_hooks = tuple(e for e in active if e.command is not None)
-        self._measure_hooks = tuple(e for e in active if e.measure is not None and e.name not in CHAIN_EFFECTS)
+        self._measure_hooks = measure_hooks(active)
         self._p = dict(p)
         self._adr = mjm.joint_addresses(model)
         high = np.array([2 * self.track_half_length, X_DOT_RANGE, THETA_RANGE, THETA_DOT_RANGE], dtype=np.float32)

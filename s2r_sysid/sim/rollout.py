@@ -63,6 +63,14 @@ from s2r_sysid.sim.ops import NUMPY
 #: analytic ``measure`` hook is not applied a second time).
 CHAIN_EFFECTS = frozenset({"gyro_bias"})
 
+
+def measure_hooks(active: Sequence[Effect]) -> tuple[Effect, ...]:
+    """The active effects whose analytic ``measure`` hook a MuJoCo-based simulator (the
+    rollouts, the environment, the virtual rig) applies to the true x and theta: every
+    sensor-side effect but the ``CHAIN_EFFECTS``."""
+    return tuple(e for e in active if e.measure is not None and e.name not in CHAIN_EFFECTS)
+
+
 #: Upper bound on the output arrays of one ``mujoco.rollout`` call, bytes; longer
 #: rollouts are done in chunks of whole control periods.
 CHUNK_BYTES = 32 * 2**20
@@ -666,7 +674,7 @@ def rollout_batch(params, *, x0, controls, control_period: float,
         else:
             measured.setdefault(ch, states[:, :, k].copy())
     t = np.arange(t_len + 1) * batch.control_period
-    hooks = tuple(e for e in batch.active if e.measure is not None and e.name not in CHAIN_EFFECTS)
+    hooks = measure_hooks(batch.active)
     extra = _sensor_models(sensors)
     built: dict = {}  # one chain per distinct parameter set (a batch repeats a few)
     chains = [built[p] if p in built else built.setdefault(p, sensor_chain_for(p, batch.effects, extra))
