@@ -32,8 +32,10 @@
    seconds of open-loop prediction from three noisy frames cannot.
 
 Held-out data: the ``heldout`` episodes if given, else k-fold by episode (long episodes
-are cut into pieces first); each fold's model is fitted without that fold, and every
-held-out window is scored once, by the model that never saw it.
+are cut into pieces first, and the episodes are dealt to the folds longest first, each to
+the fold with the least data so far, so a log of two long swings and many short balance
+attempts gives each fold a swing); each fold's model is fitted without that fold, and
+every held-out window is scored once, by the model that never saw it.
 
 The error is the held-out NRMSE at ``horizon`` s: for each window and channel the RMSE
 over the window's nodes of the open-loop prediction (initial state estimated from the
@@ -226,6 +228,19 @@ def split_episode(ep: Episode, pieces: int) -> list[Episode]:
     return out
 
 
+def _balanced_groups(pieces: Sequence[Episode], k: int) -> list[list[Episode]]:
+    """``k`` groups of the pieces with durations as even as a greedy deal allows: longest
+    first, each to the group with the least duration so far (ties: the lower group); each
+    group keeps the pieces' order."""
+    load = [0.0] * k
+    member = [0] * len(pieces)
+    for i in sorted(range(len(pieces)), key=lambda i: (-pieces[i].duration, i)):
+        f = min(range(k), key=lambda g: (load[g], g))
+        member[i] = f
+        load[f] += pieces[i].duration
+    return [[p for i, p in enumerate(pieces) if member[i] == f] for f in range(k)]
+
+
 def make_folds(episodes: Sequence[Episode], heldout: Sequence[Episode], *, k: int, horizon: float,
                min_windows: int = 8) -> tuple[Fold, ...]:
     """Train/test splits; one fold when ``heldout`` is given, else ``k`` folds by episode.
@@ -246,7 +261,7 @@ def make_folds(episodes: Sequence[Episode], heldout: Sequence[Episode], *, k: in
         # too few episodes: cut the longest ones until every fold gets at least two pieces
         per = int(np.ceil(2 * k / max(1, len(eps))))
         pieces = [p for e in eps for p in split_episode(e, per)]
-    groups = [[p for i, p in enumerate(pieces) if i % k == f] for f in range(k)]
+    groups = _balanced_groups(pieces, k)
     folds = []
     for f in range(k):
         test_eps = groups[f]
