@@ -83,3 +83,31 @@ def test_pair_needed_when_neither_alone_is_significant(tmp_path_factory):
     print("fitted", {k: vals[k] for k in ("half_a", "half_b")})
     assert vals["half_a"] + vals["half_b"] == pytest.approx(0.3, rel=0.35)
     assert vals["half_a"] == pytest.approx(vals["half_b"], rel=0.1)
+
+
+def _overflowing_force(ops, s, p):
+    # a plug-in that overflows whatever its strength: every fit with it gives NaN
+    return p["overflow"] * 0.0 + 1e3 * ops.exp(200.0 * (s[0] * s[0] - 0.0025))
+
+
+OVERFLOW = Effect("overflow", EffectKind.DYNAMICS, "a force that overflows",
+                  (_par("overflow", "N", -1.0, 1.0, "overflow", 0.1),), cart_force=_overflowing_force)
+
+
+def test_a_candidate_whose_fit_fails_does_not_end_the_diagnosis(tmp_path_factory):
+    """One candidate's fit giving NaN (a validate trial met it at one window) is scored as
+    infinitely bad and said so; the diagnosis goes on and finds the rig's effect."""
+    import math
+
+    from s2r_sysid.diagnose.select import forward_selection
+
+    _, episodes = _log(tmp_path_factory, "dry_overflow", effects="cart_coulomb", overrides={"cart_coulomb": 0.3})
+    cat = builtin_catalogue().with_effect(OVERFLOW)
+    out = io.StringIO()
+    sel = forward_selection(episodes, catalogue=cat, candidates=("overflow", "cart_coulomb"), workers=2, seed=0,
+                            progress=out)
+    assert sel.selected == ("cart_coulomb",)
+    first = sel.steps[0].candidates["overflow"]
+    assert math.isinf(first.heldout_error_with) and first.p_value == 1.0
+    assert "the fit of overflow on fold 1 failed" in out.getvalue()
+    assert "NaN or overflow" in out.getvalue()

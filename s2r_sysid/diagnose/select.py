@@ -63,7 +63,7 @@ from s2r_sysid.effects import Catalogue, default_catalogue
 from s2r_sysid.errors import S2RError
 from s2r_sysid.identify.options import FitOptions
 from s2r_sysid.identify.problem import soft_l1
-from s2r_sysid.identify.score import window_errors
+from s2r_sysid.identify.score import WindowErrors, window_errors
 from s2r_sysid.identify.windows import ProblemSizeError, WindowSet, frame_statistics, make_windows
 from s2r_sysid.logio.episode import Episode
 from s2r_sysid.processes import ProcessPool
@@ -314,6 +314,9 @@ class _FoldScore(NamedTuple):
     errors: object  # WindowErrors
     train_residuals: np.ndarray | None
     sigma: tuple[float, float] | None
+    #: why the fit failed (a candidate's fit that gave NaN, say): then every held-out
+    #: window's error is infinite, so the candidate cannot be selected
+    failure: str = ""
 
 
 @dataclass(frozen=True)
@@ -358,7 +361,18 @@ def _run_task(task: _Task):
     cat = task.options.catalogue or default_catalogue()
     if task.fit:
         options = replace(task.options, effects=tuple(task.effects), start=task.start, catalogue=cat)
-        outcome = fit_episodes(list(task.train), options=options, progress=None)
+        try:
+            outcome = fit_episodes(list(task.train), options=options, progress=None)
+        except S2RError as exc:
+            if task.start is None:  # the base model: there is nothing to compare with
+                raise
+            # a candidate whose fit fails (e.g. NaN in a window at its optimum) is scored
+            # as infinitely bad instead of ending the diagnosis
+            shape = (task.test.n, 2)
+            err = WindowErrors(np.full(task.test.y.shape, np.inf), task.test.t - task.test.t[:, :1],
+                               np.zeros((task.test.n, 4)))
+            return _FoldScore(task.fold, dict(task.start), {}, np.full(shape, np.inf), np.ones(shape),
+                              time.perf_counter() - t0, err, None, None, str(exc))
         values = outcome.values
         stds = {p.name: p.std for p in outcome.result.params if not p.fixed}
         train_res, own_sigma = _train_residuals(outcome)
@@ -466,6 +480,10 @@ def forward_selection(episodes: Sequence[Episode], *, heldout: Sequence[Episode]
             sq = np.concatenate([r.sq for r in rs])
             cnt = np.concatenate([r.count for r in rs])
             err = window_mean_nrmse(sq, cnt, scale)
+            for r in rs:
+                if r.failure:
+                    say(f"diagnose: the fit of {'+'.join(effects) or 'the base model'} on fold {r.fold + 1} "
+                        f"failed ({r.failure}); it counts as no improvement")
             ev = Evaluation(tuple(effects), tuple(r.values for r in rs), tuple(r.stds for r in rs), sq, cnt, err,
                             float(sum(r.seconds for r in rs)), tuple(r.errors for r in rs),
                             tuple(r.train_residuals for r in rs), tuple(r.sigma for r in rs))
@@ -653,7 +671,6 @@ def _shows_structure(ev: Evaluation, fold_list, cat: Catalogue) -> bool:
     noise (either channel above ``where.NOISE_FACTOR`` noise sigmas once the initial
     state's part is removed)."""
     from s2r_sysid.diagnose.where import analyse_where
-    from s2r_sysid.identify.score import WindowErrors
 
     if not ev.errors:
         return True

@@ -65,7 +65,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy import signal
 
-from s2r_sysid.diagnose.compare import channel_nrmse, channel_rmse, horizon_mask
+from s2r_sysid.diagnose.compare import DEFAULT_HORIZONS, channel_nrmse, channel_rmse, horizon_mask
 from s2r_sysid.effects import Catalogue, default_catalogue
 from s2r_sysid.errors import S2RError
 from s2r_sysid.identify.priors import track_half_length as metadata_track_half_length
@@ -75,7 +75,6 @@ from s2r_sysid.sim.analytic import GRAVITY
 from s2r_sysid.sim.commands import CommandSignal
 
 DEFAULT_BANDS: tuple[tuple[float, float], ...] = ((0.0, 1.0), (1.0, 3.0), (3.0, 8.0), (8.0, 25.0))
-DEFAULT_HORIZONS = (0.1, 0.2, 0.3, 0.5, 1.0, 2.0)
 #: Commands with |u| at most this do not count for a reversal (noise around 0).
 U_EPS = 0.02
 #: |u| above this is saturated.
