@@ -188,11 +188,14 @@ def _write_motor(spec, params):
     force_max (1 + a - k v))``: MuJoCo clips the actuator's whole force ``gain act +
     bias`` to ``forcerange``, so ``biastype="affine"`` with ``biasprm[2] = force_max k``
     (``+force_max k v``), ``forcerange = [-force_max (1 - a), force_max (1 + a)]`` and
-    ``force_max k`` more slider damping (``-force_max k v``, split like ``cart_viscous``)
-    give exactly that envelope; below it the two velocity terms cancel (to the half step
-    by which the explicit bias velocity ``v(t_k - h/2)`` leads the damping's midpoint
-    ``v(t_k)``). Without back-EMF the file's bias and force limit are left as they are (the shipped
-    model has neither)."""
+    ``force_max k`` more slider damping (``-force_max k v``) give that envelope. The extra
+    damping is all on the slider's passive tendon, which MuJoCo applies explicitly like the
+    bias (both at the step's start velocity ``v(t_k - h/2)``), so below the envelope the two
+    cancel exactly at every step; only on the envelope does its velocity lag the analytic
+    model's by half a step. (Split like ``cart_viscous``, the two parted by that half step
+    at every step, and a bench log with back_emf 1.8 s/m was 7x worse in MuJoCo than in
+    the analytic model.) Without back-EMF the file's bias and force limit are left as they
+    are (the shipped model has neither)."""
     import mujoco
 
     fmax = float(params["force_max"])
@@ -210,8 +213,10 @@ def _write_motor(spec, params):
         act.forcelimited = mujoco.mjtLimited.mjLIMITED_TRUE
         act.forcerange = [-fmax * (1.0 - a), fmax * (1.0 + a)]
     if spec.joint("slider") is not None and ("cart_viscous" in params or k > 0.0):
-        visc = float(params.get("cart_viscous", 0.0))
-        _write_split_damping(spec, "slider", visc if k == 0.0 else visc + fmax * k)
+        _write_split_damping(spec, "slider", float(params.get("cart_viscous", 0.0)))
+        if k > 0.0:
+            tendon = _passive_tendon(spec, "slider")
+            tendon.damping = [float(tendon.damping[0]) + fmax * k, 0.0, 0.0]
 
 
 def _write_motor_param(spec, value, params):

@@ -182,3 +182,21 @@ def test_back_emf_moves_both_models_the_same_way(dt, tol):
             assert size > 0.1, f"{label}: back_emf hardly moves {ch} ({size:.3g}); scenario too weak"
             rel = np.abs(d_mj - d_an).max() / size
             assert rel <= tol, f"{label}: {ch} change differs by {rel:.4f} of its size {size:.3g} (tol {tol})"
+
+
+@pytest.mark.parametrize("dt", [FINE_DT, SHIPPED_DT], ids=["dt0.2ms", "dt2ms"])
+def test_back_emf_changes_nothing_inside_the_drive_limit(dt):
+    """Below the envelope the back-EMF bias and its compensating slider damping cancel
+    exactly in MuJoCo (both act at the step's start velocity), so small commands give the
+    model without back_emf, step for step, at any timestep."""
+    t = np.arange(100) * PERIOD
+    x0, u = np.array([0.0, 0.0, np.pi - 0.2, 0.0]), 0.3 * np.sign(np.cos(2 * np.pi * t))
+    on = RIGID.replace(back_emf=0.5, cart_viscous=2.0)
+    mj = rollout_batch([on.replace(back_emf=0.0), on], x0=x0, controls=u, control_period=PERIOD, effects=EVERY,
+                       timestep=dt, track_half_length=TRACK, nthread=2)
+    v = np.abs(mj.states[0, :, 1]).max()
+    fmax = on["force_max"]
+    assert 0.3 * fmax < fmax * (1 - on["back_emf"] * v), "the scenario reaches the drive's limit"
+    assert np.ptp(mj.states[0, :, 0]) > 0.05  # the cart moves
+    for k in (0, 2):
+        assert np.max(np.abs(mj.states[1, :, k] - mj.states[0, :, k])) < 1e-9

@@ -138,3 +138,23 @@ def test_mujoco_check_maps_commands_before_averaging(tmp_path):
                      track_half_length=out.result.track_half_length)
     m, a = c.rmse_mujoco_vs_data, c.rmse_analytic_vs_data
     assert m.x <= 1.25 * a.x and m.theta <= 1.25 * a.theta, (m, a)
+
+
+def test_mujoco_check_keeps_the_stronger_direction_of_an_asymmetric_motor(tmp_path):
+    """motor_asymmetry maps u = 1 to 1 + a: the check's mapped commands must reach the
+    actuator unclipped (its ctrlrange is +-1.5), with the asymmetry's force range kept in
+    the model. Clipped to the driver's +-1, a bench log with a = 0.13 measured 25x the
+    analytic x RMSE (validate's MuJoCo check: 19.9x); now within 1.25x."""
+    from s2r_sysid.identify.fit import fit_episodes, read_episodes
+    from s2r_sysid.identify.mujoco_check import mujoco_check
+    from s2r_sysid.rig.run import RigConfig, simulate
+
+    path = tmp_path / "asym.mcap"
+    simulate(RigConfig(out=path, preset="bench", experiment="mixed", duration=20, seed=4, effects="motor_asymmetry",
+                       overrides={"motor_asymmetry": 0.13}))
+    out = fit_episodes(read_episodes([str(path)]), effects="motor_asymmetry", progress=io.StringIO(),
+                       max_windows=60, analyse_fit=False)
+    c = mujoco_check(out.problem.windows, out.values, out.result.effects, out.states, max_windows=24,
+                     track_half_length=out.result.track_half_length)
+    m, a = c.rmse_mujoco_vs_data, c.rmse_analytic_vs_data
+    assert m.x <= 1.25 * a.x and m.theta <= 1.25 * a.theta, (m, a)

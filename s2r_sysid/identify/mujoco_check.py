@@ -60,11 +60,13 @@ def mujoco_check(windows: WindowSet, values: Mapping[str, float], effects: Seque
         controls[k] = sig.mean_delayed(a, a + dt)
         a = t0 - dt * np.arange(n_prior, 0, -1)
         prior[k] = sig.mean_delayed(a, a + dt)
-    mujoco_effects = [e.name for e in active if e.command is None]
     # the motor filter starts where MuJoCo's own actuator would be after the prior commands
-    # (no force0); leapfrog: the fitted states are continuous-time (see rollout_batch)
-    res = rollout_batch(params.with_effects(mujoco_effects), x0=x0, controls=controls, control_period=dt,
-                        effects=mujoco_effects, catalogue=cat,
+    # (no force0); leapfrog: the fitted states are continuous-time (see rollout_batch). The
+    # controls are already mapped: every effect stays in the model (motor_asymmetry's
+    # force range with back_emf), none maps them again, and the stronger direction of
+    # motor_asymmetry keeps its gain above 1 (ctrlrange +-1.5, not the driver's +-1)
+    res = rollout_batch(params, x0=x0, controls=controls, control_period=dt,
+                        effects=tuple(effects), catalogue=cat, mapped_commands=True,
                         u_prior=prior, nthread=nthread, track_half_length=_wide(track_half_length),
                         sensordata=False, leapfrog=True)
     grid = res.t

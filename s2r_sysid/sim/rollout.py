@@ -273,7 +273,7 @@ def effective_commands(u: np.ndarray, p_col: Mapping[str, np.ndarray], active: S
 
 
 def _prepare(plist: Sequence[ParameterSet], *, x0, controls, control_period, effects: tuple[str, ...],
-             catalogue: Catalogue, u_prior, force0) -> _Batch:
+             catalogue: Catalogue, u_prior, force0, mapped_commands: bool = False) -> _Batch:
     cp = _check_period(control_period)
     x0a = _float_array("x0", x0, 2, trailing=4)
     ua = _float_array("controls", controls, 2)
@@ -298,11 +298,17 @@ def _prepare(plist: Sequence[ParameterSet], *, x0, controls, control_period, eff
     x0a, ua = _tile(x0a, batch), _tile(ua, batch)
     active = catalogue.active(effects)
     p_col = {k: v[:, None] for k, v in p.items()}
-    u_eff = effective_commands(ua, p_col, active)
+    if mapped_commands:  # already through the command hooks: only the actuator's ctrlrange
+        def effective(u):
+            return np.clip(u, -CTRL_LIMIT, CTRL_LIMIT)
+    else:
+        def effective(u):
+            return effective_commands(u, p_col, active)
+    u_eff = effective(ua)
     if prior is None:
         prior_eff = np.zeros((batch, 1))
     else:
-        prior_eff = effective_commands(_tile(prior, batch), p_col, active)
+        prior_eff = effective(_tile(prior, batch))
     if f0 is not None:
         f0 = np.broadcast_to(f0, (batch,)).copy()
     return _Batch(params=plist, p=p, x0=x0a, u_eff=u_eff,
@@ -560,7 +566,8 @@ def rollout_batch(params, *, x0, controls, control_period: float,
                   effects: str | Sequence[str] | None = None, catalogue: Catalogue | None = None,
                   u_prior=None, force0=None, sensors=(), seed: int | np.random.Generator | None = 0,
                   nthread: int = 2, timestep: float | None = None, track_half_length: float | None = None,
-                  model_path=None, sensordata: bool | None = None, leapfrog: bool = False) -> RolloutResult:
+                  model_path=None, sensordata: bool | None = None, leapfrog: bool = False,
+                  mapped_commands: bool = False) -> RolloutResult:
     """MuJoCo rollouts of ``controls`` for a batch of parameter sets and initial states.
 
     ``params``: a ParameterSet, a sequence of them (one per batch element) or a
@@ -570,7 +577,10 @@ def rollout_batch(params, *, x0, controls, control_period: float,
     ``SensorChain``) applied after the sensor effects, with random numbers from ``seed``.
     ``control_period`` s must be a whole number of physics steps. ``nthread``: rollout
     threads (0 or 1: the calling thread). ``sensordata=False``: see ``compile_models``.
-    See the module docstring for ``u_prior`` and ``force0``.
+    See the module docstring for ``u_prior`` and ``force0``. ``mapped_commands=True``:
+    ``controls`` and ``u_prior`` are already the commands after the effects' ``command``
+    hooks (e.g. means over physics steps of mapped commands), clipped only to the
+    actuator's ``ctrlrange`` +-``CTRL_LIMIT``; the hooks are not applied again.
 
     ``leapfrog``: how MuJoCo's velocities are read. ``False`` (default, as ``mj_step``
     and the gymnasium env use the model): ``x0`` velocities are ``qvel`` at ``t = 0`` and
@@ -597,7 +607,8 @@ def rollout_batch(params, *, x0, controls, control_period: float,
     if isinstance(nthread, bool) or not isinstance(nthread, (int, np.integer)) or nthread < 0:
         raise S2RError(f"nthread = {nthread!r} must be an integer >= 0")
     batch = _prepare(mb.params, x0=x0, controls=controls, control_period=control_period,
-                     effects=mb.effects, catalogue=mb.catalogue, u_prior=u_prior, force0=force0)
+                     effects=mb.effects, catalogue=mb.catalogue, u_prior=u_prior, force0=force0,
+                     mapped_commands=mapped_commands)
     models = list(mb.models) * batch.size if len(mb.models) == 1 else list(mb.models)
     dt = mb.timestep
     n = int(round(batch.control_period / dt))
