@@ -131,3 +131,19 @@ def test_slow_spiky_rig_diagnosis_names_the_latency(tmp_path_factory):
     lat = next(r for r in d.ranking if r.name == "latency").params["latency"]
     assert abs(lat - res.truth["latency"]) < 0.02
     assert d.final_error < 0.5 * d.baseline_error
+
+
+def test_folds_deal_the_long_episodes_apart():
+    """A mixed log of two long swings and many short balance attempts: dealt by index,
+    both swings fell into one fold (the other held 5 windows and the trial failed); dealt
+    longest first to the emptier fold, each fold gets one swing."""
+    from s2r_sysid.diagnose.select import make_folds
+    from tests.conftest import simulate_episode
+
+    eps = [simulate_episode(seed=0, index=0, duration=20.0)]
+    eps += [simulate_episode(seed=i, index=i, duration=0.7) for i in range(1, 12)]
+    eps += [simulate_episode(seed=12, index=12, duration=20.0)]
+    folds = make_folds(eps, (), k=2, horizon=0.5)
+    longs = [sum(ep.duration > 10 for ep in f.train) for f in folds]
+    assert longs == [1, 1]
+    assert min(f.test.n for f in folds) >= 30

@@ -24,7 +24,9 @@ effect              kind      term (analytic model; MuJoCo realisation)
                               ``ctrlrange`` +-1.5 leaves room for it)
 ``back_emf``        actuator  delivered force clipped to ``force_max [-(1 - a) - k v,
                               (1 + a) - k v]`` (``biastype="affine"`` + ``forcerange``
-                              + as much slider damping: exact)
+                              + as much explicit slider-tendon damping: exact
+                              below the limit; on it the envelope's velocity is
+                              half a step old)
 ``angle_nonlin-     sensor    ``theta_meas = theta + angle_bow sin(theta)`` (same
 earity``                      transform around ``mujoco.rollout``)
 ==================  ========  ====================================================

@@ -25,8 +25,8 @@ model clips the same way);
 ``u_prior`` with ``mujoco.mj_initCtrlHistory``; ``motor_lag`` is
 ``dyntype=filterexact`` (``act``, set from ``force0``); the frictions and damping are
 joint ``damping``/``frictionloss``; ``back_emf`` is the actuator's affine velocity bias,
-``forcerange`` and slider damping (``s2r_sysid.params._write_motor``); ``pole_inertia`` the
-pole's ``inertial``; ``theta_offset`` its ``measure`` hook; ``gyro_bias`` is the sensor model ``GyroDrift``
+``forcerange`` and slider-tendon damping (``s2r_sysid.params._write_motor``); ``pole_inertia`` the
+pole's ``inertial``; ``theta_offset`` and ``angle_nonlinearity`` their ``measure`` hooks; ``gyro_bias`` is the sensor model ``GyroDrift``
 (``s2r_sysid.effects.sensors.chain_from_effects``) on the ``theta`` channel. User
 ``measure`` hooks, then user sensor models (``sensors``), follow.
 
