@@ -531,6 +531,17 @@ def _dependence(windows: WindowSet, e: np.ndarray, mask: np.ndarray, feats: Mapp
     hk = float(np.median(h0[ok])) if n else period
     ata_inv = np.linalg.pinv(a_full.T @ a_full)
     p = a_full.shape[1]
+    # per variable, the design without it and the autocorrelation of the variable's part
+    # the others do not explain (Bartlett's factor): the same for both channels
+    without, rho_vars = [], []
+    for col in range(live_idx.size):
+        q = col + 1
+        others = np.delete(a_full, q, axis=1)
+        g, *_ = np.linalg.lstsq(others, a_full[:, q], rcond=None)
+        fres = np.zeros(ok.shape)
+        fres[ok] = a_full[:, q] - others @ g
+        without.append(others)
+        rho_vars.append(_pooled_acf(fres, ok, n_lags))
     for c in range(2):
         y = d[..., c][ok]
         yc = y - y.mean()
@@ -549,18 +560,13 @@ def _dependence(windows: WindowSet, e: np.ndarray, mask: np.ndarray, feats: Mapp
         rho_r = _pooled_acf(res_grid, ok, n_lags)
         for col, j in enumerate(live_idx):
             q = col + 1
-            others = np.delete(a_full, q, axis=1)
+            others = without[col]
             b_o, *_ = np.linalg.lstsq(others, y, rcond=None)
             rss_o = float(np.sum((y - others @ b_o) ** 2))
             pr2[j, c] = (rss_o - rss) / rss_o if rss_o > 0 else 0.0
             zj = zs[:, j]
             r2a[j, c] = float((zj @ yc) ** 2 / max((zj @ zj) * sst, 1e-300))
-            # the variable's part the others do not explain, for Bartlett's factor
-            g, *_ = np.linalg.lstsq(others, a_full[:, q], rcond=None)
-            fres = np.zeros(ok.shape)
-            fres[ok] = a_full[:, q] - others @ g
-            rho_f = _pooled_acf(fres, ok, n_lags)
-            bart[j, c] = max(1.0, 1.0 + 2.0 * float(np.sum(rho_r * rho_f)))
+            bart[j, c] = max(1.0, 1.0 + 2.0 * float(np.sum(rho_r * rho_vars[col])))
             se = math.sqrt(max(s2 * ata_inv[q, q], 1e-300) * bart[j, c])
             tval[j, c] = beta[q] / se
             coef[j, c] = beta[q] / sd[j]
