@@ -119,7 +119,7 @@ def test_cli_needs_training_logs(tmp_path, capsys):
     for argv, what in ((["compare", log, "--model", "arx"], "--train"),
                        (["compare", log, "--train", log], "--model arx"),
                        (["compare", log, "--model", "arx", "--train", log], "also a scored log"),
-                       (["compare", log, "--model", "arxx"], "NAME=FILE or arx")):
+                       (["compare", log, "--model", "arxx"], "NAME=FILE, arx or ensemble")):
         assert main(argv) == 2
         err = capsys.readouterr().err.strip()
         assert err.startswith("s2r-sysid: error:") and "\n" not in err and what in err

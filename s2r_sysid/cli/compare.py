@@ -1,5 +1,5 @@
-"""``s2r-sysid compare LOGS... [--params identified.json] [--model NAME=FILE] [--model arx --train LOGS...]
-[--json FILE] [--plots DIR]``"""
+"""``s2r-sysid compare LOGS... [--params identified.json] [--model NAME=FILE] [--model arx] [--model ensemble
+[--members K] [--seed N]] [--train LOGS...] [--json FILE] [--plots DIR]``"""
 
 from __future__ import annotations
 
@@ -23,13 +23,19 @@ def register(sub: argparse._SubParsersAction) -> None:
                        "error of x and theta for horizons from 0.1 to 2 s.")
     p.add_argument("logs", nargs="+", metavar="LOGS", help="s2r-log/1 MCAP files (one rig)")
     p.add_argument("--params", default=None, metavar="FILE", help="identified.json (s2r-fit/1): adds 'identified'")
-    p.add_argument("--model", action="append", default=[], metavar="NAME=FILE|arx",
+    p.add_argument("--model", action="append", default=[], metavar="NAME=FILE|arx|ensemble",
                    help="also score the s2r-fit/1 file FILE as model NAME (repeatable); '--model arx': the "
                         "black-box ARX anchor (ridge least squares on x and theta increments with sin(theta) and "
                         "cos(theta) u regressors, orders and lambda by cross-validation on the --train logs), "
-                        "scored on the same windows: what the data alone can predict")
+                        "scored on the same windows: what the data alone can predict; '--model ensemble' (with "
+                        "--params): the identified model with process noise on the accelerations, its intensities "
+                        "chosen by CRPS on the --train logs, scored as the mean of --members runs "
+                        "(identified_ensemble)")
     p.add_argument("--train", nargs="+", default=[], metavar="LOGS",
-                   help="the training logs the --model arx ARX is fitted on (needed by it; not among LOGS)")
+                   help="the training logs of --model arx and --model ensemble (needed by them; not among LOGS)")
+    p.add_argument("--members", type=int, default=64, metavar="K",
+                   help="--model ensemble: runs averaged (default 64)")
+    p.add_argument("--seed", type=int, default=0, metavar="N", help="--model ensemble: seed of its draws")
     p.add_argument("--json", default=None, metavar="FILE", help="write the scores as JSON")
     p.add_argument("--plots", default=None, metavar="DIR", help="write PNG plots into DIR")
     p.add_argument("--horizons", default=",".join(f"{h:g}" for h in DEFAULT_HORIZONS), metavar="S,S,...",
@@ -49,14 +55,17 @@ def _run(args) -> int:
     if args.params is not None:
         params = str(existing_files([args.params], what="fit result")[0])
     extra = []
-    arx = False
+    arx = ensemble = False
     for item in args.model:
         if str(item).strip() == "arx":
             arx = True
             continue
+        if str(item).strip() == "ensemble":
+            ensemble = True
+            continue
         name, sep, path = str(item).partition("=")
         if not sep or not name.strip() or not path.strip():
-            raise S2RError(f"--model {item!r}: expected NAME=FILE or arx")
+            raise S2RError(f"--model {item!r}: expected NAME=FILE, arx or ensemble")
         if not name.strip().isidentifier():
             raise S2RError(f"--model {item!r}: NAME must be a plain identifier")
         extra.append((name.strip(), str(existing_files([path.strip()], what="fit result")[0])))
@@ -70,6 +79,9 @@ def _run(args) -> int:
         stride_s=None if args.stride == 0 else float(args.stride),
         force=args.force,
         arx=arx,
+        ensemble=ensemble,
+        members=args.members,
+        seed=args.seed,
         train=tuple(str(p) for p in existing_files(args.train)) if args.train else (),
     )
     run_compare(config)

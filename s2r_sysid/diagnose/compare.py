@@ -29,6 +29,13 @@ a ridge ARX predictor of x and theta (``diagnose.arx``) fitted on the training l
 horizons as the physical models, open loop from the measured first ``n_init`` intervals
 of each window: what the data alone can predict. The training logs must not be among
 the scored ones. Its JSON entry carries an ``arx`` key (orders, lambda, coefficients).
+
+The stochastic forecast (``--model ensemble --train LOGS...``; ``compare_models(
+ensemble_train=...)``, needs the ``identified`` model): the identified model with white
+process noise on the accelerations, its two intensities chosen on the training logs by
+CRPS, scored as the mean of its runs (``diagnose.ensemble``), row
+``identified_ensemble``: the physical counterpart of a least-squares predictor, which
+estimates the mean of what follows. Its JSON entry carries an ``ensemble`` key.
 """
 
 from __future__ import annotations
@@ -169,6 +176,8 @@ class ModelScore:
     errors: WindowErrors | None = field(default=None, repr=False, compare=False)
     #: the fitted black-box model (``diagnose.arx.ArxModel``) of the ``arx`` row
     black_box: object | None = field(default=None, repr=False, compare=False)
+    #: the ``ensemble`` JSON of the ``identified_ensemble`` row (``diagnose.ensemble``)
+    ensemble: dict | None = field(default=None, repr=False, compare=False)
 
     @property
     def fit_x(self) -> tuple[float, ...]:
@@ -206,6 +215,8 @@ class ModelScore:
             doc["gravity"] = self.spec.gravity
         if self.black_box is not None:
             doc["arx"] = self.black_box.to_json()
+        if self.ensemble is not None:
+            doc["ensemble"] = dict(self.ensemble)
         return doc
 
 
@@ -355,11 +366,14 @@ def compare_models(episodes: Sequence[Episode], models: Sequence[ModelSpec], *,
                    horizons: Sequence[float] = DEFAULT_HORIZONS, stride_s: float | None = 0.5,
                    n_init: int | None = None, reference_horizon: float = REFERENCE_HORIZON,
                    max_windows: int | None = 2000, min_windows: int = MIN_WINDOWS,
-                   arx_train: Sequence[Episode] = (), arx_options=None) -> CompareResult:
+                   arx_train: Sequence[Episode] = (), arx_options=None,
+                   ensemble_train: Sequence[Episode] = (), ensemble_options=None) -> CompareResult:
     """Score every model on the same windows (see module doc). ``stride_s``: one window
     every so many s (None: back to back); ``max_windows``: evenly spaced subset beyond it;
     ``arx_train``: training episodes of the black-box ``arx`` row (``diagnose.arx``; none:
-    no ARX), never the scored ``episodes``; ``arx_options``: its ``ArxOptions``."""
+    no ARX), never the scored ``episodes``; ``arx_options``: its ``ArxOptions``;
+    ``ensemble_train``, ``ensemble_options``: the same for the ``identified_ensemble`` row
+    (``diagnose.ensemble``; needs a model named ``identified``)."""
     if not episodes:
         raise S2RError("no episodes to compare on: the logs hold no measurements")
     if not models:
@@ -370,6 +384,18 @@ def compare_models(episodes: Sequence[Episode], models: Sequence[ModelSpec], *,
         raise S2RError(f"model {dup[0]!r} given twice")
     if arx_train and "arx" in names:
         raise S2RError("--model arx: a model named 'arx' is already compared")
+    if ensemble_train:
+        if "identified" not in names:
+            raise S2RError("--model ensemble: it is the identified model's ensemble: give --params identified.json")
+        if "identified_ensemble" in names:
+            raise S2RError("--model ensemble: a model named 'identified_ensemble' is already compared")
+    scored = {id(ep) for ep in episodes}
+    for option, train in (("--train", arx_train), ("--train", ensemble_train)):
+        if any(id(ep) in scored for ep in train):
+            raise S2RError(f"{option}: the training episodes include scored ones; give logs the models are not "
+                           "scored on")
+        if train:
+            check_same_rig(list(train) + list(episodes))
     hs = tuple(sorted({float(h) for h in horizons}))
     if not hs or hs[0] <= 0 or not all(math.isfinite(h) for h in hs) or hs[-1] > 10.0:
         raise S2RError(f"--horizons {', '.join(f'{h:g}' for h in horizons)}: horizons must be in (0, 10] s")
@@ -408,7 +434,7 @@ def compare_models(episodes: Sequence[Episode], models: Sequence[ModelSpec], *,
     notes = [n for n in (metadata_coverage(episodes),) if n]
     scores = []
 
-    def add(name, note, effects, errs, *, spec=None, black_box=None):
+    def add(name, note, effects, errs, *, spec=None, black_box=None, ensemble=None):
         errs, n_div = _clean_errors(errs, windows)
         if n_div:
             notes.append(f"model {name} diverged in {n_div} window(s) (errors clipped at {DIVERGED:g})")
@@ -422,20 +448,33 @@ def compare_models(episodes: Sequence[Episode], models: Sequence[ModelSpec], *,
             kstep_rmse_x=tuple(float(v) for v in s["kstep"][:, 0]),
             kstep_rmse_theta=tuple(float(v) for v in s["kstep"][:, 1]),
             rmse_theta_circle=tuple(float(v) for v in s["rmse_theta_circle"]),
-            diverged_windows=n_div, spec=spec, errors=errs, black_box=black_box,
+            diverged_windows=n_div, spec=spec, errors=errs, black_box=black_box, ensemble=ensemble,
         ))
+
+    def add_ensemble(spec, states0):
+        from s2r_sysid.diagnose.ensemble import fit_ensemble
+
+        try:
+            train = make_windows(ensemble_train, window_s=window_s, stride_s=stride_s,
+                                 n_intervals=windows.n_intervals, n_sub=windows.n_sub)
+        except S2RError as exc:
+            raise S2RError(f"--train: too little data for the ensemble's calibration: {exc}") from None
+        train = _subsample(train, max_windows)
+        check_size(train, what="the ensemble's calibration")
+        ens = fit_ensemble(train, spec.values, spec.active, gravity=spec.gravity, n_init=n_i,
+                           options=ensemble_options)
+        errs, crps = ens.window_errors(windows, states0=states0)
+        add(ens.name, ens.note, spec.effects, errs, ensemble=ens.to_json(crps))
 
     for spec in models:
         with np.errstate(all="ignore"):
             errs = window_errors(windows, spec.values, spec.active, n_init=n_i, gravity=spec.gravity)
         add(spec.name, spec.note, spec.effects, errs, spec=spec)
+        if ensemble_train and spec.name == "identified":
+            add_ensemble(spec, errs.states0)
     if arx_train:
         from s2r_sysid.diagnose.arx import fit_arx
 
-        scored = {id(ep) for ep in episodes}
-        if any(id(ep) in scored for ep in arx_train):
-            raise S2RError("--train: the ARX's training episodes include scored ones; give logs it is not scored on")
-        check_same_rig(list(arx_train) + list(episodes))
         arx = fit_arx(arx_train, n_init=n_i, horizons=hs, options=arx_options, period=period)
         add(arx.name, arx.note, (), arx.window_errors(windows, n_init=n_i), black_box=arx)
     empty = [h for i, h in enumerate(hs) if not math.isfinite(scores[0].rmse_x[i])]
@@ -539,16 +578,38 @@ class CompareConfig:
     force: bool = False
     #: ``--model arx``: add the black-box ARX anchor, fitted on ``train``
     arx: bool = False
-    #: ``--train``: the logs the ARX is fitted on (never the scored ``logs``)
+    #: ``--train``: the logs the ARX is fitted on and the ensemble calibrated on (never
+    #: the scored ``logs``)
     train: tuple[str, ...] = ()
+    #: ``--model ensemble``: add the identified model's stochastic forecast
+    ensemble: bool = False
+    #: ``--members``: runs averaged by the ensemble
+    members: int = 64
+    #: ``--seed``: the ensemble's draws
+    seed: int = 0
+
+    def ensemble_options(self):
+        """The ``diagnose.ensemble.EnsembleOptions`` of ``--members`` and ``--seed``."""
+        from s2r_sysid.diagnose.ensemble import EnsembleOptions
+
+        return EnsembleOptions(members=self.members, seed=self.seed)
 
     def __post_init__(self):  # documented ranges, checked before any work
         for h in self.horizons:
             check_range("--horizons", h, low=0.0, high=10.0, low_open=True, unit="s")
-        if self.arx and not self.train:
-            raise S2RError("--model arx: the ARX is fitted on training logs: give them with --train LOGS...")
-        if self.train and not self.arx:
-            raise S2RError(f"--train {self.train[0]}: only --model arx uses training logs; add --model arx")
+        for flag, on in (("arx", self.arx), ("ensemble", self.ensemble)):
+            if on and not self.train:
+                raise S2RError(f"--model {flag}: it is fitted on training logs: give them with --train LOGS...")
+        if self.train and not (self.arx or self.ensemble):
+            raise S2RError(f"--train {self.train[0]}: only --model arx and --model ensemble use training logs; "
+                           "add one of them")
+        if self.ensemble and not self.params:
+            raise S2RError("--model ensemble: it is the identified model's ensemble: give --params identified.json")
+        try:
+            self.ensemble_options()
+        except S2RError as exc:
+            raise S2RError(str(exc).replace("ensemble members", "--members").replace("ensemble seed", "--seed")) \
+                from None
         if self.train:
             from pathlib import Path as _P
 
@@ -591,12 +652,15 @@ def run_compare(config: CompareConfig, *, stdout=None) -> CompareResult:
         names.add(name)
         models = models + (identified_model(path, name=name),)
     train = ()
-    if config.arx:
+    if config.train:
         train = tuple(read_episodes(config.train, force=config.force))
         if not train:
             raise S2RError(f"--train {config.train[0]}: the training logs hold no episode with measurements")
     result = compare_models(episodes, models, horizons=config.horizons, stride_s=config.stride_s,
-                            n_init=config.n_init, max_windows=config.max_windows, arx_train=train)
+                            n_init=config.n_init, max_windows=config.max_windows,
+                            arx_train=train if config.arx else (),
+                            ensemble_train=train if config.ensemble else (),
+                            ensemble_options=config.ensemble_options())
     if config.plots:
         paths = write_plots(result, config.plots)
         result = dataclasses.replace(result, plots=tuple(str(p) for p in paths))

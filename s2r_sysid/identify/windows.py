@@ -256,21 +256,23 @@ def check_size(windows: WindowSet, *, limit: int = MAX_SUBSTEPS, what: str = "th
 
 
 def simulate(windows: WindowSet, p, effects: Sequence[Effect], states0: np.ndarray, *,
-             gravity: float = analytic.GRAVITY) -> np.ndarray:
-    """(N, M+1, 4) true states at the nodes, open loop from ``states0`` (N, 4)."""
+             gravity: float = analytic.GRAVITY, disturb=None) -> np.ndarray:
+    """(N, M+1, 4) true states at the nodes, open loop from ``states0`` (N, 4);
+    ``disturb``: process noise added after each interval (``analytic.integrate``)."""
     u = windows.mean_commands(p, effects)
     h = windows.h
     force0 = windows.warmup_force(p, effects)
     nodes = analytic.integrate(
         NUMPY, p, effects, tuple(states0.T), n_intervals=windows.n_intervals, n_sub=windows.n_sub,
-        h=lambda i: h[:, i], u_sub=lambda i, j: u[:, i, j], force0=force0, gravity=gravity,
+        h=lambda i: h[:, i], u_sub=lambda i, j: u[:, i, j], force0=force0, gravity=gravity, disturb=disturb,
     )
     return np.stack([np.stack(s, axis=-1) for s in nodes], axis=1)
 
 
 def predict(windows: WindowSet, p, effects: Sequence[Effect], states0: np.ndarray, *,
-            gravity: float = analytic.GRAVITY) -> np.ndarray:
-    """(N, M+1, 2) what the sensors would report (x m, theta rad) at the nodes."""
-    states = simulate(windows, p, effects, states0, gravity=gravity)
+            gravity: float = analytic.GRAVITY, disturb=None) -> np.ndarray:
+    """(N, M+1, 2) what the sensors would report (x m, theta rad) at the nodes
+    (``disturb``: see ``simulate``)."""
+    states = simulate(windows, p, effects, states0, gravity=gravity, disturb=disturb)
     xm, thm = analytic.measure(NUMPY, states[..., 0], states[..., 2], windows.t, p, effects)
     return np.stack([xm, thm], axis=-1)

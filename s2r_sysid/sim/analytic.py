@@ -153,12 +153,14 @@ def has_latency(effects: Sequence[Effect]) -> bool:
 
 
 def integrate(ops, p, effects: Sequence[Effect], state0, *, n_intervals: int, n_sub: int,
-              h, u_sub, force0=None, gravity: float = GRAVITY):
+              h, u_sub, force0=None, gravity: float = GRAVITY, disturb=None):
     """Integrate one window (casadi) or a batch of windows (numpy arrays over the batch).
 
     ``h(i)`` is the RK4 substep length (s) in measurement interval ``i``; ``u_sub(i, j)``
     the mean effective command over substep ``j`` of it (already delayed and mapped);
     ``force0`` the motor force (N) at the start, used when ``motor_lag`` is active.
+    ``disturb(i, state)``, if given, returns the state after interval ``i`` with a random
+    disturbance added (a stochastic model's process noise, ``diagnose.ensemble``).
     Returns the list of ``n_intervals + 1`` node states (tuples of 4).
     """
     lag = has_motor_state(effects)
@@ -174,6 +176,8 @@ def integrate(ops, p, effects: Sequence[Effect], state0, *, n_intervals: int, n_
             else:
                 applied = target
             state = rk4_step(ops, state, applied, hi, p, effects, gravity)
+        if disturb is not None:
+            state = disturb(i, state)
         nodes.append(state)
     return nodes
 
