@@ -390,9 +390,9 @@ def compare_models(episodes: Sequence[Episode], models: Sequence[ModelSpec], *,
         if "identified_ensemble" in names:
             raise S2RError("--model ensemble: a model named 'identified_ensemble' is already compared")
     scored = {id(ep) for ep in episodes}
-    for option, train in (("--train", arx_train), ("--train", ensemble_train)):
+    for train in (arx_train, ensemble_train):
         if any(id(ep) in scored for ep in train):
-            raise S2RError(f"{option}: the training episodes include scored ones; give logs the models are not "
+            raise S2RError("--train: the training episodes include scored ones; give logs the models are not "
                            "scored on")
         if train:
             check_same_rig(list(train) + list(episodes))

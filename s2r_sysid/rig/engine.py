@@ -15,7 +15,6 @@ command-side effects such as the deadband, see ``command_map``); the motor sees 
 
 from __future__ import annotations
 
-import math
 from collections import deque
 from collections.abc import Mapping, Sequence
 
