@@ -102,6 +102,9 @@ def test_options_and_noise_are_checked():
             EnsembleOptions(**kw)
     with pytest.raises(S2RError, match="theta"):
         ProcessNoise(0.0, math.nan)
+    with pytest.raises(S2RError, match="--seed"):
+        CompareConfig(logs=("a.mcap",), seed=-1)
+    assert CompareConfig(logs=("a.mcap",), seed=4).arx_options().seed == 4
 
 
 def test_compare_row(episodes, model):

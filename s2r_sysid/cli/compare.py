@@ -35,7 +35,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="the training logs of --model arx and --model ensemble (needed by them; not among LOGS)")
     p.add_argument("--members", type=int, default=64, metavar="K",
                    help="--model ensemble: runs averaged (default 64)")
-    p.add_argument("--seed", type=int, default=0, metavar="N", help="--model ensemble: seed of its draws")
+    p.add_argument("--seed", type=int, default=0, metavar="N",
+                   help="seed of --model arx's cross-validation folds and --model ensemble's draws (default 0)")
     p.add_argument("--json", default=None, metavar="FILE", help="write the scores as JSON")
     p.add_argument("--plots", default=None, metavar="DIR", help="write PNG plots into DIR")
     p.add_argument("--horizons", default=",".join(f"{h:g}" for h in DEFAULT_HORIZONS), metavar="S,S,...",

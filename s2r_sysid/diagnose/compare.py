@@ -585,7 +585,7 @@ class CompareConfig:
     ensemble: bool = False
     #: ``--members``: runs averaged by the ensemble
     members: int = 64
-    #: ``--seed``: the ensemble's draws
+    #: ``--seed``: the ARX's cross-validation folds and the ensemble's draws
     seed: int = 0
 
     def ensemble_options(self):
@@ -593,6 +593,12 @@ class CompareConfig:
         from s2r_sysid.diagnose.ensemble import EnsembleOptions
 
         return EnsembleOptions(members=self.members, seed=self.seed)
+
+    def arx_options(self):
+        """The ``diagnose.arx.ArxOptions`` of ``--seed`` (the rest at their defaults)."""
+        from s2r_sysid.diagnose.arx import ArxOptions
+
+        return ArxOptions(seed=self.seed)
 
     def __post_init__(self):  # documented ranges, checked before any work
         for h in self.horizons:
@@ -658,7 +664,7 @@ def run_compare(config: CompareConfig, *, stdout=None) -> CompareResult:
             raise S2RError(f"--train {config.train[0]}: the training logs hold no episode with measurements")
     result = compare_models(episodes, models, horizons=config.horizons, stride_s=config.stride_s,
                             n_init=config.n_init, max_windows=config.max_windows,
-                            arx_train=train if config.arx else (),
+                            arx_train=train if config.arx else (), arx_options=config.arx_options(),
                             ensemble_train=train if config.ensemble else (),
                             ensemble_options=config.ensemble_options())
     if config.plots:
