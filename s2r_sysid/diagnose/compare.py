@@ -451,7 +451,7 @@ def compare_models(episodes: Sequence[Episode], models: Sequence[ModelSpec], *,
             diverged_windows=n_div, spec=spec, errors=errs, black_box=black_box, ensemble=ensemble,
         ))
 
-    def add_ensemble(spec, states0):
+    def add_ensemble(spec, point):
         from s2r_sysid.diagnose.ensemble import fit_ensemble
 
         try:
@@ -463,7 +463,7 @@ def compare_models(episodes: Sequence[Episode], models: Sequence[ModelSpec], *,
         check_size(train, what="the ensemble's calibration")
         ens = fit_ensemble(train, spec.values, spec.active, gravity=spec.gravity, n_init=n_i,
                            options=ensemble_options)
-        errs, crps = ens.window_errors(windows, states0=states0)
+        errs, crps = ens.window_errors(windows, point=point)
         add(ens.name, ens.note, spec.effects, errs, ensemble=ens.to_json(crps))
 
     for spec in models:
@@ -471,7 +471,7 @@ def compare_models(episodes: Sequence[Episode], models: Sequence[ModelSpec], *,
             errs = window_errors(windows, spec.values, spec.active, n_init=n_i, gravity=spec.gravity)
         add(spec.name, spec.note, spec.effects, errs, spec=spec)
         if ensemble_train and spec.name == "identified":
-            add_ensemble(spec, errs.states0)
+            add_ensemble(spec, errs)
     if arx_train:
         from s2r_sysid.diagnose.arx import fit_arx
 
@@ -611,11 +611,10 @@ class CompareConfig:
                            "add one of them")
         if self.ensemble and not self.params:
             raise S2RError("--model ensemble: it is the identified model's ensemble: give --params identified.json")
-        try:
-            self.ensemble_options()
-        except S2RError as exc:
-            raise S2RError(str(exc).replace("ensemble members", "--members").replace("ensemble seed", "--seed")) \
-                from None
+        from s2r_sysid.diagnose.ensemble import MEMBERS_RANGE
+
+        check_range("--members", self.members, low=MEMBERS_RANGE[0], high=MEMBERS_RANGE[1], integer=True)
+        check_range("--seed", self.seed, low=0, integer=True)
         if self.train:
             from pathlib import Path as _P
 

@@ -29,15 +29,14 @@ windows (the point forecast's CRPS is its mean absolute error).
 
 from __future__ import annotations
 
-import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 
 import numpy as np
 
 from s2r_sysid.effects.base import Effect
-from s2r_sysid.errors import S2RError
-from s2r_sysid.identify.score import WindowErrors, estimate_states
+from s2r_sysid.errors import check_range
+from s2r_sysid.identify.score import WindowErrors, estimate_states, window_errors
 from s2r_sysid.identify.windows import WindowSet, predict
 
 #: Candidate ``q_theta`` (rad/s^1.5) and ``q_x`` (m/s^1.5) of the calibration.
@@ -47,6 +46,10 @@ X_GRID = (0.0, 0.003, 0.01, 0.03, 0.1, 0.3)
 CLIP = 1e3
 #: Most window runs (windows x members) simulated in one batch.
 BATCH_RUNS = 20000
+#: Allowed run counts (``members``, ``calibration_members``; ``compare --members``).
+MEMBERS_RANGE = (2, 1000)
+#: Largest process-noise intensity accepted (m/s^1.5 or rad/s^1.5).
+MAX_NOISE = 1e3
 
 
 @dataclass(frozen=True)
@@ -59,12 +62,11 @@ class EnsembleOptions:
     seed: int = 0
 
     def __post_init__(self):
+        lo, hi = MEMBERS_RANGE
         for name in ("members", "calibration_members"):
-            v = getattr(self, name)
-            if not isinstance(v, int) or isinstance(v, bool) or not 2 <= v <= 1000:
-                raise S2RError(f"ensemble {name} = {v!r}: must be a whole number in [2, 1000]")
-        if not isinstance(self.seed, int) or isinstance(self.seed, bool) or self.seed < 0:
-            raise S2RError(f"ensemble seed = {self.seed!r}: must be a whole number >= 0")
+            object.__setattr__(self, name, int(check_range(f"ensemble {name}", getattr(self, name), low=lo, high=hi,
+                                                           integer=True)))
+        object.__setattr__(self, "seed", int(check_range("ensemble seed", self.seed, low=0, integer=True)))
 
 
 @dataclass(frozen=True)
@@ -77,9 +79,7 @@ class ProcessNoise:
 
     def __post_init__(self):
         for name in ("x", "theta"):
-            v = getattr(self, name)
-            if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0.0):
-                raise S2RError(f"process noise {name} = {v!r}: must be finite and >= 0")
+            check_range(f"process noise {name}", getattr(self, name), low=0.0, high=MAX_NOISE)
 
     def as_array(self) -> np.ndarray:
         return np.array([self.x, self.theta], float)
@@ -152,12 +152,12 @@ def calibrate(windows: WindowSet, p: Mapping[str, float], effects: Sequence[Effe
             seen[q] = crps(windows, _runs(windows, p, effects, states0, ProcessNoise(*q), xi, gravity=gravity))
         return seen[q]
 
-    qx, qt = 0.0, 0.0
-    for channel in ("theta", "x", "theta"):
-        if channel == "theta":
-            qt = min(THETA_GRID, key=lambda v: (score((qx, v))[1], v))
-        else:
-            qx = min(X_GRID, key=lambda v: (score((v, qt))[0], v))
+    def best_theta(qx):
+        return min(THETA_GRID, key=lambda v: (score((qx, v))[1], v))
+
+    qt = best_theta(0.0)
+    qx = min(X_GRID, key=lambda v: (score((v, qt))[0], v))
+    qt = best_theta(qx)
     table = tuple((a, b, c, d) for (a, b), (c, d) in sorted(seen.items()))
     return Calibration(ProcessNoise(qx, qt), table, windows.n)
 
@@ -185,22 +185,23 @@ class EnsembleForecast:
                 f"the mean of {self.options.members} runs (seed {self.options.seed})")
 
     def window_errors(self, windows: WindowSet, *, n_init: int | None = None,
-                      states0: np.ndarray | None = None) -> tuple[WindowErrors, dict]:
+                      point: WindowErrors | None = None) -> tuple[WindowErrors, dict]:
         """The ensemble mean's errors on ``windows``, and its CRPS there next to the point
-        forecast's (``{"point": {...}, "ensemble": {...}}``, m and rad)."""
-        if states0 is None:
-            states0 = estimate_states(windows, self.values, self.effects, n_init=n_init, gravity=self.gravity)
+        forecast's (``{"point": {...}, "ensemble": {...}}``, m and rad). ``point``: the
+        point forecast's ``identify.score.window_errors`` on ``windows`` when the caller
+        has them (its initial states are the ensemble's)."""
+        if point is None:
+            point = window_errors(windows, self.values, self.effects, n_init=n_init, gravity=self.gravity)
         rng = np.random.default_rng(self.options.seed + 1)
         xi = rng.standard_normal((self.options.members, windows.n, windows.n_intervals, 2))
-        runs = _runs(windows, self.values, self.effects, states0, self.noise, xi, gravity=self.gravity)
-        point = _runs(windows, self.values, self.effects, states0, ProcessNoise(0.0, 0.0), xi[:1],
-                      gravity=self.gravity)
+        runs = _runs(windows, self.values, self.effects, point.states0, self.noise, xi, gravity=self.gravity)
         err = np.where(windows.mask[..., None], runs.mean(axis=0) - windows.y, np.nan)
+        point_runs = np.clip(np.nan_to_num(point.error, nan=CLIP), -CLIP, CLIP)[None] + windows.y
         scores = {}
-        for key, r in (("point", point), ("ensemble", runs)):
+        for key, r in (("point", point_runs), ("ensemble", runs)):
             cx, ct = crps(windows, r)
             scores[key] = {"x": cx, "theta": ct}
-        return WindowErrors(err, windows.t - windows.t[:, :1], states0), scores
+        return WindowErrors(err, point.t_rel, point.states0), scores
 
     def to_json(self, scored_crps: dict | None = None) -> dict:
         doc = {"q_x": self.noise.x, "q_theta": self.noise.theta, "members": self.options.members,
