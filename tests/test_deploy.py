@@ -79,7 +79,8 @@ def test_lqr_balances_the_virtual_rig_through_the_pty(device, truth_fit, tmp_pat
     assert c.commands == c.frames - c.skipped - 2  # each episode's last frame ends it, with no command
     log = read_log(res.log)
     assert [e.end_reason for e in log.episodes] == ["end_of_run", "end_of_run"]
-    assert log.messages["/cartpole/command"] == c.commands
+    assert log.messages["/cartpole/command"] == c.commands + c.stop_commands  # the safe stop's U 0 is logged
+    assert c.stop_commands == 2
     assert log.messages["/cartpole/measurement"] == c.frames
     assert log.messages["/cartpole/raw"] >= c.frames
     assert float(log.rig["control_period_s"]) == 0.02
@@ -227,5 +228,6 @@ def test_a_trained_policy_runs_through_its_runner(device, tmp_path):
     assert res.episodes[0].reason in ("end_of_run", "fall", "track_limit")
     assert res.counts.commands > 0
     log = read_log(res.log)
-    assert set(log.episodes[0].u) <= {-1.0, 1.0}  # the policy's bang-bang levels
+    assert set(log.episodes[0].u[:-1]) <= {-1.0, 1.0}  # the policy's bang-bang levels
+    assert log.episodes[0].u[-1] == 0.0  # then the safe stop's U 0
     assert _motor_stopped(dev)

@@ -251,6 +251,14 @@ def parse_line(line: bytes | str, *, direction: str = "device"):
     raise ProtocolError("unknown_type", f"message type {type_!r} is not known")
 
 
+def hello_minor(line: bytes | str) -> int:
+    """The minor revision a valid ``HELLO`` line announces in its optional 5th field (0
+    without it, or if it is not a number: a field a /1 host may ignore)."""
+    _, fields = split_line(line)
+    text = fields[4] if len(fields) > 4 else ""
+    return int(text) if _INT.match(text) and not text.startswith("-") else 0
+
+
 class LineReader:
     """Bytes in, messages out; every dropped line counted by reason (``counts``).
 
@@ -308,4 +316,4 @@ class LineReader:
 
 __all__ = ["BAUD", "DEVICE_MESSAGES", "EVENTS", "FLAGS", "HOST_COMMANDS", "MAX_LINE", "PROTOCOL", "REASONS",
            "U_SCALE", "VERSION", "Ack", "Command", "Err", "Event", "Frame", "Hello", "LineReader", "ProtocolError",
-           "crc8", "encode", "encode_command", "encode_frame", "parse_line", "split_line"]
+           "crc8", "encode", "encode_command", "encode_frame", "hello_minor", "parse_line", "split_line"]

@@ -5,8 +5,9 @@ log everything in the contract ``s2r-log/1``:
 
 * ``/cartpole/measurement`` for each frame (x m, theta rad, and the raw ``range_neg``,
   ``range_pos`` m, ``gyro`` rad/s, ``seq``);
-* ``/cartpole/command`` for each motor command written (``u``, and ``latency_s``: from the
-  frame's line received to the command written);
+* ``/cartpole/command`` for each motor command written (``u`` as sent, in the protocol's
+  1/1000 steps, and ``latency_s``: from the frame's line received to the command written;
+  the safe stop's ``U 0`` too, with ``stop`` 1);
 * ``/cartpole/episode``: start, and end with its reason;
 * ``/cartpole/raw``: every line received, valid or not;
 * the ``rig`` metadata, and a ``deploy`` record with the counts at the end.
@@ -14,7 +15,9 @@ log everything in the contract ``s2r-log/1``:
 **The loop.** Per frame: read the line, turn the raw values into ``x`` and ``theta``
 (``RawConverter``: the device's own x and theta when it sends them, else x from the two
 ranges and theta by integrating the gyro), call the runner (``act(t, x, theta)``; ``t`` is
-the device clock since START) and write ``U``. Lines are read as they come; when more than
+the device clock since the episode's ``ZERO``, the time origin of the angle and of its
+drift) and write ``U``. A frame without a position (no echo) or angle is not a
+measurement: it is kept in ``/cartpole/raw``, counted as ``incomplete``, and not acted on. Lines are read as they come; when more than
 one frame is waiting after a command was computed, only the newest is acted on and the
 older ones are logged and counted as ``skipped`` (a late frame's command would be stale).
 
@@ -24,12 +27,22 @@ are counted and logged, never fatal.
 **Safe stop.** The motor is stopped (``U 0`` then ``STOP``, where the line still works;
 the device's watchdog otherwise) and the log finished, readable, on each of these, which
 is also the episode's end reason:
-* ``serial_loss``: the line closed or failed, or no valid frame for ``timeout`` s;
+* ``serial_loss``: the line closed or failed, or no usable frame for ``timeout`` s;
+* ``watchdog``: the device's watchdog stopped the motor (no ``U`` reached it in time);
+* ``device_reset``: the device restarted (a ``HELLO`` banner mid-episode);
 * ``track_limit``: ``|x|`` reached the track limit;
 * ``fall``: ``|theta|`` beyond the angle limit;
 * ``runner_error``: the runner raised;
+* ``no_command``: a limit was reached before a single command was sent (the pole was not
+  driven: not the policy's fall);
 * ``interrupted``: Ctrl-C or SIGTERM (the command then exits with 130).
 An episode that lasts its duration ends with ``end_of_run``.
+
+**Exit status** (``RuntimeResult.exit_code``, ``EXIT_CODES``): 0 every episode ran its
+duration; 3 a safety stop ended one (``fall``, ``track_limit``, ``runner_error``,
+``no_command``); 4 the line was lost (``serial_loss``, ``watchdog``, ``device_reset``, or
+a command unanswered between episodes); 2 refused input (the CLI's ``S2RError``); 130
+interrupted.
 """
 
 from __future__ import annotations
@@ -46,7 +59,17 @@ import numpy as np
 from s2r_sysid.deploy import protocol as P
 from s2r_sysid.errors import S2RError, check_range
 
-END_REASONS = ("end_of_run", "fall", "track_limit", "serial_loss", "runner_error", "interrupted")
+END_REASONS = ("end_of_run", "fall", "track_limit", "serial_loss", "runner_error", "interrupted", "watchdog",
+               "device_reset", "no_command")
+SAFETY_STOPS = ("fall", "track_limit", "runner_error", "no_command")
+LINE_LOST = ("serial_loss", "watchdog", "device_reset")
+#: exit status of ``deploy`` and ``record`` (``docs/deploy.md``)
+EXIT_CODES = {"ok": 0, "refused": 2, "safety_stop": 3, "line_lost": 4, "interrupted": 130}
+#: which way the pole is at ``ZERO``: the angle the device's 0 stands for (the log contract:
+#: 0 upright, +-pi hanging)
+ZERO_ANGLES = {"upright": 0.0, "hanging": math.pi}
+#: ``record``'s default ``--zero`` per experiment: swing, step and chirp run hanging
+RECORD_ZERO = {"swing": "hanging", "step": "hanging", "chirp": "hanging"}
 U_WRAP = 2**32
 
 
@@ -69,6 +92,14 @@ class RuntimeConfig:
     angle_limit: float = 0.6
     #: no valid frame for this long: the line is lost
     timeout: float = 1.0
+    #: wait this long for a command's ACK before sending it again (``docs/serial-protocol.md``)
+    ack_timeout: float = 0.25
+    #: tries of a command before the line counts as lost
+    ack_attempts: int = 4
+    #: the track's measured half length, m (written to the log as measured; None: unknown)
+    track_half_length: float | None = None
+    #: ``record``: which way the pole is at ``ZERO`` (``upright`` or ``hanging``; None: the experiment's default)
+    zero: str | None = None
     watchdog_ms: int = 500
     deadband: float = 0.0
     #: the pause between episodes, for the pole to be put back upright
@@ -101,6 +132,12 @@ class RuntimeConfig:
             check_range("--track-limit", self.track_limit, low=0.0, high=10.0, low_open=True, unit="m")
         check_range("--angle-limit", self.angle_limit, low=0.0, high=math.pi, low_open=True, unit="rad")
         check_range("--timeout", self.timeout, low=0.05, high=60.0, unit="s")
+        check_range("--ack-timeout", self.ack_timeout, low=0.01, high=10.0, unit="s")
+        check_range("ack_attempts", self.ack_attempts, low=1, high=100, integer=True)
+        if self.track_half_length is not None:
+            check_range("--track-half-length", self.track_half_length, low=0.0, high=10.0, low_open=True, unit="m")
+        if self.zero is not None and self.zero not in ZERO_ANGLES:
+            raise S2RError(f"--zero {self.zero!r}: expected one of {', '.join(ZERO_ANGLES)}")
         check_range("--watchdog", self.watchdog_ms, low=50, high=10000, integer=True, unit="ms")
         check_range("--deadband", self.deadband, low=0.0, high=0.5, unit="")
         check_range("--reset", self.reset_s, low=0.0, high=600.0, unit="s")
@@ -117,6 +154,8 @@ class Counts(NamedTuple):
     commands: int
     device_errors: int  # ERR replies
     watchdog_events: int
+    incomplete: int = 0  # frames without a position or an angle: logged raw, not acted on
+    stop_commands: int = 0  # the safe stop's U 0 (also in /cartpole/command)
 
 
 class EpisodeResult(NamedTuple):
@@ -133,6 +172,26 @@ class RuntimeResult(NamedTuple):
     wall_s: float
     interrupted: bool = False
     error: str = ""
+    #: episodes asked for
+    planned: int = 0
+
+    @property
+    def status(self) -> str:
+        """``ok``, ``safety_stop``, ``line_lost`` or ``interrupted`` (see ``EXIT_CODES``)."""
+        reasons = [e.reason for e in self.episodes]
+        if self.interrupted or "interrupted" in reasons:
+            return "interrupted"
+        if self.error or any(r in LINE_LOST for r in reasons):
+            return "line_lost"
+        if any(r != "end_of_run" for r in reasons):
+            return "safety_stop"
+        if len(self.episodes) < self.planned:
+            return "line_lost"
+        return "ok"
+
+    @property
+    def exit_code(self) -> int:
+        return EXIT_CODES[self.status]
 
     def latency_quantiles(self) -> tuple[float, float]:
         """(median, 99th percentile) loop latency, s (NaN without commands)."""
@@ -147,8 +206,11 @@ class RuntimeResult(NamedTuple):
         ends = ", ".join(f"{e.reason} after {e.seconds:.1f} s" for e in self.episodes) or "none"
         bad = ", ".join(f"{k} {v}" for k, v in c.bad_by_reason.items() if v) or "none"
         lost = f"stopped early: {self.error}\n" if self.error else ""
-        return (f"{lost}{len(self.episodes)} episode(s): {ends}\n"
-                f"frames {c.frames} (acted on {c.frames - c.skipped}, skipped {c.skipped}), dropped {c.dropped}, "
+        status = {"ok": "", "safety_stop": "; a safety stop ended an episode",
+                  "line_lost": "; the line was lost", "interrupted": "; interrupted"}[self.status]
+        return (f"{lost}{len(self.episodes)} of {self.planned or len(self.episodes)} episode(s){status}: {ends}\n"
+                f"frames {c.frames} (acted on {c.frames - c.skipped - c.incomplete}, skipped {c.skipped}, "
+                f"incomplete {c.incomplete}), dropped {c.dropped}, "
                 f"bad lines {c.bad_lines} ({bad}), commands {c.commands}, device errors {c.device_errors}, "
                 f"watchdog {c.watchdog_events}\n"
                 f"loop latency median {med * 1e3:.2f} ms, p99 {p99 * 1e3:.2f} ms; wrote {self.log}")
@@ -158,12 +220,14 @@ class RawConverter:
     """Raw frame values -> ``(x m, theta rad)``, or ``None`` for a frame without a usable
     position or angle. The device's own ``x``/``theta`` are taken when present; else x
     is half the difference of the ranges and theta the integral of the gyro since the
-    first frame (trapezoidal, over the device clock)."""
+    first frame (trapezoidal, over the device clock). A frame without an echo has no
+    position: ``None`` (the previous x is not a measurement of this frame).
+    ``theta_zero``: the angle the device's 0 stands for (0 upright, pi hanging)."""
 
-    def __init__(self):
+    def __init__(self, *, theta_zero: float = 0.0):
         self._theta = 0.0
         self._last: tuple[float, float] | None = None  # (t, gyro)
-        self._x: float | None = None
+        self._zero = float(theta_zero)
 
     def __call__(self, f: P.Frame, t: float) -> tuple[float, float] | None:
         if f.x is not None:
@@ -171,7 +235,7 @@ class RawConverter:
         elif f.range_neg is not None and f.range_pos is not None:
             x = 0.5 * (f.range_neg - f.range_pos) * 1e-3
         else:
-            x = self._x  # hold the last position through a missing echo
+            x = None  # no echo: no position in this frame
         if f.gyro is not None:
             g = f.gyro * 1e-3
             if self._last is not None:
@@ -186,16 +250,15 @@ class RawConverter:
             return None
         if x is None:
             return None
-        self._x = x
-        return x, theta
+        return x, theta + self._zero
 
 
 class _Clock:
     """Device microseconds (wrapping at 2^32) -> seconds since the first frame."""
 
-    def __init__(self):
-        self._first: int | None = None
-        self._prev: int | None = None
+    def __init__(self, origin_us: int | None = None):
+        self._first: int | None = origin_us
+        self._prev: int | None = origin_us
         self._wraps = 0
 
     def __call__(self, t_us: int) -> float:
@@ -213,30 +276,50 @@ class _Tally:
     skipped: int = 0
     dropped: int = 0
     commands: int = 0
+    incomplete: int = 0
+    stop_commands: int = 0
     device_errors: int = 0
     watchdog_events: int = 0
     latency: list = field(default_factory=list)
 
 
-class Link:
-    """The serial line: pyserial underneath, ``s2r-serial/1`` lines on top."""
+class LineLostError(S2RError):
+    """The line was lost before an episode could start (``deploy`` exits 4)."""
 
-    def __init__(self, port: str, *, baud: int, timeout: float, writer=None):
+    exit_code = 4
+
+
+class _DeviceReset(Exception):
+    """A ``HELLO`` banner mid-episode: the device restarted."""
+
+
+class Link:
+    """The serial line: pyserial underneath, ``s2r-serial/1`` lines on top.
+
+    A command is sent again when its ``ACK`` has not come within ``ack_timeout`` s, up to
+    ``attempts`` times in all; ``START`` is also acknowledged by a frame or an ``EVENT
+    STARTED`` after it, and is never sent again once one has arrived."""
+
+    def __init__(self, port: str, *, baud: int, timeout: float, ack_timeout: float = 0.25, attempts: int = 4,
+                 writer=None):
         import serial
 
         self._serial_error = serial.SerialException
         try:
             self.ser = serial.serial_for_url(port, baudrate=baud, timeout=0.01, write_timeout=1.0)
         except (serial.SerialException, OSError, ValueError) as exc:
-            raise S2RError(f"--port {port}: cannot open the serial port ({exc})") from None
+            raise S2RError(f"--port {port}: cannot open the serial port ({' '.join(str(exc).split())})") from None
         self.port = port
         self.timeout = timeout
+        self.ack_timeout = ack_timeout
+        self.attempts = attempts
         self.reader = P.LineReader(direction="device")
         self.writer = writer  # LogWriter for /cartpole/raw, or None
         self.seq = 0
         self._pending: list = []  # (t_received_ns, line, message)
         self.closed = False
         self.started = False  # START sent and not yet stopped
+        self.hello_line = b""  # the raw line of the last valid HELLO
 
     def close(self) -> None:
         if not self.closed:
@@ -248,6 +331,8 @@ class Link:
 
     def send(self, type_: str, *args: int) -> int:
         """Write a command; its ``seq``."""
+        if self.closed:
+            raise SerialLoss(f"writing {type_}: the port is closed")
         self.seq = (self.seq + 1) % U_WRAP
         line = P.encode_command(type_, self.seq, *args)
         try:
@@ -276,30 +361,73 @@ class Link:
             if out or time.monotonic() >= end:
                 return out
 
-    def request(self, type_: str, *args: int, expect: str | None = None, attempts: int = 4) -> object:
+    def drain(self, seconds: float) -> None:
+        """Read (and log, stamped as they arrive) the lines of the next ``seconds`` s; their
+        messages are dropped (a pause between episodes: no frame of it is acted on)."""
+        end = time.monotonic() + seconds
+        while (left := end - time.monotonic()) > 0:
+            self.poll(min(left, 0.05))
+        self._pending = []
+
+    def request(self, type_: str, *args: int, expect: str | None = None) -> object:
         """Send a command and wait for its ``ACK`` (with ``expect="HELLO"``, the banner too);
-        a reply lost on a noisy line is asked for again, up to ``attempts`` times, each
-        waiting ``timeout`` s. Other messages are kept for the loop."""
+        a reply lost on a noisy line is asked for again (see the class docstring). Other
+        messages are kept for the loop."""
         got = None
-        for _ in range(attempts):
+        bad_hello = None
+        for _ in range(self.attempts):
             seq = self.send(type_, *args)
-            end = time.monotonic() + self.timeout
+            end = time.monotonic() + self.ack_timeout
             while time.monotonic() < end:
-                for item in self.poll(0.05):
-                    msg = item[2]
+                for item in self.poll(0.02):
+                    _t, line, msg = item
                     if isinstance(msg, P.Err) and msg.seq == seq:
                         raise S2RError(f"--port {self.port}: the device refused {type_} ({msg.code})")
                     if expect == "HELLO" and isinstance(msg, P.Hello):
                         got = msg
+                        self.hello_line = line
                     elif isinstance(msg, P.Ack) and msg.seq == seq and (expect is None or got is not None):
                         return got if got is not None else msg
-                    elif not isinstance(msg, (P.ProtocolError, P.Ack)):
+                    elif type_ == "START" and (isinstance(msg, P.Frame) or (
+                            isinstance(msg, P.Event) and msg.name == "STARTED")):
+                        # the device has started: its ACK was lost, and a second START would restart it
+                        if isinstance(msg, P.Frame):
+                            self._pending.append(item)
+                        return msg
+                    elif isinstance(msg, P.ProtocolError):
+                        if (expect == "HELLO" and line.startswith(b"HELLO,")
+                                and msg.reason not in ("no_checksum", "checksum", "too_long")):
+                            bad_hello = (line, msg)
+                    elif not isinstance(msg, P.Ack):
                         self._pending.append(item)
-        raise SerialLoss(f"no reply to {type_} in {attempts} tries of {self.timeout:g} s")
+            if got is None and bad_hello is not None:
+                line, msg = bad_hello
+                raise S2RError(f"--port {self.port}: the device replied {line.decode('latin-1')!r} to HELLO, which is "
+                               f"not a valid s2r-serial/{P.VERSION} banner ({msg})")
+            if got is not None and expect == "HELLO":
+                return got  # the banner came; its ACK was lost
+        raise SerialLoss(f"no reply to {type_} in {self.attempts} tries of {self.ack_timeout:g} s")
 
     def take_pending(self) -> list:
         out, self._pending = self._pending, []
         return out
+
+
+def open_link(config: RuntimeConfig) -> Link:
+    """The port of ``config``, open (an ``S2RError`` naming it if it cannot be)."""
+    return Link(config.port, baud=config.baud, timeout=config.timeout, ack_timeout=config.ack_timeout,
+                attempts=config.ack_attempts)
+
+
+def check_hello(hello: P.Hello, line: bytes, *, port: str) -> dict:
+    """The ``device`` metadata of a ``HELLO``; an ``S2RError`` for a major version this host
+    does not speak. Minor revisions of the major version (the optional 5th field) only add
+    message types, trailing fields, flag bits and event names, which this host ignores."""
+    if hello.protocol != P.VERSION:
+        raise S2RError(f"--port {port}: the device speaks s2r-serial/{hello.protocol} "
+                       f"({line.decode('latin-1')!r}); this host speaks s2r-serial/{P.VERSION} and its minor "
+                       f"revisions, and a different major version is not compatible")
+    return {**hello._asdict(), "minor": P.hello_minor(line)}
 
 
 def _frame_fields(f: P.Frame) -> dict:
@@ -314,10 +442,15 @@ def _frame_fields(f: P.Frame) -> dict:
 
 
 def run_episodes(config: RuntimeConfig, controller_factory, *, control_period: float, kind: str,
-                 rig: dict, balance: bool, stream=sys.stderr) -> RuntimeResult:
+                 rig: dict, balance: bool, stream=sys.stderr, link: Link | None = None,
+                 theta_zero: float = 0.0) -> RuntimeResult:
     """Run ``config.episodes`` episodes on the device: ``controller_factory()`` returns a
     ``(t, x, theta) -> u`` for each. ``kind``: the episodes' start reason (``balance``,
-    ``swing``, ...). ``balance``: stop at the angle limit."""
+    ``swing``, ...). ``balance``: stop at the angle limit. ``link``: the port, already open
+    (default: open ``config.port``). ``theta_zero``: the angle the device's 0 stands for.
+
+    A line lost before the first episode raises ``LineLostError`` and leaves no log; a
+    device of another major protocol version an ``S2RError``."""
     from s2r_sysid import interrupt
     from s2r_sysid.logio.writer import LogWriter
     from s2r_sysid.outputs import check_output_file
@@ -327,20 +460,24 @@ def run_episodes(config: RuntimeConfig, controller_factory, *, control_period: f
     period_ms = int(round(control_period * 1000))
     if not (5 <= period_ms <= 1000) or abs(period_ms / 1000 - control_period) > 1e-6:
         raise S2RError(f"control period {control_period:g} s: the protocol's frame period is whole ms in [5, 1000]")
-    limit = config.track_limit if config.track_limit is not None else 0.95 * float(rig.get("track_half_length_m", 0.3))
+    half = rig.get("track_half_length_m", rig.get("policy_track_half_length_m", 0.3))
+    limit = config.track_limit if config.track_limit is not None else 0.95 * float(half)
+    if link is None:
+        link = open_link(config)  # before the log exists: a port that cannot be opened leaves nothing
     tally = _Tally()
     episodes: list[EpisodeResult] = []
     interrupted = False
     error = ""
-    writer = LogWriter(config.log, rig={**rig, "control_period_s": control_period, "source": "s2r-sysid deploy"})
-    link = None
+    failure: BaseException | None = None
     try:
-        link = Link(config.port, baud=config.baud, timeout=config.timeout, writer=writer)
+        writer = LogWriter(config.log, rig={**rig, "control_period_s": control_period, "source": "s2r-sysid deploy"})
+    except BaseException:
+        link.close()
+        raise
+    link.writer = writer
+    try:
         hello = link.request("HELLO", expect="HELLO")
-        if not isinstance(hello, P.Hello) or hello.protocol != P.VERSION:
-            raise S2RError(f"--port {config.port}: the device did not introduce itself as s2r-serial/{P.VERSION} "
-                           f"({hello!r})")
-        writer.metadata("device", hello._asdict())
+        writer.metadata("device", check_hello(hello, link.hello_line, port=config.port))
         link.request("WATCHDOG", int(config.watchdog_ms))
         link.request("DEADBAND", int(round(config.deadband * P.U_SCALE)))
         link.request("PERIOD", period_ms)
@@ -349,64 +486,91 @@ def run_episodes(config: RuntimeConfig, controller_factory, *, control_period: f
                   file=stream, flush=True)
         for k in range(config.episodes):
             if k and config.reset_s > 0:
-                time.sleep(config.reset_s)
+                link.drain(config.reset_s)
             episodes.append(_episode(link, writer, controller_factory(), tally, config=config, limit=limit,
-                                     kind=kind, balance=balance, stream=stream))
-            if episodes[-1].reason in ("serial_loss", "runner_error", "interrupted"):
+                                     kind=kind, balance=balance, stream=stream, theta_zero=theta_zero))
+            if episodes[-1].reason in ("interrupted", "runner_error") + LINE_LOST:
                 interrupted = episodes[-1].reason == "interrupted"
                 break
     except KeyboardInterrupt:
         interrupted = True
     except SerialLoss as exc:
         error = f"serial line lost: {exc}"
+        if stream is not None and episodes:
+            print(f"deploy: {error}", file=stream, flush=True)
+    except S2RError as exc:
+        failure = exc
     finally:
-        if link is not None:
-            _stop_motor(link)
-            link.close()
-        bad = link.reader.counts if link is not None else dict.fromkeys(P.REASONS, 0)
+        _stop_motor(link, writer=writer, tally=tally)
+        link.close()
+        bad = link.reader.counts
         counts = Counts(tally.frames, tally.skipped, tally.dropped, sum(bad.values()), dict(bad), tally.commands,
-                        tally.device_errors, tally.watchdog_events)
+                        tally.device_errors, tally.watchdog_events, tally.incomplete, tally.stop_commands)
         writer.metadata("deploy", {**counts._asdict(), "bad_by_reason": ",".join(f"{k}={v}" for k, v in bad.items()),
-                                   "interrupted": interrupted, "error": error})
-        path = writer.close()
+                                   "interrupted": interrupted, "error": error or str(failure or "")})
+        if episodes or writer.counts.get("/cartpole/episode"):
+            path = writer.close()
+        else:  # nothing happened on the rig: leave no log to block the retry
+            Path(writer.abort()).unlink(missing_ok=True)
+            path = None
     result = RuntimeResult(path, tuple(episodes), counts, tuple(tally.latency), time.perf_counter() - wall0,
-                           interrupted, error)
+                           interrupted, error, config.episodes)
     if interrupted or interrupt.requested():
         if stream is not None:
             print(result.summary(), file=stream, flush=True)
         raise KeyboardInterrupt
-    if error and not episodes:
-        raise S2RError(f"--port {config.port}: {error}; the motor was stopped and {path} written")
+    if path is None:
+        if failure is not None:
+            raise S2RError(f"{failure}; no log written") from None
+        raise LineLostError(f"--port {config.port}: {error}; no episode ran and no log was written")
+    if failure is not None:
+        raise failure
     return result
 
 
-def _stop_motor(link: Link) -> None:
-    """``U 0`` and ``STOP`` if the device was started and the line still works; otherwise
-    the device's watchdog stops the motor."""
+def _stop_motor(link: Link, *, writer=None, tally: _Tally | None = None) -> None:
+    """``U 0`` then ``STOP`` if the device was started, each tried whatever became of the
+    other, as long as a write can succeed (a device that went silent may still read); the
+    ``U 0`` is logged. ``STOP`` is sent again until acknowledged (``Link.request``), but a
+    device that does not answer is not waited for beyond that: its watchdog stops the motor."""
     if link.closed or not link.started:
         return
     link.started = False
-    for type_, args in (("U", (0,)), ("STOP", ())):
-        try:
-            link.send(type_, *args)
-        except SerialLoss:
-            return
+    try:
+        link.send("U", 0)
+    except SerialLoss:
+        pass
+    else:
+        if tally is not None:
+            tally.stop_commands += 1
+        if writer is not None:
+            writer.command(time.time_ns(), 0.0, stop=1)
+    try:
+        link.request("STOP")
+    except (SerialLoss, S2RError):
+        pass
 
 
 def _episode(link: Link, writer, controller, tally: _Tally, *, config: RuntimeConfig, limit: float, kind: str,
-             balance: bool, stream) -> EpisodeResult:
-    clock = _Clock()
-    convert = RawConverter()
-    link.request("ZERO")  # the pole is held upright now: the angle's zero
+             balance: bool, stream, theta_zero: float = 0.0) -> EpisodeResult:
+    link.take_pending()  # nothing read before this episode's ZERO is of it
+    link.request("ZERO")  # the pole is held still now (upright, or hanging for record): the angle's zero
+    zero_us = None
+    for _t, _line, msg in link.take_pending():
+        if isinstance(msg, P.Event) and msg.name == "ZEROED":
+            zero_us = msg.t_us
+    clock = _Clock(zero_us)  # t: device s since ZERO (since the first frame if its event was lost)
+    convert = RawConverter(theta_zero=theta_zero)
     link.started = True  # from here on a stop sends U 0 and STOP, even if START's ACK is lost
     link.request("START")  # ... and released
     t_start_ns = time.time_ns()
     writer.start_episode(t_start_ns, kind)
-    last_frame = time.monotonic()
+    last_usable = time.monotonic()
     last_seq = None
     offset_ns = None
     t = 0.0
     frames = 0
+    sent = 0
     reason = "end_of_run"
     pending = link.take_pending()
     try:
@@ -419,36 +583,44 @@ def _episode(link: Link, writer, controller, tally: _Tally, *, config: RuntimeCo
                     frames_now.append((t_ns, msg))
                 elif isinstance(msg, P.Err):
                     tally.device_errors += 1
+                elif isinstance(msg, P.Hello):
+                    raise _DeviceReset()
                 elif isinstance(msg, P.Event) and msg.name == "WATCHDOG":
                     tally.watchdog_events += 1
-            if not frames_now:
-                if time.monotonic() - last_frame > config.timeout:
-                    raise SerialLoss(f"no valid frame for {config.timeout:g} s")
-                continue
-            last_frame = time.monotonic()
+            acted = False
             for i, (t_ns, f) in enumerate(frames_now):
+                if f.flag("watchdog"):  # the motor is off: the policy is no longer in control
+                    reason = "watchdog"
+                    if stream is not None:
+                        print("deploy: the device's watchdog stopped the motor (no U reached it in time)",
+                              file=stream, flush=True)
+                    return EpisodeResult(reason, t, frames)
                 if last_seq is not None:
                     tally.dropped += (f.seq - last_seq - 1) % U_WRAP
                 last_seq = f.seq
                 t = clock(f.t_us)
-                if offset_ns is None:
-                    offset_ns = t_ns - int(round(t * 1e9))
+                # the device clock on the host's epoch: the smallest delay seen so far, so that
+                # no frame is stamped as sampled after it was received
+                off = t_ns - int(round(t * 1e9))
+                offset_ns = off if offset_ns is None else min(offset_ns, off)
                 state = convert(f, t)
                 tally.frames += 1
                 frames += 1
                 if state is None:
-                    tally.skipped += 1
+                    tally.incomplete += 1  # no position or angle: in /cartpole/raw only
                     continue
+                last_usable = time.monotonic()
                 x, theta = state
                 writer.measurement(t_ns, x, theta, publish_time_ns=offset_ns + int(round(t * 1e9)), **_frame_fields(f))
                 if i < len(frames_now) - 1:
                     tally.skipped += 1  # a newer frame is waiting: act on that one
                     continue
+                acted = True
                 if abs(x) >= limit:
-                    reason = "track_limit"
+                    reason = "track_limit" if sent else "no_command"
                     return EpisodeResult(reason, t, frames)
                 if balance and abs(theta) > config.angle_limit:
-                    reason = "fall"
+                    reason = "fall" if sent else "no_command"
                     return EpisodeResult(reason, t, frames)
                 if t >= config.duration:
                     return EpisodeResult(reason, t, frames)
@@ -461,66 +633,99 @@ def _episode(link: Link, writer, controller, tally: _Tally, *, config: RuntimeCo
                     if stream is not None:
                         print(f"deploy: the runner raised {type(exc).__name__}: {exc}", file=stream, flush=True)
                     return EpisodeResult(reason, t, frames)
-                u = max(-1.0, min(1.0, u))
-                link.send("U", int(round(u * P.U_SCALE)))
+                q = int(round(max(-1.0, min(1.0, u)) * P.U_SCALE))
+                link.send("U", q)
                 done_ns = time.time_ns()
                 tally.commands += 1
+                sent += 1
                 tally.latency.append((done_ns - t_ns) * 1e-9)
-                writer.command(done_ns, u, latency_s=(done_ns - t_ns) * 1e-9)
+                writer.command(done_ns, q / P.U_SCALE, latency_s=(done_ns - t_ns) * 1e-9)  # as sent: 1/1000 steps
+            if not acted and time.monotonic() - last_usable > config.timeout:
+                raise SerialLoss(f"no frame with a position and an angle for {config.timeout:g} s")
     except SerialLoss as exc:
         reason = "serial_loss"
         if stream is not None:
             print(f"deploy: serial line lost: {exc}", file=stream, flush=True)
-        link.close()
+        return EpisodeResult(reason, t, frames)
+    except _DeviceReset:
+        reason = "device_reset"
+        if stream is not None:
+            print("deploy: the device restarted mid-episode (HELLO banner)", file=stream, flush=True)
         return EpisodeResult(reason, t, frames)
     except KeyboardInterrupt:
         reason = "interrupted"
         return EpisodeResult(reason, t, frames)
     finally:
-        _stop_motor(link)
+        _stop_motor(link, writer=writer, tally=tally)
         writer.end_episode(time.time_ns(), reason)
 
 
-__all__ = ["END_REASONS", "Counts", "EpisodeResult", "Link", "RawConverter", "RuntimeConfig", "RuntimeResult",
+__all__ = ["END_REASONS", "EXIT_CODES", "RECORD_ZERO", "ZERO_ANGLES", "Counts", "EpisodeResult", "Link",
+           "LineLostError", "RawConverter", "RuntimeConfig", "RuntimeResult", "check_hello", "open_link",
            "run_deploy", "run_episodes", "run_record"]
 
 
-def _rig_metadata(track_half_length: float | None, extra: dict) -> dict:
-    rig = {"rig": "s2r-sysid deploy", **extra}
-    if track_half_length is not None:
-        rig["track_half_length_m"] = float(track_half_length)
-    return rig
-
-
 def run_deploy(config: RuntimeConfig, *, stream=sys.stderr) -> RuntimeResult:
-    """``s2r-sysid deploy``: the policy's runner drives the device (see the module docstring)."""
+    """``s2r-sysid deploy``: the policy's runner drives the device (see the module docstring).
+    The log path and the port are checked before the policy is loaded."""
     from s2r_sysid.deploy.runner import load_policy, policy_track_half_length
+    from s2r_sysid.outputs import check_output_file
 
-    runner = load_policy(config.policy, control_period=config.period)
-    if config.period is not None and abs(config.period - runner.control_period) > 1e-9:
-        raise S2RError(f"--period {config.period:g}: the policy {config.policy} was trained for "
-                       f"{runner.control_period:g} s frames (--period is for lqr: policies)")
-    track = policy_track_half_length(config.policy)
+    check_output_file(config.log, option="--log", force=config.force, force_flag="--force", keep_existing=True)
+    link = open_link(config)
+    try:
+        runner = load_policy(config.policy, control_period=config.period)
+        if config.period is not None and abs(config.period - runner.control_period) > 1e-9:
+            raise S2RError(f"--period {config.period:g}: the policy {config.policy} was trained for "
+                           f"{runner.control_period:g} s frames (--period is for lqr: policies)")
+        track = policy_track_half_length(config.policy)
+    except BaseException:
+        link.close()
+        raise
 
     def factory():
         runner.reset()
         return runner.act
 
-    rig = _rig_metadata(track, {"policy": str(config.policy)})
+    rig = {"rig": "s2r-sysid deploy", "policy": str(config.policy)}
+    if config.track_half_length is not None:  # measured by the user
+        rig["track_half_length_m"] = float(config.track_half_length)
+    if track is not None:  # what the policy was made for: not a measurement of this rig
+        rig["policy_track_half_length_m"] = float(track)
     return run_episodes(config, factory, control_period=runner.control_period, kind="balance", rig=rig,
-                        balance=True, stream=stream)
+                        balance=True, stream=stream, link=link)
 
 
 def run_record(config: RuntimeConfig, *, stream=sys.stderr) -> RuntimeResult:
     """``s2r-sysid record``: an excitation of ``rig run`` (swing, step, chirp) drives the
-    device, for system identification; velocities are differenced from the frames."""
+    device, for system identification; velocities are differenced from the frames.
+
+    The pole is taken to be still at ``ZERO`` the way ``config.zero`` says (default
+    ``RECORD_ZERO``: hanging for every excitation), so that the log's theta is +-pi hanging.
+    The track half length written to the log is the measured one (``--track-half-length``,
+    or the fit's of ``--params``); without either, the excitation uses 0.3 m (or
+    ``--track-limit`` / 0.95) and the log says nothing about the track."""
     from s2r_sysid.diagnose.models import identified_model, nominal_model
+    from s2r_sysid.outputs import check_output_file
     from s2r_sysid.rig import experiments as X
     from s2r_sysid.rig.presets import RigPreset
 
-    model = identified_model(config.params) if config.params else nominal_model()
+    check_output_file(config.log, option="--log", force=config.force, force_flag="--force", keep_existing=True)
+    measured = config.track_half_length
+    if config.params:
+        from s2r_sysid.identify.result import read_fit
+
+        model = identified_model(config.params)
+        if measured is None and read_fit(config.params).track_half_length is not None:
+            measured = float(read_fit(config.params).track_half_length)
+    else:
+        model = nominal_model()
     period = config.period if config.period is not None else 0.02
-    track = config.track_limit / 0.95 if config.track_limit is not None else 0.3
+    if measured is not None:
+        track = measured
+    else:
+        track = config.track_limit / 0.95 if config.track_limit is not None else 0.3
+    zero = config.zero or RECORD_ZERO[config.experiment]
     amplitude = RigPreset.__dataclass_fields__["swing_amplitude"].default
     switch = RigPreset.__dataclass_fields__["swing_switch_s"].default
     gains = X.hold_gains(model.values, track_half_length=track, amplitude=max(amplitude),
@@ -541,6 +746,8 @@ def run_record(config: RuntimeConfig, *, stream=sys.stderr) -> RuntimeResult:
 
         return act
 
-    rig = _rig_metadata(track, {"experiment": config.experiment})
+    rig = {"rig": "s2r-sysid record", "experiment": config.experiment, "zero": zero}
+    if measured is not None:
+        rig["track_half_length_m"] = float(measured)
     return run_episodes(config, factory, control_period=period, kind=config.experiment, rig=rig, balance=False,
-                        stream=stream)
+                        stream=stream, theta_zero=ZERO_ANGLES[zero])
