@@ -9,7 +9,10 @@ Per frame (``observe(t, x, theta)``, then ``record(u)`` for the command sent):
 
 1. ``theta`` is unwrapped against the previous frame, and an identified gyro drift
    (``gyro_bias`` rad/s, when that effect is in the model) is subtracted:
-   ``theta - gyro_bias * (t - t_first)``.
+   ``theta - gyro_bias * t``. The drift's time origin is the angle's zero, ``t = 0``: the
+   episode start in simulation (``theta_measured = theta + gyro_bias * t``), the device's
+   ``ZERO`` on the rig (the deploy runtime's ``t`` is the device clock since ``ZERO``), not
+   the first frame, which comes a frame period or more later.
 2. Velocities are backward differences over the real frame interval, optionally smoothed:
    ``v = velocity_smoothing * v_prev + (1 - velocity_smoothing) * dx/dt`` (0 on the first frame).
 3. Predictor (``predictor="model"``, a Smith predictor): the estimated state is integrated
@@ -150,7 +153,6 @@ class Estimator:
 
     def reset(self) -> None:
         """Forget the past: a new episode."""
-        self._t0 = 0.0  # time of the episode's first frame
         #: the previous frame: (t, x, theta as measured, theta unwrapped, theta drift-corrected)
         self._prev: tuple[float, float, float, float, float] | None = None
         self._v = (0.0, 0.0)
@@ -169,7 +171,6 @@ class Estimator:
             raise S2RError(f"estimator: non-finite measurement t={t!r}, x={x!r}, theta={theta!r}")
         prev = self._prev
         if prev is None:
-            self._t0 = t
             th = theta
             v = (0.0, 0.0)
         else:
@@ -177,7 +178,7 @@ class Estimator:
             if t <= t_p:
                 raise S2RError(f"estimator: frame time {t!r} s is not after the previous one ({t_p!r} s)")
             th = th_p + math.remainder(theta - raw_p, TWO_PI)
-        th_c = th - self._gyro * (t - self._t0)
+        th_c = th - self._gyro * t  # drift since the angle's zero at t = 0
         if prev is not None:
             dt = t - t_p
             dx, dth = (x - x_p) / dt, (th_c - th_c_p) / dt
