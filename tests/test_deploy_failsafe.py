@@ -17,7 +17,6 @@ import select
 import threading
 import time
 import tty
-from pathlib import Path
 from types import MappingProxyType
 
 import numpy as np
@@ -425,8 +424,8 @@ def test_lines_read_between_episodes_are_stamped_when_they_arrive(fake, tmp_path
     from mcap.reader import make_reader
 
     with open(res.log, "rb") as fh:
-        msgs = [(m.log_time, bytes(m.data)) for _, ch, m in make_reader(fh).iter_messages(topics=["/cartpole/raw",
-                                                                                                   "/cartpole/episode"])]
+        topics = ["/cartpole/raw", "/cartpole/episode"]
+        msgs = [(m.log_time, bytes(m.data)) for _, _ch, m in make_reader(fh).iter_messages(topics=topics)]
     end = next(t for t, d in msgs if b'"end"' in d)
     brown = next(t for t, d in msgs if b"BROWNOUT" in d)  # an EVENT name the host does not know: kept raw
     assert 0.0 < (brown - end) * 1e-9 < 0.5  # sent 0.1 s after STOP; the pause is 1 s

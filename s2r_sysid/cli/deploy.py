@@ -17,7 +17,8 @@ def add_runtime_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--baud", type=int, default=115200, help="(default: %(default)s)")
     p.add_argument("--log", required=True, metavar="FILE.mcap", help="the log to write (s2r-log/1)")
     p.add_argument("--episodes", type=int, default=1, help="(default: %(default)s)")
-    p.add_argument("--duration", type=float, default=30.0, metavar="S", help="seconds per episode (default: %(default)s)")
+    p.add_argument("--duration", type=float, default=30.0, metavar="S",
+                   help="seconds per episode (default: %(default)s)")
     p.add_argument("--period", type=float, default=None, metavar="S",
                    help="frame period (record, and lqr: policies; default 0.02)")
     p.add_argument("--track-half-length", type=float, default=None, metavar="M",
@@ -33,7 +34,8 @@ def add_runtime_options(p: argparse.ArgumentParser) -> None:
                    help="the device's watchdog timeout (default: %(default)s)")
     p.add_argument("--deadband", type=float, default=0.0, metavar="U",
                    help="the device's deadband compensation, of full command (default: %(default)s)")
-    p.add_argument("--reset", type=float, default=3.0, metavar="S", help="pause between episodes (default: %(default)s)")
+    p.add_argument("--reset", type=float, default=3.0, metavar="S",
+                   help="pause between episodes (default: %(default)s)")
     p.add_argument("--force", action="store_true", help="replace an existing log")
 
 

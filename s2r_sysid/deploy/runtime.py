@@ -17,8 +17,8 @@ log everything in the contract ``s2r-log/1``:
 ranges and theta by integrating the gyro), call the runner (``act(t, x, theta)``; ``t`` is
 the device clock since the episode's ``ZERO``, the time origin of the angle and of its
 drift) and write ``U``. A frame without a position (no echo) or angle is not a
-measurement: it is kept in ``/cartpole/raw``, counted as ``incomplete``, and not acted on. Lines are read as they come; when more than
-one frame is waiting after a command was computed, only the newest is acted on and the
+measurement: it is kept in ``/cartpole/raw``, counted as ``incomplete``, and not acted on.
+Lines are read as they come; when more than one frame is waiting after a command was computed, only the newest is acted on and the
 older ones are logged and counted as ``skipped`` (a late frame's command would be stale).
 
 **Bad lines** (garbage, partial, checksum failures) and dropped frames (gaps in ``seq``)

@@ -43,7 +43,8 @@ its port is opened); a hang-up after that (``EIO`` on the master) ends ``serve``
 Departures from ``docs/serial-protocol.md``: the default frame period is the preset's
 (its clock period in whole ms, clamped to [5, 1000]; the document says 20 ms), and the
 preset's frame jitter (as a fraction of its period) is applied around whatever period is
-set. The line has no baud-rate limit: at 5 ms periods a frame stream (~60 bytes a frame,
+set. ``START`` resets ``cmd_seq`` to 0 (the firmware keeps it; the document lets a host rely on
+neither). The line has no baud-rate limit: at 5 ms periods a frame stream (~60 bytes a frame,
 about 12 kB/s) is more than 115200 baud 8N1 (11.5 kB/s) would carry.
 """
 
