@@ -298,7 +298,8 @@ class Link:
 
     A command is sent again when its ``ACK`` has not come within ``ack_timeout`` s, up to
     ``attempts`` times in all; ``START`` is also acknowledged by a frame or an ``EVENT
-    STARTED`` after it, and is never sent again once one has arrived."""
+    STARTED`` after it, and is never sent again once one has arrived. ``HELLO`` waits
+    ``max(ack_timeout, timeout)`` per try: the device may be booting."""
 
     def __init__(self, port: str, *, baud: int, timeout: float, ack_timeout: float = 0.25, attempts: int = 4,
                  writer=None):
@@ -375,9 +376,11 @@ class Link:
         messages are kept for the loop."""
         got = None
         bad_hello = None
+        # the banner may wait for a device that boots when its port is opened (an Uno resets)
+        wait = max(self.ack_timeout, self.timeout) if expect == "HELLO" else self.ack_timeout
         for _ in range(self.attempts):
             seq = self.send(type_, *args)
-            end = time.monotonic() + self.ack_timeout
+            end = time.monotonic() + wait
             while time.monotonic() < end:
                 for item in self.poll(0.02):
                     _t, line, msg = item
@@ -406,7 +409,7 @@ class Link:
                                f"not a valid s2r-serial/{P.VERSION} banner ({msg})")
             if got is not None and expect == "HELLO":
                 return got  # the banner came; its ACK was lost
-        raise SerialLoss(f"no reply to {type_} in {self.attempts} tries of {self.ack_timeout:g} s")
+        raise SerialLoss(f"no reply to {type_} in {self.attempts} tries of {wait:g} s")
 
     def take_pending(self) -> list:
         out, self._pending = self._pending, []
