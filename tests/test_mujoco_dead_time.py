@@ -1,0 +1,107 @@
+"""Issue 22: where the identified MJCF loses against the analytic model on rigs whose truth
+is not the MJCF writers' own.
+
+Truth here is the analytic engine (RK4 at a fine substep) with an exact continuous dead
+time; the MJCF is rolled out as the fit's MuJoCo check does it (``mujoco_check``: one
+command mean per physics step, the commands before the window in the ctrl history,
+leapfrog reading). Dead times 7.3, 31.7, 50.75 and 93.1 ms are not multiples of the 2 ms
+step.
+
+Findings pinned below:
+
+* the fractional part of the dead time costs nothing: the native ``delay`` with linear
+  interpolation of the ctrl history delivers the exact per-step mean of the delayed
+  zero-order hold, and the MJCF's error on a non-grid dead time is the error on the
+  nearest grid dead time;
+* the loss is MuJoCo's semi-implicit Euler step, first order in the velocity-dependent
+  (centripetal) force ``m l sin(theta) theta_dot^2``, which it evaluates at the step's
+  start velocity, half a step early in the leapfrog reading. It appears with no command
+  and no effect at all, grows with the pole's rate, halves with the timestep, and
+  vanishes with a heavy cart. Logs with long dead times hold the pole less well and so
+  swing faster: that is why the loss was seen on them.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from s2r_sysid.effects import builtin_catalogue
+from s2r_sysid.sim.commands import zoh_mean
+from s2r_sysid.sim.rollout import rollout_analytic, rollout_batch
+
+CAT = builtin_catalogue()
+#: The bench preset's rigid body (s2r_sysid.rig.presets.BENCH), no effect.
+RIGID = CAT.nominal().with_effects(()).replace(mass_cart=0.8, mass_pole=0.12, pole_length=0.5, force_max=6.0)
+DT = 0.002
+NON_GRID = (0.0073, 0.0317, 0.05075, 0.0931)
+#: The bench preset's encoder noise (x m, theta rad): the analytic model's RMSE against
+#: bench data is about this, so a MuJoCo error of half of it keeps the ratio near 1.12.
+NOISE = (0.0002, 0.001)
+
+
+def _inputs(*, seed=0, batch=8, n=250, n_prior=60, rate=12.0, swing=1.0):
+    """0.5 s windows as ``mujoco_check`` builds them: ``x0`` within ``swing`` rad of
+    hanging with pole rates up to ``rate`` rad/s, and the per-physics-step means of 50 Hz
+    commands with 1 ms jitter (the commands before the window fill the ctrl history)."""
+    rng = np.random.default_rng(seed)
+    x0 = np.column_stack([rng.uniform(-0.1, 0.1, batch), rng.uniform(-0.5, 0.5, batch),
+                          np.pi + rng.uniform(-swing, swing, batch), rng.uniform(-rate, rate, batch)])
+    t = np.arange(-n_prior, n) * DT
+    sent = np.cumsum(rng.uniform(0.019, 0.021, (batch, 30)), axis=1) - (n_prior * DT + 0.02)
+    levels = rng.uniform(-0.8, 0.8, (batch, 30))
+    u = np.stack([zoh_mean(sent[b], levels[b], t, t + DT, hold_first=True) for b in range(batch)])
+    return x0, u[:, n_prior:], u[:, :n_prior]
+
+
+def _error(p, effects, *, timestep=None, zero=False, **kw):
+    """RMSE (x m, theta rad) of the MJCF (leapfrog reading, as the check) against the
+    analytic model at a 0.25 ms RK4 substep (exact continuous dead time)."""
+    x0, u, prior = _inputs(**kw)
+    if zero:
+        u, prior = 0.0 * u, 0.0 * prior
+    args = dict(x0=x0, controls=u, control_period=DT, u_prior=prior, effects=effects)
+    mj = rollout_batch(p, track_half_length=5, leapfrog=True, mapped_commands=True, timestep=timestep, **args)
+    an = rollout_analytic(p, substep=2.5e-4, **args)
+    e = mj.states - an.states
+    return float(np.sqrt(np.mean(e[..., 0] ** 2))), float(np.sqrt(np.mean(e[..., 2] ** 2)))
+
+
+@pytest.mark.parametrize("latency", NON_GRID)
+def test_fractional_dead_time_costs_nothing(latency):
+    """A non-grid dead time is realised as well as the nearest grid one, to within 10 um
+    and 25 urad (5% and 2.5% of the bench noise), on slow and fast swings alike; on slow
+    ones both stay within 50 um / 75 urad of the truth (measured 7-38 um, 16-54 urad)."""
+    grid = round(latency / DT) * DT
+    for slow in (True, False):
+        kw = dict(rate=0.5, swing=0.1) if slow else {}
+        ex, eth = _error(RIGID.replace(latency=latency), ["latency"], **kw)
+        gx, gth = _error(RIGID.replace(latency=grid), ["latency"], **kw)
+        assert abs(ex - gx) < 1e-5 and abs(eth - gth) < 2.5e-5, (slow, ex, eth, gx, gth)
+        if slow:
+            assert ex < 5e-5 and eth < 7.5e-5, (ex, eth)
+
+
+def test_loss_is_the_euler_step_on_the_centripetal_force():
+    """With no command and no effect, fast swings (12 rad/s) cost the 2 ms MJCF as much
+    as a dead time does (0.26 mm); the error halves at 1 ms (first order in the step)
+    and nearly vanishes with a heavy cart (no centripetal coupling to the pole)."""
+    at2 = _error(RIGID, "none", zero=True)
+    at1 = _error(RIGID, "none", zero=True, timestep=0.001)
+    heavy = _error(RIGID.replace(mass_cart=20.0), "none", zero=True)
+    dead = _error(RIGID.replace(latency=0.0931), ["latency"])
+    assert at2[0] > 1e-4, at2  # far above the slow-swing error of a dead time
+    assert 1.6 < at2[0] / at1[0] < 2.4 and 1.6 < at2[1] / at1[1] < 2.4, (at2, at1)
+    assert heavy[0] < 0.3 * at2[0] and heavy[1] < 0.3 * at2[1], (heavy, at2)
+    assert dead[0] < 1.5 * at2[0] and dead[1] < 1.5 * at2[1], (dead, at2)
+
+
+@pytest.mark.xfail(strict=True, reason="issue 22 open: MuJoCo's Euler step is first order in the centripetal "
+                   "force; at 2 ms fast swings cost 0.26 mm (half the bench noise is 0.1 mm). An RK4 MJCF "
+                   "(prototype, docs/effects.md) meets it; not yet written")
+@pytest.mark.parametrize("latency", NON_GRID)
+def test_non_grid_dead_time_within_half_the_noise_on_fast_swings(latency):
+    """The goal: on fast swings (12 rad/s), every non-grid dead time within half the bench
+    noise of the truth, so the check's ratio stays near 1.12."""
+    ex, eth = _error(RIGID.replace(latency=latency), ["latency"])
+    assert ex < 0.5 * NOISE[0] and eth < 0.5 * NOISE[1], (ex, eth)
