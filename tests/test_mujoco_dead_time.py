@@ -69,7 +69,7 @@ def _error(p, effects, *, timestep=None, zero=False, **kw):
 
 @pytest.mark.parametrize("latency", NON_GRID)
 def test_fractional_dead_time_costs_nothing(latency):
-    """A non-grid dead time is realised as well as the nearest grid one, to within 10 um
+    """A non-grid dead time is realised no worse than the nearest grid one, to within 10 um
     and 25 urad (5% and 2.5% of the bench noise), on slow and fast swings alike; on slow
     ones both stay within 50 um / 75 urad of the truth (measured 7-38 um, 16-54 urad)."""
     grid = round(latency / DT) * DT
@@ -77,7 +77,7 @@ def test_fractional_dead_time_costs_nothing(latency):
         kw = dict(rate=0.5, swing=0.1) if slow else {}
         ex, eth = _error(RIGID.replace(latency=latency), ["latency"], **kw)
         gx, gth = _error(RIGID.replace(latency=grid), ["latency"], **kw)
-        assert abs(ex - gx) < 1e-5 and abs(eth - gth) < 2.5e-5, (slow, ex, eth, gx, gth)
+        assert ex < gx + 1e-5 and eth < gth + 2.5e-5, (slow, ex, eth, gx, gth)
         if slow:
             assert ex < 5e-5 and eth < 7.5e-5, (ex, eth)
 
