@@ -105,3 +105,35 @@ def test_non_grid_dead_time_within_half_the_noise_on_fast_swings(latency):
     noise of the truth, so the check's ratio stays near 1.12."""
     ex, eth = _error(RIGID.replace(latency=latency), ["latency"])
     assert ex < 0.5 * NOISE[0] and eth < 0.5 * NOISE[1], (ex, eth)
+
+
+def test_validate_plans_independent_trials_off_the_grid():
+    """``validate``'s independent trials: dead times of 5-100 ms at least a fifth of a step
+    from the 2 ms grid, every other one with a 40 ms motor lag and 0.6 N of dry friction."""
+    from s2r_sysid.diagnose.validate import INDEPENDENT_COMBINED, MJCF_STEP, plan
+
+    trials = plan(CAT, (), trials=0, pairs=0, clean=0, rng=np.random.default_rng(3), independent=40)
+    assert len(trials) == 40 and {k for k, _, _ in trials} == {"independent"}
+    for i, (_, names, values) in enumerate(trials):
+        frac = values["latency"] / MJCF_STEP % 1.0
+        assert 0.005 <= values["latency"] <= 0.1 and 0.19 < frac < 0.81, values
+        combined = bool(i % 2)
+        assert (names == ("latency", "motor_lag", "cart_coulomb")) == combined, names
+        assert all(values.get(k) == v for k, v in INDEPENDENT_COMBINED.items()) == combined, values
+
+
+def test_validate_independent_trial_reports_the_mujoco_ratio():
+    """An independent trial fits its effects on the analytic engine's log and reports the
+    MuJoCo/analytic ratio per trial (right only within 1.25x in x and theta)."""
+    from s2r_sysid.diagnose.validate import ValidateResult, run_trial
+
+    t = run_trial("independent", ("latency",), {"latency": 0.0317}, seed=1, duration=12.0, experiment="mixed",
+                  workers=1, cat=CAT, metadata_error=0.0)
+    r = t.mujoco_ratio
+    assert set(r) == {"x", "theta"} and all(np.isfinite(v) and v > 0.5 for v in r.values()), r
+    assert t.correct == (r["x"] <= 1.25 and r["theta"] <= 1.25)
+    assert abs(t.recovery["latency"]) < 0.05, t.recovery
+    text = ValidateResult((t,), tuple(CAT.names), 0.0).table()
+    row = [line for line in text.splitlines() if line.startswith("independent:latency")][-1]  # the trial table
+    assert f"{r['x']:.2f}" in row and f"{r['theta']:.2f}" in row, row
+    assert "independent rigs (analytic-engine truth" in text

@@ -22,6 +22,14 @@ slow, noisy rigs like the reference study's:
    parameter that was selected, and the fit's MuJoCo check (the identified MJCF against
    the analytic model, issue 8) is recorded.
 
+An ``independent`` trial (issue 22) is a rig whose truth is not the MJCF writers' own: the
+virtual rig's analytic engine (RK4, the exact mean of the delayed zero-order-hold command
+over each step, so the dead time is continuous) with a dead time of 5-100 ms drawn so that
+it is not a multiple of the MJCF's 2 ms step, alone or with a 40 ms motor lag and 0.6 N of
+dry friction. Its effects are fitted as ``fit --effects`` would (no diagnosis), and the
+trial is right when the fit's MuJoCo check is within 1.25x of the analytic model in x and
+theta.
+
 Goals (issues 5 and 8): at least 95% correct attribution for single effects, both effects
 found in pairs, no false positive on clean rigs, the latency named in at least 90% of slow
 trials; at least 90% of ``|error| / std`` within 2 and none above 5; the MuJoCo check
@@ -52,6 +60,17 @@ SLOW_EXPERIMENT = "swing"
 #: The slow rig's injected effects and their ranges (the reference study's conditions).
 SLOW_EFFECTS: Mapping[str, tuple[float, float]] = MappingProxyType(
     {"latency": (0.05, 0.10), "cart_coulomb": (0.2, 0.5), "gyro_bias": (0.01, 0.04)})
+
+#: Independent trials (issue 22): the rig's engine, the dead-time range (s), and the
+#: effects added to every other one of them (the lagged rig's kind of motor).
+INDEPENDENT_ENGINE = "analytic"
+INDEPENDENT_LATENCY = (0.005, 0.100)
+INDEPENDENT_COMBINED: Mapping[str, float] = MappingProxyType({"motor_tau": 0.04, "cart_coulomb": 0.6})
+#: The MJCF's physics step (s): an independent dead time stays this share of a step away
+#: from a whole number of steps.
+MJCF_STEP = 0.002
+#: The MuJoCo check's goal: MJCF RMSE / analytic RMSE in x and theta.
+MUJOCO_RATIO_GOAL = 1.25
 
 
 # --- effects outside the catalogue (``--outside``) ----------------------------------------
@@ -126,9 +145,14 @@ class ValidateConfig:
     #: ``--outside N``: trials whose rig has an effect outside the catalogue (round-robin
     #: over ``OUTSIDE_NAMES``)
     outside: int = 0
+    #: trials whose truth is the analytic engine with a continuous dead time (issue 22);
+    #: default: 2 x trials, alone and with a motor lag and dry friction in turn
+    independent: int | None = None
 
     def __post_init__(self):  # documented ranges, checked before any work
         check_range("--outside", self.outside, low=0, integer=True)
+        if self.independent is not None:
+            check_range("independent", self.independent, low=0, integer=True)
         check_range("--trials", self.trials, low=1, integer=True)
         check_range("--workers", self.workers, low=1, integer=True)
         check_range("--duration", self.duration, low=0.0, low_open=True, unit="s")
@@ -211,6 +235,11 @@ class ValidateResult:
         return self._rate("slow")
 
     @property
+    def independent_accuracy(self) -> float | None:
+        """Independent trials (analytic-engine truth) whose MuJoCo check met the goal."""
+        return self._rate("independent")
+
+    @property
     def slow_named_or_ambiguous(self) -> float | None:
         """Slow trials where the latency was selected or reported as indistinguishable
         from a selected effect (``diagnose``'s alternatives)."""
@@ -255,7 +284,7 @@ class ValidateResult:
             if not ts:
                 lines.append(f"{name:9s} {0:6d}")
                 continue
-            ok = [t for t in ts if not t.error and t.kind != "clean"]
+            ok = [t for t in ts if not t.error and t.kind not in ("clean", "independent")]
             sh = np.mean([t.shrink for t in ok]) if ok else float("nan")
             po = np.mean([t.possible_shrink for t in ok]) if ok else float("nan")
             shares = [t.shrink_share for t in ok if np.isfinite(t.shrink_share)]
@@ -298,12 +327,17 @@ class ValidateResult:
         for r, row in zip(rows, m):
             lines.append(f"{r:<{w}s}" + " ".join(f"{v:9d}" for v in row))
         lines.append("")
-        lines.append(f"{'trial':24s} {'selected':28s} {'ok':>3s} {'shrink':>7s} {'possible':>8s}  recovery")
+        lines.append(f"{'trial':24s} {'selected':28s} {'ok':>3s} {'shrink':>7s} {'possible':>8s} "
+                     f"{'mj/an x':>7s} {'theta':>6s}  recovery")
         for t in self.trials:
             label = _label(t)
             rec = ", ".join(f"{k} {100 * v:+.1f}%" if v is not None else f"{k} -" for k, v in t.recovery.items())
+            r = t.mujoco_ratio or {}
+            rx, rth = (f"{r[c]:.2f}" if c in r and np.isfinite(r[c]) else "-" for c in ("x", "theta"))
+            sh, po = ((f"{100 * t.shrink:6.1f}%", f"{100 * t.possible_shrink:7.1f}%") if t.kind != "independent"
+                      else ("      -", "       -"))  # no diagnosis: the effects were fitted as given
             lines.append(f"{label:24s} {', '.join(t.selected) or 'none':28s} {'yes' if t.correct else 'NO':>3s} "
-                         f"{100 * t.shrink:6.1f}% {100 * t.possible_shrink:7.1f}%  {rec}")
+                         f"{sh} {po} {rx:>7s} {rth:>6s}  {rec}")
         lines.append("")
 
         def pct(v):
@@ -314,6 +348,10 @@ class ValidateResult:
         lines.append(f"false positives on clean rigs: {pct(self.false_positive_rate)} (goal 0%)")
         lines.append(f"slow rigs with the latency named: {pct(self.slow_accuracy)} (goal >= 90%); named or "
                      f"reported as indistinguishable from a selected effect: {pct(self.slow_named_or_ambiguous)}")
+        ind = [t for t in self.trials if t.kind == "independent"]
+        if ind:
+            lines.append(f"independent rigs (analytic-engine truth, continuous dead time) with the MuJoCo check "
+                         f"within {MUJOCO_RATIO_GOAL:g}x: {pct(self.independent_accuracy)} of {len(ind)} (goal 100%)")
         fid = self.mujoco_fidelity()
         if fid is not None:
             lines.append(f"MuJoCo check within {fid['limit']:g}x of the analytic model: {pct(fid['within'])} of "
@@ -326,7 +364,8 @@ class ValidateResult:
         if recs:
             lines.append(f"parameter recovery: median |error| {100 * np.median(recs):.1f}%, "
                          f"max {100 * np.max(recs):.1f}% over {len(recs)} injected parameters")
-        sh = [(t.shrink, t.possible_shrink) for t in self.trials if t.kind != "clean" and not t.error]
+        sh = [(t.shrink, t.possible_shrink) for t in self.trials
+              if t.kind not in ("clean", "independent") and not t.error]
         if sh:
             a, b = np.mean(sh, axis=0)
             lines.append(f"shrink achieved {100 * a:.1f}% vs possible with the true model {100 * b:.1f}% (mean)")
@@ -351,7 +390,7 @@ class ValidateResult:
                 "single_accuracy": self.single_accuracy, "pair_accuracy": self.pair_accuracy,
                 "false_positive_rate": self.false_positive_rate, "slow_accuracy": self.slow_accuracy,
                 "slow_named_or_ambiguous": self.slow_named_or_ambiguous,
-                "outside_honest": self.outside_honest,
+                "outside_honest": self.outside_honest, "independent_accuracy": self.independent_accuracy,
                 "calibration": self.calibration(), "mujoco_fidelity": self.mujoco_fidelity(),
                 "seconds": self.seconds}
 
@@ -361,11 +400,22 @@ def _label(t: Trial) -> str:
         return t.kind
     if t.kind == "outside":
         return f"outside:{t.injected[0]}"
+    if t.kind == "independent":
+        return "independent:" + "+".join(t.injected)
     return "+".join(t.injected)
 
 
+def independent_latency(rng: np.random.Generator, *, step: float = MJCF_STEP) -> float:
+    """A dead time (s) in ``INDEPENDENT_LATENCY`` at least a fifth of ``step`` away from
+    any whole number of steps."""
+    lo, hi = INDEPENDENT_LATENCY
+    n = int(rng.integers(int(np.ceil(lo / step)), int(hi / step)))
+    return float(min(hi, max(lo, (n + rng.uniform(0.2, 0.8)) * step)))
+
+
 def plan(cat: Catalogue, effects: tuple[str, ...], *, trials: int, pairs: int, clean: int,
-         rng: np.random.Generator, slow: int = 0, outside: int = 0) -> list[tuple[str, tuple[str, ...], dict]]:
+         rng: np.random.Generator, slow: int = 0, outside: int = 0,
+         independent: int = 0) -> list[tuple[str, tuple[str, ...], dict]]:
     """The trials: (kind, injected effects, injected parameter values)."""
     def strength(name):
         e = cat.effect(name)
@@ -391,6 +441,13 @@ def plan(cat: Catalogue, effects: tuple[str, ...], *, trials: int, pairs: int, c
     for i in range(outside):
         e = plug[OUTSIDE_NAMES[i % len(OUTSIDE_NAMES)]]
         out.append(("outside", (e.name,), {p: float(rng.uniform(lo, hi)) for p, (lo, hi) in e.typical.items()}))
+    for i in range(independent):
+        values = {"latency": independent_latency(rng)}
+        names = ("latency",)
+        if i % 2:
+            values.update(INDEPENDENT_COMBINED)
+            names = ("latency", "motor_lag", "cart_coulomb")
+        out.append(("independent", names, values))
     return out
 
 
@@ -413,6 +470,9 @@ def run_trial(kind, injected, values, *, seed: int, duration: float, experiment:
     from s2r_sysid.rig.run import RigConfig, simulate
 
     t0 = time.perf_counter()
+    if kind == "independent":
+        return _run_independent_trial(injected, values, seed=seed, duration=duration, experiment=experiment,
+                                      cat=cat, metadata_error=metadata_error, t0=t0)
     if kind == "outside":
         return _run_outside_trial(injected, values, seed=seed, duration=duration, experiment=experiment,
                                   workers=workers, cat=cat, progress=progress, metadata_error=metadata_error, t0=t0)
@@ -443,8 +503,7 @@ def run_trial(kind, injected, values, *, seed: int, duration: float, experiment:
                        progress=None)
     check = mujoco_check(out.problem.windows, out.values, out.result.effects, out.states, catalogue=cat,
                          track_half_length=out.result.track_half_length)
-    an, mj = check.rmse_analytic_vs_data, check.rmse_mujoco_vs_data
-    ratio = {c: getattr(mj, c) / getattr(an, c) if getattr(an, c) > 0 else float("nan") for c in ("x", "theta")}
+    ratio = _check_ratio(check)
     for name in injected:
         for p in cat.effect(name).parameters:
             t = truth[p.name]
@@ -455,6 +514,44 @@ def run_trial(kind, injected, values, *, seed: int, duration: float, experiment:
     return Trial(kind, tuple(injected), {k: float(v) for k, v in values.items()}, tuple(selected), bool(correct),
                  recovery, d.baseline_error, d.final_error, true_err, time.perf_counter() - t0, z, ratio,
                  {e: tuple(v) for e, v in d.selection.alternatives.items()})
+
+
+def _check_ratio(check) -> dict:
+    """MuJoCo check: MJCF RMSE / analytic RMSE against the data, ``{"x", "theta"}``."""
+    an, mj = check.rmse_analytic_vs_data, check.rmse_mujoco_vs_data
+    return {c: getattr(mj, c) / getattr(an, c) if getattr(an, c) > 0 else float("nan") for c in ("x", "theta")}
+
+
+def _run_independent_trial(injected, values, *, seed, duration, experiment, cat, metadata_error, t0) -> Trial:
+    """An independent trial: the analytic engine's rig, its effects fitted (no diagnosis),
+    right when the fit's MuJoCo check is within ``MUJOCO_RATIO_GOAL`` in x and theta."""
+    from s2r_sysid.identify.fit import FitOptions, fit_episodes
+    from s2r_sysid.identify.mujoco_check import mujoco_check
+    from s2r_sysid.logio.reader import read_log
+    from s2r_sysid.rig.run import RigConfig, simulate
+
+    with tempfile.TemporaryDirectory() as tmp:
+        path = Path(tmp) / "trial.mcap"
+        rig = simulate(RigConfig(out=path, preset=PRESET, experiment=experiment, duration=duration, seed=seed,
+                                 overrides=values, effects=",".join(injected), engine=INDEPENDENT_ENGINE,
+                                 metadata_error=metadata_error))
+        log = read_log(path)
+    out = fit_episodes(log.episodes, options=FitOptions(effects=tuple(injected), catalogue=cat, seed=seed),
+                       progress=None)
+    check = mujoco_check(out.problem.windows, out.values, out.result.effects, out.states, catalogue=cat,
+                         track_half_length=out.result.track_half_length)
+    ratio = _check_ratio(check)
+    recovery, z = {}, {}
+    for name in injected:
+        for p in cat.effect(name).parameters:
+            t = rig.truth[p.name]
+            est = out.result.param(p.name)
+            recovery[p.name] = (est.value - t) / t if abs(t) > 0 else None
+            z[p.name] = abs(est.value - t) / est.std if est.std else None
+    correct = all(np.isfinite(r) and r <= MUJOCO_RATIO_GOAL for r in ratio.values())
+    nan = float("nan")
+    return Trial("independent", tuple(injected), {k: float(v) for k, v in values.items()}, tuple(injected),
+                 bool(correct), recovery, nan, nan, nan, time.perf_counter() - t0, z, ratio)
 
 
 def _run_outside_trial(injected, values, *, seed, duration, experiment, workers, cat, progress, metadata_error,
@@ -510,14 +607,17 @@ def run_validate(config: ValidateConfig, *, progress=sys.stderr, stdout=None) ->
         raise S2RError(f"--slow {slow}: must be >= 0")
     if not (0.0 <= config.metadata_error <= 0.5):
         raise S2RError(f"--metadata-error {config.metadata_error:g}: must be a fraction in [0, 0.5]")
+    independent = 2 * config.trials if config.independent is None else config.independent
     trials_plan = plan(cat, effects, trials=config.trials, pairs=pairs, clean=clean, rng=rng, slow=slow,
-                       outside=config.outside)
+                       outside=config.outside, independent=independent)
     t0 = time.perf_counter()
     trials = []
     for i, (kind, injected, values) in enumerate(trials_plan):
         label = kind if kind in ("clean", "slow") else "+".join(injected)
         if kind == "outside":
             label = f"outside (not in the catalogue): {injected[0]}"
+        if kind == "independent":
+            label = f"independent (analytic-engine truth): {'+'.join(injected)}"
         if progress is not None:
             progress.write(f"validate: trial {i + 1}/{len(trials_plan)}: {label} "
                            f"{', '.join(f'{k}={v:.3g}' for k, v in values.items())}\n")
@@ -535,6 +635,8 @@ def run_validate(config: ValidateConfig, *, progress=sys.stderr, stdout=None) ->
         if progress is not None:
             t = trials[-1]
             what = f"failed: {t.error}" if t.error else f"selected {', '.join(t.selected) or 'none'}"
+            if t.mujoco_ratio:
+                what += f"; MuJoCo/analytic x {t.mujoco_ratio['x']:.2f}, theta {t.mujoco_ratio['theta']:.2f}"
             progress.write(f"validate:   {what} -> {'correct' if t.correct else 'WRONG'} ({t.seconds:.0f} s)\n")
     result = ValidateResult(tuple(trials), effects, time.perf_counter() - t0, config)
     stdout.write(result.table() + "\n")
