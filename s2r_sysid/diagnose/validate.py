@@ -66,8 +66,7 @@ SLOW_EFFECTS: Mapping[str, tuple[float, float]] = MappingProxyType(
 INDEPENDENT_ENGINE = "analytic"
 INDEPENDENT_LATENCY = (0.005, 0.100)
 INDEPENDENT_COMBINED: Mapping[str, float] = MappingProxyType({"motor_tau": 0.04, "cart_coulomb": 0.6})
-#: The MJCF's physics step (s): an independent dead time stays this share of a step away
-#: from a whole number of steps.
+#: The MJCF's physics step (s): the grid an independent trial's dead time stays off.
 MJCF_STEP = 0.002
 #: The MuJoCo check's goal: MJCF RMSE / analytic RMSE in x and theta.
 MUJOCO_RATIO_GOAL = 1.25
