@@ -326,7 +326,8 @@ class ValidateResult:
         for r, row in zip(rows, m):
             lines.append(f"{r:<{w}s}" + " ".join(f"{v:9d}" for v in row))
         lines.append("")
-        lines.append(f"{'trial':24s} {'selected':28s} {'ok':>3s} {'shrink':>7s} {'possible':>8s} "
+        tw = max([24] + [len(_label(t)) for t in self.trials])
+        lines.append(f"{'trial':{tw}s} {'selected':28s} {'ok':>3s} {'shrink':>7s} {'possible':>8s} "
                      f"{'mj/an x':>7s} {'theta':>6s}  recovery")
         for t in self.trials:
             label = _label(t)
@@ -335,7 +336,7 @@ class ValidateResult:
             rx, rth = (f"{r[c]:.2f}" if c in r and np.isfinite(r[c]) else "-" for c in ("x", "theta"))
             sh, po = ((f"{100 * t.shrink:6.1f}%", f"{100 * t.possible_shrink:7.1f}%") if t.kind != "independent"
                       else ("      -", "       -"))  # no diagnosis: the effects were fitted as given
-            lines.append(f"{label:24s} {', '.join(t.selected) or 'none':28s} {'yes' if t.correct else 'NO':>3s} "
+            lines.append(f"{label:{tw}s} {', '.join(t.selected) or 'none':28s} {'yes' if t.correct else 'NO':>3s} "
                          f"{sh} {po} {rx:>7s} {rth:>6s}  {rec}")
         lines.append("")
 
