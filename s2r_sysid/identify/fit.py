@@ -25,6 +25,7 @@ import numpy as np
 from s2r_sysid.effects import Catalogue, default_catalogue
 from s2r_sysid.errors import S2RError, check_range
 from s2r_sysid.identify import casadi_fit, mujoco_fit, scipy_fit
+from s2r_sysid.identify.conflicts import prior_conflicts
 from s2r_sysid.identify.identifiability import Identifiability, analyse, delta_std
 from s2r_sysid.identify.initial import SCALE_ANCHORS, regress
 from s2r_sysid.identify.options import FitOptions
@@ -328,11 +329,13 @@ def _analyse(episodes, heldout, opt: FitOptions, setup: _Setup, windows: WindowS
     if implausible:
         status = FitStatus.FAILED
         notes.append(f"FAILED: {implausible}")
+    conflicts = prior_conflicts(params, effects=eff)
+    notes.extend(c.describe() for c in conflicts)
     result = FitResult(
         status=status, params=params, effects=eff, train_rmse=train_rmse, heldout_rmse=heldout_rmse,
         logs=logs, solver=opt.solver, seconds=seconds, iterations=solved.iterations, ratios=ratios,
         notes=tuple(notes), heldout_logs=tuple(sorted({ep.source for ep in heldout})), window_s=opt.window_s,
-        track_half_length=half, std_method=ident.std_method,
+        track_half_length=half, std_method=ident.std_method, conflicts=conflicts,
     )
     return FitOutcome(result, problem, xi, states, ident, values)
 
@@ -417,6 +420,9 @@ class FitConfig:
     def __post_init__(self):  # documented ranges, checked before any work
         check_range("--window", self.window_s, low=0.2, high=1.0, unit="s")
         check_range("--max-iter", self.max_iter, low=1, integer=True)
+        both = sorted({n for n, _ in self.fix} & {n for n, *_ in self.priors})
+        if both:
+            raise S2RError(f"--prior {both[0]} and --fix {both[0]} conflict: give one of them")
 
 
 def read_episodes(paths: Sequence[str], *, force: bool = False) -> list[Episode]:

@@ -15,7 +15,8 @@ the data determine even when the mass/force scale is unknown), ``notes``,
 ``window_s``, ``heldout_logs``, ``mujoco_check``, ``track_half_length`` and
 ``std_method`` (``white``: white residuals; ``cluster``: the cluster-robust sandwich over
 blocks of windows, see ``identify.identifiability``). A parameter fitted with a prior
-(rig metadata or ``--prior``) carries ``prior: {mean, std, source}``.
+(rig metadata or ``--prior``) carries ``prior: {mean, std, source}``; the document's
+``conflicts`` lists those whose fitted value contradicts the prior (``identify.conflicts``).
 """
 
 from __future__ import annotations
@@ -28,6 +29,7 @@ from pathlib import Path
 
 from s2r_sysid.effects.base import Catalogue
 from s2r_sysid.errors import S2RError
+from s2r_sysid.identify.conflicts import PriorConflict
 from s2r_sysid.identify.priors import Prior
 from s2r_sysid.jsonio import finite, read_json
 from s2r_sysid.params import RIGID_PARAMETERS, ParameterSet
@@ -174,6 +176,8 @@ class FitResult:
     mujoco_check: MujocoCheck | None = field(default=None, compare=False)
     #: how the standard deviations were computed (``identifiability.STD_METHODS``)
     std_method: str = "white"
+    #: fitted parameters that contradict their priors (``identify.conflicts``)
+    conflicts: tuple[PriorConflict, ...] = ()
 
     def param(self, name: str) -> ParamEstimate:
         for p in self.params:
@@ -209,6 +213,7 @@ class FitResult:
             "track_half_length": self.track_half_length,
             "mujoco_check": self.mujoco_check.to_json() if self.mujoco_check is not None else None,
             "std_method": self.std_method,
+            "conflicts": [c.to_json() for c in self.conflicts],
         }
 
     def write(self, path) -> Path:
@@ -317,4 +322,12 @@ def read_fit(path) -> FitResult:
                      tuple(doc.get("notes", [])), tuple(doc.get("heldout_logs", [])),
                      float(doc.get("window_s", 0.5)), doc.get("track_half_length"),
                      None if doc.get("mujoco_check") is None else MujocoCheck.from_json(doc["mujoco_check"], source=p),
-                     str(doc.get("std_method", "white")))
+                     str(doc.get("std_method", "white")), _read_conflicts(p, doc.get("conflicts")))
+
+
+def _read_conflicts(path, doc) -> tuple[PriorConflict, ...]:
+    if doc is None:
+        return ()
+    if not isinstance(doc, list):
+        raise S2RError(f"{path}: field 'conflicts' must be a list, got {doc!r}")
+    return tuple(PriorConflict.from_json(c, source=path) for c in doc)
