@@ -112,3 +112,31 @@ def test_prior_and_fix_of_one_parameter_are_refused_before_any_work(tmp_path):
     with pytest.raises(S2RError, match="--prior mass_cart and --fix mass_cart"):
         FitConfig(logs=(str(tmp_path / "never-read.mcap"),), fix=(("mass_cart", 0.6),),
                   priors=(("mass_cart", 0.6, 0.03),))
+
+
+def test_diagnose_names_pole_inertia_from_the_conflict(tip_mass):
+    from s2r_sysid.diagnose.diagnose import diagnose_episodes, summary_text
+    from s2r_sysid.diagnose.select import selection_fit_options
+
+    # no catalogue candidates: the naming comes from the conflict trial alone
+    d = diagnose_episodes(tip_mass, candidates=(), workers=1, progress=None,
+                          fit_options=selection_fit_options(max_windows=60))
+    assert d.selected == () and d.explained_by_conflict == ("pole_inertia",)
+    (t,) = [t for t in d.conflicts if t.conflict.name == "pole_length"]
+    assert t.params["pole_com_ratio"] == pytest.approx(1.25, rel=0.10)
+    assert t.params["pole_gyration_ratio"] == pytest.approx(1.3125, rel=0.10)
+    assert t.fixed["pole_length"] == pytest.approx(0.48) and not t.conflict_left
+    doc = d.to_json()
+    assert doc["explained_by_conflict"] == ["pole_inertia"] and doc["conflicts"][0]["trial"]["explains"]
+    assert "named by a prior conflict: pole_inertia" in summary_text(d)
+
+
+def test_a_uniform_pole_gives_diagnose_no_conflict(uniform):
+    from s2r_sysid.diagnose.conflict_trials import conflict_trials
+    from s2r_sysid.diagnose.select import SelectionCriterion, forward_selection, selection_fit_options
+    from s2r_sysid.effects import default_catalogue
+
+    opts = selection_fit_options(max_windows=60)
+    sel = forward_selection(uniform, candidates=(), workers=1, progress=None, fit_options=opts)
+    assert conflict_trials(sel, uniform, catalogue=default_catalogue(), fit_options=opts,
+                           criterion=SelectionCriterion()) == ()

@@ -21,6 +21,8 @@ model: what stays unexplained), ``steps``, ``criterion``, ``selected``, ``base``
 ``params_std``, ``improvement``, ``p_value``, ``step``; per step ``note`` (an ``add_pair``
 step: why pairs were tried and from which effects); ``pairs_needed``: each pair the
 look-ahead selected when no single effect was significant, with a sentence saying so;
+``conflicts``: the final model's prior conflicts and their held-out trials
+(``diagnose.conflict_trials``); ``explained_by_conflict``: the effects that explain one;
 ``arx``: the black-box reference,
 what the data alone can predict (``diagnose.arx``: a ridge ARX fitted on each fold's
 training logs, orders by cross-validation inside them, scored on that fold's held-out
@@ -91,6 +93,13 @@ class Diagnosis:
     seconds: float
     #: the black-box ARX reference (see the module doc's ``arx`` key), or None
     arx: dict | None = None
+    #: the final model's prior conflicts and their trials (``diagnose.conflict_trials``)
+    conflicts: tuple = ()
+
+    @property
+    def explained_by_conflict(self) -> tuple[str, ...]:
+        """Effects that explain a prior conflict (held-out, the measured value held)."""
+        return tuple(t.conflict.try_effect for t in self.conflicts if t.explains)
 
     @property
     def selected(self) -> tuple[str, ...]:
@@ -132,6 +141,8 @@ class Diagnosis:
             "seconds": self.seconds,
             "final_params": self.selection.final.mean_values(),
             "alternatives": {e: {f: a._asdict() for f, a in alts.items()} for e, alts in sel.alternatives.items()},
+            "conflicts": [t.to_json() for t in self.conflicts],
+            "explained_by_conflict": list(self.explained_by_conflict),
             **({"arx": self.arx} if self.arx is not None else {}),
             "pairs_needed": [{"pair": list(pn["pair"]), "text": text}
                              for pn, text in zip(sel.pairs_needed, sel.pairs_needed_text())],
@@ -253,11 +264,15 @@ def diagnose_episodes(episodes: Sequence[Episode], *, heldout: Sequence[Episode]
     coverage = metadata_coverage(list(episodes) + list(heldout))
     if coverage and progress is not None:
         print(f"s2r-sysid: warning: {coverage}", file=progress)
+    fit_options = fit_options or selection_fit_options(solver=solver, max_windows=max_windows, seed=seed)
+    criterion = SelectionCriterion(min_improvement, alpha)
     sel = forward_selection(episodes, heldout=heldout, base=base, catalogue=cat, candidates=candidates,
-                            horizon=horizon, folds=folds, criterion=SelectionCriterion(min_improvement, alpha),
-                            workers=workers, progress=progress,
-                            fit_options=fit_options or selection_fit_options(solver=solver, max_windows=max_windows,
-                                                                             seed=seed))
+                            horizon=horizon, folds=folds, criterion=criterion,
+                            workers=workers, progress=progress, fit_options=fit_options)
+    from s2r_sysid.diagnose.conflict_trials import conflict_trials
+
+    conflicts = conflict_trials(sel, episodes, catalogue=cat, fit_options=fit_options, criterion=criterion,
+                                progress=progress)
     thl = track_half_length(list(episodes) + list(heldout))
     wb, eb = _joined(sel.base, sel.folds)
     where = analyse_where(wb, eb, values=sel.base.values[0], effects=sel.base.effects, label="base", catalogue=cat,
@@ -268,7 +283,7 @@ def diagnose_episodes(episodes: Sequence[Episode], *, heldout: Sequence[Episode]
     arx = arx_reference(sel)
     return Diagnosis(sel, _ranking(sel, cat), where, remaining, base,
                      tuple(sorted({e.source for e in episodes})), tuple(sorted({e.source for e in heldout})),
-                     time.perf_counter() - t0, arx=arx)
+                     time.perf_counter() - t0, arx=arx, conflicts=conflicts)
 
 
 # --- the command ------------------------------------------------------------------------
@@ -313,7 +328,10 @@ def summary_text(d: Diagnosis) -> str:
     for e, alts in d.selection.alternatives.items():
         alt = ", ".join(f"{f} (held-out {a.heldout_error:.4f}, p={a.p_value:.2g})" for f, a in alts.items())
         lines.append(f"  {e} is not distinguishable from {alt} on held-out data; the training fit prefers {e}")
+    if d.explained_by_conflict:
+        lines.append(f"named by a prior conflict: {', '.join(d.explained_by_conflict)}")
     lines.append("where the gap lies (base model):")
+    lines += [f"  - {t.text()}" for t in d.conflicts]
     lines += [f"  - {f.text}" for f in d.where.findings[:6]]
     lines.append(f"{'effect':15s} {'selected':>8s} {'without':>9s} {'with':>9s} {'gain':>7s} {'p':>8s}  params")
     for r in d.ranking:
