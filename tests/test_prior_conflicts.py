@@ -114,7 +114,7 @@ def test_prior_and_fix_of_one_parameter_are_refused_before_any_work(tmp_path):
                   priors=(("mass_cart", 0.6, 0.03),))
 
 
-def test_diagnose_names_pole_inertia_from_the_conflict(tip_mass):
+def test_diagnose_names_pole_inertia_from_the_conflict(tip_mass, tmp_path):
     from s2r_sysid.diagnose.diagnose import diagnose_episodes, summary_text
     from s2r_sysid.diagnose.select import selection_fit_options
 
@@ -129,6 +129,11 @@ def test_diagnose_names_pole_inertia_from_the_conflict(tip_mass):
     doc = d.to_json()
     assert doc["explained_by_conflict"] == ["pole_inertia"] and doc["conflicts"][0]["trial"]["explains"]
     assert "named by a prior conflict: pole_inertia" in summary_text(d)
+    from s2r_sysid.diagnose.report import diagnosis_report
+
+    md, _ = diagnosis_report(tmp_path, doc)
+    text = md.read_text()
+    assert "named by a prior conflict" in text and "prior conflict: pole_length" in text
 
 
 def test_a_uniform_pole_gives_diagnose_no_conflict(uniform):

@@ -25,7 +25,8 @@ Each trial in the JSON::
      "trial": {"effects": [...], "fixed": {NAME: value},
                "heldout_error_final": float, "heldout_error_with": float,
                "p_value_worse": float,   # one-sided: the trial model is worse
-               "params": {NAME: value}, "conflict_left": bool, "explains": bool} | null}
+               "params": {NAME: value}, "conflict_left": bool, "explains": bool} | null,
+     "text": str}                                           # the summary's sentence
 """
 
 from __future__ import annotations
@@ -63,7 +64,7 @@ class ConflictTrial(NamedTuple):
                      "heldout_error_final": self.heldout_error_final, "heldout_error_with": self.heldout_error_with,
                      "p_value_worse": self.p_value_worse, "params": dict(self.params or {}),
                      "conflict_left": self.conflict_left, "explains": self.explains}
-        return {**self.conflict.to_json(), "trial": trial}
+        return {**self.conflict.to_json(), "trial": trial, "text": self.text()}
 
     def text(self) -> str:
         c = self.conflict

@@ -364,6 +364,8 @@ def diagnosis_report(out_dir, doc: Mapping, *, remaining=None, steps: Sequence[t
         if isinstance(base, (int, float)) and isinstance(final, (int, float)) and base:
             rows.append(("shrink", f"{(1 - final / base) * 100:.1f}%"))
         rows.append(("effects selected", ", ".join(selected) or "none"))
+        if doc.get("explained_by_conflict"):
+            rows.append(("named by a prior conflict", ", ".join(doc["explained_by_conflict"])))
         for k in ("error_metric", "heldout_logs"):
             if doc.get(k):
                 v = doc[k]
@@ -372,7 +374,8 @@ def diagnosis_report(out_dir, doc: Mapping, *, remaining=None, steps: Sequence[t
     if notes:
         sections.append(Section("Notes", tuple(notes)))
     if doc.get("where"):
-        sections.append(where_section(doc["where"], figures=figs.get("where", ()), max_findings=None, lead=(
+        conflicts = tuple(c["text"] for c in doc.get("conflicts") or () if c.get("text"))
+        sections.append(where_section(doc["where"], figures=figs.get("where", ()), max_findings=None, lead=conflicts + (
             "Breakdown of the base model's held-out error (regimes, frequency bands, residual whiteness and "
             "residual-to-command correlation, as MATLAB's resid):",)))
     rule = (doc.get("criterion") or {}).get("rule")
