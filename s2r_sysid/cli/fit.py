@@ -26,7 +26,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                         "metadata masses and force +-5%%, length +-2%%)")
     p.add_argument("--rig-metadata", default=None, metavar="FILE",
                    help="a JSON object of rig metadata keys (mass_cart_kg, mass_pole_kg, pole_length_m, "
-                        "force_max_n) that replaces the logs' records")
+                        "force_max_n, track_half_length_m, control_period_s; others are refused) that replaces "
+                        "the logs' records")
     p.add_argument("--std-method", choices=("cluster", "white"), default="cluster",
                    help="standard deviations: cluster-robust over blocks of windows (default) or white residuals")
     p.add_argument("--solver", choices=("casadi", "scipy", "mujoco"), default="casadi")

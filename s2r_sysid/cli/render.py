@@ -15,13 +15,18 @@ def register(sub: argparse._SubParsersAction) -> None:
                        "rig. Renders without a display: MUJOCO_GL=osmesa or egl, chosen automatically unless "
                        "MUJOCO_GL is set.")
     p.add_argument("log", nargs="?", default=None, metavar="LOG.mcap", help="an s2r-log/1 file to replay")
-    p.add_argument("--episode", type=int, default=0, metavar="K", help="which episode of the log (0, 1, ...)")
-    p.add_argument("--policy", default=None, metavar="FILE", help="policy.zip: render it on --rig instead")
+    p.add_argument("--episode", type=int, default=0, metavar="K",
+                   help="which episode of the log, or of the policy's run on --rig (the episodes of evaluate "
+                        "with the same --seed), 0, 1, ... (default 0)")
+    p.add_argument("--policy", default=None, metavar="FILE",
+                   help="policy.zip, or lqr:identified.json (an LQR + Kalman filter of that fit at the rig's "
+                        "frame period): render it on --rig instead")
     p.add_argument("--rig", default=None, metavar="PRESET", help="the virtual rig for --policy")
     p.add_argument("--params", default=None, metavar="FILE",
                    help="identified.json: draw that model, and overlay its prediction with --overlay")
     p.add_argument("--overlay", action="store_true",
-                   help="add the model's open-loop prediction under the same commands (translucent)")
+                   help="add the model's open-loop prediction under the same commands (translucent); a log "
+                        "without commands is refused")
     p.add_argument("--anchor", type=float, default=2.0, metavar="S",
                    help="put the overlay back on the measurement every S seconds")
     p.add_argument("--fps", type=float, default=50.0)

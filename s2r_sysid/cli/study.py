@@ -28,18 +28,22 @@ def register(sub: argparse._SubParsersAction) -> None:
     studies.required = True
     for name, text in HELP.items():
         s = studies.add_parser(name, help=text, description=text)
-        s.add_argument("--seeds", type=int, default=3, help="training seeds per setting (default 3; --quick 1)")
+        s.add_argument("--seeds", type=int, default=None, help="training seeds per setting (default 3; --quick 1)")
         s.add_argument("--seed", type=int, default=0, help="first seed")
-        s.add_argument("--timesteps", type=int, default=50_000, help="training steps per trial (default 50000)")
-        s.add_argument("--episodes", type=int, default=20 if name != "frontier" else 10,
-                       help="scoring episodes of 10 s per trial")
+        s.add_argument("--timesteps", type=int, default=None,
+                       help="training steps per trial (default 50000; --quick 1000)")
+        s.add_argument("--episodes", type=int, default=None,
+                       help=f"scoring episodes of 10 s per trial (default {10 if name == 'frontier' else 20}; "
+                            "--quick 2 of 2 s)")
         s.add_argument("--preset", choices=("study", "tuned"), default=None,
                        help="DQN hyperparameters (default: study for hyper, tuned otherwise)")
         s.add_argument("--workers", type=int, default=default_workers(),
                        help="trials at once (default: one per core; 1: in this process)")
         s.add_argument("--ray", default=None, metavar="ADDRESS|local",
                        help="run each trial as a Ray Tune trial on this cluster ('local': start one here)")
-        s.add_argument("--quick", action="store_true", help="a tiny sweep: first and last values, 1000 steps")
+        s.add_argument("--quick", action="store_true",
+                       help="a tiny sweep: first and last values, 1 seed, 1000 steps, 2 scoring episodes of 2 s "
+                            "(frontier: periods 0.02,0.4); options given explicitly win")
         s.add_argument("--out", default=None, metavar="DIR", help="output folder (default runs/study-<name>-<time>/)")
         s.add_argument("--json", default=None, metavar="FILE", help="also write the result JSON here")
         s.add_argument("--reuse", default=None, metavar="TRIALS.JSONL",
@@ -48,7 +52,7 @@ def register(sub: argparse._SubParsersAction) -> None:
             s.add_argument("--params", default=None, metavar="FILE",
                            help="identified.json (s2r-fit/1): the truth (default: models/cartpole.xml)")
             s.add_argument("--periods", default=None, metavar="S,S,...",
-                           help="frame periods, s (default 0.02,0.05,0.1,0.2,0.3,0.4,0.5)")
+                           help="frame periods, s (default 0.02,0.05,0.1,0.2,0.3,0.4,0.5; --quick 0.02,0.4)")
             s.add_argument("--theta-noise", default=None, metavar="RAD,RAD", help="theta noise std (default 0.002,0.02)")
             s.add_argument("--actions", type=int, default=None, help="command levels of the policy (default 7)")
             s.add_argument("--track-half-length", type=float, default=None, metavar="M",

@@ -24,7 +24,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--preset", choices=("study", "tuned"), default="tuned", help="DQN hyperparameters")
     p.add_argument("--actions", type=int, default=2, help="command levels evenly spaced in [-1, 1] (2: bang-bang)")
-    p.add_argument("--control-period", type=float, default=0.02, metavar="S", help="frame period, s")
+    p.add_argument("--control-period", type=float, default=None, metavar="S",
+                   help="frame period, s (default: the fit's logs' control_period_s, else their median frame "
+                        "interval; 0.02 without --params or when the logs are not at hand)")
     p.add_argument("--history", type=int, default=3, help="past commands in the observation")
     p.add_argument("--predictor", choices=("model", "none"), default="model",
                    help="predict the state over the model's dead time and motor lag (default) or not")
@@ -38,7 +40,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--effects", default=None, metavar="LIST",
                    help="effects switched on instead of the model's: all, none or names, at the model's values")
     p.add_argument("--sensor-noise", default=None, metavar="X,THETA",
-                   help="Gaussian measurement noise std of x (m) and theta (rad) (without --randomize)")
+                   help="Gaussian measurement noise std of x (m) and theta (rad) of the training environment "
+                        "(with --randomize: in every episode, instead of the randomisation file's ranges)")
     p.add_argument("--track-half-length", type=float, default=None, metavar="M",
                    help="cart travel each way, m, instead of the model's")
     p.add_argument("--hp", action="append", default=[], metavar="NAME=VALUE",

@@ -491,7 +491,8 @@ def run_episodes(config: RuntimeConfig, controller_factory, *, control_period: f
             if k and config.reset_s > 0:
                 link.drain(config.reset_s)
             episodes.append(_episode(link, writer, controller_factory(), tally, config=config, limit=limit,
-                                     kind=kind, balance=balance, stream=stream, theta_zero=theta_zero))
+                                     kind=kind, balance=balance, stream=stream, theta_zero=theta_zero,
+                                     control_period=control_period))
             if episodes[-1].reason in ("interrupted", "runner_error") + LINE_LOST:
                 interrupted = episodes[-1].reason == "interrupted"
                 break
@@ -554,8 +555,32 @@ def _stop_motor(link: Link, *, writer=None, tally: _Tally | None = None) -> None
         pass
 
 
+#: A device frame interval may differ from the period asked for (``PERIOD``) by this
+#: fraction: wider than ``deploy.evaluate.PERIOD_TOLERANCE`` (a nominal period) because one
+#: interval of a jittery rig is checked (the slow preset's are 300 +- 100 ms), narrow enough
+#: to tell a device that did not take the period (20 ms asked, 300 ms streamed).
+DEVICE_PERIOD_TOLERANCE = 0.5
+
+
+def check_device_period(first: tuple[float, int], second: tuple[float, int], control_period: float, *,
+                        port: str) -> float:
+    """The device's frame interval (s) from two frames ``(t s, seq)`` (lost frames between
+    them counted); a one-line ``S2RError`` when it is not the ``control_period`` the policy
+    runs at (within ``DEVICE_PERIOD_TOLERANCE``)."""
+    frames = (second[1] - first[1]) % U_WRAP or 1
+    interval = (second[0] - first[0]) / frames
+    if not abs(interval - control_period) <= DEVICE_PERIOD_TOLERANCE * control_period:
+        raise S2RError(f"--port {port}: the device sends frames {interval * 1e3:.0f} ms apart, but the control "
+                       f"period is {control_period * 1e3:g} ms (PERIOD was asked and acknowledged); the motor was "
+                       "not driven")
+    return interval
+
+
 def _episode(link: Link, writer, controller, tally: _Tally, *, config: RuntimeConfig, limit: float, kind: str,
-             balance: bool, stream, theta_zero: float = 0.0) -> EpisodeResult:
+             balance: bool, stream, theta_zero: float = 0.0, control_period: float | None = None) -> EpisodeResult:
+    # no command before the device's frame period is checked on its first two frames
+    period_checked = control_period is None
+    first = None  # (t, seq) of the episode's first frame
     link.take_pending()  # nothing read before this episode's ZERO is of it
     link.request("ZERO")  # the pole is held still now (upright, or hanging for record): the angle's zero
     zero_us = None
@@ -615,6 +640,14 @@ def _episode(link: Link, writer, controller, tally: _Tally, *, config: RuntimeCo
                 last_usable = time.monotonic()
                 x, theta = state
                 writer.measurement(t_ns, x, theta, publish_time_ns=offset_ns + int(round(t * 1e9)), **_frame_fields(f))
+                if not period_checked:
+                    if first is None:
+                        first = (t, f.seq)
+                        tally.skipped += 1
+                        continue
+                    reason = "period_mismatch"
+                    check_device_period(first, (t, f.seq), control_period, port=config.port)
+                    reason, period_checked = "end_of_run", True
                 if i < len(frames_now) - 1:
                     tally.skipped += 1  # a newer frame is waiting: act on that one
                     continue

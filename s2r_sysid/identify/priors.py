@@ -13,7 +13,8 @@ scale the data cannot see, each pulled only as far as its uncertainty allows.
 * Logs whose metadata agree within their uncertainty count as one rig: the values are
   combined (their mean; the uncertainty, a systematic one, is not reduced) and a note
   says so. Beyond that, one error line names both values and the ways out.
-* ``--rig-metadata FILE`` (a JSON object of ``rig`` keys) replaces the logs' records.
+* ``--rig-metadata FILE`` (a JSON object of ``rig`` contract keys, ``logio.contract.RIG_KEYS``;
+  any other key is refused, naming the nearest known one) replaces the logs' records.
 """
 
 from __future__ import annotations
@@ -94,6 +95,15 @@ def read_rig_metadata(path) -> dict[str, object]:
         doc = doc["rig"]
     if not isinstance(doc, dict):
         raise S2RError(f"{p}: expected a JSON object of rig metadata keys, got {type(doc).__name__}")
+    from s2r_sysid.logio.contract import RIG_KEYS
+
+    for key in doc:  # a misspelt key would be ignored, and the value it holds with it
+        if key not in RIG_KEYS:
+            import difflib
+
+            near = difflib.get_close_matches(str(key), RIG_KEYS, n=1)
+            hint = f"did you mean {near[0]!r}?" if near else f"known: {', '.join(RIG_KEYS)}"
+            raise S2RError(f"{p}: unknown rig metadata key {key!r}; {hint}")
     for key in METADATA_KEYS:
         if key in doc:
             v = doc[key]

@@ -81,8 +81,9 @@ class TrainConfig:
     resume: bool = False
     progress: bool = True
     #: Conditions of the study sweeps, over the model's own: actuator dead time, s (0: none);
-    #: Gaussian measurement noise std ``(x m, theta rad)`` (without ``--randomize``; with it
-    #: the randomisation file's ranges are drawn); travel each way, m.
+    #: Gaussian measurement noise std ``(x m, theta rad)`` of the training environment (with
+    #: ``--randomize`` it replaces the randomisation file's ranges: every episode has this
+    #: noise; without it the file's ranges are drawn); travel each way, m.
     latency: float | None = None
     #: The effects switched on instead of the model's (``all``, ``none`` or names), at the model's values.
     effects: str | tuple[str, ...] | None = None
@@ -185,6 +186,7 @@ def _base_model(config: TrainConfig) -> dict:
         fit = read_fit(config.params)
         if fit.status is FitStatus.FAILED:
             raise S2RError(f"{config.params}: field 'status' is 'failed'; train on a fit that converged")
+        check_fit_effects(fit, cat, source=config.params)
         pset = fit.parameter_set(cat)
         return {"name": "identified", "source": str(config.params), "params": pset.to_dict(),
                 "effects": list(fit.effects), "track_half_length": fit.track_half_length, "fit": fit}
@@ -195,6 +197,18 @@ def _base_model(config: TrainConfig) -> dict:
     spec = nominal_model(catalogue=cat)
     return {"name": "nominal", "source": "models/cartpole.xml", "params": dict(spec.values),
             "effects": list(spec.effects), "track_half_length": None, "fit": None}
+
+
+def check_fit_effects(fit, catalogue, *, source) -> None:
+    """A one-line error for an effect name of ``fit`` that ``catalogue`` does not know (it
+    would otherwise be dropped without a word, and the policy trained without it)."""
+    import difflib
+
+    for name in fit.effects:
+        if name not in catalogue.names:
+            near = difflib.get_close_matches(name, catalogue.names, n=1)
+            hint = f"did you mean {near[0]!r}?" if near else f"known: {', '.join(catalogue.names)}"
+            raise S2RError(f"{source}: field 'effects' names an unknown effect {name!r}; {hint}")
 
 
 DEFAULT_CONTROL_PERIOD = 0.02
@@ -222,13 +236,25 @@ def logs_control_period(paths) -> float | None:
     return float(np.median(dts)) if dts.size else None
 
 
-def resolve_control_period(config: TrainConfig, model: dict) -> float:
-    """The period to train at: ``--control-period``, else the fit's logs', else 0.02 s."""
+def control_period_and_source(config: TrainConfig, model: dict) -> tuple[float, str]:
+    """``(period s, where it came from)``: ``--control-period``, else the fit's logs' (their
+    rig metadata ``control_period_s``, else their median frame interval), else 0.02 s."""
     if config.control_period is not None:
-        return float(config.control_period)
+        return float(config.control_period), "--control-period"
     fit = model.get("fit")
-    found = logs_control_period(fit.logs) if fit is not None else None
-    return float(found) if found is not None else DEFAULT_CONTROL_PERIOD
+    if fit is None:
+        return DEFAULT_CONTROL_PERIOD, f"default {DEFAULT_CONTROL_PERIOD:g} s ({model['name']} model, no logs)"
+    found = logs_control_period(fit.logs)
+    if found is not None:
+        return float(found), f"the logs of {config.params}"
+    logs = ", ".join(str(p) for p in fit.logs[:3]) + (" ..." if len(fit.logs) > 3 else "")
+    return DEFAULT_CONTROL_PERIOD, (f"default {DEFAULT_CONTROL_PERIOD:g} s: the logs of {config.params} "
+                                    f"({logs or 'none listed'}) are not at hand; give --control-period")
+
+
+def resolve_control_period(config: TrainConfig, model: dict) -> float:
+    """The period to train at (``control_period_and_source``)."""
+    return control_period_and_source(config, model)[0]
 
 
 def make_sampler_for(config: TrainConfig, model: dict):
@@ -239,6 +265,11 @@ def make_sampler_for(config: TrainConfig, model: dict):
     if not config.randomize:
         return None
     dist = read_distribution(config.dr)
+    if config.sensor_noise is not None:  # the training environment's noise: every episode, not drawn
+        import dataclasses
+
+        nx, nt = config.sensor_noise
+        dist = dataclasses.replace(dist, noise_x=(nx, nx), noise_theta=(nt, nt))
     if model["fit"] is not None:
         return sampler_from_fit(model["fit"], control_period=config.control_period, distribution=dist,
                                 values=model["params"], effects=model["effects"])
@@ -425,7 +456,10 @@ def train(config: TrainConfig, *, stream=sys.stderr) -> dict:
 
     out = Path(config.out)
     model_info = resolve_model(config)
-    config = dataclasses.replace(config, control_period=resolve_control_period(config, model_info))
+    period, period_source = control_period_and_source(config, model_info)
+    config = dataclasses.replace(config, control_period=period)
+    if stream is not None and period_source != "--control-period":
+        stream.write(f"train: {period:g} s frames ({period_source})\n")
     sampler = make_sampler_for(config, model_info)
     est = estimator_for(config, model_info)
     ckpt_dir = out / "checkpoints"
@@ -505,7 +539,8 @@ def train(config: TrainConfig, *, stream=sys.stderr) -> dict:
                + (" with randomisation" if sampler is not None else "") + f", seed {config.seed}")
     venv.close()
     last = [r[2] for r in curve[-50:]]
-    return {"config": config, "policy": str(out / "policy.zip"), "seconds": seconds, "timesteps": int(model.num_timesteps),
+    return {"config": config, "control_period_source": period_source, "policy": str(out / "policy.zip"),
+            "seconds": seconds, "timesteps": int(model.num_timesteps),
             "episodes": len(curve), "mean_length_last_50": float(np.mean(last)) if last else math.nan}
 
 
@@ -527,12 +562,19 @@ def default_train_dir() -> Path:
     return Path("runs") / f"train-{datetime.now(timezone.utc).strftime('%Y%m%d-%H%M%S')}"
 
 
+def resolved_config(config: TrainConfig, control_period_source: str) -> dict:
+    """``train.config.json``'s ``config``: the resolved options, and where the frame period came from."""
+    from s2r_sysid.jsonio import to_jsonable
+
+    return dict(to_jsonable(config), control_period_source=control_period_source)
+
+
 def run_train(config: TrainConfig, *, stream=sys.stderr) -> dict:
     """``s2r-sysid train``: checks, trains, writes the outputs and ``train.config.json``."""
     from s2r_sysid.jsonio import write_config, write_json
 
     summary = dict(train(config, stream=stream))
-    resolved = summary.pop("config")
+    resolved = resolved_config(summary.pop("config"), summary["control_period_source"])
     write_config(Path(config.out) / "train.config.json", resolved, command="train")
     write_json(Path(config.out) / "train.result.json", summary)
     print(f"policy: {summary['policy']} ({summary['timesteps']} steps, {summary['episodes']} episodes, "

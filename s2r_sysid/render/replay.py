@@ -9,9 +9,11 @@
   started from the state estimated from its first frames. So every ``anchor_s`` s the
   ghost is put back on the measurement, and in between the viewer sees the two drift
   apart. The model is the identified one with ``--params``, else the nominal MJCF.
-* **Policy.** ``policy=DIR/policy.zip`` with ``rig=PRESET`` runs one episode of the
-  policy on the virtual rig (``deploy.evaluate.evaluate_on_rig``, as ``evaluate`` does),
-  logs it and replays that log.
+* **Policy.** ``policy=DIR/policy.zip`` (or ``lqr:identified.json``, as ``evaluate`` and
+  ``deploy`` take it) with ``rig=PRESET`` runs the policy on the virtual rig
+  (``deploy.evaluate.evaluate_on_rig``, as ``evaluate`` does), logs it and replays episode
+  ``episode`` of that log: the same episodes as ``evaluate --seed SEED``, the earlier ones
+  run but not shown.
 
 Each frame carries a caption: time, episode, command and, with the overlay, the model's
 current error. The video is written to a temporary file beside ``out`` and renamed at
@@ -211,18 +213,34 @@ def write_clip(clip: Clip, model, out, *, fps: float, size: tuple[int, int], mod
     return RenderResult(Path(out), int(clip.t.size), time.perf_counter() - t_start, backend)
 
 
-def _policy_episode(config: RenderConfig, tmp: Path):
-    from s2r_sysid.deploy.evaluate import evaluate_on_rig
-    from s2r_sysid.deploy.runner import load_policy
-    from s2r_sysid.logio.reader import read_log
+def _policy_inputs(policy: str) -> tuple[Path, ...]:
+    """The files a ``--policy`` reads: ``policy.zip`` and its sidecar, or ``lqr:``'s fit."""
+    from s2r_sysid.deploy.runner import LQR_PREFIX, sidecar_path
 
-    runner = load_policy(config.policy)
+    if str(policy).startswith(LQR_PREFIX):
+        return (Path(str(policy)[len(LQR_PREFIX):]),)
+    return (Path(policy), sidecar_path(Path(policy)))
+
+
+def _policy_episode(config: RenderConfig, tmp: Path):
+    """Episode ``config.episode`` of the policy on the rig: the same episodes as ``evaluate
+    --rig RIG --seed SEED --duration D`` (the earlier ones are run too, not rendered)."""
+    from s2r_sysid.deploy.evaluate import evaluate_on_rig
+    from s2r_sysid.deploy.runner import LQR_PREFIX, load_policy
+    from s2r_sysid.logio.reader import read_log
+    from s2r_sysid.rig.presets import get_preset
+
+    lqr = str(config.policy).startswith(LQR_PREFIX)
+    # an lqr: policy is designed for the rig's frame period, as evaluate and deploy do
+    runner = load_policy(config.policy, control_period=get_preset(config.rig).clock.period if lqr else None)
     duration = config.start + (config.duration if config.duration is not None else 10.0)
-    ev = evaluate_on_rig(runner, config.rig, episodes=1, duration=duration, seed=config.seed,
+    k = int(config.episode)
+    ev = evaluate_on_rig(runner, config.rig, episodes=k + 1, duration=duration, seed=config.seed,
                          out_log=tmp / "rollout.mcap")
-    end = ev.ends[0]
-    episode = read_log(tmp / "rollout.mcap").episodes[0]
-    title = (f"policy {Path(config.policy).parent.name or config.policy} on rig {config.rig}: "
+    end = ev.ends[k]
+    episode = read_log(tmp / "rollout.mcap").episodes[k]
+    name = config.policy if lqr else (Path(config.policy).parent.name or config.policy)
+    title = (f"policy {name} on rig {config.rig}, episode {k}: "
              f"{end.reason} after {end.seconds:.1f} s")
     return episode, title
 
@@ -238,7 +256,11 @@ def _log_episode(config: RenderConfig):
     if config.episode >= len(log.episodes):
         raise S2RError(f"--episode {config.episode}: {config.log} has {len(log.episodes)} episode(s), "
                        f"0..{len(log.episodes) - 1}")
-    return log.episodes[config.episode], f"{Path(config.log).name}, episode {config.episode}"
+    episode = log.episodes[config.episode]
+    if config.overlay and not np.isfinite(np.asarray(episode.u, float)).any():
+        raise S2RError(f"--overlay: {config.log} episode {config.episode} holds no commands (/cartpole/command): "
+                       "the model's prediction needs the commands the rig was driven with; render without --overlay")
+    return episode, f"{Path(config.log).name}, episode {config.episode}"
 
 
 def _scene_spec(config: RenderConfig, episode, fit):
@@ -270,8 +292,12 @@ def run_render(config: RenderConfig, *, stdout=None, progress=sys.stderr) -> Ren
     from s2r_sysid.render.backend import choose_backend
 
     stdout = stdout if stdout is not None else sys.stdout
-    inputs = tuple(p for p in (config.log, config.params, config.policy) if p)
-    for p, what in ((config.log, "log"), (config.params, "fit result"), (config.policy, "policy")):
+    policy_files = _policy_inputs(config.policy) if config.policy is not None else ()
+    inputs = tuple(p for p in (config.log, config.params) if p) + policy_files
+    checked = [(config.log, "log"), (config.params, "fit result")]
+    if policy_files:  # policy.zip (its sidecar is load_policy's to name), or lqr:'s fit result
+        checked.append((policy_files[0], "policy" if len(policy_files) > 1 else "fit result"))
+    for p, what in checked:
         if p is not None:
             existing_files([p], what=what)
     check_output_file(config.out, option="--out", inputs=inputs, keep_existing=True)

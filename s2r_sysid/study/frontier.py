@@ -71,7 +71,7 @@ def frontier_trials(config, out: Path):
                 train = dict(params=str(config.params) if config.params else None,
                              model=None if config.params else "nominal",
                              effects=None if config.params else list(LINEAR_EFFECTS), randomize=True, dr=str(dr_path),
-                             control_period=period, latency=latency, sensor_noise=(NOISE_X, noise),
+                             control_period=period, latency=latency,
                              track_half_length=track, actions=actions, predictor="model", history=3,
                              preset=config.resolved_preset, timesteps=config.timesteps,
                              episode_s=config.episode_s, checkpoint_every=max(config.timesteps, 1),
@@ -82,10 +82,10 @@ def frontier_trials(config, out: Path):
                 for s in range(config.seeds):
                     point["dqn"].append(len(trials))
                     trials.append(Trial(len(trials), label, coords, config.seed + s, "dqn", train,
-                                        config.episodes, config.episode_s, eval_seed))
+                                        config.episodes, config.episode_s, eval_seed, (NOISE_X, noise)))
                 point["reference"] = len(trials)
                 trials.append(Trial(len(trials), label, coords, config.seed, "reference", train, config.episodes,
-                                    config.episode_s, eval_seed))
+                                    config.episode_s, eval_seed, (NOISE_X, noise)))
                 layout.append(point)
     for point in layout:  # written only once every point is valid
         write_json(point.pop("dr"), point.pop("distribution").to_json())

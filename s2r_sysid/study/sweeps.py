@@ -62,17 +62,26 @@ class Setting(NamedTuple):
     train: Mapping
 
 
+#: The options' defaults, and ``--quick``'s: a tiny sweep (each only where the option is not given).
+DEFAULTS = MappingProxyType(dict(seeds=3, timesteps=50_000, episodes=20, episode_s=10.0,
+                                 periods=(0.02, 0.05, 0.1, 0.2, 0.3, 0.4, 0.5)))
+#: ``--episodes`` default per study where it is not ``DEFAULTS``'.
+DEFAULT_EPISODES = MappingProxyType({"frontier": 10})
+QUICK = MappingProxyType(dict(seeds=1, timesteps=1000, episodes=2, episode_s=2.0, periods=(0.02, 0.4)))
+
+
 @dataclass(frozen=True)
 class StudyConfig:
     """The resolved options of one ``study`` run."""
 
     study: str
     out: Path
-    seeds: int = 3
+    #: ``None``: the default (``DEFAULTS``), or ``--quick``'s (``QUICK``); a value given wins over both.
+    seeds: int | None = None
     seed: int = 0
-    timesteps: int = 50_000
-    episodes: int = 20
-    episode_s: float = 10.0
+    timesteps: int | None = None
+    episodes: int | None = None
+    episode_s: float | None = None
     preset: str | None = None
     workers: int = 2
     ray: str | None = None
@@ -83,7 +92,7 @@ class StudyConfig:
     #: frontier only: the truth (``identified.json``; default the nominal MJCF), frame
     #: periods (s), theta noise levels (rad), command levels, track half-length (m).
     params: Path | None = None
-    periods: tuple[float, ...] = (0.02, 0.05, 0.1, 0.2, 0.3, 0.4, 0.5)
+    periods: tuple[float, ...] | None = None
     theta_noise: tuple[float, ...] = (0.002, 0.02)
     actions: int | None = None
     track_half_length: float | None = None
@@ -94,13 +103,13 @@ class StudyConfig:
 
         if self.study not in STUDIES:
             raise S2RError(f"study {self.study!r}: unknown; known: {', '.join(STUDIES)}")
+        presets = dict(DEFAULTS, episodes=DEFAULT_EPISODES.get(self.study, DEFAULTS["episodes"]))
         if self.quick:
-            object.__setattr__(self, "seeds", 1 if self.seeds == StudyConfig.seeds else self.seeds)
-            object.__setattr__(self, "timesteps", min(self.timesteps, 1000))
-            object.__setattr__(self, "episodes", min(self.episodes, 2))
-            object.__setattr__(self, "episode_s", min(self.episode_s, 2.0))
-            if self.study == "frontier":
-                object.__setattr__(self, "periods", tuple(p for p in (0.02, 0.4)))
+            presets.update(QUICK)
+        for name, value in presets.items():  # explicit options win over the (quick) presets
+            if getattr(self, name) is None:
+                object.__setattr__(self, name, value)
+        object.__setattr__(self, "periods", tuple(self.periods))
         for name, v, lo, hi in (("--seeds", self.seeds, 1, 1000), ("--seed", self.seed, 0, 2**31),
                                 ("--timesteps", self.timesteps, 1, 100_000_000),
                                 ("--episodes", self.episodes, 1, 100_000)):

@@ -51,6 +51,10 @@ class Trial(NamedTuple):
     episodes: int  #: scoring episodes
     episode_s: float  #: scoring episode length, s
     eval_seed: int  #: seed of the scoring episodes
+    #: measurement noise std ``(x m, theta rad)`` of the scoring episodes (and of the
+    #: reference's filter); ``None``: the training config's ``sensor_noise`` (training draws
+    #: its noise from ``train["dr"]`` when randomised)
+    sensor_noise: tuple[float, float] | None = None
 
 
 class TrialResult(NamedTuple):
@@ -81,8 +85,9 @@ def _train_config(trial: Trial, out: Path):
     return TrainConfig(out=out, seed=trial.seed, progress=False, **kw)
 
 
-def scoring_env(config):
-    """The trial's model without randomisation, as ``evaluate_in_env`` scores in it."""
+def scoring_env(config, *, sensor_noise=None):
+    """The trial's model without randomisation, as ``evaluate_in_env`` scores in it, with
+    ``sensor_noise`` (default the config's); the config gets that noise too."""
     import dataclasses
 
     from s2r_sysid.deploy.evaluate import model_env
@@ -90,9 +95,10 @@ def scoring_env(config):
 
     model = resolve_model(config)
     period = resolve_control_period(config, model)
+    noise = tuple(sensor_noise) if sensor_noise is not None else config.sensor_noise
     env = model_env(params=model["params"], effects=model["effects"], control_period=period,
-                    track_half_length=model["track_half_length"], sensor_noise=config.sensor_noise or (0.0, 0.0))
-    return env, model, dataclasses.replace(config, control_period=period)
+                    track_half_length=model["track_half_length"], sensor_noise=noise or (0.0, 0.0))
+    return env, model, dataclasses.replace(config, control_period=period), noise
 
 
 def run_trial(trial: Trial | Mapping) -> TrialResult:
@@ -106,12 +112,12 @@ def run_trial(trial: Trial | Mapping) -> TrialResult:
         raise S2RError(f"trial {trial.index}: kind {trial.kind!r}; expected one of {', '.join(TRIAL_KINDS)}")
     with tempfile.TemporaryDirectory(prefix="s2r-trial-") as tmp:
         config = _train_config(trial, Path(tmp) / "policy")
-        env, model, config = scoring_env(config)
+        env, model, config, noise = scoring_env(config, sensor_noise=trial.sensor_noise)
         curve, steps, seconds = [], 0, 0.0
         if trial.kind == "reference":
             from s2r_sysid.study.reference import ReferenceController
 
-            noise = config.sensor_noise or (0.0, 0.0)
+            noise = noise or (0.0, 0.0)
             runner = ReferenceController(params=model["params"], effects=model["effects"],
                                          control_period=env.control_period, noise_x=max(noise[0], 1e-4),
                                          noise_theta=max(noise[1], 1e-4))
@@ -149,6 +155,8 @@ def trial_key(trial: Trial | Mapping) -> str:
     d = json.loads(json.dumps(dict(trial._asdict() if isinstance(trial, Trial) else trial)))
     for k in ("index", "group", "coords"):
         d.pop(k, None)
+    if d.get("sensor_noise") is None:  # the keys of trials written before the field existed
+        d.pop("sensor_noise", None)
     dr = d.get("train", {}).get("dr")
     if dr is not None and Path(dr).is_file():
         d["train"]["dr"] = json.loads(Path(dr).read_text())
