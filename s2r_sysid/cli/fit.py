@@ -44,12 +44,12 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 def _run(args) -> int:
     from s2r_sysid.effects import default_catalogue
-    from s2r_sysid.identify.fit import FitConfig, run_fit
     from s2r_sysid.identify.priors import parse_priors, read_rig_metadata
 
     priors = parse_priors(args.prior, catalogue=default_catalogue())
     if args.rig_metadata is not None:
         read_rig_metadata(args.rig_metadata)  # checked before any work
+    from s2r_sysid.identify.fit import FitConfig, run_fit
     logs = tuple(str(p) for p in existing_files(args.logs))
     heldout = tuple(str(p) for p in existing_files(args.heldout)) if args.heldout else ()
     disjoint_heldout(logs, heldout)

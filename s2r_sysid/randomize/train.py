@@ -440,8 +440,21 @@ def _latest_checkpoint(d: Path) -> Path | None:
     return found[-1] if found else None
 
 
-def train(config: TrainConfig, *, stream=sys.stderr) -> dict:
+#: ``stream`` default of ``train``/``run_train``: ``sys.stderr`` as it is when called.
+STDERR = "stderr"
+
+
+def train(config: TrainConfig, *, stream=STDERR) -> dict:
     """Train one policy; returns a summary ``{"policy", "seconds", "timesteps", "episodes", ...}``."""
+    import dataclasses
+
+    stream = sys.stderr if stream == STDERR else stream
+    out = Path(config.out)
+    model_info = resolve_model(config)  # the inputs' one-line errors come before torch's import
+    period, period_source = control_period_and_source(config, model_info)
+    config = dataclasses.replace(config, control_period=period)
+    if stream is not None and period_source != "--control-period":
+        stream.write(f"train: {period:g} s frames ({period_source})\n")
     _require_sb3()
     import torch
     from stable_baselines3 import DQN
@@ -452,14 +465,6 @@ def train(config: TrainConfig, *, stream=sys.stderr) -> dict:
     from s2r_sysid.jsonio import write_json
     from s2r_sysid.outputs import atomic_write, check_output_dir
 
-    import dataclasses
-
-    out = Path(config.out)
-    model_info = resolve_model(config)
-    period, period_source = control_period_and_source(config, model_info)
-    config = dataclasses.replace(config, control_period=period)
-    if stream is not None and period_source != "--control-period":
-        stream.write(f"train: {period:g} s frames ({period_source})\n")
     sampler = make_sampler_for(config, model_info)
     est = estimator_for(config, model_info)
     ckpt_dir = out / "checkpoints"
@@ -569,7 +574,7 @@ def resolved_config(config: TrainConfig, control_period_source: str) -> dict:
     return dict(to_jsonable(config), control_period_source=control_period_source)
 
 
-def run_train(config: TrainConfig, *, stream=sys.stderr) -> dict:
+def run_train(config: TrainConfig, *, stream=STDERR) -> dict:
     """``s2r-sysid train``: checks, trains, writes the outputs and ``train.config.json``."""
     from s2r_sysid.jsonio import write_config, write_json
 
