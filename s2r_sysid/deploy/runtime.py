@@ -60,7 +60,7 @@ from s2r_sysid.deploy import protocol as P
 from s2r_sysid.errors import S2RError, check_range
 
 END_REASONS = ("end_of_run", "fall", "track_limit", "serial_loss", "runner_error", "interrupted", "watchdog",
-               "device_reset", "no_command")
+               "device_reset", "no_command", "period_mismatch")
 SAFETY_STOPS = ("fall", "track_limit", "runner_error", "no_command")
 LINE_LOST = ("serial_loss", "watchdog", "device_reset")
 #: exit status of ``deploy`` and ``record`` (``docs/deploy.md``)
