@@ -244,7 +244,9 @@ def test_frontier_points_use_their_own_randomisation(tmp_path):
     assert len(trials) == 8 * 2 and {t.kind for t in trials} == {"dqn", "reference"}
     t = next(t for t in trials if t.coords == {"frame_period_s": 0.4, "latency_s": 0.4, "theta_noise_rad": 0.02})
     d = read_distribution(t.train["dr"])
-    assert d.noise_theta == pytest.approx((0.01, 0.03)) and t.train["sensor_noise"] == (0.001, 0.02)
+    # training draws its noise from the point's file; the point's own noise is the scoring episodes'
+    assert d.noise_theta == pytest.approx((0.01, 0.03)) and t.sensor_noise == (0.001, 0.02)
+    assert "sensor_noise" not in t.train
     assert t.train["randomize"] and t.train["predictor"] == "model"
     # the same scoring episodes for the policy and the reference of a point
     assert len({u.eval_seed for u in trials if u.coords == t.coords}) == 1
