@@ -181,7 +181,7 @@ def test_frontier_trains_on_its_noise_ranges_and_scores_at_the_point(tmp_path):
     trials, layout = frontier_trials(config, tmp_path)
     t = trials[0]
     assert t.train.get("sensor_noise") is None and t.sensor_noise == (NOISE_X, layout[0]["coords"]["theta_noise_rad"])
-    env, _, _, noise = scoring_env(_train_config(t, tmp_path / "p"), sensor_noise=t.sensor_noise)
+    _env, _, _, noise = scoring_env(_train_config(t, tmp_path / "p"), sensor_noise=t.sensor_noise)
     assert noise == t.sensor_noise
 
 
