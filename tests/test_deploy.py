@@ -228,6 +228,7 @@ def test_a_trained_policy_runs_through_its_runner(device, tmp_path):
     assert res.episodes[0].reason in ("end_of_run", "fall", "track_limit")
     assert res.counts.commands > 0
     log = read_log(res.log)
-    assert set(log.episodes[0].u[:-1]) <= {-1.0, 1.0}  # the policy's bang-bang levels
+    assert log.episodes[0].u[0] == 0.0  # the first frame's U 0, while the device's frame period is checked
+    assert set(log.episodes[0].u[1:-1]) <= {-1.0, 1.0}  # the policy's bang-bang levels
     assert log.episodes[0].u[-1] == 0.0  # then the safe stop's U 0
     assert _motor_stopped(dev)

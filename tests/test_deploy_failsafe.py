@@ -402,7 +402,7 @@ def test_logged_u_is_the_sent_thousandth(fake, tmp_path):
     dev = fake()
     res = _run(_config(dev.path, tmp_path / "u.mcap"), u=0.12345)
     u = read_log(res.log).episodes[0].u
-    assert set(u[:-1]) == {0.123} and u[-1] == 0.0
+    assert u[0] == 0.0 and set(u[1:-1]) == {0.123} and u[-1] == 0.0  # U 0 while the period is checked
     assert {f[1] for _, f in dev.commands("U")} == {"123", "0"}
 
 

@@ -273,14 +273,14 @@ def test_check_device_period():
 
 def test_deploy_refuses_a_device_streaming_at_another_period(tmp_path, lqr_fit, monkeypatch):
     """A device that acknowledges PERIOD but keeps its own (the slow preset's 300 ms) against a
-    policy at 20 ms: refused before any command."""
+    policy at 20 ms: refused before the runner's first command."""
     from s2r_sysid.deploy.runtime import RuntimeConfig, run_deploy
     from s2r_sysid.logio.reader import read_log
     from s2r_sysid.rig import serve
     from s2r_sysid.rig.serve import ServeConfig, serve_in_thread
 
     monkeypatch.setattr(serve.VirtualDevice, "_cmd_period", lambda self, msg, now: self._ack(msg))
-    handle = serve_in_thread(ServeConfig(preset="slow", speed=10.0))
+    handle = serve_in_thread(ServeConfig(preset="slow"))
     try:
         log = tmp_path / "d.mcap"
         config = RuntimeConfig(port=handle.path, log=str(log), policy=f"lqr:{lqr_fit}", period=0.02, duration=2.0,
@@ -292,5 +292,6 @@ def test_deploy_refuses_a_device_streaming_at_another_period(tmp_path, lqr_fit, 
         handle.stop()
         handle.join(timeout=10)
     got = read_log(log)
-    assert got.messages.get("/cartpole/command", 0) == 0  # the motor was never driven
+    sent = got.episodes[0].u
+    assert sent.size >= 1 and not sent.any()  # U 0 only (the first frame's, the safe stop's): never driven
     assert [e.reason for e in got.events if e.event == "end"] == ["period_mismatch"]

@@ -640,14 +640,6 @@ def _episode(link: Link, writer, controller, tally: _Tally, *, config: RuntimeCo
                 last_usable = time.monotonic()
                 x, theta = state
                 writer.measurement(t_ns, x, theta, publish_time_ns=offset_ns + int(round(t * 1e9)), **_frame_fields(f))
-                if not period_checked:
-                    if first is None:
-                        first = (t, f.seq)
-                        tally.skipped += 1
-                        continue
-                    reason = "period_mismatch"
-                    check_device_period(first, (t, f.seq), control_period, port=config.port)
-                    reason, period_checked = "end_of_run", True
                 if i < len(frames_now) - 1:
                     tally.skipped += 1  # a newer frame is waiting: act on that one
                     continue
@@ -660,6 +652,18 @@ def _episode(link: Link, writer, controller, tally: _Tally, *, config: RuntimeCo
                     return EpisodeResult(reason, t, frames)
                 if t >= config.duration:
                     return EpisodeResult(reason, t, frames)
+                if not period_checked:  # the first frame gets U 0 (it feeds the watchdog, drives nothing)
+                    if first is None:
+                        first = (t, f.seq)
+                        link.send("U", 0)
+                        done_ns = time.time_ns()
+                        tally.commands += 1
+                        tally.latency.append((done_ns - t_ns) * 1e-9)
+                        writer.command(done_ns, 0.0, latency_s=(done_ns - t_ns) * 1e-9, period_check=1)
+                        continue
+                    reason = "period_mismatch"
+                    check_device_period(first, (t, f.seq), control_period, port=config.port)
+                    reason, period_checked = "end_of_run", True
                 try:
                     u = float(controller(t, x, theta))
                     if not math.isfinite(u):
