@@ -305,7 +305,15 @@ class Link:
                  writer=None):
         import serial
 
-        self._serial_error = serial.SerialException
+        #: what a failed read or write raises: pyserial's flush (tcdrain) on a pty whose other end
+        #: closed raises termios.error, which is no OSError
+        self._serial_error: tuple = (serial.SerialException, OSError)
+        try:
+            import termios
+
+            self._serial_error += (termios.error,)
+        except ImportError:  # not POSIX
+            pass
         try:
             self.ser = serial.serial_for_url(port, baudrate=baud, timeout=0.01, write_timeout=1.0)
         except (serial.SerialException, OSError, ValueError) as exc:
@@ -339,7 +347,7 @@ class Link:
         try:
             self.ser.write(line)
             self.ser.flush()
-        except (self._serial_error, OSError) as exc:
+        except self._serial_error as exc:
             raise SerialLoss(f"writing {type_}: {exc}") from None
         return self.seq
 
@@ -351,7 +359,7 @@ class Link:
             try:
                 n = self.ser.in_waiting
                 data = self.ser.read(n or 1)
-            except (self._serial_error, OSError, TypeError) as exc:
+            except self._serial_error + (TypeError,) as exc:
                 raise SerialLoss(f"reading: {exc}") from None
             if data:
                 now = time.time_ns()
