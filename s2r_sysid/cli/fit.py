@@ -26,7 +26,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                         "metadata masses and force +-5%%, length +-2%%)")
     p.add_argument("--rig-metadata", default=None, metavar="FILE",
                    help="a JSON object of rig metadata keys (mass_cart_kg, mass_pole_kg, pole_length_m, "
-                        "force_max_n) that replaces the logs' records")
+                        "force_max_n, track_half_length_m, control_period_s; others are refused) that replaces "
+                        "the logs' records")
     p.add_argument("--std-method", choices=("cluster", "white"), default="cluster",
                    help="standard deviations: cluster-robust over blocks of windows (default) or white residuals")
     p.add_argument("--solver", choices=("casadi", "scipy", "mujoco"), default="casadi")
@@ -43,12 +44,12 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 def _run(args) -> int:
     from s2r_sysid.effects import default_catalogue
-    from s2r_sysid.identify.fit import FitConfig, run_fit
     from s2r_sysid.identify.priors import parse_priors, read_rig_metadata
 
     priors = parse_priors(args.prior, catalogue=default_catalogue())
     if args.rig_metadata is not None:
         read_rig_metadata(args.rig_metadata)  # checked before any work
+    from s2r_sysid.identify.fit import FitConfig, run_fit
     logs = tuple(str(p) for p in existing_files(args.logs))
     heldout = tuple(str(p) for p in existing_files(args.heldout)) if args.heldout else ()
     disjoint_heldout(logs, heldout)

@@ -60,7 +60,7 @@ from s2r_sysid.deploy import protocol as P
 from s2r_sysid.errors import S2RError, check_range
 
 END_REASONS = ("end_of_run", "fall", "track_limit", "serial_loss", "runner_error", "interrupted", "watchdog",
-               "device_reset", "no_command")
+               "device_reset", "no_command", "period_mismatch")
 SAFETY_STOPS = ("fall", "track_limit", "runner_error", "no_command")
 LINE_LOST = ("serial_loss", "watchdog", "device_reset")
 #: exit status of ``deploy`` and ``record`` (``docs/deploy.md``)
@@ -305,7 +305,15 @@ class Link:
                  writer=None):
         import serial
 
-        self._serial_error = serial.SerialException
+        #: what a failed read or write raises: pyserial's flush (tcdrain) on a pty whose other end
+        #: closed raises termios.error, which is no OSError
+        self._serial_error: tuple = (serial.SerialException, OSError)
+        try:
+            import termios
+
+            self._serial_error += (termios.error,)
+        except ImportError:  # not POSIX
+            pass
         try:
             self.ser = serial.serial_for_url(port, baudrate=baud, timeout=0.01, write_timeout=1.0)
         except (serial.SerialException, OSError, ValueError) as exc:
@@ -339,7 +347,7 @@ class Link:
         try:
             self.ser.write(line)
             self.ser.flush()
-        except (self._serial_error, OSError) as exc:
+        except self._serial_error as exc:
             raise SerialLoss(f"writing {type_}: {exc}") from None
         return self.seq
 
@@ -351,7 +359,7 @@ class Link:
             try:
                 n = self.ser.in_waiting
                 data = self.ser.read(n or 1)
-            except (self._serial_error, OSError, TypeError) as exc:
+            except self._serial_error + (TypeError,) as exc:
                 raise SerialLoss(f"reading: {exc}") from None
             if data:
                 now = time.time_ns()
@@ -491,7 +499,8 @@ def run_episodes(config: RuntimeConfig, controller_factory, *, control_period: f
             if k and config.reset_s > 0:
                 link.drain(config.reset_s)
             episodes.append(_episode(link, writer, controller_factory(), tally, config=config, limit=limit,
-                                     kind=kind, balance=balance, stream=stream, theta_zero=theta_zero))
+                                     kind=kind, balance=balance, stream=stream, theta_zero=theta_zero,
+                                     control_period=control_period))
             if episodes[-1].reason in ("interrupted", "runner_error") + LINE_LOST:
                 interrupted = episodes[-1].reason == "interrupted"
                 break
@@ -554,8 +563,32 @@ def _stop_motor(link: Link, *, writer=None, tally: _Tally | None = None) -> None
         pass
 
 
+#: A device frame interval may differ from the period asked for (``PERIOD``) by this
+#: fraction: wider than ``deploy.evaluate.PERIOD_TOLERANCE`` (a nominal period) because one
+#: interval of a jittery rig is checked (the slow preset's are 300 +- 100 ms), narrow enough
+#: to tell a device that did not take the period (20 ms asked, 300 ms streamed).
+DEVICE_PERIOD_TOLERANCE = 0.5
+
+
+def check_device_period(first: tuple[float, int], second: tuple[float, int], control_period: float, *,
+                        port: str) -> float:
+    """The device's frame interval (s) from two frames ``(t s, seq)`` (lost frames between
+    them counted); a one-line ``S2RError`` when it is not the ``control_period`` the policy
+    runs at (within ``DEVICE_PERIOD_TOLERANCE``)."""
+    frames = (second[1] - first[1]) % U_WRAP or 1
+    interval = (second[0] - first[0]) / frames
+    if not abs(interval - control_period) <= DEVICE_PERIOD_TOLERANCE * control_period:
+        raise S2RError(f"--port {port}: the device sends frames {interval * 1e3:.0f} ms apart, but the control "
+                       f"period is {control_period * 1e3:g} ms (PERIOD was asked and acknowledged); the motor was "
+                       "not driven")
+    return interval
+
+
 def _episode(link: Link, writer, controller, tally: _Tally, *, config: RuntimeConfig, limit: float, kind: str,
-             balance: bool, stream, theta_zero: float = 0.0) -> EpisodeResult:
+             balance: bool, stream, theta_zero: float = 0.0, control_period: float | None = None) -> EpisodeResult:
+    # no command before the device's frame period is checked on its first two frames
+    period_checked = control_period is None
+    first = None  # (t, seq) of the episode's first frame
     link.take_pending()  # nothing read before this episode's ZERO is of it
     link.request("ZERO")  # the pole is held still now (upright, or hanging for record): the angle's zero
     zero_us = None
@@ -627,6 +660,18 @@ def _episode(link: Link, writer, controller, tally: _Tally, *, config: RuntimeCo
                     return EpisodeResult(reason, t, frames)
                 if t >= config.duration:
                     return EpisodeResult(reason, t, frames)
+                if not period_checked:  # the first frame gets U 0 (it feeds the watchdog, drives nothing)
+                    if first is None:
+                        first = (t, f.seq)
+                        link.send("U", 0)
+                        done_ns = time.time_ns()
+                        tally.commands += 1
+                        tally.latency.append((done_ns - t_ns) * 1e-9)
+                        writer.command(done_ns, 0.0, latency_s=(done_ns - t_ns) * 1e-9, period_check=1)
+                        continue
+                    reason = "period_mismatch"
+                    check_device_period(first, (t, f.seq), control_period, port=config.port)
+                    reason, period_checked = "end_of_run", True
                 try:
                     u = float(controller(t, x, theta))
                     if not math.isfinite(u):
