@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # The system packages s2r-sysid needs beyond Python: Debian's libosmesa6 (offscreen video,
-# s2r-sysid render) and gcc-avr, avr-libc, simavr and g++ (the firmware, firmware/).
+# s2r-sysid render), gcc-avr, avr-libc, simavr and g++ (the firmware, firmware/), and
+# libsimavr-dev with libsimavrparts1 (the firmware-in-the-loop harness, firmware/hil/).
 # As root with apt-get they are installed; otherwise this says which to install. Called by
 # scripts/setup.sh (make setup, make test, make example) and by .ci/run. Idempotent.
 set -euo pipefail
@@ -28,5 +29,18 @@ if ! command -v avr-gcc > /dev/null || ! command -v simavr > /dev/null || ! comm
       || echo "warning: apt-get could not install gcc-avr avr-libc simavr; the firmware tests will skip (fail under S2R_REQUIRE_AVR=1)" >&2
   else
     echo "note: the firmware tests need gcc-avr avr-libc simavr g++ (sudo apt-get install gcc-avr avr-libc simavr g++)" >&2
+  fi
+fi
+# the firmware in the loop (firmware/hil/, tests/test_firmware_hil.py, rig serve --firmware):
+# the simavr library and headers (libsimavr-dev, libsimavrparts1) and a C compiler.
+if [ ! -e /usr/include/simavr/sim_avr.h ] || ! command -v cc > /dev/null; then
+  if [ "$(id -u)" = 0 ] && command -v apt-get > /dev/null; then
+    echo "installing libsimavr-dev libsimavrparts1 gcc (the firmware-in-the-loop harness) with apt-get"
+    export DEBIAN_FRONTEND=noninteractive
+    apt-get install -y -qq libsimavr-dev libsimavrparts1 gcc > /dev/null 2>&1 \
+      || { apt-get update -qq > /dev/null && apt-get install -y -qq libsimavr-dev libsimavrparts1 gcc > /dev/null; } \
+      || echo "warning: apt-get could not install libsimavr-dev libsimavrparts1; the firmware-in-the-loop tests will skip (fail under S2R_REQUIRE_AVR=1)" >&2
+  else
+    echo "note: the firmware-in-the-loop tests need libsimavr-dev libsimavrparts1 gcc (sudo apt-get install libsimavr-dev libsimavrparts1 gcc)" >&2
   fi
 fi

@@ -337,12 +337,14 @@ bool mpu_read(uint8_t reg, uint8_t *buf, uint8_t n) {
     return ok;
 }
 
-// MPU6050: wake up, gyro +-500 deg/s (65.5 LSB per deg/s), accel +-4 g (8192 LSB per g),
-// digital low-pass filter 44 Hz.
+// MPU6050: wake up, gyro +-1000 deg/s (32.8 LSB per deg/s), accel +-4 g (8192 LSB per g),
+// digital low-pass filter 44 Hz. (+-500 deg/s, 8.7 rad/s, was too small: a 0.5 m pole that
+// falls passes the bottom at ~10.8 rad/s, the gyro saturated and theta kept the error; the
+// firmware-in-the-loop test, tests/test_firmware_hil.py, found it.)
 bool mpu_init() {
     return mpu_write(0x6B, 0x01)      // PWR_MGMT_1: out of sleep, clock from the X gyro
            && mpu_write(0x1A, 0x03)   // CONFIG: DLPF 44 Hz
-           && mpu_write(0x1B, 0x08)   // GYRO_CONFIG: +-500 deg/s
+           && mpu_write(0x1B, 0x10)   // GYRO_CONFIG: +-1000 deg/s
            && mpu_write(0x1C, 0x08);  // ACCEL_CONFIG: +-4 g
 }
 
@@ -375,8 +377,8 @@ Imu imu_read(uint32_t now) {
         r.acc[k] = ((int32_t)raw * 11971L) / 10000L;  // 9806.65 / 8192 = 1.1971 mm/s^2 per LSB
     }
     int16_t graw = (int16_t)((uint16_t)b[8 + 2 * S2R_GYRO_AXIS] << 8 | b[9 + 2 * S2R_GYRO_AXIS]);
-    // 1 LSB = 1/65.5 deg/s = 0.26646 mrad/s
-    r.gyro = (int32_t)S2R_GYRO_SIGN * (((int32_t)graw * 26646L) / 100000L);
+    // 1 LSB = 1/32.8 deg/s = 0.53211 mrad/s (|graw| * 53211 < 2^31)
+    r.gyro = (int32_t)S2R_GYRO_SIGN * (((int32_t)graw * 53211L) / 100000L);
     r.ok = true;
     return r;
 }

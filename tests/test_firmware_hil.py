@@ -1,0 +1,167 @@
+"""The firmware in the loop: the unmodified s2r_uno.elf in the simavr harness (firmware/hil/)
+with the MPU6050, US-100 and motor models on the virtual rig's plant, driven over its pty by
+the project's own host runtime.
+
+Needs Debian's gcc-avr, avr-libc, libsimavr-dev (and make, cc). Without them these tests
+skip, naming the packages; with S2R_REQUIRE_AVR=1 (CI, .ci/run) they fail. Everything is
+built into the test's own tmp_path. The episodes are short (<= 2.5 s emulated): simavr runs
+at ~0.25-0.5 of real time on a loaded 2-core machine."""
+
+from __future__ import annotations
+
+import math
+import os
+import shutil
+import sys
+
+import numpy as np
+import pytest
+
+from s2r_sysid.errors import S2RError
+
+PACKAGES = "gcc-avr avr-libc libsimavr-dev libsimavrparts1 make gcc"
+SPEED_OF_SOUND_MM_PER_US = 0.1715
+TICK_US = 4  # the firmware's clock_us() resolution (Timer2 at clk/64)
+#: an echo's edges are timed in the INT0/INT1 handlers: 2 ticks of slack for the tick and
+#: the handlers' latency (another interrupt, a cli() in clock_us)
+SLACK_US = 2 * TICK_US
+BIAS = 0.03  # rad/s (1.7 deg/s: an MPU6050's offset is up to 20 deg/s uncalibrated)
+
+
+def _have_simavr_dev() -> bool:
+    return os.path.exists("/usr/include/simavr/sim_avr.h") and any(
+        os.path.exists(p) for p in ("/usr/lib/x86_64-linux-gnu/libsimavr.so", "/usr/lib/aarch64-linux-gnu/libsimavr.so",
+                                    "/usr/lib/libsimavr.so", "/usr/local/lib/libsimavr.so"))
+
+
+def need() -> None:
+    missing = [t for t in ("make", "cc", "avr-g++") if shutil.which(t) is None]
+    if not _have_simavr_dev():
+        missing.append("libsimavr-dev")
+    if not missing:
+        return
+    why = f"{', '.join(missing)} not found: install the Debian packages {PACKAGES} (sudo apt-get install {PACKAGES})"
+    if os.environ.get("S2R_REQUIRE_AVR") == "1":
+        pytest.fail(f"S2R_REQUIRE_AVR=1 and {why}")
+    pytest.skip(why)
+
+
+@pytest.fixture(scope="module")
+def built(tmp_path_factory):
+    """(elf, harness): `make -C firmware` and `make -C firmware/hil`, into a tmp dir."""
+    need()
+    from s2r_sysid.rig.firmware import build_firmware, build_harness
+
+    d = tmp_path_factory.mktemp("hil")
+    return build_firmware(d / "fw"), build_harness(d / "hil")
+
+
+def _episode(built, tmp_path, *, duration: float, controller, faults=(), gyro_bias=0.01, seed=1, balance=False,
+             episodes=1):
+    from s2r_sysid.deploy.runtime import RuntimeConfig, run_episodes
+    from s2r_sysid.rig.firmware import FirmwareConfig, serve_firmware_in_thread
+
+    elf, harness = built
+    cfg = FirmwareConfig("bench", elf=elf, harness=harness, seed=seed, speed=1.0, gyro_bias=gyro_bias,
+                         faults=tuple(faults))
+    handle = serve_firmware_in_thread(cfg)
+    rc = RuntimeConfig(port=handle.path, log=str(tmp_path / "hil.mcap"), episodes=episodes, duration=duration,
+                       policy="test", reset_s=0.0, timeout=3.0)
+    try:
+        result = run_episodes(rc, controller, control_period=0.02, kind="swing", rig={"track_half_length_m": 0.4},
+                              balance=balance, stream=None)
+    finally:
+        handle.stop()
+        stats = handle.join(30)
+    assert stats is not None
+    return result, handle.record, stats
+
+
+def test_frames_agree_with_the_plant(built, tmp_path):
+    """An open-loop episode (the pole falls and swings through the bottom at ~10 rad/s):
+    every range is the echo the US-100 model sent to within the firmware's floor and its
+    4 us clock; x is half their difference; theta is the integral of the gyro the MPU6050
+    model served, and it follows the plant's angle by the modelled gyro bias alone."""
+    seen = []
+
+    def controller():
+        def act(t, x, theta):
+            seen.append((t, x, theta))
+            return 0.35 * math.sin(2 * math.pi * 1.5 * t)
+        return act
+
+    result, rec, stats = _episode(built, tmp_path, duration=1.6, controller=controller, gyro_bias=BIAS)
+    assert [e.reason for e in result.episodes] == ["end_of_run"]
+    steps, echoes = rec.arrays()
+    t, u, x, _xd, th, thd, held, gyro = steps.T
+    assert len(rec.starts) == 1 and len(rec.frames) >= 70
+    t0 = rec.starts[0]
+    # the motor: the PWM the harness read follows the host's commands (|u| <= 0.35, both signs)
+    moving = (t > t0 + 0.1) & (held == 0)
+    assert 0.3 < u[moving].max() <= 0.351 and -0.351 <= u[moving].min() < -0.3
+    assert np.abs(thd).max() > 9.0  # the fall passes the bottom fast: beyond the old +-500 deg/s (8.7 rad/s)
+
+    frames = [(tl, f) for tl, f in rec.frames if f.t_us * 1e-6 > t0]
+    width_s = echoes[:, 2] * 1e3 / SPEED_OF_SOUND_MM_PER_US * 1e-6  # range m -> echo pulse s
+    fall = echoes[:, 0] + width_s
+    max_tick_mm = SLACK_US * SPEED_OF_SOUND_MM_PER_US
+    for _tl, f in frames:
+        tf = f.t_us * 1e-6  # the AVR's clock: emulated s since its reset (one boot here)
+        assert f.range_neg is not None and f.range_pos is not None and f.theta is not None, f
+        truth_mm = []
+        for k, r_mm in ((0, f.range_neg), (1, f.range_pos)):
+            done = np.flatnonzero((echoes[:, 1] == k) & (fall < tf))
+            # the latest finished echo (or the one before, when the main loop has not yet seen it)
+            cand = [echoes[i, 2] * 1000.0 for i in done[-2:]]
+            err = [r_mm - c for c in cand]
+            best = min(err, key=abs)
+            assert -1.0 - max_tick_mm <= best <= max_tick_mm, (k, tf, r_mm, cand)
+            truth_mm.append(cand[int(np.argmin(np.abs(err)))])
+        assert f.x is not None
+        assert abs(f.x * 1e-3 - 0.5 * (truth_mm[0] - truth_mm[1])) <= 0.5 * (1.0 + 2 * max_tick_mm)
+    # the served gyro, integrated exactly (it is constant over each 2 ms step) from ZERO: the
+    # firmware zeroes theta when the host sends ZERO, just before START; the pole is held
+    # still then, so the integral from the last held step is the one the firmware computes
+    # up to the <= 4 ms between ZERO and START (bias x 4 ms = 0.04 mrad)
+    dt = np.diff(t, prepend=t[0])
+    cum = np.cumsum(gyro * dt)
+    i0 = np.searchsorted(t, t0)
+    frame_t = np.array([f.t_us * 1e-6 for _, f in frames])
+    frame_th = np.array([f.theta * 1e-6 for _, f in frames])
+    model = np.interp(frame_t, t, cum) - cum[i0]
+    # within 2 mrad plus 1.2 ms of the rate: the firmware stamps each IMU sample with the
+    # main loop's clock reading, taken before the 14-byte read (and the echo trigger) that
+    # fetches it; measured here the samples are ~0.9 ms later than their stamps
+    rate = np.abs(np.interp(frame_t, t, gyro))
+    err = frame_th - model
+    assert (np.abs(err) <= 2e-3 + 1.2e-3 * rate).all(), (err, rate)
+    # against the plant: while the pole is still slow (the first 0.4 s), theta is the true
+    # angle, late by the 44 Hz low-pass and half a step, plus the bias times the time since ZERO
+    slow = frame_t < t0 + 0.4
+    lag = 1.0 / (2 * math.pi * 44.0) + 0.001
+    truth = np.interp(frame_t[slow] - lag, t, th)
+    drift = BIAS * (frame_t[slow] - t0)
+    tol = 0.5e-3 + 1.2e-3 * np.abs(np.interp(frame_t[slow], t, thd))
+    assert (np.abs(frame_th[slow] - truth - drift) <= tol).all()
+    assert (np.abs(frame_th[slow] - truth) > tol)[-5:].all()  # the bias is there, and shows
+    # the host saw the same frames over the pty (its t is the device clock since the first frame)
+    host = np.array(seen)
+    assert len(host) >= 0.9 * len(frames)
+    for t_host, _x, th_host in host[:: max(1, len(host) // 20)]:
+        j = np.argmin(np.abs(frame_t - frame_t[0] - t_host))
+        assert abs(th_host - frame_th[j]) < 1e-6
+    assert stats.ratio > 0 and stats.frames >= len(frames)
+
+
+def test_fault_names_are_checked():
+    from s2r_sysid.rig.firmware import Fault
+
+    assert Fault.parse("imu_nack@2+1") == Fault("imu_nack", 2.0, 1.0)
+    with pytest.raises(S2RError, match="unknown fault"):
+        Fault.parse("gremlin@1")
+    with pytest.raises(S2RError, match="KIND@T"):
+        Fault.parse("reset")
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(pytest.main([__file__, "-q"]))
