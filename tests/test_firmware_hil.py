@@ -18,6 +18,8 @@ import numpy as np
 import pytest
 
 from s2r_sysid.errors import S2RError
+from s2r_sysid.rig.firmware import STEP_S as STEP
+from s2r_sysid.rig.firmware import Fault
 
 PACKAGES = "gcc-avr avr-libc libsimavr-dev libsimavrparts1 make gcc"
 SPEED_OF_SOUND_MM_PER_US = 0.1715
@@ -57,7 +59,7 @@ def built(tmp_path_factory):
 
 
 def _episode(built, tmp_path, *, duration: float, controller, faults=(), gyro_bias=0.01, seed=1, balance=False,
-             episodes=1):
+             episodes=1, watchdog_ms=500, timeout=3.0):
     from s2r_sysid.deploy.runtime import RuntimeConfig, run_episodes
     from s2r_sysid.rig.firmware import FirmwareConfig, serve_firmware_in_thread
 
@@ -66,7 +68,7 @@ def _episode(built, tmp_path, *, duration: float, controller, faults=(), gyro_bi
                          faults=tuple(faults))
     handle = serve_firmware_in_thread(cfg)
     rc = RuntimeConfig(port=handle.path, log=str(tmp_path / "hil.mcap"), episodes=episodes, duration=duration,
-                       policy="test", reset_s=0.0, timeout=3.0)
+                       policy="test", reset_s=0.0, timeout=timeout, watchdog_ms=watchdog_ms)
     try:
         result = run_episodes(rc, controller, control_period=0.02, kind="swing", rig={"track_half_length_m": 0.4},
                               balance=balance, stream=None)
@@ -146,16 +148,86 @@ def test_frames_agree_with_the_plant(built, tmp_path):
     assert (np.abs(frame_th[slow] - truth) > tol)[-5:].all()  # the bias is there, and shows
     # the host saw the same frames over the pty (its t is the device clock since the first frame)
     host = np.array(seen)
-    assert len(host) >= 0.9 * len(frames)
+    # (the runtime acts on the newest frame only when several wait: with the driver in this
+    # process, sharing its GIL, on a loaded machine it skips some; each it acts on is one sent)
+    in_episode = frame_t - frame_t[0] <= host[-1, 0] + 1e-6
+    assert len(host) >= 0.6 * in_episode.sum()
     for t_host, _x, th_host in host[:: max(1, len(host) // 20)]:
         j = np.argmin(np.abs(frame_t - frame_t[0] - t_host))
         assert abs(th_host - frame_th[j]) < 1e-6
     assert stats.ratio > 0 and stats.frames >= len(frames)
+    # the plant is the virtual rig's engine (not a port): the PWM the harness read, replayed
+    # through a fresh engine of the preset from the release, gives the same trajectory
+    from s2r_sysid.effects import builtin_catalogue
+    from s2r_sysid.rig.engine import command_map, make_engine
+    from s2r_sysid.rig.presets import get_preset, resolve_truth
+
+    preset = get_preset("bench")
+    truth, active = resolve_truth(preset, catalogue=builtin_catalogue())
+    effects = builtin_catalogue().active(active)
+    eng = make_engine("mujoco", truth, active, track_half_length=preset.track_half_length)
+    t_rel, x0, _, _, thd0 = rec.releases[0]
+    eng.reset(x0, 0.0, 0.0, thd0)
+    k0 = int(np.flatnonzero(t >= t_rel - 1e-12)[0])
+    last = None
+    worst = 0.0
+    for k in range(k0, len(t)):
+        if u[k] != last:
+            eng.send(command_map(u[k], truth, effects))
+            last = u[k]
+        eng.step()
+        worst = max(worst, float(np.abs(np.array(eng.state()) - steps[k, [2, 3, 4, 5]]).max()))
+    assert len(t) - k0 > 500 and worst < 1e-9, worst
+
+
+def _sine():
+    def act(t, x, theta):
+        return 0.3 * math.sin(2 * math.pi * 1.5 * t)
+    return act
+
+
+WATCHDOG_MS = 100
+FAULT_AT = 0.3  # emulated s after START
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("kind", ["imu_nack", "imu_stall", "echo_neg", "mute", "reset"])
+def test_faults_end_with_the_motor_off(built, tmp_path, kind):
+    """Each fault as docs/deploy.md's safe stop says: the device flags what it lost (IMU
+    flag 8, range flag 2), the watchdog stops the motor when the host's commands stop
+    arriving (flag 10, EVENT WATCHDOG), a reset reboots with the motor off and the host
+    ends the episode (serial_loss); in the harness's own record the PWM is 0 at the end,
+    and from the moment the firmware had to stop it."""
+    result, rec, _stats = _episode(built, tmp_path, duration=1.2, controller=_sine,
+                                   faults=[Fault(kind, FAULT_AT)], watchdog_ms=WATCHDOG_MS, timeout=1.0)
+    steps, _ = rec.arrays()
+    t, u = steps[:, 0], steps[:, 1]
+    t0 = rec.starts[0]
+    tf = t0 + FAULT_AT
+    assert np.abs(u[(t > t0 + 0.05) & (t < tf)]).max() > 0.1  # the motor ran before the fault
+    assert u[-1] == 0.0
+    after = [f for tl, f in rec.frames if tl > tf + 0.05]
+    reasons = [e.reason for e in result.episodes]
+    if kind in ("imu_nack", "imu_stall"):
+        assert after and all(f.flag("imu_failed") and f.theta is None and f.gyro is None for f in after)
+        assert reasons == ["end_of_run"]  # the runtime holds its last angle (see docs/deploy.md)
+    elif kind == "echo_neg":
+        assert after and all(f.flag("range_neg_missing") and f.x is None for f in after)
+        assert reasons == ["end_of_run"]
+    elif kind == "mute":
+        # the host's U no longer arrive: the watchdog stops the motor WATCHDOG_MS later
+        assert rec.watchdogs and tf < rec.watchdogs[0] <= tf + WATCHDOG_MS / 1000 + 0.03
+        off = t >= rec.watchdogs[0] + 0.002
+        assert np.all(u[off] == 0.0)
+        assert all(f.flag("watchdog") and f.u == 0 for tl, f in rec.frames if tl > rec.watchdogs[0] + 0.01)
+    elif kind == "reset":
+        assert len(rec.resets) == 1 and tf <= rec.resets[0] < tf + 2 * STEP
+        assert np.all(u[t > rec.resets[0]] == 0.0)  # the reset stops the PWM at once (the step it is in)
+        assert not [f for tl, f in rec.frames if tl > rec.resets[0] + 0.01]  # the rebooted firmware is stopped
+        assert reasons == ["serial_loss"]
 
 
 def test_fault_names_are_checked():
-    from s2r_sysid.rig.firmware import Fault
-
     assert Fault.parse("imu_nack@2+1") == Fault("imu_nack", 2.0, 1.0)
     with pytest.raises(S2RError, match="unknown fault"):
         Fault.parse("gremlin@1")

@@ -42,9 +42,40 @@ def _run(args) -> int:
     return 0
 
 
+def _serve_firmware(args) -> int:
+    from s2r_sysid.rig.firmware import Fault, FirmwareConfig, serve_firmware_in_thread
+
+    for flag, value, default in (("--port", args.port, None), ("--noise", args.noise, 0.0),
+                                 ("--drop", args.drop, 0.0), ("--disconnect-after", args.disconnect_after, None)):
+        if value != default:
+            raise S2RError(f"{flag} {value}: not with --firmware (the firmware's own line is served on a new pty)")
+    config = FirmwareConfig(args.preset, elf=Path(args.firmware) if args.firmware else None, seed=args.seed,
+                            speed=args.speed, gyro_bias=args.gyro_bias,
+                            faults=tuple(Fault.parse(f) for f in args.fault or ()))
+    handle = serve_firmware_in_thread(config)
+    try:
+        print(f"serving preset {config.preset} through the firmware on {handle.path}", flush=True)
+        while handle.running:
+            handle.join(0.2)
+    except KeyboardInterrupt:
+        handle.stop()
+        stats = handle.join(10.0)
+        if stats is not None:
+            print(f"rig serve --firmware: {stats.summary()}", file=sys.stderr, flush=True)
+        raise
+    stats = handle.join()
+    print(f"rig serve --firmware: {stats.summary()}", file=sys.stderr, flush=True)
+    return 0
+
+
 def _serve(args) -> int:
     from s2r_sysid.rig.serve import ServeConfig, serve_in_thread
 
+    if args.firmware is not None:
+        return _serve_firmware(args)
+    for flag, value in (("--fault", args.fault), ("--gyro-bias", args.gyro_bias)):
+        if value:
+            raise S2RError(f"{flag}: only with --firmware")
     config = ServeConfig(args.preset, seed=args.seed, noise=args.noise, drop=args.drop,
                          disconnect_after=args.disconnect_after, speed=args.speed, port=args.port)
     handle = serve_in_thread(config)
@@ -106,5 +137,14 @@ def register(subparsers) -> None:
     s.add_argument("--disconnect-after", type=float, default=None, metavar="S",
                    help="close the line S s (wall time) after the first START")
     s.add_argument("--speed", type=float, default=1.0, metavar="X",
-                   help="simulated seconds per wall second, in (0, 100]")
+                   help="simulated seconds per wall second, in (0, 100] (with --firmware: at most this; "
+                        "simavr may be slower, and the host follows the emulated clock)")
+    s.add_argument("--firmware", nargs="?", const="", default=None, metavar="ELF",
+                   help="run the Uno firmware in simavr (firmware/hil/) on the rig's physics: ELF, or "
+                        "firmware/build/s2r_uno.elf built with make -C firmware")
+    s.add_argument("--fault", action="append", metavar="KIND@T[+D]",
+                   help="with --firmware: a fault T s (emulated) after the first START, for D s: imu_nack, "
+                        "imu_stall, echo_neg, echo_pos, spikes, reset, mute (the host's bytes are lost)")
+    s.add_argument("--gyro-bias", type=float, default=None, metavar="RAD_S",
+                   help="with --firmware: the MPU6050's gyro bias (default: the preset's, else 0.001)")
     s.set_defaults(func=_serve)

@@ -201,6 +201,10 @@ class HilRecord:
     watchdogs: list = field(default_factory=list)
     #: (emulated s the line ended, the parsed ``Frame``) of each frame the firmware sent
     frames: list = field(default_factory=list)
+    #: (t, x, x_dot, theta, theta_dot) at each release: the engine's reset state
+    releases: list = field(default_factory=list)
+    #: emulated times the AVR's reset was asserted (the ``reset`` fault)
+    resets: list = field(default_factory=list)
 
     def arrays(self) -> tuple[np.ndarray, np.ndarray]:
         s = np.array(self.steps, dtype=float).reshape(-1, 8)
@@ -283,8 +287,10 @@ class FirmwareRig:
 
     def _release(self) -> None:
         self._held = False
-        self.engine.reset(self._held_x, 0.0, 0.0, float(self._rng_init.uniform(-NUDGE, NUDGE)))
-        self._state = self.engine.state()
+        thd0 = float(self._rng_init.uniform(-NUDGE, NUDGE))
+        self.engine.reset(self._held_x, 0.0, 0.0, thd0)
+        self._state = tuple(float(v) for v in self.engine.state())
+        self.record.releases.append((self._t_now, self._held_x, 0.0, 0.0, thd0))
         self._u_sent = None
 
     def _step_plant(self, u: float) -> None:
@@ -351,6 +357,7 @@ class FirmwareRig:
         seeds = np.random.SeedSequence(self.config.seed).spawn(2)
         self._rng_init, self._rng_sensor = (np.random.default_rng(s) for s in seeds)
         self._gyro_f = self.gyro_bias
+        self._t_now = 0.0
         self._hold()
         os.set_blocking(fd, False)
         poller = select.poll()
@@ -395,6 +402,7 @@ class FirmwareRig:
                         if f.kind == "reset" and i not in reset_done and t_ep >= f.at:
                             reset_done.add(i)
                             flags |= _FLAG["reset"]
+                            rec.resets.append(t_emul)
                     muted = any(f.kind == "mute" and f.active(t_ep) for f in self.config.faults)
                 else:
                     muted = False
@@ -404,6 +412,7 @@ class FirmwareRig:
                 cycle, state, pins, ocr, icr, reads, echoes, tx = self._exchange(proc, cycles, flags, ranges, gyro,
                                                                                  acc, rx)
                 steps += 1
+                self._t_now = cycle / F_CPU
                 duty = min(1.0, ocr / (icr + 1.0)) if (pins & 2) and icr > 0 else 0.0
                 u = duty if pins & 1 else -duty
                 for sensor, _pad, rise, width in echoes:
