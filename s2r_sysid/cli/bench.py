@@ -57,6 +57,10 @@ def register(subparsers) -> None:
                            help="which policies to train (also: identified+randomize-nopredictor)")
             p.add_argument("--work", type=Path, default=None, metavar="DIR",
                            help="keep logs, fits and policies here (default: a temporary folder)")
+        if name == "deploy":
+            p.add_argument("--firmware", action="store_true",
+                           help="through the Uno firmware in simavr (rig serve --firmware): frames/s at 115200 "
+                                "baud, frame-period jitter and loop latency on the emulated clock")
         p.set_defaults(func=_run_later, bench_name=name)
 
 
@@ -80,6 +84,9 @@ def _run_sim(args) -> int:
 
 def _run_later(args) -> int:
     module_name, func_name, config_name = LATER_BENCHES[args.bench_name]
+    if args.bench_name == "deploy" and getattr(args, "firmware", False):
+        module_name, func_name, config_name = ("s2r_sysid.deploy.firmware_bench", "run_bench_deploy_firmware",
+                                               "BenchFirmwareConfig")
     try:
         module = importlib.import_module(module_name)
     except ModuleNotFoundError as exc:

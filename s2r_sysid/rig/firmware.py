@@ -205,6 +205,9 @@ class HilRecord:
     releases: list = field(default_factory=list)
     #: emulated times the AVR's reset was asserted (the ``reset`` fault)
     resets: list = field(default_factory=list)
+    #: (t the host's ``U`` line began to enter the AVR, t the last frame line before it ended):
+    #: the loop latency on the emulated clock
+    commands: list = field(default_factory=list)
 
     def arrays(self) -> tuple[np.ndarray, np.ndarray]:
         s = np.array(self.steps, dtype=float).reshape(-1, 8)
@@ -369,6 +372,8 @@ class FirmwareRig:
         proc = subprocess.Popen([str(self.harness), str(self.elf)], stdin=subprocess.PIPE, stdout=subprocess.PIPE,
                                 stderr=subprocess.DEVNULL, bufsize=1 << 16)
         reader = LineReader(direction="device")
+        host_reader = LineReader(direction="host")
+        t_last_frame = math.nan
         out = bytearray()
         rx_pending = bytearray()
         counts = dict(to_host=0, from_host=0, frames=0, watchdog=0, boots=0)
@@ -409,6 +414,10 @@ class FirmwareRig:
                 rx = b"" if muted else bytes(rx_pending)
                 rx_pending.clear()
                 counts["from_host"] += len(rx)
+                if rx:
+                    for _line, cmd in host_reader.feed(rx):
+                        if getattr(cmd, "type", None) == "U":
+                            rec.commands.append((t_emul, t_last_frame))
                 cycle, state, pins, ocr, icr, reads, echoes, tx = self._exchange(proc, cycles, flags, ranges, gyro,
                                                                                  acc, rx)
                 steps += 1
@@ -421,8 +430,7 @@ class FirmwareRig:
                     data = bytes(b for _, b in tx)
                     out += data
                     counts["to_host"] += len(data)
-                    for line, msg in reader.feed(data):
-                        t_line = tx[-1][0] / F_CPU
+                    for line, msg, t_line in _lines_with_times(reader, data, tx):
                         if isinstance(msg, Event) and msg.name == "STARTED":
                             self._release()
                             rec.starts.append(t_line)
@@ -440,6 +448,7 @@ class FirmwareRig:
                         elif isinstance(msg, Frame):
                             counts["frames"] += 1
                             rec.frames.append((t_line, msg))
+                            t_last_frame = t_line
                 self._step_plant(u)
                 t_emul = cycle / F_CPU
                 x, xd, th, thd = self._state
@@ -486,6 +495,18 @@ class FirmwareRig:
 
 class _Hangup(Exception):
     """The peer closed the line."""
+
+
+def _lines_with_times(reader: LineReader, data: bytes, tx: list):
+    """``reader.feed`` by line: (line, message, emulated s its ``\n`` left the UART)."""
+    start = 0
+    while start < len(data):
+        end = data.find(b"\n", start)
+        stop = len(data) if end < 0 else end + 1
+        t = tx[stop - 1][0] / F_CPU
+        for line, msg in reader.feed(data[start:stop]):
+            yield line, msg, t
+        start = stop
 
 
 class FirmwareHandle:
