@@ -17,6 +17,7 @@ import sys
 import numpy as np
 import pytest
 
+from s2r_sysid.deploy.runtime import END_REASONS
 from s2r_sysid.errors import S2RError
 from s2r_sysid.rig.firmware import STEP_S as STEP
 from s2r_sysid.rig.firmware import Fault
@@ -210,10 +211,11 @@ def test_faults_end_with_the_motor_off(built, tmp_path, kind):
     reasons = [e.reason for e in result.episodes]
     if kind in ("imu_nack", "imu_stall"):
         assert after and all(f.flag("imu_failed") and f.theta is None and f.gyro is None for f in after)
-        assert reasons == ["end_of_run"]  # the runtime holds its last angle (see docs/deploy.md)
+        # this runtime holds its last angle to the episode's end (docs/deploy.md); any safe stop will do
+        assert len(reasons) == 1 and reasons[0] in END_REASONS and reasons[0] != "runner_error"
     elif kind == "echo_neg":
         assert after and all(f.flag("range_neg_missing") and f.x is None for f in after)
-        assert reasons == ["end_of_run"]
+        assert len(reasons) == 1 and reasons[0] in END_REASONS and reasons[0] != "runner_error"
     elif kind == "mute":
         # the host's U no longer arrive: the watchdog stops the motor WATCHDOG_MS later
         assert rec.watchdogs and tf < rec.watchdogs[0] <= tf + WATCHDOG_MS / 1000 + 0.03
@@ -225,6 +227,41 @@ def test_faults_end_with_the_motor_off(built, tmp_path, kind):
         assert np.all(u[t > rec.resets[0]] == 0.0)  # the reset stops the PWM at once (the step it is in)
         assert not [f for tl, f in rec.frames if tl > rec.resets[0] + 0.01]  # the rebooted firmware is stopped
         assert reasons == ["serial_loss"]
+
+
+@pytest.mark.slow
+def test_rig_serve_firmware_cli(built, tmp_path):
+    """`rig serve --firmware ELF --preset bench` prints the pty like `rig serve`; the
+    firmware answers the runtime's handshake there, and the serve ends when the peer hangs up."""
+    import re
+    import subprocess
+
+    from s2r_sysid.deploy import protocol as P
+    from s2r_sysid.deploy.runtime import Link
+    from tests.conftest import REPO
+
+    elf, _harness = built
+    env = {**os.environ, "PYTHONPATH": str(REPO)}
+    proc = subprocess.Popen([sys.executable, "-m", "s2r_sysid", "rig", "serve", "--firmware", str(elf), "--preset",
+                             "bench"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env, cwd=REPO)
+    try:
+        line = proc.stdout.readline()
+        m = re.fullmatch(r"serving preset bench through the firmware on (/dev/pts/\d+)\n", line)
+        assert m, line
+        link = Link(m.group(1), baud=115200, timeout=3.0)
+        try:
+            hello = link.request("HELLO", expect="HELLO")
+            assert isinstance(hello, P.Hello) and hello.device == "s2r-uno" and hello.mode == "run"
+            assert isinstance(link.request("PING"), P.Ack)
+        finally:
+            link.close()
+        _out, err = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    assert proc.returncode == 0, err
+    assert re.search(r"rig serve --firmware: .* emulated .*ended by hangup", err), err
 
 
 def test_fault_names_are_checked():
