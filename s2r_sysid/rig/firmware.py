@@ -302,7 +302,7 @@ class FirmwareRig:
         if u != self._u_sent:
             self.engine.send(command_map(u, self.truth, self.effects))
             self._u_sent = u
-        x0, xd0 = self._state[0], self._state[1]
+        xd0 = self._state[1]
         self.engine.step()
         s = getattr(self.engine, "s", None)
         if s is not None and abs(s[0]) >= self.h:  # the analytic model: the end stop
@@ -311,7 +311,6 @@ class FirmwareRig:
         x, xd, th, thd = self.engine.state()
         self._state = (float(x), float(xd), float(th), float(thd))
         self._xdd = (self._state[1] - xd0) / STEP_S
-        del x0
 
     def _sensors(self, t_ep: float | None) -> tuple[list[float], list[float], list[float], int]:
         x, xd, th, thd = self._state
