@@ -25,7 +25,47 @@ Per frame (``observe(t, x, theta)``, then ``record(u)`` for the command sent):
 4. The observation is ``(x, x_dot, theta, theta_dot)`` (predicted or not) followed by the
    last ``history`` commands sent, newest first (0 before the first), ``float32``.
 
-``EstimatorConfig`` is recorded in ``policy.json`` (``to_json``/``from_json``).
+Two methods give step 1-2's state estimate (``EstimatorConfig.method``):
+
+* ``difference`` (the default; a ``policy.json`` without ``method`` is one): the backward
+  differences above, the drift subtracted open loop.
+* ``kalman``: a time-varying Kalman filter on the model the policy is trained for,
+  linearised about upright rest (``rig.experiments.linearise``; dry friction has no
+  linearisation there and is left out, as in the LQR reference). Why not a steady-state
+  filter: a rig's frames jitter and come late, and a steady-state gain is right for one
+  interval only; why not an EKF: the policy balances within 12 degrees of upright, where the
+  linear model is the analytic one to within ``1 - cos 12deg = 2%``, and the EKF's Jacobians
+  and RK4 per frame would cost several times more in every training step. So each frame:
+
+  - *predict* from the previous frame over the real interval, in pieces of constant
+    command (the commands already sent, ``latency`` s late, through the command effects,
+    as the predictor sees them): the ZOH discretisation of each piece
+    (``scipy.linalg.expm`` of the augmented ``[[A, B], [0, 0]]``, and Van Loan's block for
+    the process noise), cached per piece duration, so a steady frame rate costs no expm;
+  - *update* with the measured ``(x, theta)`` (theta unwrapped), Joseph form.
+
+  State: ``(x, x_dot, theta, theta_dot)``, the motor force ``F`` N with ``motor_lag``, and
+  with ``gyro_bias`` the drift angle ``d`` and its rate ``b`` (``theta_meas = theta + d``,
+  ``d' = b``, ``d(0) = 0`` at the angle's zero): the drift is estimated, starting from the
+  identified ``gyro_bias`` (prior std ``GYRO_PRIOR_REL |gyro_bias| + GYRO_PRIOR_ABS``, a slow
+  random walk ``GYRO_WALK``), not subtracted open loop.
+
+  Measurement noise ``noise = (x m, theta rad)``: the fit's residual scale
+  (``identified.json`` ``noise``; ``train`` also takes ``--estimator-noise``), else
+  ``DEFAULT_NOISE``. Process noise, a rule rather than a constant per rig: white
+  acceleration noise on ``x_dot`` and ``theta_dot`` whose intensity is
+  ``(PROCESS_FRACTION * a_c)^2 * PROCESS_TIME`` for the acceleration ``a_c`` that a full
+  command gives that channel in the model (the model's uncertainty scales with what the
+  motor can do to it): a ``PROCESS_FRACTION`` of full authority, white over
+  ``PROCESS_TIME`` s. The first frame updates a broad prior (``PRIOR_STD``).
+  ``velocity_smoothing`` belongs to ``difference`` only.
+
+  The predictor (step 3) starts from the filtered state.
+
+``EstimatorConfig`` is recorded in ``policy.json`` (``to_json``/``from_json``), with the
+Kalman filter's matrices (``kalman``: states, ``A``, ``B``, ``C``, ``Q`` the process noise
+intensity, ``R``, prior mean and covariance); reading checks them against the ones its
+model gives.
 """
 
 from __future__ import annotations
@@ -41,6 +81,25 @@ import numpy as np
 from s2r_sysid.errors import S2RError
 
 PREDICTORS = ("model", "none")
+METHODS = ("difference", "kalman")
+#: Measurement noise std (x m, theta rad) of the Kalman filter when the fit records none.
+DEFAULT_NOISE = (1e-3, 2e-3)
+#: Floor of the measurement noise std (m, rad), so the filter's innovation covariance is
+#: never singular.
+NOISE_FLOOR = 1e-6
+#: Process noise rule (see the module docstring).
+PROCESS_FRACTION = 0.05
+PROCESS_TIME = 0.02
+#: Gyro drift rate: prior std (relative to |gyro_bias|, plus rad/s) and random walk, rad/s/sqrt(s).
+GYRO_PRIOR_REL = 0.5
+GYRO_PRIOR_ABS = 1e-3
+GYRO_WALK = 1e-4
+#: The first frame's prior std: x m, x_dot m/s, theta rad, theta_dot rad/s.
+PRIOR_STD = (1.0, 0.5, 1.0, 1.0)
+#: Piece durations the discretisation cache holds per estimator, and their resolution, s
+#: (durations are rounded to it: float noise in frame times does not defeat the cache).
+_CACHE_SIZE = 256
+DISC_RESOLUTION = 1e-6
 STATE_CHANNELS = ("x", "x_dot", "theta", "theta_dot")
 TWO_PI = 2.0 * math.pi
 
@@ -59,8 +118,12 @@ class EstimatorConfig:
     horizon: float | None = None
     #: RK4 substep of the predictor, s.
     substep: float = 0.005
-    #: Weight of the previous velocity estimate, in [0, 1).
+    #: Weight of the previous velocity estimate, in [0, 1) (``difference`` only).
     velocity_smoothing: float = 0.0
+    #: ``difference`` or ``kalman`` (see the module docstring).
+    method: str = "difference"
+    #: Measurement noise std ``(x m, theta rad)`` of the Kalman filter; ``None``: ``DEFAULT_NOISE``.
+    noise: tuple[float, float] | None = None
 
     def __post_init__(self):
         object.__setattr__(self, "params", MappingProxyType({k: float(v) for k, v in dict(self.params).items()}))
@@ -75,10 +138,25 @@ class EstimatorConfig:
             raise S2RError(f"estimator substep = {self.substep!r} s must be in [0.0001, 0.05] s")
         if not (math.isfinite(self.velocity_smoothing) and 0 <= self.velocity_smoothing < 1):
             raise S2RError(f"estimator velocity_smoothing = {self.velocity_smoothing!r} must be in [0, 1)")
-        if self.predictor == "model":
+        if self.method not in METHODS:
+            raise S2RError(f"estimator method = {self.method!r}; expected one of {', '.join(METHODS)}")
+        if self.noise is not None:
+            noise = tuple(self.noise)
+            if len(noise) != 2:
+                raise S2RError(f"estimator noise = {self.noise!r} must be two stds (x m, theta rad)")
+            for name, v in zip(("x", "theta"), noise):
+                if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v < 0:
+                    raise S2RError(f"estimator noise {name} = {v!r} {'m' if name == 'x' else 'rad'} must be a "
+                                   "finite number >= 0")
+            object.__setattr__(self, "noise", (float(noise[0]), float(noise[1])))
+        if self.method == "kalman" and self.velocity_smoothing:
+            raise S2RError(f"estimator velocity_smoothing = {self.velocity_smoothing!r}: only the difference "
+                           "estimator smooths velocities (the Kalman filter needs 0)")
+        if self.predictor == "model" or self.method == "kalman":
             missing = [k for k in ("mass_cart", "mass_pole", "pole_length", "force_max") if k not in self.params]
             if missing:
-                raise S2RError(f"estimator predictor 'model' needs parameter {missing[0]!r} in its params")
+                what = "predictor 'model'" if self.predictor == "model" else "method 'kalman'"
+                raise S2RError(f"estimator {what} needs parameter {missing[0]!r} in its params")
 
     @property
     def size(self) -> int:
@@ -98,45 +176,167 @@ class EstimatorConfig:
         tau = self.params.get("motor_tau", 0.0) if "motor_lag" in self.effects else 0.0
         return float(lat + tau)
 
+    def resolved_noise(self) -> tuple[float, float]:
+        """The Kalman filter's measurement noise std (x m, theta rad)."""
+        return self.noise if self.noise is not None else DEFAULT_NOISE
+
     def to_json(self) -> dict:
-        return {"channels": list(self.channels), "history": self.history, "predictor": self.predictor,
-                "horizon": self.horizon, "resolved_horizon_s": self.resolved_horizon(),
-                "substep": self.substep, "velocity_smoothing": self.velocity_smoothing,
-                "params": dict(self.params), "effects": list(self.effects)}
+        doc = {"channels": list(self.channels), "history": self.history, "predictor": self.predictor,
+               "horizon": self.horizon, "resolved_horizon_s": self.resolved_horizon(),
+               "substep": self.substep, "velocity_smoothing": self.velocity_smoothing,
+               "params": dict(self.params), "effects": list(self.effects), "method": self.method}
+        if self.method == "kalman":
+            nx, nth = self.resolved_noise()
+            doc["noise"] = {"x": nx, "theta": nth}
+            doc["kalman"] = kalman_design(self).to_json()
+        return doc
 
     @classmethod
     def from_json(cls, doc: Mapping, *, where: str = "estimator") -> EstimatorConfig:
         if not isinstance(doc, Mapping):
             raise S2RError(f"{where} must be an object, got {doc!r}")
+        noise = doc.get("noise")
+        if noise is not None:
+            if not isinstance(noise, Mapping):
+                raise S2RError(f"{where}: field 'noise' must be {{x, theta}}, got {noise!r}")
+            noise = (noise.get("x"), noise.get("theta"))
         try:
-            return cls(params=dict(doc.get("params") or {}), effects=tuple(doc.get("effects") or ()),
-                       history=doc.get("history", 3), predictor=doc.get("predictor", "model"),
-                       horizon=doc.get("horizon"), substep=float(doc.get("substep", 0.005)),
-                       velocity_smoothing=float(doc.get("velocity_smoothing", 0.0)))
+            config = cls(params=dict(doc.get("params") or {}), effects=tuple(doc.get("effects") or ()),
+                         history=doc.get("history", 3), predictor=doc.get("predictor", "model"),
+                         horizon=doc.get("horizon"), substep=float(doc.get("substep", 0.005)),
+                         velocity_smoothing=float(doc.get("velocity_smoothing", 0.0)),
+                         method=doc.get("method", "difference"), noise=noise)
         except (TypeError, ValueError) as exc:
             raise S2RError(f"{where}: {exc}") from None
+        except S2RError as exc:
+            raise S2RError(f"{where}: {exc}") from None
+        if config.method == "kalman" and doc.get("kalman") is not None:
+            kalman_design(config).check(doc["kalman"], where=f"{where}.kalman")
+        return config
+
+
+@dataclass(frozen=True)
+class KalmanDesign:
+    """The Kalman filter's continuous model (see the module docstring):
+    ``ds/dt = A s + B u + w`` (``u`` the mapped command, ``w`` white with intensity ``Q``),
+    ``y = C s + v`` (``v`` white with covariance ``R`` per frame), prior ``(m0, P0)`` at
+    the first frame with the drift terms at ``t = 0``."""
+
+    states: tuple[str, ...]
+    a: np.ndarray
+    b: np.ndarray
+    c: np.ndarray
+    q: np.ndarray
+    r: np.ndarray
+    m0: np.ndarray
+    p0: np.ndarray
+
+    @property
+    def measured(self) -> tuple[int, ...]:
+        """State indices ``C`` sums: x's; theta's (and the drift's)."""
+        return (0, 2) + ((self.states.index("drift"),) if "drift" in self.states else ())
+
+    _FIELDS = (("A", "a"), ("B", "b"), ("C", "c"), ("Q", "q"), ("R", "r"), ("m0", "m0"), ("P0", "p0"))
+
+    def to_json(self) -> dict:
+        doc = {"states": list(self.states), "measured": ["x", "theta"]}
+        for key, attr in self._FIELDS:
+            doc[key] = getattr(self, attr).tolist()
+        return doc
+
+    def check(self, doc, *, where: str) -> None:
+        """One line naming the first field of a recorded design that its model does not give."""
+        if not isinstance(doc, Mapping):
+            raise S2RError(f"{where} must be an object, got {doc!r}")
+        states = doc.get("states")
+        if states is not None and list(states) != list(self.states):
+            raise S2RError(f"{where}: field 'states' is {states!r}, but its model (params, effects) gives "
+                           f"{list(self.states)!r}")
+        for key, attr in self._FIELDS:
+            if key not in doc:
+                continue
+            want = getattr(self, attr)
+            try:
+                got = np.asarray(doc[key], dtype=float)
+            except (TypeError, ValueError):
+                raise S2RError(f"{where}: field {key!r} must be a numeric matrix of shape {want.shape}, "
+                               f"got {doc[key]!r}") from None
+            if got.shape != want.shape:
+                raise S2RError(f"{where}: field {key!r} has shape {got.shape}, but its model (params, effects, "
+                               f"states {', '.join(self.states)}) gives {want.shape}")
+            if not np.allclose(got, want, rtol=1e-9, atol=1e-12):
+                raise S2RError(f"{where}: field {key!r} differs from the one its model (params, effects, noise) "
+                               "gives: the sidecar was edited or written by another model")
+
+
+def kalman_design(config: EstimatorConfig, *, catalogue=None) -> KalmanDesign:
+    """The Kalman filter's matrices for ``config`` (see the module docstring)."""
+    from s2r_sysid.rig.experiments import linearise
+    from s2r_sysid.study.reference import continuous_model
+
+    p, active = _model(config, catalogue)
+    a4, b4 = linearise(p, active)
+    fmax = p["force_max"]
+    lag = "motor_lag" in config.effects and p["motor_tau"] > 0
+    gyro = "gyro_bias" in config.effects
+    a_phys, b_phys = continuous_model(p, active if lag else tuple(e for e in active if e.name != "motor_lag"))
+    states = list(STATE_CHANNELS) + (["force"] if lag else []) + (["drift", "drift_rate"] if gyro else [])
+    n, n_phys = len(states), a_phys.shape[0]
+    a = np.zeros((n, n))
+    b = np.zeros((n, 1))
+    a[:n_phys, :n_phys] = a_phys
+    b[:n_phys] = b_phys
+    c = np.zeros((2, n))
+    c[0, 0] = c[1, 2] = 1.0
+    q = np.zeros((n, n))
+    for i in (1, 3):  # x_dot, theta_dot: acceleration of a full command, times the rule
+        q[i, i] = (PROCESS_FRACTION * abs(float(b4[i, 0])) * fmax) ** 2 * PROCESS_TIME
+    m0 = np.zeros(n)
+    p0 = np.zeros((n, n))
+    for i, sd in enumerate(PRIOR_STD):
+        p0[i, i] = sd**2
+    if gyro:
+        i = n - 2
+        a[i, i + 1] = 1.0
+        c[1, i] = 1.0
+        bias = float(p["gyro_bias"])
+        q[i + 1, i + 1] = GYRO_WALK**2
+        m0[i + 1] = bias
+        p0[i + 1, i + 1] = (GYRO_PRIOR_REL * abs(bias) + GYRO_PRIOR_ABS) ** 2
+    nx, nth = config.resolved_noise()
+    r = np.diag([max(nx, NOISE_FLOOR) ** 2, max(nth, NOISE_FLOOR) ** 2])
+    return KalmanDesign(tuple(states), a, b, c, q, r, m0, p0)
+
+
+def _model(config: EstimatorConfig, catalogue=None):
+    """``(params, active effects)`` of the model: every catalogue parameter, the config's values."""
+    from s2r_sysid.effects import default_catalogue
+
+    cat = catalogue or default_catalogue()
+    unknown = [e for e in config.effects if e not in cat.names]
+    if unknown:
+        raise S2RError(f"estimator effect {unknown[0]!r} is not in the effect catalogue "
+                       f"({', '.join(cat.names)})")
+    full = cat.params({k: v for k, v in config.params.items() if k in {p.name for p in cat.parameters}})
+    return dict(full.with_effects(config.effects)), cat.active(config.effects)
 
 
 class Estimator:
     """Observations from raw measurements; one instance per episode stream (``reset``)."""
 
     def __init__(self, config: EstimatorConfig, *, catalogue=None):
-        from s2r_sysid.effects import default_catalogue
         from s2r_sysid.sim.ops import SCALAR
 
         self.config = config
         self._ops = SCALAR
         self._horizon = config.resolved_horizon()
         self._predict = config.predictor == "model" and self._horizon > 0
-        if config.predictor == "model":
-            cat = catalogue or default_catalogue()
-            unknown = [e for e in config.effects if e not in cat.names]
-            if unknown:
-                raise S2RError(f"estimator effect {unknown[0]!r} is not in the effect catalogue "
-                               f"({', '.join(cat.names)})")
-            full = cat.params({k: v for k, v in config.params.items() if k in {p.name for p in cat.parameters}})
-            self._p = dict(full.with_effects(config.effects))
-            active = cat.active(config.effects)
+        self._kalman = kalman_design(config, catalogue=catalogue) if config.method == "kalman" else None
+        # the commands the motor sees are tracked for the predictor and the Kalman filter
+        self._track = self._predict or self._kalman is not None
+        self._disc: dict = {}  # piece duration -> (Phi, Gamma, Qd)
+        if config.predictor == "model" or self._kalman is not None:
+            self._p, active = _model(config, catalogue)
             self._dyn = tuple(e for e in active if e.cart_force is not None or e.pivot_torque is not None)
             self._cmd = tuple(e for e in active if e.command is not None)
             self._lag = "motor_lag" in config.effects and self._p["motor_tau"] > 0
@@ -147,6 +347,8 @@ class Estimator:
             self._lag = False
             self._latency = 0.0
         self._gyro = float(config.params.get("gyro_bias", 0.0)) if "gyro_bias" in config.effects else 0.0
+        if self._kalman is not None:
+            self._gyro = 0.0  # the filter estimates the drift
         self.reset()
 
     # --- episode stream ------------------------------------------------------------------
@@ -163,6 +365,9 @@ class Estimator:
         self._force = 0.0
         self._t_force: float | None = None
         self.state = np.zeros(4)
+        #: the Kalman filter's mean and covariance after the last frame (``kalman`` only)
+        self.mean: np.ndarray | None = None
+        self.covariance: np.ndarray | None = None
 
     def observe(self, t: float, x: float, theta: float) -> np.ndarray:
         """The observation for the frame at ``t`` s with measurements ``x`` m, ``theta`` rad."""
@@ -179,15 +384,21 @@ class Estimator:
                 raise S2RError(f"estimator: frame time {t!r} s is not after the previous one ({t_p!r} s)")
             th = th_p + math.remainder(theta - raw_p, TWO_PI)
         th_c = th - self._gyro * t  # drift since the angle's zero at t = 0
-        if prev is not None:
+        if prev is not None and self._kalman is not None:
+            v = self._v
+        elif prev is not None:
             dt = t - t_p
             dx, dth = (x - x_p) / dt, (th_c - th_c_p) / dt
             a = self.config.velocity_smoothing
             v = (a * self._v[0] + (1 - a) * dx, a * self._v[1] + (1 - a) * dth)
         self._prev, self._v = (t, x, theta, th, th_c), v
-        s = (x, v[0], th_c, v[1])
+        pieces = self._advance_motor(t) if self._track else ()
+        if self._kalman is not None:
+            m = self._filter(t, x, th, pieces)
+            s = (float(m[0]), float(m[1]), float(m[2]), float(m[3]))
+        else:
+            s = (x, v[0], th_c, v[1])
         if self._predict:
-            self._advance_motor(t)
             s = self._predict_state(t, s)
         self.state = np.array(s)
         obs = np.zeros(self.config.size, dtype=np.float32)
@@ -205,7 +416,7 @@ class Estimator:
             raise S2RError("estimator: record() before the first observe()")
         if self.config.history:
             self._sent.append(u)
-        if self._predict:
+        if self._track:
             mapped = u
             for e in self._cmd:
                 mapped = e.command(self._ops, mapped, self._p)
@@ -236,16 +447,82 @@ class Estimator:
             self._applied = u
         return out, u
 
-    def _advance_motor(self, t: float) -> None:
+    def _advance_motor(self, t: float):
+        """The pieces ``(duration, mapped command)`` since the previous frame; the motor force."""
         if self._t_force is None:
             self._t_force = t
-            return
+            return ()
         pieces, _ = self._pieces(self._t_force, t, consume=True)
         if self._lag:
             fmax, tau = self._p["force_max"], self._p["motor_tau"]
             for d, u in pieces:
                 self._force = fmax * u + (self._force - fmax * u) * math.exp(-d / tau)
         self._t_force = t
+        return pieces
+
+    # --- the Kalman filter ---------------------------------------------------------------
+
+    def _discretise(self, d: float):
+        """``(Phi, Gamma, Qd)`` over ``d`` s: ZOH of ``(A, B)`` and Van Loan's process noise."""
+        d = round(d / DISC_RESOLUTION) * DISC_RESOLUTION  # depends on the rounded duration only
+        hit = self._disc.get(d)
+        if hit is not None:
+            return hit
+        from scipy.linalg import expm
+
+        k = self._kalman
+        n = k.a.shape[0]
+        blk = np.zeros((n + 1, n + 1))
+        blk[:n, :n] = k.a
+        blk[:n, n:] = k.b
+        e = expm(blk * d)
+        phi, gam = e[:n, :n], e[:n, n]
+        vl = np.zeros((2 * n, 2 * n))
+        vl[:n, :n] = -k.a
+        vl[:n, n:] = k.q
+        vl[n:, n:] = k.a.T
+        f = expm(vl * d)
+        qd = phi @ f[:n, n:]
+        qd = 0.5 * (qd + qd.T)
+        if len(self._disc) >= _CACHE_SIZE:
+            self._disc.clear()
+        self._disc[d] = out = (phi, gam, qd)
+        return out
+
+    def _filter(self, t: float, x: float, theta: float, pieces) -> np.ndarray:
+        """Predict over ``pieces`` (the previous frame to ``t``), update with ``(x, theta)``."""
+        k = self._kalman
+        if self.mean is None:
+            m, p = k.m0.copy(), k.p0.copy()
+            if "drift" in k.states:  # the drift accumulated since the angle's zero at t = 0
+                i = k.states.index("drift")
+                phi = np.array([[1.0, t], [0.0, 1.0]])
+                qd = k.q[i + 1, i + 1] * np.array([[t**3 / 3, t**2 / 2], [t**2 / 2, t]])
+                sub = np.ix_([i, i + 1], [i, i + 1])
+                m[i:i + 2] = phi @ m[i:i + 2]
+                p[sub] = phi @ p[sub] @ phi.T + qd
+        else:
+            m, p = self.mean, self.covariance
+            for d, u in pieces:
+                phi, gam, qd = self._discretise(d)
+                m = phi @ m + gam * u
+                p = phi @ p @ phi.T + qd
+        # y = (x, theta + drift): C picks columns; S is 2 x 2, inverted in closed form
+        cols = k.measured
+        pct = p[:, cols[0]].copy(), p[:, cols[1]] + (p[:, cols[2]] if len(cols) > 2 else 0.0)
+        pct = np.stack(pct, axis=1)
+        s = pct[cols[0]], pct[cols[1]] + (pct[cols[2]] if len(cols) > 2 else 0.0)
+        s00, s01 = float(s[0][0]) + k.r[0, 0], float(s[0][1])
+        s11 = float(s[1][1]) + k.r[1, 1]
+        det = s00 * s11 - s01 * s01
+        s_inv = np.array(((s11, -s01), (-s01, s00))) / det
+        gain = pct @ s_inv
+        pred = (m[cols[0]], m[cols[1]] + (m[cols[2]] if len(cols) > 2 else 0.0))
+        m = m + gain @ np.array((x - pred[0], theta - pred[1]))
+        p = p - gain @ pct.T
+        p = 0.5 * (p + p.T)
+        self.mean, self.covariance = m, p
+        return m
 
     def _predict_state(self, t: float, s):
         from s2r_sysid.sim import analytic

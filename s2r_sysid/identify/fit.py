@@ -294,7 +294,8 @@ def _analyse(episodes, heldout, opt: FitOptions, setup: _Setup, windows: WindowS
                                 (), np.zeros((0, 0)), float("nan"), 0)
         result = FitResult(status, _estimates(cat, problem, values, ident, setup.user_fixed, setup.priors, eff),
                            eff, Rmse(math.nan, math.nan), None, logs, opt.solver, seconds, solved.iterations,
-                           notes=tuple(notes), window_s=opt.window_s, track_half_length=half)
+                           notes=tuple(notes), window_s=opt.window_s, track_half_length=half,
+                           noise=_noise(solved.sigma))
         return FitOutcome(result, problem, xi, states, ident, values)
     prior_ms = {n: (pr.mean, pr.std) for n, pr in setup.priors.items()}
     full = build_problem(cat, windows, effects=eff, start=cat.params(values), free=setup.free_all,
@@ -332,9 +333,14 @@ def _analyse(episodes, heldout, opt: FitOptions, setup: _Setup, windows: WindowS
         status=status, params=params, effects=eff, train_rmse=train_rmse, heldout_rmse=heldout_rmse,
         logs=logs, solver=opt.solver, seconds=seconds, iterations=solved.iterations, ratios=ratios,
         notes=tuple(notes), heldout_logs=tuple(sorted({ep.source for ep in heldout})), window_s=opt.window_s,
-        track_half_length=half, std_method=ident.std_method,
+        track_half_length=half, std_method=ident.std_method, noise=_noise(solved.sigma),
     )
     return FitOutcome(result, problem, xi, states, ident, values)
+
+
+def _noise(sigma) -> tuple[float, float]:
+    """The residual scale per channel ``(x m, theta rad)`` recorded as ``noise``."""
+    return float(sigma[0]), float(sigma[1])
 
 
 def _estimates(cat, problem: FitProblem, values, ident: Identifiability, user_fixed, priors, eff):

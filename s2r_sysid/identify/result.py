@@ -14,7 +14,11 @@ Extensions: every parameter also carries ``unit``, ``lower``, ``upper``, ``sourc
 the data determine even when the mass/force scale is unknown), ``notes``,
 ``window_s``, ``heldout_logs``, ``mujoco_check``, ``track_half_length`` and
 ``std_method`` (``white``: white residuals; ``cluster``: the cluster-robust sandwich over
-blocks of windows, see ``identify.identifiability``). A parameter fitted with a prior
+blocks of windows, see ``identify.identifiability``) and ``noise: {"x": m, "theta": rad}``,
+the fit's residual scale per channel (the sigma the residuals were weighted with: the
+measurements' scatter about a local cubic, or, after a robust stage, the robust scale of
+the least-squares residuals); the Kalman estimator takes its measurement noise from it.
+Files without ``noise`` (older fits) read as ``noise = None``. A parameter fitted with a prior
 (rig metadata or ``--prior``) carries ``prior: {mean, std, source}``.
 """
 
@@ -174,6 +178,8 @@ class FitResult:
     mujoco_check: MujocoCheck | None = field(default=None, compare=False)
     #: how the standard deviations were computed (``identifiability.STD_METHODS``)
     std_method: str = "white"
+    #: the residual scale per channel ``(x m, theta rad)``, or ``None`` (not recorded)
+    noise: tuple[float, float] | None = None
 
     def param(self, name: str) -> ParamEstimate:
         for p in self.params:
@@ -209,6 +215,7 @@ class FitResult:
             "track_half_length": self.track_half_length,
             "mujoco_check": self.mujoco_check.to_json() if self.mujoco_check is not None else None,
             "std_method": self.std_method,
+            "noise": None if self.noise is None else {"x": float(self.noise[0]), "theta": float(self.noise[1])},
         }
 
     def write(self, path) -> Path:
@@ -317,4 +324,17 @@ def read_fit(path) -> FitResult:
                      tuple(doc.get("notes", [])), tuple(doc.get("heldout_logs", [])),
                      float(doc.get("window_s", 0.5)), doc.get("track_half_length"),
                      None if doc.get("mujoco_check") is None else MujocoCheck.from_json(doc["mujoco_check"], source=p),
-                     str(doc.get("std_method", "white")))
+                     str(doc.get("std_method", "white")), _read_noise(p, doc.get("noise")))
+
+
+def _read_noise(path, doc) -> tuple[float, float] | None:
+    if doc is None:
+        return None
+    out = []
+    for c in ("x", "theta"):
+        v = doc.get(c) if isinstance(doc, dict) else None
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v < 0:
+            raise S2RError(f"{path}: field 'noise.{c}' must be a finite number >= 0 "
+                           f"({'m' if c == 'x' else 'rad'}), got {v!r}")
+        out.append(float(v))
+    return out[0], out[1]
