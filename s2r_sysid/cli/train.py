@@ -28,6 +28,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--history", type=int, default=3, help="past commands in the observation")
     p.add_argument("--predictor", choices=("model", "none"), default="model",
                    help="predict the state over the model's dead time and motor lag (default) or not")
+    p.add_argument("--estimator", choices=("difference", "kalman"), default="difference",
+                   help="the state estimate the policy sees: backward differences (default) or a Kalman filter "
+                        "on the model")
+    p.add_argument("--estimator-noise", default=None, metavar="X,THETA",
+                   help="the Kalman filter's measurement noise std of x (m) and theta (rad) (default: the fit's "
+                        "residual scale; --sensor-noise stays the training environment's noise)")
     p.add_argument("--checkpoint-every", type=int, default=25_000, metavar="STEPS")
     p.add_argument("--eval-every", type=int, default=10_000, metavar="STEPS",
                    help="score the greedy policy on fixed training-environment episodes this often and keep "
@@ -59,7 +65,9 @@ def _run(args) -> int:
         params=Path(args.params) if args.params else None, model=args.model, randomize=args.randomize,
         timesteps=args.timesteps, envs=args.envs, seed=args.seed, preset=args.preset,
         dr=Path(args.dr) if args.dr else None, actions=args.actions, control_period=args.control_period,
-        history=args.history, predictor=args.predictor, checkpoint_every=args.checkpoint_every,
+        history=args.history, predictor=args.predictor, estimator=args.estimator,
+        estimator_noise=parse_floats(args.estimator_noise, what="--estimator-noise", example="0.001,0.002")
+        if args.estimator_noise else None, checkpoint_every=args.checkpoint_every,
         eval_every=args.eval_every, eval_episodes=args.eval_episodes,
         resume=args.resume, progress=not args.no_progress, latency=args.latency, effects=args.effects,
         sensor_noise=parse_floats(args.sensor_noise, what="--sensor-noise", example="0.001,0.002") if args.sensor_noise else None,

@@ -211,7 +211,7 @@ class EstimatorConfig:
         except S2RError as exc:
             raise S2RError(f"{where}: {exc}") from None
         if config.method == "kalman" and doc.get("kalman") is not None:
-            kalman_design(config).check(doc["kalman"], where=f"{where}.kalman")
+            kalman_design(config).check(doc["kalman"], where=_field(where, "kalman"))
         return config
 
 
@@ -250,7 +250,7 @@ class KalmanDesign:
             raise S2RError(f"{where} must be an object, got {doc!r}")
         states = doc.get("states")
         if states is not None and list(states) != list(self.states):
-            raise S2RError(f"{where}: field 'states' is {states!r}, but its model (params, effects) gives "
+            raise S2RError(f"{_field(where, 'states')} is {states!r}, but its model (params, effects) gives "
                            f"{list(self.states)!r}")
         for key, attr in self._FIELDS:
             if key not in doc:
@@ -259,14 +259,21 @@ class KalmanDesign:
             try:
                 got = np.asarray(doc[key], dtype=float)
             except (TypeError, ValueError):
-                raise S2RError(f"{where}: field {key!r} must be a numeric matrix of shape {want.shape}, "
+                raise S2RError(f"{_field(where, key)} must be a numeric matrix of shape {want.shape}, "
                                f"got {doc[key]!r}") from None
             if got.shape != want.shape:
-                raise S2RError(f"{where}: field {key!r} has shape {got.shape}, but its model (params, effects, "
+                raise S2RError(f"{_field(where, key)} has shape {got.shape}, but its model (params, effects, "
                                f"states {', '.join(self.states)}) gives {want.shape}")
             if not np.allclose(got, want, rtol=1e-9, atol=1e-12):
-                raise S2RError(f"{where}: field {key!r} differs from the one its model (params, effects, noise) "
+                raise S2RError(f"{_field(where, key)} differs from the one its model (params, effects, noise) "
                                "gives: the sidecar was edited or written by another model")
+
+
+def _field(where: str, key: str) -> str:
+    """``"f.json: field 'a.b'"`` + ``c`` -> ``"f.json: field 'a.b.c'"``."""
+    if where.endswith("'") and "field '" in where:
+        return f"{where[:-1]}.{key}'"
+    return f"{where}: field {key!r}"
 
 
 def kalman_design(config: EstimatorConfig, *, catalogue=None) -> KalmanDesign:

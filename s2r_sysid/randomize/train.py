@@ -71,6 +71,12 @@ class TrainConfig:
     control_period: float | None = None
     history: int = 3
     predictor: str = "model"
+    #: The state estimate the policy sees (``deploy.estimator.METHODS``): backward
+    #: differences (``difference``, the default) or the Kalman filter on the model (``kalman``).
+    estimator: str = "difference"
+    #: The Kalman filter's measurement noise std ``(x m, theta rad)`` instead of the fit's
+    #: residual scale (``identified.json`` ``noise``); see ``estimator_noise``.
+    estimator_noise: tuple[float, float] | None = None
     episode_s: float = 10.0
     checkpoint_every: int = 25_000
     #: Every this many steps the greedy policy is scored on ``eval_episodes`` fixed-seed
@@ -129,6 +135,19 @@ class TrainConfig:
                                           for v in noise):
                 raise S2RError(f"--sensor-noise {self.sensor_noise!r} must be two stds X,THETA in [0, 1] (m, rad)")
             object.__setattr__(self, "sensor_noise", tuple(float(v) for v in noise))
+        from s2r_sysid.deploy.estimator import METHODS
+
+        if self.estimator not in METHODS:
+            raise S2RError(f"--estimator {self.estimator!r}; expected one of {', '.join(METHODS)}")
+        if self.estimator_noise is not None:
+            noise = tuple(self.estimator_noise)
+            if len(noise) != 2 or not all(isinstance(v, (int, float)) and not isinstance(v, bool)
+                                          and math.isfinite(v) and 0 <= v <= 1 for v in noise):
+                raise S2RError(f"--estimator-noise {self.estimator_noise!r} must be two stds X,THETA in [0, 1] "
+                               "(m, rad)")
+            if self.estimator != "kalman":
+                raise S2RError("--estimator-noise X,THETA needs --estimator kalman")
+            object.__setattr__(self, "estimator_noise", tuple(float(v) for v in noise))
         if self.effects is not None:
             from s2r_sysid.effects import default_catalogue
 
@@ -246,11 +265,24 @@ def make_sampler_for(config: TrainConfig, model: dict):
                         distribution=dist)
 
 
+def estimator_noise(config: TrainConfig, model: dict) -> tuple[float, float] | None:
+    """The Kalman filter's measurement noise std ``(x m, theta rad)``: ``--estimator-noise``;
+    else the fit's residual scale (``identified.json`` ``noise``); else, without one, the
+    training environment's ``--sensor-noise``; else ``None`` (``estimator.DEFAULT_NOISE``)."""
+    if config.estimator_noise is not None:
+        return config.estimator_noise
+    fit = model.get("fit")
+    if fit is not None and fit.noise is not None:
+        return fit.noise
+    return config.sensor_noise
+
+
 def estimator_for(config: TrainConfig, model: dict):
     from s2r_sysid.deploy.estimator import EstimatorConfig
 
+    noise = estimator_noise(config, model) if config.estimator == "kalman" else None
     return EstimatorConfig(params=model["params"], effects=tuple(model["effects"]), history=config.history,
-                           predictor=config.predictor)
+                           predictor=config.predictor, method=config.estimator, noise=noise)
 
 
 def make_env(config: TrainConfig, model: dict, *, sampler=None):
