@@ -271,3 +271,15 @@ def test_identified_json_noise_round_trips_and_is_optional(tmp_path):
     with pytest.raises(S2RError, match="field 'noise.x'") as err:
         read_fit(tmp_path / "b.json")
     assert "\n" not in str(err.value)
+
+
+def test_a_fit_records_its_residual_scale_per_channel():
+    """``fit`` writes ``noise``: about the measurement noise of the logs (1 mm, 4 mrad here)."""
+    from s2r_sysid.identify.fit import fit_episodes
+    from tests.conftest import simulate_episode
+
+    ep = simulate_episode(duration=6.0, noise=(0.001, 0.004), seed=2)
+    out = fit_episodes([ep], effects=(), progress=None, analyse_fit=False)
+    nx, nth = out.result.noise
+    assert 0.0007 < nx < 0.0014 and 0.0028 < nth < 0.0056
+    assert out.result.to_json()["noise"] == {"x": nx, "theta": nth}

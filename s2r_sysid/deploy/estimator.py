@@ -42,7 +42,7 @@ Two methods give step 1-2's state estimate (``EstimatorConfig.method``):
     as the predictor sees them): the ZOH discretisation of each piece
     (``scipy.linalg.expm`` of the augmented ``[[A, B], [0, 0]]``, and Van Loan's block for
     the process noise), cached per piece duration, so a steady frame rate costs no expm;
-  - *update* with the measured ``(x, theta)`` (theta unwrapped), Joseph form.
+  - *update* with the measured ``(x, theta)`` (theta unwrapped; ``P - K S K^T``, symmetrised).
 
   State: ``(x, x_dot, theta, theta_dot)``, the motor force ``F`` N with ``motor_lag``, and
   with ``gyro_bias`` the drift angle ``d`` and its rate ``b`` (``theta_meas = theta + d``,
@@ -231,11 +231,6 @@ class KalmanDesign:
     m0: np.ndarray
     p0: np.ndarray
 
-    @property
-    def measured(self) -> tuple[int, ...]:
-        """State indices ``C`` sums: x's; theta's (and the drift's)."""
-        return (0, 2) + ((self.states.index("drift"),) if "drift" in self.states else ())
-
     _FIELDS = (("A", "a"), ("B", "b"), ("C", "c"), ("Q", "q"), ("R", "r"), ("m0", "m0"), ("P0", "p0"))
 
     def to_json(self) -> dict:
@@ -342,6 +337,10 @@ class Estimator:
         # the commands the motor sees are tracked for the predictor and the Kalman filter
         self._track = self._predict or self._kalman is not None
         self._disc: dict = {}  # piece duration -> (Phi, Gamma, Qd)
+        if self._kalman is not None:  # imported now, not on a rig's first frames
+            from scipy.linalg import expm
+
+            self._expm = expm
         if config.predictor == "model" or self._kalman is not None:
             self._p, active = _model(config, catalogue)
             self._dyn = tuple(e for e in active if e.cart_force is not None or e.pivot_torque is not None)
@@ -475,8 +474,7 @@ class Estimator:
         hit = self._disc.get(d)
         if hit is not None:
             return hit
-        from scipy.linalg import expm
-
+        expm = self._expm
         k = self._kalman
         n = k.a.shape[0]
         blk = np.zeros((n + 1, n + 1))
@@ -514,18 +512,13 @@ class Estimator:
                 phi, gam, qd = self._discretise(d)
                 m = phi @ m + gam * u
                 p = phi @ p @ phi.T + qd
-        # y = (x, theta + drift): C picks columns; S is 2 x 2, inverted in closed form
-        cols = k.measured
-        pct = p[:, cols[0]].copy(), p[:, cols[1]] + (p[:, cols[2]] if len(cols) > 2 else 0.0)
-        pct = np.stack(pct, axis=1)
-        s = pct[cols[0]], pct[cols[1]] + (pct[cols[2]] if len(cols) > 2 else 0.0)
-        s00, s01 = float(s[0][0]) + k.r[0, 0], float(s[0][1])
-        s11 = float(s[1][1]) + k.r[1, 1]
+        # the innovation covariance is 2 x 2: inverted in closed form
+        c = k.c
+        pct = p @ c.T
+        (s00, s01), (_, s11) = (c @ pct + k.r).tolist()
         det = s00 * s11 - s01 * s01
-        s_inv = np.array(((s11, -s01), (-s01, s00))) / det
-        gain = pct @ s_inv
-        pred = (m[cols[0]], m[cols[1]] + (m[cols[2]] if len(cols) > 2 else 0.0))
-        m = m + gain @ np.array((x - pred[0], theta - pred[1]))
+        gain = pct @ np.array(((s11, -s01), (-s01, s00))) / det
+        m = m + gain @ (np.array((x, theta)) - c @ m)
         p = p - gain @ pct.T
         p = 0.5 * (p + p.T)
         self.mean, self.covariance = m, p
