@@ -122,7 +122,8 @@ class EstimatorConfig:
     velocity_smoothing: float = 0.0
     #: ``difference`` or ``kalman`` (see the module docstring).
     method: str = "difference"
-    #: Measurement noise std ``(x m, theta rad)`` of the Kalman filter; ``None``: ``DEFAULT_NOISE``.
+    #: Measurement noise std ``(x m, theta rad)`` of the Kalman filter; ``None``: ``DEFAULT_NOISE``
+    #: (``kalman``; ``difference`` ignores it).
     noise: tuple[float, float] | None = None
 
     def __post_init__(self):
@@ -149,6 +150,8 @@ class EstimatorConfig:
                     raise S2RError(f"estimator noise {name} = {v!r} {'m' if name == 'x' else 'rad'} must be a "
                                    "finite number >= 0")
             object.__setattr__(self, "noise", (float(noise[0]), float(noise[1])))
+        if self.method == "kalman" and self.noise is None:
+            object.__setattr__(self, "noise", DEFAULT_NOISE)
         if self.method == "kalman" and self.velocity_smoothing:
             raise S2RError(f"estimator velocity_smoothing = {self.velocity_smoothing!r}: only the difference "
                            "estimator smooths velocities (the Kalman filter needs 0)")
