@@ -310,6 +310,9 @@ def kalman_design(config: EstimatorConfig, *, catalogue=None) -> KalmanDesign:
         p0[i + 1, i + 1] = (GYRO_PRIOR_REL * abs(bias) + GYRO_PRIOR_ABS) ** 2
     nx, nth = config.resolved_noise()
     r = np.diag([max(nx, NOISE_FLOOR) ** 2, max(nth, NOISE_FLOOR) ** 2])
+    if not all(np.all(np.isfinite(v)) for v in (a, b, q, m0, p0)):
+        raise S2RError(f"estimator method 'kalman': the model (params {dict(config.params)!r}) linearises to "
+                       "non-finite matrices")
     return KalmanDesign(tuple(states), a, b, c, q, r, m0, p0)
 
 
