@@ -34,18 +34,21 @@ def test_steady_state_covariance_is_the_riccati_equations(effects):
     cfg = _kalman(effects, predictor="none", history=0)
     k = kalman_design(cfg)
     dt = 0.02
-    est = Estimator(cfg)
-    rng = np.random.default_rng(1)
-    for i in range(3000 if "gyro_bias" in effects else 400):
-        est.observe(dt * (i + 1), 0.001 * rng.standard_normal(), 0.02 * rng.standard_normal())
-        est.record(float(rng.uniform(-1, 1)))
     phi = expm(k.a * dt)
     nodes, weights = roots_legendre(16)  # Gauss-Legendre: exact to rounding for this smooth integrand
     qd = sum(w * dt / 2 * expm(k.a * s) @ k.q @ expm(k.a * s).T for s, w in zip(dt / 2 * (nodes + 1), weights))
     p_prior = solve_discrete_are(phi.T, k.c.T, qd, k.r)
     p_post = p_prior - p_prior @ k.c.T @ np.linalg.solve(k.c @ p_prior @ k.c.T + k.r, k.c @ p_prior)
-    # the drift rate's variance converges as 1/t, not geometrically: a looser tolerance there
-    np.testing.assert_allclose(est.covariance, p_post, rtol=3e-4 if "gyro_bias" in effects else 1e-6, atol=1e-14)
+    est = Estimator(cfg)
+    rng = np.random.default_rng(1)
+    for i in range(400):
+        est.observe(dt * (i + 1), 0.001 * rng.standard_normal(), 0.02 * rng.standard_normal())
+        if i == 0 and "gyro_bias" in effects:
+            # the drift rate's variance converges as 1/t, not geometrically: check the
+            # Riccati solution is the filter's fixed point instead
+            est.covariance = p_post.copy()
+        est.record(float(rng.uniform(-1, 1)))
+    np.testing.assert_allclose(est.covariance, p_post, rtol=1e-6, atol=1e-14)
 
 
 def test_steady_state_covariance_differs_when_the_noise_does():

@@ -57,7 +57,8 @@ Two methods give step 1-2's state estimate (``EstimatorConfig.method``):
   ``(PROCESS_FRACTION * a_c)^2 * PROCESS_TIME`` for the acceleration ``a_c`` that a full
   command gives that channel in the model (the model's uncertainty scales with what the
   motor can do to it): a ``PROCESS_FRACTION`` of full authority, white over
-  ``PROCESS_TIME`` s. The first frame updates a broad prior (``PRIOR_STD``).
+  ``PROCESS_TIME`` s (a rig is never its model: the fraction is chosen for robustness to
+  the model's errors, measured, see ``PROCESS_FRACTION``). The first frame updates a broad prior (``PRIOR_STD``).
   ``velocity_smoothing`` belongs to ``difference`` only.
 
   The predictor (step 3) starts from the filtered state.
@@ -87,8 +88,11 @@ DEFAULT_NOISE = (1e-3, 2e-3)
 #: Floor of the measurement noise std (m, rad), so the filter's innovation covariance is
 #: never singular.
 NOISE_FLOOR = 1e-6
-#: Process noise rule (see the module docstring).
-PROCESS_FRACTION = 0.05
+#: Process noise rule (see the module docstring). 0.2: on the bench rig of
+#: ``scripts/bench_kalman.py`` with the physics off the model (10% less force and more cart
+#: mass, or 2.4x the dry friction) it halves the velocity errors of 0.05, at a 1.6x larger
+#: theta_dot error when the model is exact but for its dry friction; 0.5 is worse in every case.
+PROCESS_FRACTION = 0.2
 PROCESS_TIME = 0.02
 #: Gyro drift rate: prior std (relative to |gyro_bias|, plus rad/s) and random walk, rad/s/sqrt(s).
 GYRO_PRIOR_REL = 0.5
