@@ -90,8 +90,9 @@ DEFAULT_NOISE = (1e-3, 2e-3)
 NOISE_FLOOR = 1e-6
 #: Process noise rule (see the module docstring). 0.2: on the bench rig of
 #: ``scripts/bench_kalman.py`` with the physics off the model (10% less force and more cart
-#: mass, or 2.4x the dry friction) it halves the velocity errors of 0.05, at a 1.6x larger
-#: theta_dot error when the model is exact but for its dry friction; 0.5 is worse in every case.
+#: mass, or 2.4x the dry friction) it halves the velocity errors of 0.05, and is better on the
+#: bench rig itself (whose dry friction the linear model leaves out); only on a rig that is
+#: exactly its linear model is 0.05 better (1.6x smaller theta_dot error); 0.5 is worse everywhere.
 PROCESS_FRACTION = 0.2
 PROCESS_TIME = 0.02
 #: Gyro drift rate: prior std (relative to |gyro_bias|, plus rad/s) and random walk, rad/s/sqrt(s).
