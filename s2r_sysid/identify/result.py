@@ -14,7 +14,11 @@ Extensions: every parameter also carries ``unit``, ``lower``, ``upper``, ``sourc
 the data determine even when the mass/force scale is unknown), ``notes``,
 ``window_s``, ``heldout_logs``, ``mujoco_check``, ``track_half_length`` and
 ``std_method`` (``white``: white residuals; ``cluster``: the cluster-robust sandwich over
-blocks of windows, see ``identify.identifiability``). A parameter fitted with a prior
+blocks of windows, see ``identify.identifiability``) and ``noise: {"x": m, "theta": rad}``,
+the fit's residual scale per channel (the sigma the residuals were weighted with: the
+measurements' scatter about a local cubic, or, after a robust stage, the robust scale of
+the least-squares residuals); the Kalman estimator takes its measurement noise from it.
+Files without ``noise`` (older fits) read as ``noise = None``. A parameter fitted with a prior
 (rig metadata or ``--prior``) carries ``prior: {mean, std, source}``; the document's
 ``conflicts`` lists those whose fitted value contradicts the prior (``identify.conflicts``).
 """
@@ -178,6 +182,8 @@ class FitResult:
     std_method: str = "white"
     #: fitted parameters that contradict their priors (``identify.conflicts``)
     conflicts: tuple[PriorConflict, ...] = ()
+    #: the residual scale per channel ``(x m, theta rad)``, or ``None`` (not recorded)
+    noise: tuple[float, float] | None = None
 
     def param(self, name: str) -> ParamEstimate:
         for p in self.params:
@@ -214,6 +220,7 @@ class FitResult:
             "mujoco_check": self.mujoco_check.to_json() if self.mujoco_check is not None else None,
             "std_method": self.std_method,
             "conflicts": [c.to_json() for c in self.conflicts],
+            "noise": None if self.noise is None else {"x": float(self.noise[0]), "theta": float(self.noise[1])},
         }
 
     def write(self, path) -> Path:
@@ -322,7 +329,8 @@ def read_fit(path) -> FitResult:
                      tuple(doc.get("notes", [])), tuple(doc.get("heldout_logs", [])),
                      float(doc.get("window_s", 0.5)), doc.get("track_half_length"),
                      None if doc.get("mujoco_check") is None else MujocoCheck.from_json(doc["mujoco_check"], source=p),
-                     str(doc.get("std_method", "white")), _read_conflicts(p, doc.get("conflicts")))
+                     str(doc.get("std_method", "white")), conflicts=_read_conflicts(p, doc.get("conflicts")),
+                     noise=_read_noise(p, doc.get("noise")))
 
 
 def _read_conflicts(path, doc) -> tuple[PriorConflict, ...]:
@@ -331,3 +339,16 @@ def _read_conflicts(path, doc) -> tuple[PriorConflict, ...]:
     if not isinstance(doc, list):
         raise S2RError(f"{path}: field 'conflicts' must be a list, got {doc!r}")
     return tuple(PriorConflict.from_json(c, source=path) for c in doc)
+
+
+def _read_noise(path, doc) -> tuple[float, float] | None:
+    if doc is None:
+        return None
+    out = []
+    for c in ("x", "theta"):
+        v = doc.get(c) if isinstance(doc, dict) else None
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v < 0:
+            raise S2RError(f"{path}: field 'noise.{c}' must be a finite number >= 0 "
+                           f"({'m' if c == 'x' else 'rad'}), got {v!r}")
+        out.append(float(v))
+    return out[0], out[1]
