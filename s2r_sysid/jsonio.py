@@ -53,9 +53,9 @@ def read_json(path: str | os.PathLike, *, what: str) -> Any:
     "fit result") when it is missing or not JSON."""
     from s2r_sysid.errors import S2RError
 
-    p = Path(path)
-    if not p.is_file():
-        raise S2RError(f"{p}: {what} file not found")
+    from s2r_sysid.outputs import check_input_file
+
+    p = check_input_file(path, what=what)
     try:
         return json.loads(p.read_text())
     except (json.JSONDecodeError, UnicodeDecodeError) as exc:

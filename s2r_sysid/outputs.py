@@ -14,8 +14,15 @@ Results are then written with :func:`atomic_write`: to a temporary name in the s
 folder, flushed to disk, and renamed over the target (``os.replace``). A crash or a
 Ctrl-C leaves the old file as it was, never half a result over it.
 
-``existing_files`` and ``default_run_dir`` are the input- and folder-name helpers every
-command shares.
+Two outputs of one command never share a path (``check_distinct_outputs``): ``compare
+--json X --plots X`` or ``study --json DIR/trials.jsonl`` is refused before the work. The
+resolved config of an output ``NAME.ext`` goes to ``NAME.ext.config.json`` (``sidecar``):
+a name no other command's output takes, so ``render b.mcap --out b.gif`` leaves the log's
+own ``b.mcap.config.json`` alone. Sidecars are checked as outputs are.
+
+``check_input_file``, ``existing_files`` and ``default_run_dir`` are the input- and
+folder-name helpers every command shares: an input that is a folder, a FIFO or a name too
+long for the file system is named as such, not as "not found".
 """
 
 from __future__ import annotations
@@ -113,11 +120,63 @@ def check_not_input(path: str | os.PathLike, inputs: Iterable[str | os.PathLike]
             raise S2RError(f"{_label(option, path)}: is an input{what}; an output must not overwrite an input")
 
 
+#: The longest name of one path component, bytes (Linux and macOS file systems), and of a whole path.
+NAME_MAX = 255
+PATH_MAX = 4096
+
+
+def check_name_length(path: str | os.PathLike, *, label: str | None = None) -> Path:
+    """A one-line error when a component of ``path`` is longer than the file system takes
+    (``NAME_MAX`` bytes), or the whole path longer than ``PATH_MAX``: the name the system
+    would refuse with ``OSError: File name too long``."""
+    p = Path(path)
+    label = label or str(path)
+    raw = os.fsencode(os.fspath(path))
+    if len(raw) >= PATH_MAX:
+        raise S2RError(f"{_short(label)}: path too long ({len(raw)} bytes; the limit is {PATH_MAX - 1})")
+    for part in p.parts:
+        n = len(os.fsencode(part))
+        if n > NAME_MAX:
+            raise S2RError(f"{_short(label)}: file name too long ({n} bytes; the limit is {NAME_MAX}): "
+                           f"{_short(part)}")
+    return p
+
+
+def _short(text: str, keep: int = 60) -> str:
+    text = str(text)
+    return text if len(text) <= 2 * keep else f"{text[:keep]}...{text[-keep:]}"
+
+
+def check_input_file(path: str | os.PathLike, *, what: str = "input", option: str | None = None) -> Path:
+    """``Path(path)`` if it is an existing regular file (symlinks followed), else one line
+    saying what it is instead: not found, a folder, not a regular file (a FIFO, a device),
+    a name too long. ``what``: e.g. "log" (``LOG: log file not found``)."""
+    label = _label(option, path)
+    if not os.fspath(path):
+        raise S2RError(f"{option or what}: empty file name")
+    p = check_name_length(path, label=label)
+    try:
+        st = os.stat(p)
+    except FileNotFoundError:
+        raise S2RError(f"{label}: {what} file not found") from None
+    except NotADirectoryError:
+        raise S2RError(f"{label}: {what} file not found (a part of the path is a file, not a folder)") from None
+    except OSError as exc:
+        raise S2RError(f"{label}: cannot read the {what} file: {exc.strerror or exc}") from None
+    import stat
+
+    if stat.S_ISDIR(st.st_mode):
+        raise S2RError(f"{label}: is a folder, not a {what} file")
+    if not stat.S_ISREG(st.st_mode):
+        raise S2RError(f"{label}: is not a regular file (a FIFO, socket or device); give a {what} file")
+    return p
+
+
 def _check_place(path, *, option: str | None, inputs, what: str) -> Path:
-    """The checks every output shares: a name, not a system folder, not an input."""
+    """The checks every output shares: a name, not too long, not a system folder, not an input."""
     if not os.fspath(path):
         raise S2RError(f"{option or 'output'}: empty {what} name")
-    p = Path(path)
+    p = check_name_length(path, label=_label(option, path))
     system = _under_system_dir(p)
     if system:
         raise S2RError(f"{_label(option, path)}: {system} is not a place for output files")
@@ -219,10 +278,45 @@ def write_bytes(path: str | os.PathLike, data: bytes) -> Path:
     return Path(path)
 
 
-def sidecar(path: str | os.PathLike, suffix: str = ".config.json") -> Path:
-    """``NAME.config.json`` beside ``NAME.ext``: where a command writes its resolved config."""
+SIDECAR_SUFFIX = ".config.json"
+
+
+def sidecar(path: str | os.PathLike, suffix: str = SIDECAR_SUFFIX) -> Path:
+    """``NAME.ext.config.json`` beside an output ``NAME.ext``: where a command writes its
+    resolved config. The full output name is kept, so the sidecars of ``b.mcap``, ``b.gif``
+    and ``b.json`` are three files (earlier versions wrote all three to ``b.config.json``).
+    Nothing reads a sidecar back: it is a record for the user."""
     p = Path(path)
-    return p.with_name(p.stem + suffix)
+    return p.with_name(p.name + suffix)
+
+
+def check_distinct_outputs(files: Iterable[tuple[str, str | os.PathLike | None]] = (),
+                           folders: Iterable[tuple[str, str | os.PathLike | None]] = ()) -> None:
+    """Refuse, before the work, two outputs of one command at one path: two ``files``
+    (``(option, path)``; ``None`` paths skipped) that are the same file, a file that is also
+    one of the ``folders`` or lies above one, or two folders that are the same. A file
+    *inside* an output folder is fine unless it is also one of the folder's own files:
+    list those among ``files`` (e.g. ``("--plots", DIR / "compare.config.json")``)."""
+    fs = [(o, Path(p)) for o, p in files if p is not None and os.fspath(p)]
+    ds = [(o, Path(p)) for o, p in folders if p is not None and os.fspath(p)]
+
+    def clash(a, b, why):
+        (oa, pa), (ob, pb) = a, b
+        same = "" if oa == ob else f" and {ob} {pb}"
+        raise S2RError(f"{oa} {pa}{same}: {why}; give each output its own path")
+
+    for i, a in enumerate(fs):
+        for b in fs[i + 1:]:
+            if same_path(a[1], b[1]):
+                clash(a, b, "two outputs of this command would be written to the same file")
+        for d in ds:
+            rd, ra = _resolved(d[1]), _resolved(a[1])
+            if rd == ra or ra in rd.parents:
+                clash(a, d, "an output file is also (above) an output folder")
+    for i, a in enumerate(ds):
+        for b in ds[i + 1:]:
+            if same_path(a[1], b[1]):
+                clash(a, b, "two output folders of this command are the same folder")
 
 
 def file_identity(path: str | os.PathLike) -> tuple[int, str]:
@@ -247,12 +341,14 @@ def existing_files(paths, *, what: str = "log") -> list[Path]:
     seen: dict[tuple[int, str], Path] = {}
     for p in paths:
         q = Path(p)
-        if not q.is_file():
-            hint = ""
-            if partial_path(q).is_file():
-                hint = (f" ({partial_path(q).name} is an unfinished recording of it: read it under that name "
-                        "or rename it)")
-            raise S2RError(f"{q}: {what} file not found{hint}")
+        try:
+            check_input_file(q, what=what)
+        except S2RError:
+            if not os.path.lexists(q) and len(os.fsencode(q.name)) + len(PARTIAL_SUFFIX) <= NAME_MAX \
+                    and partial_path(q).is_file():
+                raise S2RError(f"{q}: {what} file not found ({partial_path(q).name} is an unfinished recording "
+                               "of it: read it under that name or rename it)") from None
+            raise
         if len(paths) > 1:
             first = seen.setdefault(file_identity(q), q)
             if first is not q:
@@ -284,7 +380,8 @@ def default_run_dir(kind: str) -> Path:
 
 
 __all__ = [
-    "MCAP_MAGIC", "PARTIAL_SUFFIX", "atomic_write", "check_not_input", "check_output_dir", "check_output_file",
-    "default_run_dir", "existing_files", "is_recording", "partial_path", "same_path", "sidecar", "write_bytes",
-    "write_text",
+    "MCAP_MAGIC", "NAME_MAX", "PARTIAL_SUFFIX", "SIDECAR_SUFFIX", "atomic_write", "check_distinct_outputs",
+    "check_input_file", "check_name_length", "check_not_input", "check_output_dir", "check_output_file",
+    "default_run_dir", "existing_files", "is_recording", "partial_path",
+    "same_path", "sidecar", "write_bytes", "write_text",
 ]

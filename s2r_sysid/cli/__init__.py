@@ -7,11 +7,17 @@ resolved config next to its outputs. User mistakes raise ``S2RError`` and are pr
 one line, without a traceback (exit 2). Ctrl-C (SIGINT) and SIGTERM stop any command
 within a few seconds, with exit code 130 for both and no result written
 (``s2r_sysid.interrupt``).
+
+Nothing here imports MuJoCo before ``main`` has checked ``MUJOCO_GL``: MuJoCo's import
+raises ``RuntimeError`` on a value it does not know (``osmesaa``), which would otherwise
+crash every command, ``--help`` included. Every ``--help`` shows the defaults
+(``common.show_defaults``).
 """
 
 from __future__ import annotations
 
 import argparse
+import errno
 import importlib
 import os
 import signal
@@ -41,7 +47,37 @@ def build_parser() -> argparse.ArgumentParser:
                 continue
             raise
         module.register(sub)
+    from s2r_sysid.cli.common import show_defaults
+
+    show_defaults(parser)
     return parser
+
+
+#: The values of ``MUJOCO_GL`` that MuJoCo's import takes on Linux (case and spaces ignored;
+#: ``mujoco/rendering/classic/gl_context.py``): the backends, and MuJoCo's own on/off words.
+MUJOCO_GL_BACKENDS = ("glfw", "glx", "egl", "osmesa")
+MUJOCO_GL_VALUES = MUJOCO_GL_BACKENDS + ("", "enable", "enabled", "on", "true", "1", "disable", "disabled", "off",
+                                         "false", "0") + (("wgl",) if sys.platform == "win32" else ()) + (
+                                         ("cgl",) if sys.platform == "darwin" else ())
+
+
+def mujoco_gl_error(environ=None) -> str | None:
+    """The one-line error for a ``MUJOCO_GL`` that MuJoCo's import would refuse, else ``None``."""
+    environ = os.environ if environ is None else environ
+    value = environ.get("MUJOCO_GL")
+    if value is None or value.strip().lower() in MUJOCO_GL_VALUES:
+        return None
+    return (f"environment variable MUJOCO_GL={value!r} is not a valid value; expected one of "
+            f"{', '.join(MUJOCO_GL_BACKENDS)} (or unset it: render then chooses osmesa or egl)")
+
+
+def _os_error(exc: OSError) -> str | None:
+    """One line for an ``OSError`` that is the user's (a name too long for the file system)."""
+    if exc.errno == errno.ENAMETOOLONG:
+        name = str(exc.filename or "")
+        short = name if len(name) <= 120 else f"{name[:60]}...{name[-60:]}"
+        return f"{short}: file name too long for the file system (a name may have at most 255 bytes)"
+    return None
 
 
 def _subcommand_parser(parser: argparse.ArgumentParser, args) -> argparse.ArgumentParser:
@@ -57,6 +93,10 @@ def _subcommand_parser(parser: argparse.ArgumentParser, args) -> argparse.Argume
 
 
 def main(argv: list[str] | None = None) -> int:
+    gl = mujoco_gl_error()
+    if gl is not None:
+        print(f"s2r-sysid: error: {gl}", file=sys.stderr)
+        return 2
     parser = build_parser()
     args, unknown = parser.parse_known_args(argv)
     if unknown:  # named by the subcommand's parser, so its usage is shown
@@ -79,6 +119,12 @@ def main(argv: list[str] | None = None) -> int:
             except OSError:
                 pass
             return 0
+        except OSError as exc:
+            line = _os_error(exc)
+            if line is None:
+                raise
+            print(f"s2r-sysid: error: {line}", file=sys.stderr)
+            return 2
     return int(result or 0)
 
 

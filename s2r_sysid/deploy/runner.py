@@ -159,11 +159,12 @@ def load_policy(path, *, control_period: float | None = None):
     ``control_period`` s (default 0.02): a model-based baseline with the same runner API."""
     if str(path).startswith(LQR_PREFIX):
         return lqr_policy(str(path)[len(LQR_PREFIX):], control_period=control_period or LQR_DEFAULT_PERIOD)
-    p = Path(path)
+    from s2r_sysid.outputs import check_input_file, check_name_length
+
+    p = check_name_length(path)
     if p.is_dir():
         p = p / "policy.zip"
-    if not p.is_file():
-        raise S2RError(f"{p}: policy file not found")
+    check_input_file(p, what="policy")
     side = sidecar_path(p)
     if not side.is_file():
         raise S2RError(f"{side}: policy sidecar not found (it must sit beside {p.name})")

@@ -43,7 +43,7 @@ import numpy as np
 from s2r_sysid.errors import S2RError
 from s2r_sysid.logio.checks import check_values, enforce
 from s2r_sysid.logio.writer import LogWriter, check_rig
-from s2r_sysid.outputs import check_output_dir, check_output_file
+from s2r_sysid.outputs import check_input_file, check_output_dir, check_output_file
 from s2r_sysid.params import parse_assignments as parse_numbers
 from s2r_sysid.params import parse_pairs
 
@@ -478,8 +478,7 @@ def run_import(config: ImportConfig) -> tuple[ImportResult, ...]:
         raise S2RError("no CSV files given")
     stems: dict[str, Path] = {}
     for p in cfg.csvs:
-        if not p.is_file():
-            raise S2RError(f"{p}: CSV file not found")
+        check_input_file(p, what="CSV")
         if p.stem in stems:
             raise S2RError(f"{p}: same name as {stems[p.stem]}; both would write {p.stem}.mcap")
         stems[p.stem] = p

@@ -452,8 +452,9 @@ def read_log(path: str | os.PathLike, *, gap_periods: float = C.GAP_PERIODS) -> 
     """Read, validate and split one ``s2r-log/1`` file (see the module docstring)."""
     p = Path(path)
     spath = str(p)
-    if not p.is_file():
-        raise S2RError(f"{spath}: log file not found")
+    from s2r_sysid.outputs import check_input_file
+
+    check_input_file(p, what="log")
     try:
         data = p.read_bytes()
     except OSError as exc:

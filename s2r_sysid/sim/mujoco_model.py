@@ -149,8 +149,9 @@ def _one_line(exc: Exception) -> str:
 def load_spec(path: str | os.PathLike | None = None) -> mujoco.MjSpec:
     """Parse an MJCF file, with a one-line error naming it if it is malformed."""
     p = Path(path) if path is not None else default_model_path()
-    if not p.is_file():
-        raise S2RError(f"{p}: MJCF model file not found")
+    from s2r_sysid.outputs import check_input_file
+
+    check_input_file(p, what="MJCF model")
     if p.suffix.lower() != ".xml":
         raise S2RError(f"{p}: not an MJCF model (expected a .xml file)")
     try:
