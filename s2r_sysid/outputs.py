@@ -264,6 +264,37 @@ def atomic_write(path: str | os.PathLike, mode: str = "w", *, encoding: str | No
                 os.unlink(tmp)
 
 
+@contextlib.contextmanager
+def no_leftovers(*folders: str | os.PathLike, files: Iterable[str | os.PathLike] = ()) -> Iterator[None]:
+    """A command that fails leaves nothing behind: if the block raises (a refusal, an error,
+    Ctrl-C), each of ``folders`` that did not exist when the block began is removed again,
+    with the missing parents created for it, as far as they are still empty (a folder with
+    a result in it, such as an interrupted study's ``trials.jsonl`` or a checkpoint, is
+    kept); so are the ``files`` that did not exist (e.g. a log's ``NAME.partial``)."""
+    roots = []
+    for f in folders:
+        q = Path(os.path.abspath(os.fspath(f)))
+        if os.path.lexists(q):
+            continue
+        while not os.path.lexists(q.parent) and q.parent != q:
+            q = q.parent
+        roots.append(q)
+    new_files = [Path(f) for f in files if not os.path.lexists(f)]
+    try:
+        yield
+    except BaseException:
+        for f in new_files:
+            with contextlib.suppress(OSError):
+                os.unlink(f)
+        for root in roots:
+            if not root.is_dir() or root.is_symlink():
+                continue
+            for dirpath, _, _ in sorted(os.walk(root), key=lambda w: -len(Path(w[0]).parts)):
+                with contextlib.suppress(OSError):
+                    os.rmdir(dirpath)  # only an empty folder goes
+        raise
+
+
 def write_text(path: str | os.PathLike, text: str) -> Path:
     """Write ``text`` (UTF-8) to ``path`` atomically."""
     with atomic_write(path, "w") as f:
@@ -382,6 +413,6 @@ def default_run_dir(kind: str) -> Path:
 __all__ = [
     "MCAP_MAGIC", "NAME_MAX", "PARTIAL_SUFFIX", "SIDECAR_SUFFIX", "atomic_write", "check_distinct_outputs",
     "check_input_file", "check_name_length", "check_not_input", "check_output_dir", "check_output_file",
-    "default_run_dir", "existing_files", "is_recording", "partial_path",
+    "default_run_dir", "existing_files", "is_recording", "no_leftovers", "partial_path",
     "same_path", "sidecar", "write_bytes", "write_text",
 ]

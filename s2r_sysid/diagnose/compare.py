@@ -632,13 +632,18 @@ def run_compare(config: CompareConfig, *, stdout=None) -> CompareResult:
 
     from s2r_sysid.identify.fit import read_episodes
     from s2r_sysid.jsonio import write_config, write_json
-    from s2r_sysid.outputs import check_output_dir, check_output_file, sidecar
+    from s2r_sysid.outputs import check_distinct_outputs, check_output_dir, check_output_file, sidecar
 
     stdout = stdout if stdout is not None else sys.stdout
     if not config.logs:
         raise S2RError("no log files given")
     inputs = (config.logs + tuple(p for p in (config.params,) if p) + tuple(p for _, p in config.models)
               + tuple(config.train))
+    plot_files = PLOT_FILES + ("compare.config.json",)
+    check_distinct_outputs(
+        files=([("--json", config.json), ("--json", sidecar(config.json))] if config.json else [])
+        + ([("--plots", Path(config.plots) / f) for f in plot_files] if config.plots else []),
+        folders=[("--plots", config.plots)])
     if config.json:
         check_output_file(config.json, option="--json", inputs=inputs)
         check_output_file(sidecar(config.json), option="--json", inputs=inputs)

@@ -365,16 +365,20 @@ def read_episodes_checked(paths: Sequence[str], *, force: bool = False) -> list[
 
 def run_diagnose(config: DiagnoseConfig, *, progress=sys.stderr, stdout=None) -> Diagnosis:
     from s2r_sysid.jsonio import write_config, write_json
-    from s2r_sysid.outputs import check_output_dir, check_output_file, sidecar
+    from s2r_sysid.outputs import check_distinct_outputs, check_output_dir, check_output_file, sidecar
 
     stdout = stdout if stdout is not None else sys.stdout
     inputs = tuple(config.logs) + tuple(config.heldout)
+    report_files = ("report.md", "report.html", "diagnose.config.json")
+    check_distinct_outputs(
+        files=([("--json", config.json), ("--json", sidecar(config.json))] if config.json else [])
+        + ([("--report", Path(config.report) / f) for f in report_files] if config.report else []),
+        folders=[("--report", config.report)])
     if config.json:
         check_output_file(config.json, option="--json", inputs=inputs)
         check_output_file(sidecar(config.json), option="--json", inputs=inputs)
     if config.report:
-        check_output_dir(config.report, option="--report", inputs=inputs,
-                         files=("report.md", "report.html", "diagnose.config.json"))
+        check_output_dir(config.report, option="--report", inputs=inputs, files=report_files)
     cat = default_catalogue()
     episodes = read_episodes_checked(config.logs, force=config.force)
     heldout = read_episodes_checked(config.heldout, force=config.force) if config.heldout else []

@@ -30,9 +30,11 @@ by that check on the data, and the rig metadata known for that rig.
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import io
 import math
+import os
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -43,7 +45,7 @@ import numpy as np
 from s2r_sysid.errors import S2RError
 from s2r_sysid.logio.checks import check_values, enforce
 from s2r_sysid.logio.writer import LogWriter, check_rig
-from s2r_sysid.outputs import check_input_file, check_output_dir, check_output_file
+from s2r_sysid.outputs import check_input_file, check_output_dir, check_output_file, no_leftovers
 from s2r_sysid.params import parse_assignments as parse_numbers
 from s2r_sysid.params import parse_pairs
 
@@ -220,6 +222,10 @@ class Table:
     lines: np.ndarray  # file line number of each row
 
 
+#: The latest time a log can hold, s: its times are int64 nanoseconds.
+MAX_TIME_S = 9.2e9
+
+
 def read_csv(path: Path, config: ImportConfig) -> Table:
     """Read the mapped columns of ``path``; one-line errors name file, column, row, value."""
     try:
@@ -276,6 +282,11 @@ def read_csv(path: Path, config: ImportConfig) -> Table:
         r = int(np.argmax(t < 0))
         raise S2RError(f"{path}: row {r + 1} (line {lines[r]}), column {config.mapping['time']!r}: "
                        f"time {t[r]:g} s is negative; shift it with --offset time=SECONDS")
+    if np.any(t > MAX_TIME_S):  # log times are int64 nanoseconds
+        r = int(np.argmax(t > MAX_TIME_S))
+        raise S2RError(f"{path}: row {r + 1} (line {lines[r]}), column {config.mapping['time']!r}: "
+                       f"time {t[r]:g} s is beyond a log's {MAX_TIME_S:g} s (int64 nanoseconds); check --scale "
+                       "time and --offset time")
     return Table(path=path, columns=MappingProxyType(cols), lines=lines)
 
 
@@ -451,7 +462,8 @@ def convert_csv(path: Path, out: Path, config: ImportConfig, *, table: Table | N
     if checks:
         rig["import_sign_check"] = ";".join(f"{c.quantity}:{c.test}:{c.verdict}" for c in checks)
     t_ns = np.round(t * 1e9).astype(np.int64)
-    with LogWriter(out, rig=rig) as w:
+    w = LogWriter(out, rig=rig)
+    try:  # the CSV is still there: a failed import leaves no unfinished NAME.partial
         w.start_episode(int(t_ns[0]), "import")
         xs, ths = cols["x"], cols["theta"]
         extras = [(k, cols[k]) for k in extra_names]
@@ -461,6 +473,13 @@ def convert_csv(path: Path, out: Path, config: ImportConfig, *, table: Table | N
             w.measurement(tn, float(xs[r]), float(ths[r]), **fields)
             w.command(tn, float(u[r]))
         w.end_episode(int(t_ns[-1]), "end_of_recording")
+        w.close()
+    except BaseException:
+        with contextlib.suppress(Exception):
+            w.abort()
+        with contextlib.suppress(OSError):
+            os.unlink(w.partial_path)
+        raise
     return ImportResult(source=path, out=out, rows=n, duration_s=float(t[-1] - t[0]),
                         checks=checks, warnings=tuple(warnings))
 
@@ -489,13 +508,15 @@ def run_import(config: ImportConfig) -> tuple[ImportResult, ...]:
     if cfg.check_units:  # every CSV is checked before anything is written
         for table in tables:
             enforce(unit_checks(table, cfg), fix_hint="", force_hint="; --no-unit-check to import it anyway")
-    try:
-        cfg.out.mkdir(parents=True, exist_ok=True)
-    except OSError as exc:
-        raise S2RError(f"--out {cfg.out}: cannot create the folder: {exc.strerror}") from None
-    results = []
-    for p, table in zip(cfg.csvs, tables):
-        results.append(convert_csv(p, cfg.out / f"{p.stem}.mcap", cfg, table=table))
+    targets = [cfg.out / f"{p.stem}.mcap" for p in cfg.csvs]
+    with no_leftovers(cfg.out, files=targets):  # a failed import leaves no folder and none of its logs
+        try:
+            cfg.out.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            raise S2RError(f"--out {cfg.out}: cannot create the folder: {exc.strerror}") from None
+        results = []
+        for p, table, target in zip(cfg.csvs, tables, targets):
+            results.append(convert_csv(p, target, cfg, table=table))
     return tuple(results)
 
 

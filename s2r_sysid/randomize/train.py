@@ -530,8 +530,10 @@ def default_train_dir() -> Path:
 def run_train(config: TrainConfig, *, stream=sys.stderr) -> dict:
     """``s2r-sysid train``: checks, trains, writes the outputs and ``train.config.json``."""
     from s2r_sysid.jsonio import write_config, write_json
+    from s2r_sysid.outputs import no_leftovers
 
-    summary = dict(train(config, stream=stream))
+    with no_leftovers(config.out):  # a refused or failed run leaves no empty --out behind
+        summary = dict(train(config, stream=stream))
     resolved = summary.pop("config")
     write_config(Path(config.out) / "train.config.json", resolved, command="train")
     write_json(Path(config.out) / "train.result.json", summary)

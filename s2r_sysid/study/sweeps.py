@@ -270,11 +270,19 @@ def summarise(config: StudyConfig, sets: list[Setting], trials, members, results
 
 def run_study(config: StudyConfig, *, stream=None) -> dict:
     """``s2r-sysid study ...``: checks the outputs, runs the trials, writes the results;
-    progress and the table go to ``stream`` (default ``sys.stderr``)."""
+    progress and the table go to ``stream`` (default ``sys.stderr``). A study refused or
+    failed before its first trial finished leaves no output folder behind."""
+    from s2r_sysid.outputs import no_leftovers
+
+    with no_leftovers(config.out):
+        return _run_study(config, stream=stream)
+
+
+def _run_study(config: StudyConfig, *, stream=None) -> dict:
     import time
 
     from s2r_sysid.jsonio import write_config, write_json
-    from s2r_sysid.outputs import check_output_dir, check_output_file
+    from s2r_sysid.outputs import check_distinct_outputs, check_output_dir, check_output_file
     from s2r_sysid.study import plots
     from s2r_sysid.study.frontier import frontier_trials, summarise_frontier
     from s2r_sysid.study.trials import read_progress, run_trials
@@ -285,10 +293,16 @@ def run_study(config: StudyConfig, *, stream=None) -> dict:
     for name in ("study.json", "frontier.json", "trials.jsonl"):  # hours of trials: never overwritten
         if (out / name).exists():
             raise S2RError(f"--out {out}: {name} of an earlier study exists there; choose another --out")
+    check_distinct_outputs(files=[("--json", config.json)] + [("--out", out / f) for f in dict.fromkeys(STUDY_FILES)],
+                           folders=[("--out", out)])
     check_output_dir(out, option="--out", inputs=inputs, files=STUDY_FILES)
     if config.json is not None:
         check_output_file(config.json, option="--json", inputs=inputs)
     reuse = read_progress(config.reuse) if config.reuse is not None else None  # before anything is written
+    if config.ray is not None:
+        from s2r_sysid.study.trials import check_ray_address
+
+        check_ray_address(config.ray)  # before anything is written
     if config.study == "frontier":
         trials, layout = frontier_trials(config, out)
     else:

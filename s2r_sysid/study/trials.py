@@ -16,7 +16,12 @@ same result wherever it runs (one torch thread, seeded SB3 and environments); on
   per core), which Ctrl-C stops at once;
 * ``ray="local"``: an in-process Ray instance with ``workers`` CPUs, each trial a Ray Tune
   trial of one CPU; ``ray="ADDRESS"``: the user's cluster (``ray.init(address=...)``),
-  whose workers must have ``s2r-sysid`` installed and see the trials' input files.
+  whose workers must have ``s2r-sysid`` installed and see the trials' input files. The
+  address is checked first (``check_ray_address``: the host must resolve and its port
+  answer within ``RAY_CONNECT_TIMEOUT_S``), and Ray's own connection waits are bounded by
+  the same time, so a wrong address is one line within seconds, not a minute's hang.
+  Ray Tune's own SIGINT handler (which ends the run "gracefully" and lets the trials fail)
+  is switched off: Ctrl-C interrupts the study as it does any command (exit 130).
 
 Finished trials are appended to ``progress`` (a JSON-lines file) as they finish, so an
 interrupted sweep keeps what it measured; ``study --reuse DIR/trials.jsonl`` takes the
@@ -222,11 +227,51 @@ def _run_pool(trials, *, workers: int, finished) -> None:
             finished(result)
 
 
+#: Seconds a Ray cluster address has to answer before ``study --ray ADDRESS`` gives up.
+RAY_CONNECT_TIMEOUT_S = 10.0
+
+
+def check_ray_address(address: str, *, timeout: float = RAY_CONNECT_TIMEOUT_S) -> None:
+    """A one-line error, within ``timeout`` seconds, when the Ray cluster ``address``
+    (``HOST:PORT``, ``ray://HOST:PORT``) cannot be reached: its host does not resolve, or
+    nothing answers on its port. ``local`` and ``auto`` (Ray finds the cluster) pass."""
+    import socket
+
+    text = str(address).strip()
+    if text in ("local", "auto"):
+        return
+    rest = text.split("://", 1)[1] if "://" in text else text
+    host, sep, port_text = rest.rpartition(":")
+    host = host.strip("[]")
+    if not sep or not host or not port_text.isdigit() or not 0 < int(port_text) < 65536:
+        raise S2RError(f"--ray {address!r}: expected local, auto or HOST:PORT of a Ray cluster (e.g. 10.0.0.5:6379)")
+    port = int(port_text)
+    try:
+        infos = socket.getaddrinfo(host, port, type=socket.SOCK_STREAM)
+    except (socket.gaierror, UnicodeError) as exc:
+        raise S2RError(f"--ray {address}: cannot resolve the host {host!r} ({getattr(exc, 'strerror', None) or exc})") from None
+    try:
+        with socket.create_connection((infos[0][4][0], port), timeout=timeout):
+            pass
+    except TimeoutError:
+        raise S2RError(f"--ray {address}: no answer from {host} port {port} within {timeout:g} s; is a Ray head "
+                       "node running there (ray start --head)?") from None
+    except OSError as exc:
+        raise S2RError(f"--ray {address}: cannot connect to {host} port {port} ({exc.strerror or exc}); is a Ray "
+                       "head node running there (ray start --head)?") from None
+
+
 def _run_ray(trials, *, address: str, workers: int, finished) -> None:
     import tempfile
 
     from s2r_sysid.interrupt import check
 
+    check_ray_address(address)
+    if address != "local":  # Ray's own waits for a cluster (read when ray is imported): about as long
+        os.environ.setdefault("RAY_gcs_server_request_timeout_seconds", str(int(RAY_CONNECT_TIMEOUT_S)))
+        os.environ.setdefault("RAY_gcs_server_port_wait_time_s", str(max(1, int(RAY_CONNECT_TIMEOUT_S / 3))))
+    # Tune's SIGINT handler would swallow Ctrl-C and end the trials as failures (exit 2)
+    os.environ["TUNE_DISABLE_SIGINT_HANDLER"] = "1"
     try:
         import ray
         from ray import tune
@@ -240,8 +285,9 @@ def _run_ray(trials, *, address: str, workers: int, finished) -> None:
                 ray.init(num_cpus=workers, **kw)
             else:
                 ray.init(address=address, **kw)
-        except ConnectionError as exc:
-            raise S2RError(f"--ray {address}: cannot connect to a Ray cluster there ({exc})") from None
+        except (ConnectionError, TimeoutError) as exc:
+            why = " ".join(str(exc).split())
+            raise S2RError(f"--ray {address}: cannot connect to a Ray cluster there ({why[:300]})") from None
     reported: set[int] = set()
 
     class Report(tune.Callback):
