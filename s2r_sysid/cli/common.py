@@ -10,6 +10,22 @@ from s2r_sysid.outputs import (default_run_dir, disjoint_heldout, existing_files
                                file_identity)
 
 
+#: A seed is what ``numpy.random.default_rng`` and SB3 take: an integer in [0, 2**32 - 1].
+SEED_MAX = 2**32 - 1
+
+
+def seed(text: str) -> int:
+    """``--seed N``: an integer in [0, SEED_MAX]; an argparse error naming the value otherwise
+    (numpy would raise ``ValueError: expected non-negative integer`` deep inside the work)."""
+    try:
+        value = int(str(text).strip())
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not an integer seed in [0, {SEED_MAX}]") from None
+    if not 0 <= value <= SEED_MAX:
+        raise argparse.ArgumentTypeError(f"{value} must be an integer seed in [0, {SEED_MAX}]")
+    return value
+
+
 def _has_default(action: argparse.Action) -> bool:
     """True when ``action`` has a default worth showing: a value, not a flag's False,
     ``None`` (the option's absence) or an empty list (a repeatable option not given)."""
@@ -25,7 +41,8 @@ def show_defaults(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
     """Append ``(default: VALUE)`` to the help of every option of ``parser`` and of all its
     subcommands whose help does not name its default already; an option without help gets
     ``default: VALUE``. Flags, and options whose default is their absence, are left as they
-    are. Applied once to the whole ``s2r-sysid`` parser by ``build_parser``."""
+    are. Every ``--seed`` option is read with ``seed`` (one range for all commands). Applied
+    once to the whole ``s2r-sysid`` parser by ``build_parser``."""
     seen: set[int] = set()
     stack = [parser]
     while stack:
@@ -37,6 +54,8 @@ def show_defaults(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
             if isinstance(action, argparse._SubParsersAction):
                 stack.extend(action.choices.values())
                 continue
+            if "--seed" in action.option_strings and action.type in (None, int):
+                action.type = seed
             if action.help is argparse.SUPPRESS or not _has_default(action):
                 continue
             if not action.help:
@@ -46,5 +65,5 @@ def show_defaults(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
     return parser
 
 
-__all__ = ["default_run_dir", "disjoint_heldout", "existing_files", "file_identity", "finite", "show_defaults",
-           "to_jsonable", "write_config", "write_json"]
+__all__ = ["SEED_MAX", "default_run_dir", "disjoint_heldout", "existing_files", "file_identity", "finite", "seed",
+           "show_defaults", "to_jsonable", "write_config", "write_json"]

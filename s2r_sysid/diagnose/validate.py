@@ -129,6 +129,7 @@ class ValidateConfig:
 
     def __post_init__(self):  # documented ranges, checked before any work
         check_range("--outside", self.outside, low=0, integer=True)
+        check_range("--seed", self.seed, low=0, high=2**32 - 1, integer=True)
         check_range("--trials", self.trials, low=1, integer=True)
         check_range("--workers", self.workers, low=1, integer=True)
         check_range("--duration", self.duration, low=0.0, low_open=True, unit="s")

@@ -74,9 +74,11 @@ def parse_priors(items: Iterable[str], *, catalogue: Catalogue, what: str = "--p
                 mean, std = float(val), float(sd)
             except ValueError:
                 raise S2RError(f"{what} {part.strip()!r}: value and std must be numbers") from None
+            if not math.isfinite(mean):
+                raise S2RError(f"{what} {name}: value {val} must be a finite number")
             if pct:
                 std = abs(mean) * std / 100.0
-            if not (math.isfinite(mean) and math.isfinite(std)) or std <= 0:
+            if not math.isfinite(std) or std <= 0:
                 raise S2RError(f"{what} {name}: std {sd}{pct} must be a positive number")
             mean = d.check(mean, source=what)
             if name in out and out[name][:2] != (mean, std):

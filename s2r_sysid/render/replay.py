@@ -64,6 +64,7 @@ class RenderConfig:
 
         if (self.log is None) == (self.policy is None):
             raise S2RError("render: give either a log (LOG.mcap) or --policy DIR/policy.zip")
+        check_range("--seed", self.seed, low=0, high=2**32 - 1, integer=True)
         if self.policy is not None and self.rig is None:
             raise S2RError("render --policy: give the virtual rig to run it on (--rig PRESET)")
         if self.log is not None and self.rig is not None:

@@ -45,9 +45,10 @@ def parse_size(text: str, *, option: str = "--size") -> tuple[int, int]:
     try:
         if not sep:
             raise ValueError
-        return check_size(int(w), int(h), option=option)
+        width, height = int(w), int(h)
     except ValueError:
         raise S2RError(f"{option} {text!r}: expected WIDTHxHEIGHT in pixels, e.g. 640x480") from None
+    return check_size(width, height, option=option)  # its own message: the range
 
 
 def render_model(spec: mujoco.MjSpec, *, width: int, height: int, antialias: bool = False) -> mujoco.MjModel:
