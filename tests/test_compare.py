@@ -155,7 +155,7 @@ def test_cli_json_keys_plots_and_config(clean_episodes, tmp_path, capsys):
     pngs = sorted(plots.glob("*.png"))
     assert len(pngs) >= 4 and all(p.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" for p in pngs)
     assert any(p.name.startswith("compare_window_") for p in pngs)
-    assert (plots / "compare.config.json").is_file() and (out_json.parent / "cmp.config.json").is_file()
+    assert (plots / "compare.config.json").is_file() and (out_json.parent / "cmp.json.config.json").is_file()
     cfg = json.loads((plots / "compare.config.json").read_text())
     assert cfg["command"] == "compare" and cfg["config"]["params"] == fit
 

@@ -146,7 +146,7 @@ def test_cli(episodes, tmp_path, capsys):
     assert "identified_ensemble" in capsys.readouterr().out
     doc = json.loads(out.read_text())
     assert doc["models"]["identified_ensemble"]["ensemble"]["members"] == 4
-    config = json.loads(out.with_name("c.config.json").read_text())
+    config = json.loads(out.with_name("c.json.config.json").read_text())
     assert config["config"]["ensemble"] is True and config["config"]["members"] == 4
     with pytest.raises(S2RError, match="--model ensemble"):
         CompareConfig(logs=(sc[0],), ensemble=True)

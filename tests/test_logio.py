@@ -452,7 +452,7 @@ def test_log_info_json_and_text(tmp_path, sample):
     assert f["duration_s"] == pytest.approx(2 * (499 * 0.02 + 1) + 499 * 0.02 + 0.001)
     assert f["timing"]["frame_period_s"] == pytest.approx(0.02)
     assert f["rig"]["track_half_length_m"] == "0.3"
-    assert (tmp_path / "info.config.json").is_file()
+    assert (tmp_path / "info.json.config.json").is_file()
     text = format_info(file_info(sample))
     assert "3 episodes" in text and "/cartpole/command" in text
 

@@ -76,7 +76,7 @@ def test_a_clip_rendered_with_osmesa_shows_the_logged_cart(tmp_path):
     assert np.ptp(x) > 0.05
     # a line in the rendered pictures (the test above); H.264 blurs the cart's edges by a pixel or two
     assert np.corrcoef(col, x)[0, 1] > 0.95
-    cfg = out.with_name("clip.config.json")
+    cfg = out.with_name("clip.mp4.config.json")
     assert cfg.is_file() and '"render"' in cfg.read_text()
 
 

@@ -183,7 +183,7 @@ def test_cli_rig_run_writes_config(tmp_path, capsys):
     out = tmp_path / "cli.mcap"
     assert main(["rig", "run", "--preset", "ideal", "--experiment", "swing", "--duration", "2",
                  "--seed", "4", "--set", "mass_pole=0.2", "--out", str(out)]) == 0
-    cfg = json.loads((tmp_path / "cli.config.json").read_text())
+    cfg = json.loads((tmp_path / "cli.mcap.config.json").read_text())
     assert cfg["command"] == "rig run" and cfg["config"]["overrides"] == {"mass_pole": 0.2}
     assert "wrote" in capsys.readouterr().out
     assert read_log(out).rig["mass_pole_kg"] == "0.2"

@@ -278,7 +278,7 @@ class _Progress:
     curve rows, checkpoints and an early stop on Ctrl-C."""
 
     def __init__(self, *, total: int, stream, every_s: float, checkpoint_dir: Path, checkpoint_every: int,
-                 curve: list, start: int, scorer=None, eval_every: int = 0):
+                 curve: list, start: int, scorer=None, eval_every: int = 0, on_checkpoint=None):
         from stable_baselines3.common.callbacks import BaseCallback
 
         outer = self
@@ -296,6 +296,7 @@ class _Progress:
         self._done = False
         self._next_ckpt = (start // checkpoint_every + 1) * checkpoint_every
         self.scorer, self.eval_every = scorer, eval_every
+        self.on_checkpoint = on_checkpoint
         self._next_eval = (start // eval_every + 1) * eval_every if eval_every else None
         self.evals: list[tuple[int, float]] = []
         self.best: tuple[float, int, dict] | None = None  # (score, step, q-network state)
@@ -326,6 +327,8 @@ class _Progress:
             cb.model.save(str(self.dir / f"step-{n:09d}.zip"))
             cb.model.save_replay_buffer(str(self.dir / "replay_buffer.pkl"))
             write_curve(self.dir / "curve.csv", self.curve)
+            if self.on_checkpoint is not None:
+                self.on_checkpoint()
             self._next_ckpt += self.every
         now = time.monotonic()
         done = n >= self.total and not self._done
@@ -409,6 +412,64 @@ def _latest_checkpoint(d: Path) -> Path | None:
     return found[-1] if found else None
 
 
+#: What ``--resume`` may change: where and how it shows progress, how often it saves, and
+#: how far it trains (only further). Any other field must be the run's own.
+RESUME_MAY_CHANGE = ("out", "resume", "progress", "checkpoint_every", "timesteps")
+#: The resolved config of a run, saved beside its checkpoints (``--resume`` compares it).
+CHECKPOINT_CONFIG = "train.config.json"
+
+
+def _same_value(name: str, a, b) -> bool:
+    from s2r_sysid.outputs import file_identity
+
+    if a == b:
+        return True
+    if name in ("params", "dr") and a is not None and b is not None:  # one file under two names
+        try:
+            return file_identity(a) == file_identity(b)
+        except OSError:
+            return False
+    if isinstance(a, (int, float)) and isinstance(b, (int, float)) and not isinstance(a, bool):
+        return math.isclose(float(a), float(b), rel_tol=1e-12, abs_tol=0.0)
+    return False
+
+
+def check_resume(config: TrainConfig, out: Path, checkpoint: Path) -> None:
+    """Before ``--resume`` trains on from ``checkpoint``: one line when ``--timesteps`` is
+    not beyond the steps the run has trained (it would replace the policy with a shorter
+    run's), or when an option differs from the run's own (``RESUME_MAY_CHANGE`` aside),
+    naming the field and both values. The run's config is its ``train.config.json``
+    (finished), else the one saved with its checkpoints; a run folder of an earlier version
+    without either is checked by the checkpoint's spaces when it is loaded."""
+    from s2r_sysid.jsonio import read_json, to_jsonable
+
+    done = int(checkpoint.stem.split("-")[-1]) if checkpoint.stem.split("-")[-1].isdigit() else 0
+    result = out / "train.result.json"
+    if result.is_file():
+        doc = read_json(result, what="training result")
+        if isinstance(doc, dict) and isinstance(doc.get("timesteps"), int):
+            done = max(done, int(doc["timesteps"]))
+    if config.timesteps <= done:
+        raise S2RError(f"--timesteps {config.timesteps}: the run in {out} has trained {done} steps already; "
+                       f"--resume trains it further, so give --timesteps above {done} (or another --out)")
+    for path in (out / "train.config.json", checkpoint.parent / CHECKPOINT_CONFIG):
+        if path.is_file():
+            doc = read_json(path, what="training config")
+            old = doc.get("config") if isinstance(doc, dict) else None
+            if not isinstance(old, dict):
+                raise S2RError(f"{path}: field 'config' is missing; cannot check that --resume continues this run")
+            new = to_jsonable(config)
+            for name, value in new.items():
+                if name in RESUME_MAY_CHANGE or name not in old:
+                    continue
+                if not _same_value(name, value, old[name]):
+                    flag = "--" + name.replace("_", "-")
+                    raise S2RError(f"--resume: {flag} is {value!r} but the run in {out} was trained with "
+                                   f"{old[name]!r}; resume with the run's own options, or train anew in another "
+                                   "--out")
+            return
+
+
 def train(config: TrainConfig, *, stream=sys.stderr) -> dict:
     """Train one policy; returns a summary ``{"policy", "seconds", "timesteps", "episodes", ...}``."""
     _require_sb3()
@@ -418,7 +479,7 @@ def train(config: TrainConfig, *, stream=sys.stderr) -> dict:
     from stable_baselines3.common.vec_env import DummyVecEnv
 
     from s2r_sysid.deploy.runner import PolicySpec, check_model_matches
-    from s2r_sysid.jsonio import write_json
+    from s2r_sysid.jsonio import write_config, write_json
     from s2r_sysid.outputs import atomic_write, check_output_dir
 
     import dataclasses
@@ -432,6 +493,8 @@ def train(config: TrainConfig, *, stream=sys.stderr) -> dict:
     resume_from = _latest_checkpoint(ckpt_dir) if config.resume else None
     if config.resume and resume_from is None:
         raise S2RError(f"--resume: no checkpoint in {ckpt_dir}")
+    if resume_from is not None:
+        check_resume(config, out, resume_from)
     if not config.resume and (out / "policy.zip").exists():
         raise S2RError(f"--out {out}: policy.zip exists there; choose another --out, or --resume that run")
     inputs = tuple(p for p in (config.params, config.dr) if p is not None)
@@ -451,7 +514,11 @@ def train(config: TrainConfig, *, stream=sys.stderr) -> dict:
     curve: list = []
     t0 = time.perf_counter()
     if resume_from is not None:
-        model = DQN.load(str(resume_from), env=venv, device="cpu")
+        try:
+            model = DQN.load(str(resume_from), env=venv, device="cpu")
+        except ValueError as exc:  # a run of an earlier version, without its config: the spaces differ
+            raise S2RError(f"--resume {resume_from}: the checkpoint does not fit these options "
+                           f"({' '.join(str(exc).split())}); resume with the run's own options") from None
         rb = ckpt_dir / "replay_buffer.pkl"
         if rb.is_file():
             model.load_replay_buffer(str(rb))
@@ -468,7 +535,8 @@ def train(config: TrainConfig, *, stream=sys.stderr) -> dict:
                             seed=config.seed * 1000 + 500_000) if config.eval_every else None)
     prog = _Progress(total=config.timesteps, stream=stream if config.progress else None, every_s=1.0,
                      checkpoint_dir=ckpt_dir, checkpoint_every=config.checkpoint_every, curve=curve, start=start,
-                     scorer=scorer, eval_every=config.eval_every)
+                     scorer=scorer, eval_every=config.eval_every,
+                     on_checkpoint=lambda: write_config(ckpt_dir / CHECKPOINT_CONFIG, config, command="train"))
     remaining = max(0, config.timesteps - start)
     model.learn(total_timesteps=remaining, callback=prog.callback, reset_num_timesteps=resume_from is None)
     if stream is not None and config.progress:
