@@ -289,9 +289,19 @@ def _run_ray(trials, *, address: str, workers: int, finished) -> None:
             why = " ".join(str(exc).split())
             raise S2RError(f"--ray {address}: cannot connect to a Ray cluster there ({why[:300]})") from None
     reported: set[int] = set()
+    try:
+        check()  # a Ctrl-C that ray.init swallowed
+    except KeyboardInterrupt:
+        if started:
+            ray.shutdown()
+        raise
 
     class Report(tune.Callback):
-        """Each trial's result as it arrives (progress lines, ``trials.jsonl``)."""
+        """Each trial's result as it arrives (progress lines, ``trials.jsonl``); a Ctrl-C
+        that Ray swallowed stops the run at Tune's next step."""
+
+        def on_step(self, iteration, trials, **info):
+            check()
 
         def on_trial_result(self, iteration, trials, trial, result, **info):
             if "result" in result:
