@@ -17,7 +17,7 @@ from s2r_sysid.rig.run import DEFAULT_START_NS, RigConfig, simulate
 
 
 def config_path(out: Path) -> Path:
-    """``OUT.config.json`` beside ``OUT.mcap``."""
+    """``OUT.mcap.config.json`` beside ``OUT.mcap`` (``outputs.sidecar``)."""
     return sidecar(out)
 
 

@@ -15,7 +15,7 @@
 
 Each frame carries a caption: time, episode, command and, with the overlay, the model's
 current error. The video is written to a temporary file beside ``out`` and renamed at
-the end, so an interrupted render leaves nothing behind. ``out.config.json`` records the
+the end, so an interrupted render leaves nothing behind. ``OUT.config.json`` (``video.mp4.config.json``) records the
 resolved configuration.
 """
 
