@@ -366,3 +366,10 @@ def test_every_option_with_a_default_shows_it_in_help():
                 if _has_default(a) and a.option_strings and "%(default)s" in (a.help or ""):
                     assert f"default: {a.default}" in " ".join(text.split()), (name, a.option_strings)
     assert not missing, missing
+
+
+def test_bench_transfer_json_inside_its_work_folder_path_is_refused_first(tmp_path, capsys):
+    x = tmp_path / "X"
+    line = _one_line_error(["bench", "transfer", "--quick", "--json", x, "--work", x / "sub"], capsys)
+    assert "--json" in line and "--work" in line
+    assert os.listdir(tmp_path) == []

@@ -120,8 +120,12 @@ def run_bench_transfer(config: BenchTransferConfig, *, stream=sys.stderr) -> Tra
     from s2r_sysid.identify.fit import FitConfig, run_fit
     from s2r_sysid.jsonio import write_json
     from s2r_sysid.randomize.train import TrainConfig, train
+    from s2r_sysid.outputs import check_distinct_outputs, check_output_file
     from s2r_sysid.rig.run import RigConfig, run_rig
 
+    check_distinct_outputs(files=[("--json", config.json)], folders=[("--work", config.work)])  # before the work
+    if config.json is not None:
+        check_output_file(config.json, option="--json")
     work = Path(config.work) if config.work else Path(tempfile.mkdtemp(prefix="s2r-transfer-"))
     rows = []
     fits = {}
