@@ -249,7 +249,8 @@ def check_ray_address(address: str, *, timeout: float = RAY_CONNECT_TIMEOUT_S) -
     try:
         infos = socket.getaddrinfo(host, port, type=socket.SOCK_STREAM)
     except (socket.gaierror, UnicodeError) as exc:
-        raise S2RError(f"--ray {address}: cannot resolve the host {host!r} ({getattr(exc, 'strerror', None) or exc})") from None
+        why = getattr(exc, "strerror", None) or exc
+        raise S2RError(f"--ray {address}: cannot resolve the host {host!r} ({why})") from None
     try:
         with socket.create_connection((infos[0][4][0], port), timeout=timeout):
             pass
