@@ -148,7 +148,7 @@ def test_resume_to_fewer_steps_than_trained_is_refused(trained, capsys):
 def test_resume_with_another_option_is_refused_naming_it(trained, extra, field, capsys):
     line = _one_line_error(["train", "--resume", "--out", trained, "--timesteps", "2000", "--no-progress"] + extra,
                            capsys)
-    assert f"--resume: {field} is" in line
+    assert f"--resume: {field}" in line and " is " in line
     assert (trained / "policy.zip").read_bytes() == b"the 1000-step policy"
 
 

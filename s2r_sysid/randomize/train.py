@@ -463,7 +463,8 @@ def check_resume(config: TrainConfig, out: Path, checkpoint: Path) -> None:
                 if name in RESUME_MAY_CHANGE or name not in old:
                     continue
                 if not _same_value(name, value, old[name]):
-                    flag = "--" + name.replace("_", "-")
+                    flag = {"hyperparameters": "--hp"}.get(
+                        name, "--" + name.replace("_", "-"))
                     raise S2RError(f"--resume: {flag} is {value!r} but the run in {out} was trained with "
                                    f"{old[name]!r}; resume with the run's own options, or train anew in another "
                                    "--out")
