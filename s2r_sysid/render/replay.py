@@ -17,7 +17,7 @@
 
 Each frame carries a caption: time, episode, command and, with the overlay, the model's
 current error. The video is written to a temporary file beside ``out`` and renamed at
-the end, so an interrupted render leaves nothing behind. ``out.config.json`` records the
+the end, so an interrupted render leaves nothing behind. ``OUT.config.json`` (``video.mp4.config.json``) records the
 resolved configuration.
 """
 
@@ -66,6 +66,7 @@ class RenderConfig:
 
         if (self.log is None) == (self.policy is None):
             raise S2RError("render: give either a log (LOG.mcap) or --policy DIR/policy.zip")
+        check_range("--seed", self.seed, low=0, high=2**32 - 1, integer=True)
         if self.policy is not None and self.rig is None:
             raise S2RError("render --policy: give the virtual rig to run it on (--rig PRESET)")
         if self.log is not None and self.rig is not None:
