@@ -14,7 +14,7 @@ from s2r_sysid.cli import main
 from s2r_sysid.diagnose import arx as arx_mod
 from s2r_sysid.diagnose.arx import ArxOptions, _columns, fit_arx
 from s2r_sysid.diagnose.compare import CompareConfig, compare_models
-from s2r_sysid.diagnose.models import identified_model
+from s2r_sysid.identify.model import identified_model
 from s2r_sysid.errors import S2RError
 from s2r_sysid.logio.episode import Episode
 from tests.conftest import RIG, TRUTH, fit_result, simulate_episode

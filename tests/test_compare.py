@@ -15,7 +15,7 @@ from s2r_sysid.diagnose.compare import (
     init_intervals,
     run_compare,
 )
-from s2r_sysid.diagnose.models import (
+from s2r_sysid.identify.model import (
     ModelSpec,
     gymnasium_model,
     gymnasium_rig_model,

@@ -16,7 +16,7 @@ from s2r_sysid.cli import main
 from s2r_sysid.diagnose import ensemble as ens_mod
 from s2r_sysid.diagnose.compare import CompareConfig, compare_models
 from s2r_sysid.diagnose.ensemble import (EnsembleOptions, ProcessNoise, calibrate, crps, fit_ensemble)
-from s2r_sysid.diagnose.models import identified_model
+from s2r_sysid.identify.model import identified_model
 from s2r_sysid.errors import S2RError
 from s2r_sysid.identify.score import estimate_states, window_errors
 from s2r_sysid.identify.windows import make_windows

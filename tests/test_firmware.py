@@ -17,7 +17,7 @@ import subprocess
 import numpy as np
 import pytest
 
-from s2r_sysid.deploy.protocol import Ack, Err, Event, Frame, Hello, ProtocolError, parse_line
+from s2r_sysid.protocol import Ack, Err, Event, Frame, Hello, ProtocolError, parse_line
 from tests.conftest import REPO
 
 FIRMWARE = REPO / "firmware"

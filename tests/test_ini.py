@@ -6,7 +6,7 @@ from __future__ import annotations
 
 import pytest
 
-from s2r_sysid.diagnose.models import gymnasium_model, identified_model
+from s2r_sysid.identify.model import gymnasium_model, identified_model
 from s2r_sysid.effects import default_catalogue
 from s2r_sysid.identify.fit import fit_episodes, read_episodes
 from s2r_sysid.identify.score import window_errors

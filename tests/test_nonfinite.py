@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from s2r_sysid.diagnose.compare import compare_models
-from s2r_sysid.diagnose.models import standard_models
+from s2r_sysid.identify.model import standard_models
 from s2r_sysid.effects import default_catalogue
 from s2r_sysid.identify.initial import regress
 from s2r_sysid.identify.windows import make_windows

@@ -96,7 +96,7 @@ def test_gymnasium_constants_are_defined_once():
     import subprocess
     import sys
 
-    from s2r_sysid.diagnose import models
+    from s2r_sysid.identify import model as models
     from s2r_sysid.sim import gym_baseline
 
     assert models.GYMNASIUM_GRAVITY is gym_baseline.GYMNASIUM_GRAVITY

@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from s2r_sysid.deploy import protocol as P
+from s2r_sysid import protocol as P
 
 VECTORS = json.loads((Path(__file__).resolve().parents[1] / "firmware" / "protocol" / "vectors.json").read_text())
 

@@ -2,7 +2,7 @@
 
 The clip test renders with OSMesa, as CI does (``.ci/run`` sets ``S2R_REQUIRE_OSMESA=1``
 so that a missing ``libosmesa6`` fails there instead of skipping). The other tests use
-whatever backend this machine chooses (``render.backend``).
+whatever backend this machine chooses (``sim.gl_backend``).
 """
 
 from __future__ import annotations
@@ -18,7 +18,7 @@ import pytest
 
 from s2r_sysid.cli import main
 from s2r_sysid.errors import S2RError
-from s2r_sysid.render import backend
+from s2r_sysid.sim import gl_backend as backend
 
 REPO = Path(__file__).resolve().parents[1]
 INI_LOG = REPO / "logs" / "ini" / "validate" / "Experiment-2550.mcap"
@@ -104,7 +104,7 @@ def test_gif_and_the_environment_render_the_same_model(tmp_path):
 def test_the_cart_column_is_linear_in_x_and_the_pole_does_not_move_it():
     import mujoco
 
-    from s2r_sysid.render.view import CartPoleView, render_model
+    from s2r_sysid.sim.view import CartPoleView, render_model
     from s2r_sysid.sim.mujoco_model import build_spec
 
     m = render_model(build_spec(track_half_length=0.22), width=160, height=120)
@@ -140,7 +140,7 @@ def test_human_mode_needs_a_display(monkeypatch):
 
 
 def test_the_overlay_is_the_model_prediction_reanchored(tmp_path):
-    from s2r_sysid.diagnose.models import ModelSpec, gymnasium_model
+    from s2r_sysid.identify.model import ModelSpec, gymnasium_model
     from s2r_sysid.logio.reader import read_log
     from s2r_sysid.render.replay import episode_clip
     from s2r_sysid.rig.presets import get_preset, resolve_truth

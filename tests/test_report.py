@@ -8,7 +8,7 @@ import re
 import pytest
 
 from s2r_sysid.diagnose import plots
-from s2r_sysid.diagnose.models import gymnasium_rig_model
+from s2r_sysid.identify.model import gymnasium_rig_model
 from s2r_sysid.diagnose.report import (
     Section,
     compare_section,

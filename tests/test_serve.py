@@ -21,7 +21,7 @@ import pytest
 
 serial = pytest.importorskip("serial")
 
-from s2r_sysid.deploy.protocol import Ack, Err, Event, Frame, Hello, LineReader, ProtocolError, encode  # noqa: E402
+from s2r_sysid.protocol import Ack, Err, Event, Frame, Hello, LineReader, ProtocolError, encode  # noqa: E402
 from s2r_sysid.errors import S2RError  # noqa: E402
 from s2r_sysid.rig.serve import ServeConfig, VirtualDevice, serve_in_thread  # noqa: E402
 

@@ -9,10 +9,10 @@ import numpy as np
 import pytest
 from scipy.integrate import solve_ivp
 
-from s2r_sysid.diagnose.models import nominal_model
+from s2r_sysid.identify.model import nominal_model
 from s2r_sysid.errors import S2RError
 from s2r_sysid.sim.env import CartPoleMuJoCoEnv
-from s2r_sysid.study.reference import ReferenceController
+from s2r_sysid.control import ReferenceController
 
 EFFECTS = ("cart_viscous", "pivot_damping", "latency")
 SEEDS = range(5)
@@ -88,7 +88,7 @@ def _exact_step(a, b, s0, u_old, u_new, period, frac):
 @pytest.mark.parametrize("effects", [EFFECTS, EFFECTS + ("motor_lag",)])
 def test_fractional_delay_model_is_the_exact_discretisation(values, effects):
     from s2r_sysid.effects import default_catalogue
-    from s2r_sysid.study.reference import continuous_model
+    from s2r_sysid.control import continuous_model
 
     period = 0.1
     a, b = continuous_model(values, default_catalogue().active(effects))

@@ -10,7 +10,7 @@ import math
 import numpy as np
 import pytest
 
-from s2r_sysid.diagnose.models import gymnasium_rig_model, identified_model
+from s2r_sysid.identify.model import gymnasium_rig_model, identified_model
 from s2r_sysid.diagnose.where import analyse_where
 from s2r_sysid.errors import S2RError
 from s2r_sysid.identify.score import window_errors
@@ -129,7 +129,7 @@ def test_a_cable_spring_shows_as_a_dependence_on_x(tmp_path):
     """An effect outside the catalogue (a 3 N/m cable spring on the bench rig) leaves an x
     acceleration mismatch that grows with x; the where-analysis names x, and the force
     it implies has the spring's sign and size."""
-    from s2r_sysid.diagnose.models import ModelSpec
+    from s2r_sysid.identify.model import ModelSpec
     from s2r_sysid.diagnose.validate import outside_effects
     from s2r_sysid.effects import builtin_catalogue
     from s2r_sysid.logio.reader import read_log

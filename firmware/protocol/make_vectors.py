@@ -11,7 +11,7 @@ import sys
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
-from s2r_sysid.deploy.protocol import crc8, encode  # noqa: E402
+from s2r_sysid.protocol import crc8, encode  # noqa: E402
 
 
 def line(*parts) -> str:

@@ -1,6 +1,6 @@
 // s2r-serial/1: CRC-8/SMBUS, the line parser (both directions) and the line writer.
 // See s2r_protocol.h; the tables below are the document's field tables
-// (docs/serial-protocol.md; s2r_sysid/deploy/protocol.py has the same ones).
+// (docs/serial-protocol.md; s2r_sysid/protocol.py has the same ones).
 #include "s2r_protocol.h"
 
 #ifdef __AVR__

@@ -38,7 +38,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 def _run(args) -> int:
     from s2r_sysid.render.replay import RenderConfig, run_render
-    from s2r_sysid.render.view import parse_size
+    from s2r_sysid.sim.view import parse_size
 
     config = RenderConfig(out=args.out, log=args.log, episode=args.episode, policy=args.policy, rig=args.rig,
                           params=args.params, overlay=args.overlay, fps=args.fps, size=parse_size(args.size),

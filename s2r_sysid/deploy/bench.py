@@ -67,7 +67,7 @@ def run_bench_deploy(config: BenchDeployConfig) -> BenchDeployResult:
     from s2r_sysid.outputs import check_output_file
     from s2r_sysid.rig.presets import get_preset, resolve_truth
     from s2r_sysid.rig.serve import ServeConfig, serve_in_thread
-    from s2r_sysid.study.reference import ReferenceController
+    from s2r_sysid.control import ReferenceController
 
     if config.json is not None:
         check_output_file(config.json, option="--json")

@@ -124,7 +124,7 @@ def evaluate_on_rig(runner, preset: str, *, episodes: int, duration: float, seed
 
 
 def evaluate_on_model(runner, params_path, *, episodes: int, duration: float, seed: int) -> Evaluation:
-    from s2r_sysid.diagnose.models import identified_model
+    from s2r_sysid.identify.model import identified_model
     from s2r_sysid.identify.result import read_fit
 
     fit = read_fit(params_path)

@@ -155,7 +155,7 @@ def load_policy(path, *, control_period: float | None = None):
     stable-baselines3 unpickles parts of the zip.
 
     ``"lqr:identified.json"``: instead, a discrete LQR with a steady-state Kalman filter
-    designed on that identified model (``study.reference.ReferenceController``), at
+    designed on that identified model (``control.ReferenceController``), at
     ``control_period`` s (default 0.02): a model-based baseline with the same runner API."""
     if str(path).startswith(LQR_PREFIX):
         return lqr_policy(str(path)[len(LQR_PREFIX):], control_period=control_period or LQR_DEFAULT_PERIOD)
@@ -195,9 +195,9 @@ def policy_track_half_length(path) -> float | None:
 
 def lqr_policy(params_path, *, control_period: float):
     """The LQR + Kalman runner of an identified model (``identified.json``)."""
-    from s2r_sysid.diagnose.models import identified_model
+    from s2r_sysid.identify.model import identified_model
     from s2r_sysid.identify.result import read_fit
-    from s2r_sysid.study.reference import ReferenceController
+    from s2r_sysid.control import ReferenceController
 
     fit = read_fit(params_path)
     spec = identified_model(fit)

@@ -43,7 +43,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from s2r_sysid.deploy import protocol as P
+from s2r_sysid import protocol as P
 from s2r_sysid.errors import S2RError, check_range
 
 END_REASONS = ("end_of_run", "fall", "track_limit", "serial_loss", "runner_error", "interrupted")
@@ -514,7 +514,7 @@ def run_deploy(config: RuntimeConfig, *, stream=sys.stderr) -> RuntimeResult:
 def run_record(config: RuntimeConfig, *, stream=sys.stderr) -> RuntimeResult:
     """``s2r-sysid record``: an excitation of ``rig run`` (swing, step, chirp) drives the
     device, for system identification; velocities are differenced from the frames."""
-    from s2r_sysid.diagnose.models import identified_model, nominal_model
+    from s2r_sysid.identify.model import identified_model, nominal_model
     from s2r_sysid.rig import experiments as X
     from s2r_sysid.rig.presets import RigPreset
 

@@ -48,7 +48,7 @@ from pathlib import Path
 
 import numpy as np
 
-from s2r_sysid.diagnose.models import identified_model, ModelSpec, standard_models
+from s2r_sysid.identify.model import identified_model, ModelSpec, standard_models
 from s2r_sysid.errors import S2RError, check_range
 from s2r_sysid.jsonio import finite
 from s2r_sysid.identify.score import WindowErrors, init_intervals, window_errors

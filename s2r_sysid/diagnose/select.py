@@ -496,7 +496,7 @@ def forward_selection(episodes: Sequence[Episode], *, heldout: Sequence[Episode]
             say("diagnose: fitting the base model (rigid body, no effects)")
             current = evaluate_many([((), None, True)])[0]
         else:
-            from s2r_sysid.diagnose.models import gymnasium_rig_model
+            from s2r_sysid.identify.model import gymnasium_rig_model
 
             spec = gymnasium_rig_model(list(episodes) + list(heldout))
             vals = {**cat.nominal().with_effects(()).to_dict(), **spec.values}

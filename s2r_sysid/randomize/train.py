@@ -175,7 +175,7 @@ def resolve_model(config: TrainConfig) -> dict:
 
 
 def _base_model(config: TrainConfig) -> dict:
-    from s2r_sysid.diagnose.models import GYMNASIUM_VALUES, nominal_model
+    from s2r_sysid.identify.model import GYMNASIUM_VALUES, nominal_model
     from s2r_sysid.effects import default_catalogue
 
     cat = default_catalogue()

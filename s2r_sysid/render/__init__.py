@@ -8,10 +8,10 @@
 * ``bench``: ``s2r-sysid bench render``.
 """
 
-from s2r_sysid.render.backend import choose_backend, use_backend
+from s2r_sysid.sim.gl_backend import choose_backend, use_backend
 from s2r_sysid.render.replay import Clip, RenderConfig, RenderResult, episode_clip, run_render, write_clip
 from s2r_sysid.render.video import VideoWriter
-from s2r_sysid.render.view import CartPoleView, parse_size, render_model
+from s2r_sysid.sim.view import CartPoleView, parse_size, render_model
 
 __all__ = ["CartPoleView", "Clip", "RenderConfig", "RenderResult", "VideoWriter", "choose_backend",
            "episode_clip", "parse_size", "render_model", "run_render", "use_backend", "write_clip"]

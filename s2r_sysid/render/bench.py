@@ -76,10 +76,10 @@ class BenchRenderResult:
 
 
 def run_bench_render(config: BenchRenderConfig) -> BenchRenderResult:
-    from s2r_sysid.diagnose.models import nominal_model
+    from s2r_sysid.identify.model import nominal_model
     from s2r_sysid.logio.reader import read_log
     from s2r_sysid.outputs import check_output_file
-    from s2r_sysid.render.backend import choose_backend
+    from s2r_sysid.sim.gl_backend import choose_backend
     from s2r_sysid.render.replay import episode_clip, write_clip
     from s2r_sysid.rig.presets import get_preset
     from s2r_sysid.rig.run import RigConfig, run_rig

@@ -60,7 +60,7 @@ class RenderConfig:
     antialias: bool = False
 
     def __post_init__(self):  # documented ranges, checked before any work
-        from s2r_sysid.render.view import check_size
+        from s2r_sysid.sim.view import check_size
 
         if (self.log is None) == (self.policy is None):
             raise S2RError("render: give either a log (LOG.mcap) or --policy DIR/policy.zip")
@@ -189,7 +189,7 @@ def write_clip(clip: Clip, model, out, *, fps: float, size: tuple[int, int], mod
                anchor_s: float = 2.0, antialias: bool = False, stream=None) -> RenderResult:
     """Render ``clip`` with the MJCF ``model`` (an ``MjSpec``) into the video ``out``."""
     from s2r_sysid.render.video import VideoWriter
-    from s2r_sysid.render.view import CartPoleView, render_model
+    from s2r_sysid.sim.view import CartPoleView, render_model
 
     w, h = size
     t_start = time.perf_counter()
@@ -247,7 +247,7 @@ def _scene_spec(config: RenderConfig, episode, fit):
     from s2r_sysid.sim.mujoco_model import build_spec
 
     if fit is not None:
-        from s2r_sysid.diagnose.models import identified_model
+        from s2r_sysid.identify.model import identified_model
 
         return build_spec(identified_model(fit).parameter_set(), track_half_length=fit.track_half_length)
     if config.rig is not None:
@@ -267,7 +267,7 @@ def run_render(config: RenderConfig, *, stdout=None, progress=sys.stderr) -> Ren
     """Check the inputs and the output, build the clip, render it, write the config."""
     from s2r_sysid.jsonio import write_config
     from s2r_sysid.outputs import check_output_file, existing_files, sidecar
-    from s2r_sysid.render.backend import choose_backend
+    from s2r_sysid.sim.gl_backend import choose_backend
 
     stdout = stdout if stdout is not None else sys.stdout
     inputs = tuple(p for p in (config.log, config.params, config.policy) if p)
@@ -288,7 +288,7 @@ def run_render(config: RenderConfig, *, stdout=None, progress=sys.stderr) -> Ren
         fit = read_fit(config.params)
     model = model_name = None
     if config.overlay:
-        from s2r_sysid.diagnose.models import identified_model, nominal_model
+        from s2r_sysid.identify.model import identified_model, nominal_model
 
         model = identified_model(fit) if fit is not None else nominal_model()
         model_name = "identified" if fit is not None else "nominal"

@@ -62,7 +62,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from s2r_sysid.deploy.protocol import (
+from s2r_sysid.protocol import (
     FLAGS,
     U32,
     Frame,

@@ -18,7 +18,7 @@ import numpy as np
 from gymnasium import spaces
 
 from s2r_sysid.errors import S2RError
-from s2r_sysid.render.backend import has_display
+from s2r_sysid.sim.gl_backend import has_display
 from s2r_sysid.sim.registration import ENTRY_POINT, ENV_ID, MAX_EPISODE_STEPS, register_envs  # noqa: F401
 
 #: Pole angle beyond which an episode terminates, rad (12 degrees, as CartPole-v1).
@@ -128,7 +128,7 @@ class CartPoleMuJoCoEnv(gym.Env):
     ``render_mode`` follows Gymnasium: ``None`` (default), ``"rgb_array"`` (``render()``
     returns a ``(render_height, render_width, 3)`` uint8 picture of the true state, drawn
     offscreen by ``mujoco.Renderer``: OSMesa or EGL without a display, see
-    ``s2r_sysid.render.backend``; at most the model's ``offwidth`` x ``offheight``, 1280 x 720
+    ``s2r_sysid.sim.gl_backend``; at most the model's ``offwidth`` x ``offheight``, 1280 x 720
     in ``models/cartpole.xml``) or ``"human"`` (the MuJoCo viewer; needs a display).
     ``s2r-sysid render`` makes videos of logs and policies.
 
@@ -160,7 +160,7 @@ class CartPoleMuJoCoEnv(gym.Env):
             raise S2RError("render_mode = 'human' needs a display (DISPLAY and WAYLAND_DISPLAY are not set); "
                            "use render_mode='rgb_array' or s2r-sysid render for videos")
         if render_mode is not None:
-            from s2r_sysid.render.view import check_size
+            from s2r_sysid.sim.view import check_size
 
             check_size(render_width, render_height, option="render_width x render_height")
         self.render_mode = render_mode
@@ -358,7 +358,7 @@ class CartPoleMuJoCoEnv(gym.Env):
             self._viewer.sync()
             return None
         if self._view is None:
-            from s2r_sysid.render.view import CartPoleView
+            from s2r_sysid.sim.view import CartPoleView
 
             self._view = CartPoleView(self.model, width=self.render_width, height=self.render_height)
         return self._view.picture(self.data)

@@ -23,7 +23,7 @@ import mujoco
 import numpy as np
 
 from s2r_sysid.errors import S2RError
-from s2r_sysid.render.backend import HINT, use_backend
+from s2r_sysid.sim.gl_backend import HINT, use_backend
 
 #: largest picture, px (width, height)
 MAX_SIZE = (1920, 1080)

@@ -11,7 +11,7 @@ truth (the same episodes for both):
   parameters within 10% or the fit's widened std, the point's noise within 0.5-1.5x, the
   frame period within 5%);
 * the reference: a discrete-time LQR with a steady-state Kalman filter designed on the
-  truth with the dead time in its model (``study.reference.ReferenceController``), an upper
+  truth with the dead time in its model (``control.ReferenceController``), an upper
   bound for any policy.
 
 The truth is ``--params identified.json`` (its effects and values, its track), else the

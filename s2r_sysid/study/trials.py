@@ -109,7 +109,7 @@ def run_trial(trial: Trial | Mapping) -> TrialResult:
         env, model, config = scoring_env(config)
         curve, steps, seconds = [], 0, 0.0
         if trial.kind == "reference":
-            from s2r_sysid.study.reference import ReferenceController
+            from s2r_sysid.control import ReferenceController
 
             noise = config.sensor_noise or (0.0, 0.0)
             runner = ReferenceController(params=model["params"], effects=model["effects"],
