@@ -1,8 +1,10 @@
-"""The model-based reference controller of the frame-period frontier study.
+"""Reference controllers: the analytic model linearised at upright rest (``linearise``), its
+zero-order-hold discretisation (``zoh``), and the model-based reference controller of the
+frame-period frontier study, used by the virtual rig, the deploy runner and the study.
 
 ``ReferenceController`` is an upper bound for the DQN policies: a discrete-time LQR with a
 steady-state Kalman filter, both designed on the TRUE model (the analytic linearisation of
-``rig.experiments.linearise`` at upright rest, with a motor-force lag state when
+``linearise`` at upright rest, with a motor-force lag state when
 ``motor_lag`` is on) and with the actuator dead time in the model.
 
 The continuous model ``ds/dt = A s + B u`` (``u`` normalised, force ``force_max u``) is
@@ -30,7 +32,8 @@ from collections.abc import Mapping, Sequence
 import numpy as np
 
 from s2r_sysid.errors import S2RError
-from s2r_sysid.rig.experiments import linearise, zoh
+from s2r_sysid.sim import analytic
+from s2r_sysid.sim.ops import NUMPY
 
 #: Frame periods the design accepts, s.
 PERIOD_RANGE = (0.002, 2.0)
@@ -63,6 +66,39 @@ def _number(name: str, value, *, low: float, high: float | None, unit: str = "")
         raise S2RError(f"{name} = {value!r}{' ' + unit if unit else ''} must be a finite number {span}"
                        f"{' ' + unit if unit else ''}")
     return v
+
+
+def linearise(params: Mapping[str, float], effects: Sequence) -> tuple[np.ndarray, np.ndarray]:
+    """Continuous ``(A, B)`` of the analytic model at upright rest; input: force N."""
+    p = dict(params)
+    dyn = tuple(e for e in effects if e.cart_force is not None or e.pivot_torque is not None)
+    # dry friction has no useful linearisation at rest: leave it out
+    dyn = tuple(e for e in dyn if e.name != "cart_coulomb")
+
+    def f(s, force):
+        return np.array(analytic.derivative(NUMPY, tuple(s), force, p, dyn), dtype=float)
+
+    s0 = np.zeros(4)
+    eps = 1e-6
+    a = np.zeros((4, 4))
+    for j in range(4):
+        d = np.zeros(4)
+        d[j] = eps
+        a[:, j] = (f(s0 + d, 0.0) - f(s0 - d, 0.0)) / (2 * eps)
+    b = ((f(s0, eps) - f(s0, -eps)) / (2 * eps)).reshape(4, 1)
+    return a, b
+
+
+def zoh(a: np.ndarray, b: np.ndarray, tau: float) -> tuple[np.ndarray, np.ndarray]:
+    """Zero-order-hold discretisation over ``tau`` s: ``(e^{A tau}, int_0^tau e^{As} ds B)``."""
+    from scipy.linalg import expm
+
+    n, m = a.shape[0], b.shape[1]
+    blk = np.zeros((n + m, n + m))
+    blk[:n, :n] = a
+    blk[:n, n:] = b
+    e = expm(blk * tau)
+    return e[:n, :n], e[:n, n:]
 
 
 def continuous_model(params: Mapping[str, float], effects: Sequence) -> tuple[np.ndarray, np.ndarray]:

@@ -26,9 +26,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from s2r_sysid.control import linearise, zoh
 from s2r_sysid.errors import S2RError
-from s2r_sysid.sim import analytic
-from s2r_sysid.sim.ops import NUMPY
 
 EXPERIMENTS = ("swing", "balance", "mixed", "step", "chirp")
 #: experiments whose episodes start hanging under an excitation and a PD position hold
@@ -168,39 +167,6 @@ def excitation(kind: str, rng: np.random.Generator, *, track_half_length: float,
         return ChirpController(amplitude=0.5 * (amplitude[0] + amplitude[1]), hz=CHIRP_HZ, sweep_s=CHIRP_S,
                                gains=gains)
     raise S2RError(f"--experiment {kind!r}: not an excitation; known: {', '.join(EXCITATIONS)}")
-
-
-def linearise(params: Mapping[str, float], effects: Sequence) -> tuple[np.ndarray, np.ndarray]:
-    """Continuous ``(A, B)`` of the analytic model at upright rest; input: force N."""
-    p = dict(params)
-    dyn = tuple(e for e in effects if e.cart_force is not None or e.pivot_torque is not None)
-    # dry friction has no useful linearisation at rest: leave it out
-    dyn = tuple(e for e in dyn if e.name != "cart_coulomb")
-
-    def f(s, force):
-        return np.array(analytic.derivative(NUMPY, tuple(s), force, p, dyn), dtype=float)
-
-    s0 = np.zeros(4)
-    eps = 1e-6
-    a = np.zeros((4, 4))
-    for j in range(4):
-        d = np.zeros(4)
-        d[j] = eps
-        a[:, j] = (f(s0 + d, 0.0) - f(s0 - d, 0.0)) / (2 * eps)
-    b = ((f(s0, eps) - f(s0, -eps)) / (2 * eps)).reshape(4, 1)
-    return a, b
-
-
-def zoh(a: np.ndarray, b: np.ndarray, tau: float) -> tuple[np.ndarray, np.ndarray]:
-    """Zero-order-hold discretisation over ``tau`` s: ``(e^{A tau}, int_0^tau e^{As} ds B)``."""
-    from scipy.linalg import expm
-
-    n, m = a.shape[0], b.shape[1]
-    blk = np.zeros((n + m, n + m))
-    blk[:n, :n] = a
-    blk[:n, n:] = b
-    e = expm(blk * tau)
-    return e[:n, :n], e[:n, n:]
 
 
 def lqr_gain(params: Mapping[str, float], effects: Sequence, period: float) -> np.ndarray:
