@@ -139,8 +139,7 @@ def model_env(*, params, effects, control_period: float, track_half_length: floa
               sensor_noise: tuple[float, float] = (0.0, 0.0)):
     """The MuJoCo cart-pole a runner is scored in: continuous commands at ``control_period``
     (rounded to whole physics steps), a fall at 12 deg, Gaussian noise ``(x m, theta rad)``."""
-    from s2r_sysid.randomize.envs import physics_period
-    from s2r_sysid.sim.env import CartPoleMuJoCoEnv
+    from s2r_sysid.sim.env import CartPoleMuJoCoEnv, physics_period
 
     return CartPoleMuJoCoEnv(control_period=physics_period(control_period), params=dict(params),
                              effects=tuple(effects), action_type="continuous", track_half_length=track_half_length,

@@ -47,6 +47,7 @@ from gymnasium import spaces
 
 from s2r_sysid.deploy.estimator import Estimator, EstimatorConfig
 from s2r_sysid.errors import S2RError
+from s2r_sysid.sim.env import PHYSICS_STEP, physics_period
 
 
 def action_levels(n: int) -> tuple[float, ...]:
@@ -54,15 +55,6 @@ def action_levels(n: int) -> tuple[float, ...]:
     if isinstance(n, bool) or not isinstance(n, int) or not 2 <= n <= 101:
         raise S2RError(f"--actions {n!r} must be an integer in [2, 101]")
     return tuple(float(v) for v in np.linspace(-1.0, 1.0, n))
-
-
-#: The MJCF's physics step, s: environment frame periods are whole numbers of it.
-PHYSICS_STEP = 0.002
-
-
-def physics_period(period: float, timestep: float = PHYSICS_STEP) -> float:
-    """``period`` rounded to a whole number (>= 1) of physics steps."""
-    return max(1, int(round(period / timestep))) * timestep
 
 
 class RigObservationEnv(gym.Env):

@@ -21,6 +21,15 @@ from s2r_sysid.errors import S2RError
 from s2r_sysid.sim.gl_backend import has_display
 from s2r_sysid.sim.registration import ENTRY_POINT, ENV_ID, MAX_EPISODE_STEPS, register_envs  # noqa: F401
 
+#: The MJCF's physics step, s: environment frame periods are whole numbers of it.
+PHYSICS_STEP = 0.002
+
+
+def physics_period(period: float, timestep: float = PHYSICS_STEP) -> float:
+    """``period`` rounded to a whole number (>= 1) of physics steps."""
+    return max(1, int(round(period / timestep))) * timestep
+
+
 #: Pole angle beyond which an episode terminates, rad (12 degrees, as CartPole-v1).
 THETA_THRESHOLD = 12 * 2 * math.pi / 360
 #: The cart counts as at its end stop within this distance of the travel limit, m.
