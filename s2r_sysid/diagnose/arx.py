@@ -57,7 +57,7 @@ import numpy as np
 from s2r_sysid.errors import S2RError, check_range
 from s2r_sysid.identify.score import WindowErrors
 from s2r_sysid.identify.windows import WindowSet, frame_statistics, make_windows
-from s2r_sysid.logio.episode import Episode, split_all_nonfinite
+from s2r_sysid.logio.episode import Episode, split_all_nonfinite, split_episode
 from s2r_sysid.sim.commands import zoh_mean
 
 #: The model name in ``compare`` and ``diagnose``.
@@ -292,8 +292,6 @@ def _ridge(gram: np.ndarray, rhs: np.ndarray, scale: np.ndarray, lam: float, row
 def _split(episodes: Sequence[Episode], k: int, seed: int) -> tuple[list[Episode], list[np.ndarray]]:
     """The cross-validation pieces (episodes sorted; cut into pieces when there are fewer
     than ``2 k``) and each fold's piece indices (a seeded permutation)."""
-    from s2r_sysid.diagnose.select import split_episode
-
     eps = sorted(episodes, key=lambda e: (e.source, e.index, float(e.t_meas[0]) if e.t_meas.size else 0.0))
     if len(eps) < 2 * k:
         per = int(np.ceil(2 * k / max(1, len(eps))))

@@ -65,7 +65,7 @@ from s2r_sysid.identify.options import FitOptions
 from s2r_sysid.identify.problem import soft_l1
 from s2r_sysid.identify.score import WindowErrors, window_errors
 from s2r_sysid.identify.windows import ProblemSizeError, WindowSet, frame_statistics, make_windows
-from s2r_sysid.logio.episode import Episode
+from s2r_sysid.logio.episode import Episode, split_episode
 from s2r_sysid.processes import ProcessPool
 
 BASES = ("rigid", "gymnasium_rig")
@@ -212,20 +212,6 @@ class Selection:
 
 
 # --- held-out splits ---------------------------------------------------------------
-
-
-def split_episode(ep: Episode, pieces: int) -> list[Episode]:
-    """Cut an episode's measurements into contiguous pieces (commands kept whole, times
-    unchanged, so latency, motor warm-up and gyro drift see the real history)."""
-    n = ep.t_meas.size
-    edges = np.linspace(0, n, pieces + 1).astype(int)
-    out = []
-    for k in range(pieces):
-        sl = slice(edges[k], edges[k + 1])
-        fields = {key: np.asarray(v)[sl] for key, v in ep.fields.items()}
-        out.append(replace(ep, t_meas=ep.t_meas[sl], x=ep.x[sl], theta=ep.theta[sl], fields=fields,
-                           index=ep.index * 1000 + k))
-    return out
 
 
 def _balanced_groups(pieces: Sequence[Episode], k: int) -> list[list[Episode]]:

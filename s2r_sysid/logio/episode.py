@@ -198,3 +198,17 @@ def split_all_nonfinite(episodes: Sequence[Episode]) -> tuple[Episode, ...]:
     for ep in episodes:
         out.extend(split_nonfinite(ep).pieces)
     return tuple(out)
+
+
+def split_episode(ep: Episode, pieces: int) -> list[Episode]:
+    """Cut an episode's measurements into contiguous pieces (commands kept whole, times
+    unchanged, so latency, motor warm-up and gyro drift see the real history)."""
+    n = ep.t_meas.size
+    edges = np.linspace(0, n, pieces + 1).astype(int)
+    out = []
+    for k in range(pieces):
+        sl = slice(edges[k], edges[k + 1])
+        fields = {key: np.asarray(v)[sl] for key, v in ep.fields.items()}
+        out.append(replace(ep, t_meas=ep.t_meas[sl], x=ep.x[sl], theta=ep.theta[sl], fields=fields,
+                           index=ep.index * 1000 + k))
+    return out
