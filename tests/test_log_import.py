@@ -12,7 +12,8 @@ import pytest
 from s2r_sysid.cli import main
 from s2r_sysid.errors import S2RError
 from s2r_sysid.logio import contract as C
-from s2r_sysid.logio.importers import CONTRADICTS, OK, ImportConfig, check_signs, run_import
+from s2r_sysid.logio.checks import CONTRADICTS, OK, check_signs
+from s2r_sysid.logio.importers import ImportConfig, run_import
 from s2r_sysid.logio.reader import read_log
 from s2r_sysid.rig.run import RigConfig, run_rig
 from tests.conftest import BUNDLED_INI as BUNDLED

@@ -18,7 +18,7 @@ time in ms (or us)                     median frame interval >         ``--scale
                                        or an episode longer than
                                        ``EPISODE_REFUSE_S``
 theta sign flipped                     the importer's physics check    ``--sign theta=-1``
-                                       (``importers.check_signs``,
+                                       (``check_signs``,
                                        ``x_ddot cos(theta)`` term)
                                        contradicts in most frames
 =====================================  ==============================  ==================
@@ -36,6 +36,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Iterable, Sequence
+from dataclasses import dataclass
 from typing import NamedTuple
 
 import numpy as np
@@ -62,6 +63,10 @@ EPISODE_REFUSE_S = 1e4
 SIGN_MAJORITY = 2.0 / 3.0
 
 DEG = math.pi / 180.0
+#: Verdicts of a sign check.
+OK, CONTRADICTS, INCONCLUSIVE = "ok", "contradicts", "inconclusive"
+#: |t statistic| needed to call a regression coefficient's sign.
+T_SIGNIFICANT = 3.0
 
 
 class DataProblem(NamedTuple):
@@ -162,14 +167,145 @@ def commands_at_frames(t_meas: np.ndarray, t_cmd: np.ndarray, u: np.ndarray) -> 
     return CommandSignal(t_cmd, u).value_at(t_meas)
 
 
+# --- physics sign checks -----------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class SignCheck:
+    """One physics check of the sign conventions."""
+
+    quantity: str
+    test: str
+    coefficient: float
+    t_stat: float
+    expected: str
+    verdict: str
+    message: str
+
+
+def _ols(X: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
+    """Least squares: coefficients, their t statistics, R^2."""
+    ok = np.isfinite(y) & np.all(np.isfinite(X), axis=1)
+    X, y = X[ok], y[ok]
+    n, k = X.shape
+    if n <= k + 2:
+        return np.zeros(k), np.zeros(k), 0.0
+    coef, *_ = np.linalg.lstsq(X, y, rcond=None)
+    r = y - X @ coef
+    dof = max(n - k, 1)
+    s2 = float(r @ r) / dof
+    try:
+        cov = s2 * np.linalg.inv(X.T @ X)
+        se = np.sqrt(np.maximum(np.diag(cov), 1e-300))
+    except np.linalg.LinAlgError:
+        return coef, np.zeros(k), 0.0
+    var = float(np.var(y))
+    r2 = 1.0 - float(np.var(r)) / var if var > 0 else 0.0
+    return coef, coef / se, r2
+
+
+def _derivatives(t, v):
+    """Central first and second differences on a non-uniform grid, at samples 1..n-2."""
+    dt = np.diff(t)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        d1 = np.diff(v) / dt
+        vel = (v[2:] - v[:-2]) / (t[2:] - t[:-2])
+        acc = np.diff(d1) / (0.5 * (dt[1:] + dt[:-1]))
+    return vel, acc
+
+
+def _verdict(coef, tstat, want_positive: bool) -> str:
+    if abs(tstat) < T_SIGNIFICANT:
+        return INCONCLUSIVE
+    return OK if (coef > 0) == want_positive else CONTRADICTS
+
+
+def check_signs(t: np.ndarray, x: np.ndarray, theta: np.ndarray, u: np.ndarray,
+                *, max_lag: int = 3) -> tuple[SignCheck, ...]:
+    """Physics checks of the sign conventions of one recording (see the module docstring).
+
+    Splits on non-increasing time; the command lag (0..``max_lag`` frames) that explains
+    the cart acceleration best is used for the cart check."""
+    t = np.asarray(t, float)
+    order_ok = np.all(np.diff(t) > 0)
+    if not order_ok:
+        keep = np.concatenate([[True], np.diff(t) > 0])
+        t, x, theta, u = t[keep], x[keep], theta[keep], u[keep]
+    th = np.unwrap(theta)
+    n = t.size
+    checks = []
+    if n < 10:
+        msg = f"only {n} frames: too few to check the signs"
+        return (SignCheck("x", "cart accelerates with u", 0.0, 0.0, "> 0", INCONCLUSIVE, msg),)
+    vx, ax = _derivatives(t, x)
+    vth, ath = _derivatives(t, th)
+    best = None
+    for lag in range(0, max_lag + 1):
+        idx = np.arange(1, n - 1)
+        src = idx - lag
+        ok = src >= 0
+        X = np.c_[u[src[ok]], vx[ok], np.ones(ok.sum())]
+        coef, ts, r2 = _ols(X, ax[ok])
+        if best is None or r2 > best[3]:
+            best = (lag, coef[0], ts[0], r2)
+    lag, c, ts, r2 = best
+    v = _verdict(c, ts, True)
+    # pole: theta_ddot = a sin(theta) + b x_ddot cos(theta) + c theta_dot + d
+    s, cth = np.sin(th[1:-1]), np.cos(th[1:-1])
+    X = np.c_[s, ax * cth, vth, np.ones(s.size)]
+    coef, tsv, r2 = _ols(X, ath)
+    g_c, g_t = float(coef[0]), float(tsv[0])
+    k_c, k_t = float(coef[1]), float(tsv[1])
+    vk = _verdict(k_c, k_t, False)
+    # theta's sign is defined relative to +x: a flipped x fails both checks
+    if v == OK:
+        msg = f"cart accelerates the way u pushes (coefficient {c:.3g} m/s^2 per unit u, t = {ts:.1f}, lag {lag} frames)"
+    elif v == CONTRADICTS:
+        fix = ("try --sign x=-1 (and x_dot): theta then agrees too" if vk == CONTRADICTS else
+               "try flipping u (--sign u=-1), or both x and theta")
+        msg = (f"cart accelerates AGAINST u (coefficient {c:.3g} m/s^2 per unit u, t = {ts:.1f}): "
+               f"x or u has the wrong sign; {fix}")
+    else:
+        msg = f"cart acceleration vs u inconclusive (t = {ts:.1f}); u may not vary enough"
+    checks.append(SignCheck("x", "cart acceleration ~ u", float(c), float(ts), "> 0", v, msg))
+    if vk == OK:
+        msg = (f"pole tips against the cart's acceleration, as theta > 0 toward +x requires "
+               f"(x_ddot cos(theta) coefficient {k_c:.3g} 1/m, t = {k_t:.1f})")
+    elif vk == CONTRADICTS:
+        vg0 = _verdict(g_c, g_t, True)
+        if vg0 == CONTRADICTS:
+            fix = "theta = 0 looks like hanging (see the gravity check)"
+        elif v == CONTRADICTS:
+            fix = "flip x (see the x check)"
+        else:
+            fix = "try --sign theta=-1 (and theta_dot)"
+        msg = (f"theta sign contradicts x: the pole tips WITH the cart's acceleration "
+               f"(x_ddot cos(theta) coefficient {k_c:.3g} 1/m, t = {k_t:.1f}); {fix}")
+    else:
+        msg = f"theta vs cart acceleration inconclusive (t = {k_t:.1f})"
+    checks.append(SignCheck("theta", "theta_ddot ~ -x_ddot cos(theta)", k_c, k_t, "< 0", vk, msg))
+    vg = _verdict(g_c, g_t, True)
+    if vg == OK:
+        length = 3 * 9.81 / (2 * g_c) if g_c > 0 else math.nan
+        msg = (f"gravity term has the upright sign (sin(theta) coefficient {g_c:.3g} 1/s^2, t = {g_t:.1f}; "
+               f"a uniform pole of about {length:.3g} m)")
+    elif vg == CONTRADICTS:
+        fix = ("try --offset theta=3.141592653589793" if vk != OK else
+               "try --offset theta=3.141592653589793 and --sign theta=-1 (the coupling term then agrees too)")
+        msg = (f"theta = 0 looks like HANGING, not upright (sin(theta) coefficient {g_c:.3g} 1/s^2, "
+               f"t = {g_t:.1f}); {fix}")
+    else:
+        msg = f"gravity term inconclusive (t = {g_t:.1f}): the pole may not move enough"
+    checks.append(SignCheck("theta", "theta_ddot ~ +g sin(theta)", g_c, g_t, "> 0", vg, msg))
+    return tuple(checks)
+
+
 def check_theta_sign(log: str, recordings: Iterable[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]]
                      ) -> DataProblem | None:
-    """The importer's theta-sign physics check (``importers.check_signs``) over
+    """The importer's theta-sign physics check (``check_signs``) over
     ``(t, x, theta, u)`` recordings (u at the frame times); a problem when it
     contradicts in at least ``SIGN_MAJORITY`` of the frames of the recordings where it
     and the cart check are conclusive."""
-    from s2r_sysid.logio.importers import CONTRADICTS, INCONCLUSIVE, OK, check_signs
-
     agree = against = 0
     worst = None
     for t, x, th, u in recordings:
@@ -239,6 +375,7 @@ def enforce(problems: Iterable[DataProblem], *, force: bool = False, fix_hint: s
     return [p.line(hint=fix_hint) for p in problems]
 
 
-__all__ = ["DEG", "DataProblem", "EPISODE_REFUSE_S", "FRAME_INTERVAL_REFUSE_S", "SIGN_MAJORITY", "THETA_DEG", "U_REFUSE",
-           "X_MM", "X_MM_TRACKS", "check_episodes", "check_log", "check_theta_sign", "check_values",
+__all__ = ["CONTRADICTS", "DEG", "DataProblem", "EPISODE_REFUSE_S", "FRAME_INTERVAL_REFUSE_S", "INCONCLUSIVE", "OK", "SIGN_MAJORITY", "SignCheck",
+           "T_SIGNIFICANT", "THETA_DEG", "U_REFUSE",
+           "X_MM", "X_MM_TRACKS", "check_episodes", "check_log", "check_signs", "check_theta_sign", "check_values",
            "commands_at_frames", "enforce"]

@@ -13,7 +13,7 @@ an unnormalised ``u`` or time in ms refuse the import, with the ``--scale`` that
 them (``--no-unit-check`` imports them anyway; milder findings are warnings).
 
 The importer also checks the mapping against physics and reports when the data contradict it
-(``check_signs``):
+(``logio.checks.check_signs``):
 
 * cart: the differenced acceleration regressed on ``u`` (and velocity) must have a
   positive ``u`` coefficient: the cart accelerates the way ``u`` pushes;
@@ -41,7 +41,7 @@ from types import MappingProxyType
 import numpy as np
 
 from s2r_sysid.errors import S2RError
-from s2r_sysid.logio.checks import check_values, enforce
+from s2r_sysid.logio.checks import CONTRADICTS, SignCheck, check_signs, check_values, enforce
 from s2r_sysid.logio.writer import LogWriter, check_rig
 from s2r_sysid.outputs import check_output_dir, check_output_file
 from s2r_sysid.params import parse_assignments as parse_numbers
@@ -50,10 +50,6 @@ from s2r_sysid.params import parse_pairs
 REQUIRED = ("time", "x", "theta", "u")
 OPTIONAL = ("x_dot", "theta_dot")
 
-#: Verdicts of a sign check.
-OK, CONTRADICTS, INCONCLUSIVE = "ok", "contradicts", "inconclusive"
-#: |t statistic| needed to call a regression coefficient's sign.
-T_SIGNIFICANT = 3.0
 
 
 @dataclass(frozen=True)
@@ -180,19 +176,6 @@ class ImportConfig:
 
 
 @dataclass(frozen=True)
-class SignCheck:
-    """One physics check of the sign conventions."""
-
-    quantity: str
-    test: str
-    coefficient: float
-    t_stat: float
-    expected: str
-    verdict: str
-    message: str
-
-
-@dataclass(frozen=True)
 class ImportResult:
     """One converted CSV."""
 
@@ -277,126 +260,6 @@ def read_csv(path: Path, config: ImportConfig) -> Table:
         raise S2RError(f"{path}: row {r + 1} (line {lines[r]}), column {config.mapping['time']!r}: "
                        f"time {t[r]:g} s is negative; shift it with --offset time=SECONDS")
     return Table(path=path, columns=MappingProxyType(cols), lines=lines)
-
-
-# --- physics sign checks -----------------------------------------------------------------
-
-
-def _ols(X: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
-    """Least squares: coefficients, their t statistics, R^2."""
-    ok = np.isfinite(y) & np.all(np.isfinite(X), axis=1)
-    X, y = X[ok], y[ok]
-    n, k = X.shape
-    if n <= k + 2:
-        return np.zeros(k), np.zeros(k), 0.0
-    coef, *_ = np.linalg.lstsq(X, y, rcond=None)
-    r = y - X @ coef
-    dof = max(n - k, 1)
-    s2 = float(r @ r) / dof
-    try:
-        cov = s2 * np.linalg.inv(X.T @ X)
-        se = np.sqrt(np.maximum(np.diag(cov), 1e-300))
-    except np.linalg.LinAlgError:
-        return coef, np.zeros(k), 0.0
-    var = float(np.var(y))
-    r2 = 1.0 - float(np.var(r)) / var if var > 0 else 0.0
-    return coef, coef / se, r2
-
-
-def _derivatives(t, v):
-    """Central first and second differences on a non-uniform grid, at samples 1..n-2."""
-    dt = np.diff(t)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        d1 = np.diff(v) / dt
-        vel = (v[2:] - v[:-2]) / (t[2:] - t[:-2])
-        acc = np.diff(d1) / (0.5 * (dt[1:] + dt[:-1]))
-    return vel, acc
-
-
-def _verdict(coef, tstat, want_positive: bool) -> str:
-    if abs(tstat) < T_SIGNIFICANT:
-        return INCONCLUSIVE
-    return OK if (coef > 0) == want_positive else CONTRADICTS
-
-
-def check_signs(t: np.ndarray, x: np.ndarray, theta: np.ndarray, u: np.ndarray,
-                *, max_lag: int = 3) -> tuple[SignCheck, ...]:
-    """Physics checks of the sign conventions of one recording (see the module docstring).
-
-    Splits on non-increasing time; the command lag (0..``max_lag`` frames) that explains
-    the cart acceleration best is used for the cart check."""
-    t = np.asarray(t, float)
-    order_ok = np.all(np.diff(t) > 0)
-    if not order_ok:
-        keep = np.concatenate([[True], np.diff(t) > 0])
-        t, x, theta, u = t[keep], x[keep], theta[keep], u[keep]
-    th = np.unwrap(theta)
-    n = t.size
-    checks = []
-    if n < 10:
-        msg = f"only {n} frames: too few to check the signs"
-        return (SignCheck("x", "cart accelerates with u", 0.0, 0.0, "> 0", INCONCLUSIVE, msg),)
-    vx, ax = _derivatives(t, x)
-    vth, ath = _derivatives(t, th)
-    best = None
-    for lag in range(0, max_lag + 1):
-        idx = np.arange(1, n - 1)
-        src = idx - lag
-        ok = src >= 0
-        X = np.c_[u[src[ok]], vx[ok], np.ones(ok.sum())]
-        coef, ts, r2 = _ols(X, ax[ok])
-        if best is None or r2 > best[3]:
-            best = (lag, coef[0], ts[0], r2)
-    lag, c, ts, r2 = best
-    v = _verdict(c, ts, True)
-    # pole: theta_ddot = a sin(theta) + b x_ddot cos(theta) + c theta_dot + d
-    s, cth = np.sin(th[1:-1]), np.cos(th[1:-1])
-    X = np.c_[s, ax * cth, vth, np.ones(s.size)]
-    coef, tsv, r2 = _ols(X, ath)
-    g_c, g_t = float(coef[0]), float(tsv[0])
-    k_c, k_t = float(coef[1]), float(tsv[1])
-    vk = _verdict(k_c, k_t, False)
-    # theta's sign is defined relative to +x: a flipped x fails both checks
-    if v == OK:
-        msg = f"cart accelerates the way u pushes (coefficient {c:.3g} m/s^2 per unit u, t = {ts:.1f}, lag {lag} frames)"
-    elif v == CONTRADICTS:
-        fix = ("try --sign x=-1 (and x_dot): theta then agrees too" if vk == CONTRADICTS else
-               "try flipping u (--sign u=-1), or both x and theta")
-        msg = (f"cart accelerates AGAINST u (coefficient {c:.3g} m/s^2 per unit u, t = {ts:.1f}): "
-               f"x or u has the wrong sign; {fix}")
-    else:
-        msg = f"cart acceleration vs u inconclusive (t = {ts:.1f}); u may not vary enough"
-    checks.append(SignCheck("x", "cart acceleration ~ u", float(c), float(ts), "> 0", v, msg))
-    if vk == OK:
-        msg = (f"pole tips against the cart's acceleration, as theta > 0 toward +x requires "
-               f"(x_ddot cos(theta) coefficient {k_c:.3g} 1/m, t = {k_t:.1f})")
-    elif vk == CONTRADICTS:
-        vg0 = _verdict(g_c, g_t, True)
-        if vg0 == CONTRADICTS:
-            fix = "theta = 0 looks like hanging (see the gravity check)"
-        elif v == CONTRADICTS:
-            fix = "flip x (see the x check)"
-        else:
-            fix = "try --sign theta=-1 (and theta_dot)"
-        msg = (f"theta sign contradicts x: the pole tips WITH the cart's acceleration "
-               f"(x_ddot cos(theta) coefficient {k_c:.3g} 1/m, t = {k_t:.1f}); {fix}")
-    else:
-        msg = f"theta vs cart acceleration inconclusive (t = {k_t:.1f})"
-    checks.append(SignCheck("theta", "theta_ddot ~ -x_ddot cos(theta)", k_c, k_t, "< 0", vk, msg))
-    vg = _verdict(g_c, g_t, True)
-    if vg == OK:
-        length = 3 * 9.81 / (2 * g_c) if g_c > 0 else math.nan
-        msg = (f"gravity term has the upright sign (sin(theta) coefficient {g_c:.3g} 1/s^2, t = {g_t:.1f}; "
-               f"a uniform pole of about {length:.3g} m)")
-    elif vg == CONTRADICTS:
-        fix = ("try --offset theta=3.141592653589793" if vk != OK else
-               "try --offset theta=3.141592653589793 and --sign theta=-1 (the coupling term then agrees too)")
-        msg = (f"theta = 0 looks like HANGING, not upright (sin(theta) coefficient {g_c:.3g} 1/s^2, "
-               f"t = {g_t:.1f}); {fix}")
-    else:
-        msg = f"gravity term inconclusive (t = {g_t:.1f}): the pole may not move enough"
-    checks.append(SignCheck("theta", "theta_ddot ~ +g sin(theta)", g_c, g_t, "> 0", vg, msg))
-    return tuple(checks)
 
 
 # --- conversion -------------------------------------------------------------------
@@ -502,7 +365,7 @@ def run_import(config: ImportConfig) -> tuple[ImportResult, ...]:
 
 
 __all__ = [
-    "CONTRADICTS", "INCONCLUSIVE", "INI", "ImportConfig", "ImportPreset", "ImportResult", "OK",
-    "SignCheck", "check_signs", "convert_csv", "get_import_preset", "parse_numbers", "parse_pairs",
+    "INI", "ImportConfig", "ImportPreset", "ImportResult",
+    "convert_csv", "get_import_preset", "parse_numbers", "parse_pairs",
     "read_csv", "run_import", "unit_checks",
 ]
