@@ -81,7 +81,7 @@
            midpoint damping. frictionloss: the first of two clipped-linear pieces of the
            regularised dry friction cart_coulomb * tanh(v / 0.01) N, the second on
            slider_passive; solref/solimpfriction set the piece's slope as an implicit
-           midpoint (s2r_sysid.params._write_cart_coulomb). -->
+           midpoint (s2r_sysid.sim.mujoco_model._write_cart_coulomb). -->
       <joint name="slider" type="slide" axis="1 0 0" range="-0.3 0.3" limited="true"
              damping="0.25" frictionloss="0.106499" solreffriction="-1 -24.2032"
              solimpfriction="0.0242032 0.0242032 0.001 0.5 2" solreflimit="0.005 1"/>

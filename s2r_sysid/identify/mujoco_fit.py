@@ -8,7 +8,7 @@ squares for ``None``), plus the problem's prior rows (``prior_residuals``, quadr
 objective reported is ``sum rho(r) + |prior rows|^2``, as the CasADi solver reports it.
 
 The model is not the analytic one: every evaluation writes the parameters into
-``models/cartpole.xml`` (``ParameterSet.write_spec`` via ``rollout.compile_models``) and
+``models/cartpole.xml`` (``mujoco_model.write_params`` via ``rollout.compile_models``) and
 rolls the compiled MJCF out with ``mujoco.rollout`` (``rollout.rollout_batch``), one
 rollout per window from its initial state, at the MJCF's timestep. As in
 ``mujoco_check``: the controls are the mean command over each physics step; latency and
@@ -96,9 +96,11 @@ class _Stop(Exception):
 
 def check_realisable(problem: FitProblem) -> None:
     """One-line S2RError for an active effect the MJCF rollout cannot realise."""
+    from s2r_sysid.sim.mujoco_model import mjcf_writer
+
     for e in problem.active:
         force = e.cart_force is not None or e.pivot_torque is not None
-        if force and not any(p.mjcf is not None for p in e.parameters):
+        if force and not any(mjcf_writer(p) is not None for p in e.parameters):
             raise S2RError(f"--solver mujoco: effect {e.name!r} adds a force that models/cartpole.xml cannot "
                            "express (none of its parameters has an MJCF writer); use --solver casadi or scipy")
         if e.structural and e.name not in NATIVE_STRUCTURAL:

@@ -25,7 +25,7 @@ model clips the same way);
 ``u_prior`` with ``mujoco.mj_initCtrlHistory``; ``motor_lag`` is
 ``dyntype=filterexact`` (``act``, set from ``force0``); the frictions and damping are
 joint ``damping``/``frictionloss``; ``back_emf`` is the actuator's affine velocity bias,
-``forcerange`` and slider-tendon damping (``s2r_sysid.params._write_motor``); ``pole_inertia`` the
+``forcerange`` and slider-tendon damping (``s2r_sysid.sim.mujoco_model._write_motor``); ``pole_inertia`` the
 pole's ``inertial``; ``theta_offset`` and ``angle_nonlinearity`` their ``measure`` hooks; ``gyro_bias`` is the sensor model ``GyroDrift``
 (``s2r_sysid.effects.sensors.chain_from_effects``) on the ``theta`` channel. User
 ``measure`` hooks, then user sensor models (``sensors``), follow.
@@ -405,7 +405,7 @@ def _rng(seed) -> np.random.Generator:
 def _check_mujoco_realisable(active: Sequence[Effect]) -> None:
     for e in active:
         if (e.cart_force is not None or e.pivot_torque is not None or e.motor_force is not None) and not any(
-                p.mjcf is not None for p in e.parameters):
+                mjm.mjcf_writer(p) is not None for p in e.parameters):
             raise S2RError(
                 f"effect {e.name!r} adds a force but none of its parameters has an MJCF writer; "
                 "the MuJoCo rollout cannot realise it (give a parameter an mjcf writer)"
