@@ -3,9 +3,11 @@ and fix the simulator until it doesn't.
 
 Layout: ``params`` (the one parameter set), ``effects/`` (the effect catalogue and sensor
 models), ``sim/`` (analytic numpy/casadi model, MuJoCo model, rollouts, Gymnasium envs),
-``logio/`` (the s2r-log/1 contract), ``rig/`` (virtual rig), ``identify/`` (fitting),
+``logio/`` (the s2r-log/1 contract), ``control`` (linearisation, LQR + Kalman reference),
+``protocol`` (the serial protocol), ``rig/`` (virtual rig), ``identify/`` (fitting),
 ``diagnose/`` (compare, diagnose, validate), ``randomize/`` and ``deploy/`` (training and
-running policies), ``cli/`` (the ``s2r-sysid`` command).
+running policies), ``render/``, ``study/``, ``cli/`` (the ``s2r-sysid`` command). The
+layers they form: ``docs/architecture.md``.
 """
 
 __version__ = "0.1.0"

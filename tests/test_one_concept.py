@@ -91,7 +91,7 @@ def test_one_delayed_zoh_mean(monkeypatch):
 
 
 def test_gymnasium_constants_are_defined_once():
-    """diagnose.models takes the CartPole-v1 constants from sim.gym_baseline (one source),
+    """identify.model takes the CartPole-v1 constants from sim.gym_baseline (one source),
     and importing the model table does not load MuJoCo for them."""
     import subprocess
     import sys

@@ -4,7 +4,8 @@
 -> u``) is the one runner every harness uses: the Pi runtime, ``s2r-sysid evaluate`` and
 outside tools; ``load_policy("lqr:identified.json")`` is the model-based LQR baseline.
 
-* ``protocol``: the serial protocol ``s2r-serial/1`` (``docs/serial-protocol.md``);
+* ``s2r_sysid.protocol`` (shared with the virtual device): the serial protocol
+  ``s2r-serial/1`` (``docs/serial-protocol.md``);
 * ``runtime``: ``s2r-sysid deploy`` and ``record`` on the rig's computer (``docs/deploy.md``);
 * ``bench``: ``s2r-sysid bench deploy``.
 """

@@ -1,8 +1,9 @@
 """See it: offscreen videos of logs, of a model against a log, and of policies.
 
-* ``backend``: which OpenGL backend renders without a display (OSMesa, EGL, ``MUJOCO_GL``);
-* ``view``: ``CartPoleView``, pictures of a cart-pole MJCF with ``mujoco.Renderer``
-  (also the environment's ``render_mode="rgb_array"``);
+* ``sim.gl_backend`` (re-exported here): which OpenGL backend renders without a display
+  (OSMesa, EGL, ``MUJOCO_GL``);
+* ``sim.view`` (re-exported here): ``CartPoleView``, pictures of a cart-pole MJCF with
+  ``mujoco.Renderer`` (also the environment's ``render_mode="rgb_array"``);
 * ``video``: ``VideoWriter``, mp4 through imageio-ffmpeg or GIF;
 * ``replay``: ``s2r-sysid render`` (``RenderConfig``, ``run_render``);
 * ``bench``: ``s2r-sysid bench render``.
