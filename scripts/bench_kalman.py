@@ -20,7 +20,7 @@ import numpy as np
 
 from s2r_sysid.deploy.estimator import Estimator, EstimatorConfig
 from s2r_sysid.sim.env import CartPoleMuJoCoEnv
-from s2r_sysid.study.reference import ReferenceController
+from s2r_sysid.control import ReferenceController
 
 BENCH = {"mass_cart": 0.8, "mass_pole": 0.12, "pole_length": 0.5, "force_max": 6.0, "cart_viscous": 1.5,
          "cart_coulomb": 0.25, "motor_tau": 0.03, "latency": 0.02}

@@ -1,6 +1,6 @@
 """The hardware path fails safe (issue 21 section 5): ``deploy`` and ``record`` against an
 independent fake device, written from ``docs/serial-protocol.md`` alone (its own CRC,
-parser and frames; it imports nothing of ``s2r_sysid.deploy.protocol``), over a real
+parser and frames; it imports nothing of ``s2r_sysid.protocol``), over a real
 pseudo-terminal (``os.openpty``). The fake can go silent while still reading, reboot
 mid-episode, drop the ``START`` acknowledgement, announce another protocol version, send
 frames without a range, and delay its first frame.

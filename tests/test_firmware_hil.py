@@ -236,7 +236,7 @@ def test_rig_serve_firmware_cli(built, tmp_path):
     import re
     import subprocess
 
-    from s2r_sysid.deploy import protocol as P
+    from s2r_sysid import protocol as P
     from s2r_sysid.deploy.runtime import Link
     from tests.conftest import REPO
 

@@ -65,7 +65,7 @@ def _closed_loop(effects, *, noise=(1e-3, 0.02), period=0.02, frames=250, seed=0
                  jitter=0.0):
     """Velocity errors of both estimators on one noisy episode balanced by the LQR reference."""
     from s2r_sysid.sim.env import CartPoleMuJoCoEnv
-    from s2r_sysid.study.reference import ReferenceController
+    from s2r_sysid.control import ReferenceController
 
     ests = {m: Estimator(EstimatorConfig(params=BENCH, effects=effects, method=m, predictor="none",
                                          **({"noise": noise} if m == "kalman" else {})))

@@ -91,12 +91,12 @@ def test_one_delayed_zoh_mean(monkeypatch):
 
 
 def test_gymnasium_constants_are_defined_once():
-    """diagnose.models takes the CartPole-v1 constants from sim.gym_baseline (one source),
+    """identify.model takes the CartPole-v1 constants from sim.gym_baseline (one source),
     and importing the model table does not load MuJoCo for them."""
     import subprocess
     import sys
 
-    from s2r_sysid.diagnose import models
+    from s2r_sysid.identify import model as models
     from s2r_sysid.sim import gym_baseline
 
     assert models.GYMNASIUM_GRAVITY is gym_baseline.GYMNASIUM_GRAVITY

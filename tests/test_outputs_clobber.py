@@ -221,7 +221,7 @@ def test_library_configs_refuse_a_negative_seed():
 # --- section 4: unclear errors ---------------------------------------------------------
 @pytest.mark.parametrize("size", ["0x0", "15x15", "100000x100000"])
 def test_render_size_out_of_range_says_the_range(size):
-    from s2r_sysid.render.view import parse_size
+    from s2r_sysid.sim.view import parse_size
 
     with pytest.raises(S2RError, match=r"outside 16x16 \.\. 1920x1080"):
         parse_size(size)

@@ -30,7 +30,7 @@ Two methods give step 1-2's state estimate (``EstimatorConfig.method``):
 * ``difference`` (the default; a ``policy.json`` without ``method`` is one): the backward
   differences above, the drift subtracted open loop.
 * ``kalman``: a time-varying Kalman filter on the model the policy is trained for,
-  linearised about upright rest (``rig.experiments.linearise``; dry friction has no
+  linearised about upright rest (``control.linearise``; dry friction has no
   linearisation there and is left out, as in the LQR reference). Why not a steady-state
   filter: a rig's frames jitter and come late, and a steady-state gain is right for one
   interval only; why not an EKF: the policy balances within 12 degrees of upright, where the
@@ -281,8 +281,7 @@ def _field(where: str, key: str) -> str:
 
 def kalman_design(config: EstimatorConfig, *, catalogue=None) -> KalmanDesign:
     """The Kalman filter's matrices for ``config`` (see the module docstring)."""
-    from s2r_sysid.rig.experiments import linearise
-    from s2r_sysid.study.reference import continuous_model
+    from s2r_sysid.control import continuous_model, linearise
 
     p, active = _model(config, catalogue)
     a4, b4 = linearise(p, active)

@@ -85,7 +85,7 @@ def run_bench_deploy_firmware(config: BenchFirmwareConfig) -> BenchFirmwareResul
     from s2r_sysid.outputs import check_output_file
     from s2r_sysid.rig.firmware import FirmwareConfig, build_firmware, build_harness, serve_firmware_in_thread
     from s2r_sysid.rig.presets import get_preset, resolve_truth
-    from s2r_sysid.study.reference import ReferenceController
+    from s2r_sysid.control import ReferenceController
 
     if config.json is not None:
         check_output_file(config.json, option="--json")

@@ -56,7 +56,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from s2r_sysid.deploy import protocol as P
+from s2r_sysid import protocol as P
 from s2r_sysid.errors import S2RError, check_range
 
 END_REASONS = ("end_of_run", "fall", "track_limit", "serial_loss", "runner_error", "interrupted", "watchdog",
@@ -753,7 +753,7 @@ def run_record(config: RuntimeConfig, *, stream=sys.stderr) -> RuntimeResult:
     The track half length written to the log is the measured one (``--track-half-length``,
     or the fit's of ``--params``); without either, the excitation uses 0.3 m (or
     ``--track-limit`` / 0.95) and the log says nothing about the track."""
-    from s2r_sysid.diagnose.models import identified_model, nominal_model
+    from s2r_sysid.identify.model import identified_model, nominal_model
     from s2r_sysid.outputs import check_output_file
     from s2r_sysid.rig import experiments as X
     from s2r_sysid.rig.presets import RigPreset

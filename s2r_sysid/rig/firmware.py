@@ -64,7 +64,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from s2r_sysid.deploy.protocol import Ack, Event, Frame, Hello, LineReader
+from s2r_sysid.protocol import Ack, Event, Frame, Hello, LineReader
 from s2r_sysid.effects import builtin_catalogue
 from s2r_sysid.errors import S2RError, check_range
 from s2r_sysid.rig.engine import ENGINES, command_map, make_engine

@@ -120,7 +120,7 @@ def run_trial(trial: Trial | Mapping) -> TrialResult:
         env, model, config, noise = scoring_env(config, sensor_noise=trial.sensor_noise)
         curve, steps, seconds = [], 0, 0.0
         if trial.kind == "reference":
-            from s2r_sysid.study.reference import ReferenceController
+            from s2r_sysid.control import ReferenceController
 
             noise = noise or (0.0, 0.0)
             runner = ReferenceController(params=model["params"], effects=model["effects"],
