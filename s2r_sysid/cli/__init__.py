@@ -22,7 +22,7 @@ from s2r_sysid.interrupt import handle_signals, received
 
 #: Subcommand modules, in the order ``--help`` lists them.
 COMMAND_MODULES = ("demo", "log", "rig", "fit", "compare", "diagnose", "train", "evaluate", "study", "render",
-                   "deploy", "record", "bench")
+                   "deploy", "record", "loop", "bench")
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -1,0 +1,580 @@
+"""``s2r-sysid loop``: one command from a rig to a policy that holds it, or a reason why none can.
+
+Each iteration ``k`` (files under ``DIR/iter<k>/``):
+
+1. ``record``: on the first iteration the identification experiments (``record``'s swing,
+   step and chirp, ``record-<experiment>.mcap``); later iterations reuse them and add the
+   previous iteration's closed-loop deployment log (the data where the policy failed).
+2. ``diagnose`` (optional: ``full``, ``quick`` with a few candidates, or ``off``) on every
+   log so far, k-fold by episode: the effects needed and the held-out shrink
+   (``diagnosis.json``); then ``fit`` with the selected effects (``fit/identified.json``;
+   every catalogue effect when the diagnosis is off).
+3. ``feasibility``: the reference LQR + Kalman (``study.reference.ReferenceController``)
+   designed on the fit and run in simulation at the identified frame period, latency and
+   measurement noise. If it cannot balance (survival below ``FEASIBLE_SURVIVAL``) the loop
+   stops and says what the rig would need: the longest frame period the reference holds
+   at this latency, and the longest latency it holds at this frame period.
+4. ``train --randomize`` around the fit (``--seeds N`` seeds, ``train-seed<s>/``; the best
+   by its training evaluation is deployed), then ``deploy`` for ``--episodes`` episodes
+   (``deploy.mcap``).
+5. The decision: ``target_reached`` when the rig survival is >= ``--target``, else go on
+   (``continue``), or stop: ``infeasible``, ``iterations`` (none left), ``budget``.
+
+``DIR/loop.json`` (``s2r-loop/1``, see docs/loop.md) is rewritten after every step, so an
+interrupted loop resumes (``--resume``) from the first step it had not finished; a step's
+folder from an interrupted attempt is kept, renamed ``<step>.interrupted-<n>``. Ctrl-C
+during a recording or a deployment stops the motor by deploy's rules (``U 0``, ``STOP``).
+``--rig PRESET`` serves the virtual rig on a pty (``rig.serve.serve_in_thread``) and drives
+it through the same serial path as a real device.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import math
+import os
+import stat
+import sys
+import time
+from collections.abc import Mapping
+from dataclasses import KW_ONLY, dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from s2r_sysid.errors import S2RError, check_range
+
+FORMAT = "s2r-loop/1"
+RECORD_EXPERIMENTS = ("swing", "step", "chirp")
+DIAGNOSE_MODES = ("full", "quick", "off")
+#: The candidates of ``--diagnose quick``: the effects that most often decide balancing.
+QUICK_CANDIDATES = ("latency", "motor_lag", "cart_viscous", "pivot_damping")
+#: The reference balances a rig when it survives this fraction of its simulated episodes.
+FEASIBLE_SURVIVAL = 0.9
+#: The steps of one iteration, in order.
+STEPS = ("record", "diagnose", "fit", "feasibility", "train", "deploy", "decision")
+DECISIONS = ("continue", "target_reached", "infeasible", "iterations", "budget", "line_lost")
+
+
+@dataclass(frozen=True)
+class LoopConfig:
+    """Resolved options of ``s2r-sysid loop`` (times in s unless named otherwise)."""
+
+    out: str
+    _: KW_ONLY
+    port: str | None = None
+    rig: str | None = None
+    target: float = 0.95
+    iterations: int = 4
+    episodes: int = 10
+    budget_min: float | None = None
+    seeds: int = 1
+    resume: bool = False
+    diagnose: str = "full"
+    timesteps: int = 100_000
+    record_s: float = 30.0
+    episode_s: float = 30.0
+    reset_s: float = 3.0
+    reference_episodes: int = 10
+    seed: int = 0
+    baud: int = 115200
+    timeout: float = 1.0
+    ack_timeout: float = 0.25
+    track_half_length: float | None = None
+    #: ``--set`` on a served rig (refused until ``rig serve`` takes overrides)
+    overrides: Mapping[str, float] = field(default_factory=dict)
+
+    def __post_init__(self):
+        object.__setattr__(self, "overrides", dict(self.overrides))
+        if (self.port is None) == (self.rig is None):
+            raise S2RError("give either --port DEV (a device) or --rig PRESET (the virtual rig served on a pty)")
+        if self.rig is not None:
+            from s2r_sysid.rig.presets import PRESET_NAMES
+
+            if self.rig not in PRESET_NAMES:
+                raise S2RError(f"--rig {self.rig!r}: unknown preset; known: {', '.join(PRESET_NAMES)}")
+            if self.overrides:
+                raise S2RError(f"--set {','.join(f'{k}={v:g}' for k, v in self.overrides.items())}: rig serve "
+                               "does not take parameter overrides yet; use a preset as it is")
+        elif self.overrides:
+            raise S2RError("--set changes the virtual rig; it needs --rig PRESET, not --port")
+        t = self.target
+        if isinstance(t, bool) or not isinstance(t, (int, float)) or not (math.isfinite(t) and 0 < t <= 1):
+            raise S2RError(f"--target {t!r}: must be a survival fraction in (0, 1]")
+        check_range("--iterations", self.iterations, low=1, high=1000, integer=True)
+        check_range("--episodes", self.episodes, low=1, high=100_000, integer=True)
+        check_range("--seeds", self.seeds, low=1, high=64, integer=True)
+        if self.budget_min is not None:
+            check_range("--budget", self.budget_min, low=0.0, high=100_000.0, low_open=True, unit="min")
+        if self.diagnose not in DIAGNOSE_MODES:
+            raise S2RError(f"--diagnose {self.diagnose!r}: expected one of {', '.join(DIAGNOSE_MODES)}")
+        check_range("--timesteps", self.timesteps, low=1, high=100_000_000, integer=True)
+        check_range("--record-s", self.record_s, low=0.0, high=3600.0, low_open=True, unit="s")
+        check_range("--episode-s", self.episode_s, low=0.0, high=3600.0, low_open=True, unit="s")
+        check_range("--reset", self.reset_s, low=0.0, high=600.0, unit="s")
+        check_range("--reference-episodes", self.reference_episodes, low=1, high=10_000, integer=True)
+        check_range("--seed", self.seed, low=0, high=2**31 - 1, integer=True)
+
+
+def check_port(port: str) -> None:
+    """A one-line error for a ``--port`` that is no device (pyserial URLs pass)."""
+    if "://" in port:
+        return
+    try:
+        st = os.stat(port)
+    except OSError as exc:
+        raise S2RError(f"--port {port}: no such device ({exc.strerror})") from None
+    if not stat.S_ISCHR(st.st_mode):
+        raise S2RError(f"--port {port}: is not a device (a serial port such as /dev/ttyACM0 or a pty of rig serve)")
+
+
+# --- the state file ---------------------------------------------------------------------
+
+
+def _identity(config: LoopConfig) -> dict:
+    """What must match for ``--resume`` to continue a loop."""
+    return {"port": config.port, "rig": config.rig}
+
+
+def _new_state(config: LoopConfig) -> dict:
+    from s2r_sysid.jsonio import to_jsonable
+
+    return {"format": FORMAT, "config": to_jsonable(config), "identity": _identity(config), "status": "running",
+            "decision": None, "verdict": None, "iterations": [], "wall_s": 0.0}
+
+
+def _write_state(out: Path, state: dict) -> None:
+    from s2r_sysid.jsonio import finite, write_json
+
+    write_json(out / "loop.json", finite(state))
+
+
+def _open_state(config: LoopConfig) -> tuple[Path, dict]:
+    """The output folder, checked, and the loop's state (new, or read for ``--resume``)."""
+    from s2r_sysid.jsonio import read_json
+    from s2r_sysid.outputs import check_output_dir
+
+    out = Path(config.out)
+    state_path = out / "loop.json"
+    if config.resume:
+        if not state_path.is_file():
+            raise S2RError(f"--resume: {state_path} does not exist; there is no loop to continue in --out {out}")
+        state = read_json(state_path, what="loop state")
+        if not isinstance(state, dict) or state.get("format") != FORMAT:
+            raise S2RError(f"{state_path}: field 'format' is {state.get('format') if isinstance(state, dict) else state!r}"
+                           f"; expected {FORMAT!r}")
+        if state.get("identity") != _identity(config):
+            raise S2RError(f"--resume: {state_path} is a loop on {state.get('identity')}, not on "
+                           f"{_identity(config)}")
+        return out, state
+    if state_path.exists():
+        raise S2RError(f"--out {out}: holds another loop ({state_path}); continue it with --resume or choose "
+                       "another folder")
+    check_output_dir(out, option="--out", files=("loop.json", "loop.config.json"))
+    if out.is_dir() and any(out.iterdir()):
+        raise S2RError(f"--out {out}: is not empty; the loop writes into a new or empty folder")
+    return out, _new_state(config)
+
+
+# --- the steps --------------------------------------------------------------------------
+
+
+class _Interrupted(Exception):
+    pass
+
+
+def _runtime(config: LoopConfig, port: str, log: Path, **kw):
+    from s2r_sysid.deploy.runtime import RuntimeConfig
+
+    return RuntimeConfig(port=port, log=str(log), baud=config.baud, timeout=config.timeout,
+                         ack_timeout=config.ack_timeout, track_half_length=config.track_half_length,
+                         reset_s=config.reset_s, **{"seed": config.seed, **kw})
+
+
+def _runtime_summary(result) -> dict:
+    return {"log": str(result.log), "status": result.status,
+            "episodes": [{"reason": e.reason, "seconds": round(e.seconds, 4), "frames": e.frames}
+                         for e in result.episodes]}
+
+
+def step_record(config: LoopConfig, device: Device, d: Path, *, stream) -> dict:
+    """``record``'s experiments, one log each."""
+    from s2r_sysid.deploy.runtime import run_record
+
+    d.mkdir(parents=True, exist_ok=True)
+    logs = []
+    for k, exp in enumerate(RECORD_EXPERIMENTS):
+        with device.session() as port:
+            rc = _runtime(config, port, d / f"record-{exp}.mcap", experiment=exp, episodes=1, duration=config.record_s,
+                          zero="upright" if config.rig is not None else None, seed=config.seed + k)
+            res = run_record(rc, stream=stream)
+        logs.append(_runtime_summary(res))
+    return {"logs": logs}
+
+
+def _all_logs(state: dict, upto: int) -> list[str]:
+    """Every log recorded before the end of iteration ``upto`` (1-based), in order."""
+    logs = []
+    for it in state["iterations"][:upto]:
+        logs += [r["log"] for r in it.get("record", {}).get("logs", [])]
+        dep = it.get("deploy")
+        if dep and dep.get("log") and it["index"] < upto:
+            logs.append(dep["log"])
+    return logs
+
+
+def step_diagnose(config: LoopConfig, logs: list[str], d: Path, *, stream) -> dict:
+    from s2r_sysid.diagnose.diagnose import diagnose_episodes, read_episodes_checked
+    from s2r_sysid.jsonio import write_json
+
+    if config.diagnose == "off":
+        return {"mode": "off", "selected": None, "shrink": None,
+                "note": "diagnose off: every catalogue effect is fitted and nothing is said of the shrink"}
+    episodes = read_episodes_checked(logs)
+    candidates = QUICK_CANDIDATES if config.diagnose == "quick" else None
+    dg = diagnose_episodes(episodes, candidates=candidates, seed=config.seed, workers=1,
+                           max_windows=80 if config.diagnose == "quick" else 160, progress=stream)
+    doc = dg.to_json()
+    d.mkdir(parents=True, exist_ok=True)
+    write_json(d / "diagnosis.json", doc)
+    return {"mode": config.diagnose, "json": str(d / "diagnosis.json"), "selected": list(dg.selected),
+            "heldout_error": doc["heldout_error"], "shrink": doc["heldout_error"]["shrink"],
+            "candidates": list(candidates) if candidates else "all", "remaining": doc["remaining"],
+            "pairs_needed": [p["text"] for p in doc["pairs_needed"]]}
+
+
+def step_fit(config: LoopConfig, logs: list[str], effects, d: Path, *, stream) -> dict:
+    import io
+
+    from s2r_sysid.effects import default_catalogue
+    from s2r_sysid.identify.fit import FitConfig, run_fit
+    from s2r_sysid.identify.result import FitStatus
+
+    eff = "all" if effects is None else (",".join(effects) if effects else "none")
+    fc = FitConfig(logs=tuple(logs), effects=eff, out=str(d), seed=config.seed)
+    res = run_fit(fc, progress=stream, stdout=io.StringIO())
+    out = {"identified": str(d / "identified.json"), "effects": list(res.effects), "status": str(res.status.value),
+           "params": {k: float(v) for k, v in res.parameter_set(default_catalogue()).to_dict().items()}}
+    if res.status is FitStatus.FAILED:
+        why = next((n[len("FAILED: "):] for n in res.notes if n.startswith("FAILED: ")), "the solver failed")
+        raise S2RError(f"loop: the fit of {len(logs)} log(s) failed: {why} ({d / 'identified.json'})")
+    return out
+
+
+def measurement_noise(logs: list[str]) -> tuple[float, float]:
+    """White measurement noise std ``(x m, theta rad)`` of the logs: for a smooth signal the
+    second difference of the samples is the noise's, whose variance is 6 sigma^2 (median
+    absolute deviation, robust to the motion's own curvature and to steps)."""
+    from s2r_sysid.logio.reader import read_logs
+
+    dx, dth = [], []
+    for log in read_logs([Path(p) for p in logs]):
+        for e in log.episodes:
+            if e.x.size > 3:
+                dx.append(np.diff(e.x, 2))
+                dth.append(np.diff(e.theta, 2))
+    if not dx:
+        return 1e-3, 2e-3
+
+    def sigma(parts):
+        a = np.concatenate(parts)
+        a = a[np.isfinite(a)]
+        return float(1.4826 * np.median(np.abs(a - np.median(a))) / math.sqrt(6.0)) if a.size else 0.0
+
+    return sigma(dx), sigma(dth)
+
+
+def _reference_survival(model: dict, *, period: float, latency: float, noise: tuple[float, float],
+                        episodes: int, duration: float, seed: int) -> float:
+    from s2r_sysid.deploy.evaluate import evaluate_in_env, model_env
+    from s2r_sysid.study.reference import ReferenceController
+
+    params = dict(model["params"], latency=latency)
+    effects = [e for e in model["effects"] if e != "latency"] + (["latency"] if latency > 0 else [])
+    try:
+        ref = ReferenceController(params=params, effects=effects, control_period=period, latency=latency,
+                                  noise_x=max(noise[0], 1e-4), noise_theta=max(noise[1], 1e-4))
+    except S2RError:
+        return 0.0
+    env = model_env(params=params, effects=effects, control_period=period,
+                    track_half_length=model["track_half_length"], sensor_noise=noise)
+    ev = evaluate_in_env(ref, env, episodes=episodes, duration=duration, seed=seed, harness="reference")
+    return float(ev.survival)
+
+
+def step_feasibility(config: LoopConfig, identified: str, logs: list[str], *, episode_s: float) -> dict:
+    """The reference at the identified frame period, latency and noise; when it fails, the
+    frame period (at this latency) and the latency (at this frame period) it would hold."""
+    from s2r_sysid.randomize.train import TrainConfig, logs_control_period, resolve_model
+
+    model = resolve_model(TrainConfig(out=Path(os.devnull), params=Path(identified)))
+    period = logs_control_period(logs) or 0.02
+    latency = float(model["params"].get("latency", 0.0)) if "latency" in model["effects"] else 0.0
+    noise = measurement_noise(logs)
+    kw = dict(episodes=config.reference_episodes, duration=episode_s, seed=config.seed + 1000)
+    surv = _reference_survival(model, period=period, latency=latency, noise=noise, **kw)
+    out = {"frame_period_s": period, "latency_s": latency, "noise_x_m": noise[0], "noise_theta_rad": noise[1],
+           "reference_survival": surv, "episodes": config.reference_episodes, "episode_s": episode_s,
+           "threshold": FEASIBLE_SURVIVAL, "feasible": surv >= FEASIBLE_SURVIVAL}
+    if out["feasible"]:
+        out["verdict"] = (f"feasible: the reference (LQR + Kalman on the fit) balances {surv:.0%} of "
+                          f"{config.reference_episodes} simulated episodes at {period * 1e3:g} ms frames, "
+                          f"{latency * 1e3:.0f} ms latency")
+        return out
+    # what the rig would need: shorter frames at this latency, or less latency at this period
+    need_period = None
+    for p in sorted({round(period * f, 4) for f in (0.8, 0.6, 0.4, 0.25, 0.15, 0.1, 0.05)}, reverse=True):
+        if p >= 0.005 and _reference_survival(model, period=p, latency=latency, noise=noise, **kw) >= FEASIBLE_SURVIVAL:
+            need_period = p
+            break
+    need_latency = None
+    for frac in (0.75, 0.5, 0.25, 0.0):
+        lat = latency * frac
+        if lat < latency and _reference_survival(model, period=period, latency=lat, noise=noise,
+                                                 **kw) >= FEASIBLE_SURVIVAL:
+            need_latency = lat
+            break
+    parts = []
+    if need_period is not None:
+        parts.append(f"frames <= {need_period * 1e3:g} ms at this latency ({latency * 1e3:.0f} ms)")
+    if need_latency is not None:
+        parts.append(f"latency <= {need_latency * 1e3:.0f} ms at {period * 1e3:g} ms frames")
+    if not parts:
+        parts.append(f"less noise than theta {noise[1] * 1e3:.2g} mrad or a different rig: neither frames down to "
+                     f"{0.05 * period * 1e3:g} ms nor no latency at all let the reference balance")
+    out.update(need_frame_period_s=need_period, need_latency_s=need_latency,
+               verdict=f"infeasible: the reference (LQR + Kalman on the fit) balances only {surv:.0%} at "
+                       f"{period * 1e3:g} ms frames, {latency * 1e3:.0f} ms latency; the rig would need "
+                       + ", or ".join(parts))
+    return out
+
+
+def step_train(config: LoopConfig, identified: str, d: Path, *, seed0: int, stream) -> dict:
+    from s2r_sysid.jsonio import read_json
+    from s2r_sysid.randomize.train import TrainConfig, run_train
+
+    runs = []
+    for s in range(config.seeds):
+        out = d / f"train-seed{seed0 + s}"
+        tc = TrainConfig(out=out, params=Path(identified), randomize=True, timesteps=config.timesteps,
+                         seed=seed0 + s, progress=False, checkpoint_every=max(config.timesteps, 1),
+                         eval_every=min(10_000, config.timesteps), eval_episodes=5 if config.timesteps < 10_000 else 10)
+        summary = run_train(tc, stream=stream)
+        sel = read_json(out / "policy.json", what="policy").get("training", {}).get("selected") or {}
+        runs.append({"seed": seed0 + s, "policy": summary["policy"], "timesteps": summary["timesteps"],
+                     "seconds": summary["seconds"], "episodes": summary["episodes"],
+                     "mean_length_last_50": summary["mean_length_last_50"],
+                     "score_frames": sel.get("score_frames"), "curve": str(out / "curve.png")})
+    best = max(runs, key=lambda r: (r["score_frames"] if r["score_frames"] is not None else -1.0,
+                                    r["mean_length_last_50"] if math.isfinite(r["mean_length_last_50"]) else -1.0))
+    return {"runs": runs, "policy": best["policy"], "chosen_seed": best["seed"]}
+
+
+def step_deploy(config: LoopConfig, device: Device, policy: str, d: Path, *, stream) -> dict:
+    from s2r_sysid.deploy.runtime import run_deploy
+
+    d.mkdir(parents=True, exist_ok=True)
+    with device.session() as port:
+        res = run_deploy(_runtime(config, port, d / "deploy.mcap", policy=policy, episodes=config.episodes,
+                                  duration=config.episode_s), stream=stream)
+    out = _runtime_summary(res)
+    held = sum(1 for e in res.episodes if e.reason == "end_of_run")
+    out["survival"] = held / config.episodes
+    return out
+
+
+# --- the loop ---------------------------------------------------------------------------
+
+
+class Device:
+    """The rig's port for one recording or deployment: ``--port`` as it is, or, with
+    ``--rig``, a virtual rig served on a new pty for each session (the served device ends
+    when the host hangs up). ``motor_u``: the served motor's command when the last session
+    ended (``None`` for a real port: the host's safe stop is all there is to know)."""
+
+    def __init__(self, config: LoopConfig, *, stream):
+        self.config, self.stream = config, stream
+        self.sessions = 0
+        self.motor_u: float | None = None
+
+    @contextlib.contextmanager
+    def session(self):
+        if self.config.rig is None:
+            yield self.config.port
+            return
+        from s2r_sysid.rig.serve import ServeConfig, serve_in_thread
+
+        handle = serve_in_thread(ServeConfig(self.config.rig, seed=self.config.seed + self.sessions))
+        self.sessions += 1
+        try:
+            yield handle.path
+        finally:
+            handle.stop()
+            handle.join(5.0)
+            self.motor_u = float(handle.device.motor_u)
+
+
+class LoopResult:
+    def __init__(self, state: dict, path: Path):
+        self.state, self.path = state, path
+
+    @property
+    def decision(self) -> str | None:
+        return self.state["decision"]
+
+    def summary(self) -> str:
+        its = self.state["iterations"]
+        lines = []
+        for it in its:
+            dep = it.get("deploy") or {}
+            feas = it.get("feasibility") or {}
+            lines.append(f"iteration {it['index']}: effects {', '.join((it.get('fit') or {}).get('effects', [])) or 'none'}"
+                         f"; {feas.get('verdict', 'no feasibility check')}"
+                         + (f"; rig survival {dep['survival']:.0%}" if 'survival' in dep else "")
+                         + f"; {it.get('decision') or 'unfinished'}")
+        lines.append(f"loop: {self.state['decision']}"
+                     + (f": {self.state['verdict']}" if self.state.get("verdict") else "") + f"; wrote {self.path}")
+        return "\n".join(lines)
+
+
+def _set_aside(d: Path) -> None:
+    """An interrupted step's folder, kept under a new name so the retry writes afresh."""
+    if d.exists():
+        n = 1
+        while d.with_name(f"{d.name}.interrupted-{n}").exists():
+            n += 1
+        d.rename(d.with_name(f"{d.name}.interrupted-{n}"))
+
+
+def run_loop(config: LoopConfig, *, stream=sys.stderr) -> LoopResult:
+    """Run (or resume) the loop; returns the final state. The input checks (port, output
+    folder, state) come before any work; ``loop.json`` is written after every step."""
+    from s2r_sysid.jsonio import write_config
+
+    if config.port is not None:
+        check_port(config.port)
+    out, state = _open_state(config)
+    out.mkdir(parents=True, exist_ok=True)
+    write_config(out / "loop.config.json", config, command="loop")
+    if state["status"] == "done":
+        return LoopResult(state, out / "loop.json")
+    t0 = time.monotonic() - float(state.get("wall_s", 0.0))
+    device = Device(config, stream=stream)
+    try:
+        state["status"] = "running"
+        _iterate(config, out, state, device, t0, stream=stream)
+        state["status"] = "done"
+    except KeyboardInterrupt:
+        state["status"] = "interrupted"
+        raise
+    except S2RError as exc:
+        state["status"] = "failed"
+        state["error"] = str(exc)
+        raise
+    finally:
+        state["wall_s"] = time.monotonic() - t0
+        if device.motor_u is not None:
+            state["rig_motor_u_at_end"] = device.motor_u
+        _write_state(out, state)
+    return LoopResult(state, out / "loop.json")
+
+
+def _iterate(config: LoopConfig, out: Path, state: dict, device: Device, t0: float, *, stream) -> None:
+    def save():
+        state["wall_s"] = time.monotonic() - t0
+        _write_state(out, state)
+
+    def over_budget() -> bool:
+        return config.budget_min is not None and time.monotonic() - t0 > 60.0 * config.budget_min
+
+    while True:
+        its = state["iterations"]
+        if not its or its[-1].get("decision") is not None:
+            if its and its[-1]["decision"] != "continue":
+                state["decision"] = its[-1]["decision"]
+                return
+            if len(its) >= config.iterations:
+                state["decision"] = "iterations"
+                return
+            its.append({"index": len(its) + 1, "done": [], "started_s": time.monotonic() - t0})
+            save()
+        it = its[-1]
+        k = it["index"]
+        d = out / f"iter{k}"
+        for step in STEPS:
+            if step in it["done"]:
+                continue
+            if step != "decision" and over_budget():
+                it["decision"] = "budget"
+                state["decision"] = "budget"
+                state["verdict"] = f"the budget of {config.budget_min:g} min ran out before {step} of iteration {k}"
+                save()
+                return
+            it["current"] = step
+            save()
+            ts = time.monotonic()
+            _run_step(config, state, it, step, d, device, stream=stream)
+            it.setdefault("seconds", {})[step] = round(time.monotonic() - ts, 3)
+            it["done"].append(step)
+            it.pop("current", None)
+            save()
+            if it.get("decision") is not None:
+                break
+        if it["decision"] != "continue":
+            state["decision"] = it["decision"]
+            if it["decision"] == "infeasible":
+                state["verdict"] = it["feasibility"]["verdict"]
+            return
+
+
+def _run_step(config: LoopConfig, state: dict, it: dict, step: str, d: Path, device: Device, *, stream) -> None:
+    from s2r_sysid.deploy.runtime import LineLostError
+
+    k = it["index"]
+    if step == "record":
+        if k == 1:
+            _set_aside(d / "record")
+            it["record"] = step_record(config, device, d / "record", stream=stream)
+        else:
+            it["record"] = {"logs": [], "note": "the experiments of iteration 1, and the deployments since"}
+        it["data"] = _all_logs(state, k)
+    elif step == "diagnose":
+        _set_aside(d / "diagnose")
+        it["diagnose"] = step_diagnose(config, it["data"], d / "diagnose", stream=stream)
+    elif step == "fit":
+        _set_aside(d / "fit")
+        effects = it["diagnose"]["selected"] if it["diagnose"]["mode"] != "off" else None
+        it["fit"] = step_fit(config, it["data"], effects, d / "fit", stream=stream)
+    elif step == "feasibility":
+        it["feasibility"] = step_feasibility(config, it["fit"]["identified"], it["data"],
+                                             episode_s=min(config.episode_s, 10.0))
+        if stream is not None:
+            print(f"loop: iteration {k}: {it['feasibility']['verdict']}", file=stream, flush=True)
+        if not it["feasibility"]["feasible"]:
+            it["decision"] = "infeasible"
+    elif step == "train":
+        _set_aside(d / "train")
+        it["train"] = step_train(config, it["fit"]["identified"], d / "train", seed0=config.seed + 100 * (k - 1),
+                                 stream=stream)
+    elif step == "deploy":
+        _set_aside(d / "deploy")
+        try:
+            it["deploy"] = step_deploy(config, device, it["train"]["policy"], d / "deploy", stream=stream)
+        except LineLostError as exc:
+            it["deploy"] = {"error": str(exc)}
+            it["decision"] = "line_lost"
+            state["verdict"] = str(exc)
+            return
+        if it["deploy"]["status"] == "line_lost":
+            it["decision"] = "line_lost"
+            state["verdict"] = f"the line was lost during the deployment ({it['deploy']['log']})"
+    elif step == "decision":
+        surv = it["deploy"]["survival"]
+        if surv >= config.target:
+            it["decision"] = "target_reached"
+        elif k >= config.iterations:
+            it["decision"] = "iterations"
+        else:
+            it["decision"] = "continue"
+        it["reason"] = (f"rig survival {surv:.0%} {'>=' if surv >= config.target else '<'} target "
+                        f"{config.target:.0%}")
