@@ -75,7 +75,9 @@ class LoopConfig:
     record_s: float = 30.0
     episode_s: float = 30.0
     reset_s: float = 3.0
+    #: the feasibility check: simulated episodes of the reference and their length
     reference_episodes: int = 10
+    reference_s: float = 10.0
     seed: int = 0
     baud: int = 115200
     timeout: float = 1.0
@@ -113,6 +115,7 @@ class LoopConfig:
         check_range("--episode-s", self.episode_s, low=0.0, high=3600.0, low_open=True, unit="s")
         check_range("--reset", self.reset_s, low=0.0, high=600.0, unit="s")
         check_range("--reference-episodes", self.reference_episodes, low=1, high=10_000, integer=True)
+        check_range("--reference-s", self.reference_s, low=0.0, high=600.0, low_open=True, unit="s")
         check_range("--seed", self.seed, low=0, high=2**31 - 1, integer=True)
 
 
@@ -302,31 +305,46 @@ def _reference_survival(model: dict, *, period: float, latency: float, noise: tu
     return float(ev.survival)
 
 
-def step_feasibility(config: LoopConfig, identified: str, logs: list[str], *, episode_s: float) -> dict:
-    """The reference at the identified frame period, latency and noise; when it fails, the
-    frame period (at this latency) and the latency (at this frame period) it would hold."""
+def step_feasibility(config: LoopConfig, identified: str, logs: list[str]) -> dict:
+    """The feasibility check of the fit ``identified`` at the logs' frame period and noise."""
     from s2r_sysid.randomize.train import TrainConfig, logs_control_period, resolve_model
 
     model = resolve_model(TrainConfig(out=Path(os.devnull), params=Path(identified)))
     period = logs_control_period(logs) or 0.02
     latency = float(model["params"].get("latency", 0.0)) if "latency" in model["effects"] else 0.0
-    noise = measurement_noise(logs)
-    kw = dict(episodes=config.reference_episodes, duration=episode_s, seed=config.seed + 1000)
+    return feasibility(model, period=period, latency=latency, noise=measurement_noise(logs),
+                       episodes=config.reference_episodes, duration=config.reference_s, seed=config.seed + 1000)
+
+
+def feasibility(model: Mapping, *, period: float, latency: float, noise: tuple[float, float], episodes: int,
+                duration: float, seed: int) -> dict:
+    """Can the reference (LQR + Kalman designed on ``model``, a ``resolve_model`` dict) balance
+    it at this frame period, latency and noise ``(x m, theta rad)`` in simulation? If not,
+    the longest frame period it holds at this latency and the longest latency it holds at
+    this frame period (searched on a coarse grid below the rig's)."""
+    kw = dict(episodes=episodes, duration=duration, seed=seed)
     surv = _reference_survival(model, period=period, latency=latency, noise=noise, **kw)
     out = {"frame_period_s": period, "latency_s": latency, "noise_x_m": noise[0], "noise_theta_rad": noise[1],
-           "reference_survival": surv, "episodes": config.reference_episodes, "episode_s": episode_s,
+           "reference_survival": surv, "episodes": episodes, "episode_s": duration,
            "threshold": FEASIBLE_SURVIVAL, "feasible": surv >= FEASIBLE_SURVIVAL}
     if out["feasible"]:
         out["verdict"] = (f"feasible: the reference (LQR + Kalman on the fit) balances {surv:.0%} of "
-                          f"{config.reference_episodes} simulated episodes at {period * 1e3:g} ms frames, "
+                          f"{episodes} simulated episodes at {period * 1e3:g} ms frames, "
                           f"{latency * 1e3:.0f} ms latency")
         return out
-    # what the rig would need: shorter frames at this latency, or less latency at this period
     need_period = None
     for p in sorted({round(period * f, 4) for f in (0.8, 0.6, 0.4, 0.25, 0.15, 0.1, 0.05)}, reverse=True):
         if p >= 0.005 and _reference_survival(model, period=p, latency=latency, noise=noise, **kw) >= FEASIBLE_SURVIVAL:
             need_period = p
             break
+    frames = latency / period  # the latency in frames, kept when the frames get shorter
+    need_period_scaled = None
+    if latency > 0:
+        for p in sorted({round(period * f, 4) for f in (0.8, 0.6, 0.4, 0.25, 0.15, 0.1, 0.05)}, reverse=True):
+            if p >= 0.005 and _reference_survival(model, period=p, latency=frames * p, noise=noise,
+                                                  **kw) >= FEASIBLE_SURVIVAL:
+                need_period_scaled = p
+                break
     need_latency = None
     for frac in (0.75, 0.5, 0.25, 0.0):
         lat = latency * frac
@@ -337,12 +355,16 @@ def step_feasibility(config: LoopConfig, identified: str, logs: list[str], *, ep
     parts = []
     if need_period is not None:
         parts.append(f"frames <= {need_period * 1e3:g} ms at this latency ({latency * 1e3:.0f} ms)")
+    if need_period_scaled is not None:
+        parts.append(f"frames <= {need_period_scaled * 1e3:g} ms with the latency at {frames:.2g} frame(s)")
     if need_latency is not None:
         parts.append(f"latency <= {need_latency * 1e3:.0f} ms at {period * 1e3:g} ms frames")
     if not parts:
         parts.append(f"less noise than theta {noise[1] * 1e3:.2g} mrad or a different rig: neither frames down to "
-                     f"{0.05 * period * 1e3:g} ms nor no latency at all let the reference balance")
-    out.update(need_frame_period_s=need_period, need_latency_s=need_latency,
+                     f"{max(0.05 * period, 0.005) * 1e3:g} ms (at this latency, or at {frames:.2g} frame(s) of "
+                     "latency) nor less latency let the reference balance")
+    out.update(need_frame_period_s=need_period, need_frame_period_same_frames_s=need_period_scaled,
+               need_latency_s=need_latency,
                verdict=f"infeasible: the reference (LQR + Kalman on the fit) balances only {surv:.0%} at "
                        f"{period * 1e3:g} ms frames, {latency * 1e3:.0f} ms latency; the rig would need "
                        + ", or ".join(parts))
@@ -546,8 +568,7 @@ def _run_step(config: LoopConfig, state: dict, it: dict, step: str, d: Path, dev
         effects = it["diagnose"]["selected"] if it["diagnose"]["mode"] != "off" else None
         it["fit"] = step_fit(config, it["data"], effects, d / "fit", stream=stream)
     elif step == "feasibility":
-        it["feasibility"] = step_feasibility(config, it["fit"]["identified"], it["data"],
-                                             episode_s=min(config.episode_s, 10.0))
+        it["feasibility"] = step_feasibility(config, it["fit"]["identified"], it["data"])
         if stream is not None:
             print(f"loop: iteration {k}: {it['feasibility']['verdict']}", file=stream, flush=True)
         if not it["feasibility"]["feasible"]:

@@ -1,0 +1,141 @@
+"""``s2r-sysid loop`` (issue 24): a tiny loop end to end on a served ``ideal`` rig, the
+feasibility verdict, and the one-line errors for bad input."""
+
+from __future__ import annotations
+
+import json
+import os
+
+import pytest
+
+from s2r_sysid.cli import main
+from s2r_sysid.errors import S2RError
+from s2r_sysid.loop.run import FORMAT, STEPS, LoopConfig, feasibility, run_loop
+
+
+def _tiny(out, **kw):
+    base = dict(rig="ideal", iterations=1, episodes=1, episode_s=0.5, record_s=2.0, timesteps=300,
+                diagnose="off", reset_s=0.0, reference_episodes=2, reference_s=3.0, target=0.5)
+    base.update(kw)
+    return LoopConfig(str(out), **base)
+
+
+def test_tiny_loop_on_served_ideal_rig(tmp_path):
+    out = tmp_path / "loop"
+    result = run_loop(_tiny(out), stream=None)
+    doc = json.loads((out / "loop.json").read_text())
+    assert doc["format"] == FORMAT and doc["status"] == "done"
+    assert (out / "loop.config.json").is_file()
+    assert len(doc["iterations"]) == 1
+    it = doc["iterations"][0]
+    assert it["done"] == list(STEPS)
+    assert [os.path.basename(r["log"]) for r in it["record"]["logs"]] == [
+        "record-swing.mcap", "record-step.mcap", "record-chirp.mcap"]
+    for r in it["record"]["logs"]:
+        assert (out / "iter1" / "record" / os.path.basename(r["log"])).is_file()
+    assert it["fit"]["status"] != "failed" and (out / "iter1" / "fit" / "identified.json").is_file()
+    feas = it["feasibility"]
+    assert feas["feasible"] is True and feas["frame_period_s"] == pytest.approx(0.02, rel=0.05)
+    assert feas["verdict"].startswith("feasible")
+    run = it["train"]["runs"][0]
+    assert run["timesteps"] >= 300 and (out / "iter1" / "train" / "train-seed0" / "policy.zip").is_file()
+    dep = it["deploy"]
+    assert (out / "iter1" / "deploy" / "deploy.mcap").is_file() and len(dep["episodes"]) == 1
+    held = sum(e["reason"] == "end_of_run" for e in dep["episodes"])
+    assert dep["survival"] == held / 1
+    want = "target_reached" if dep["survival"] >= 0.5 else "iterations"
+    assert it["decision"] == want and doc["decision"] == want == result.decision
+    # the served rig's motor is off at the end
+    assert doc["rig_motor_u_at_end"] == 0.0
+
+    # the folder now holds a loop: refused without --resume; --resume of a finished loop does nothing
+    with pytest.raises(S2RError, match="holds another loop"):
+        run_loop(_tiny(out), stream=None)
+    before = (out / "loop.json").read_bytes()
+    again = run_loop(_tiny(out, resume=True), stream=None)
+    assert again.decision == want and (out / "loop.json").read_bytes() == before
+
+
+def test_resume_continues_from_loop_json(tmp_path):
+    """--resume continues from the state in loop.json: a finished iteration is not run again."""
+    from s2r_sysid.jsonio import write_json
+    from s2r_sysid.loop.run import _new_state
+
+    out = tmp_path / "loop"
+    out.mkdir()
+    config = _tiny(out, iterations=2)
+    state = _new_state(config)
+    state["status"] = "interrupted"
+    state["iterations"] = [{"index": 1, "done": list(STEPS), "decision": "target_reached"}]
+    write_json(out / "loop.json", state)
+    (out / "iter1").mkdir()
+    res = run_loop(_tiny(out, iterations=2, resume=True), stream=None)
+    assert res.decision == "target_reached" and res.state["status"] == "done"
+    assert len(res.state["iterations"]) == 1  # nothing re-run
+
+
+def test_infeasible_rig_names_what_it_would_need():
+    from s2r_sysid.randomize.train import TrainConfig, resolve_model
+
+    model = resolve_model(TrainConfig(out=tmp_path_unused(), model="nominal", effects=("cart_viscous", "pivot_damping",
+                                                                                       "motor_lag")))
+    model["track_half_length"] = 0.6
+    # the reference study's rig: 400 ms frames, a frame of latency
+    v = feasibility(model, period=0.4, latency=0.4, noise=(1e-3, 2e-3), episodes=3, duration=5.0, seed=0)
+    assert v["feasible"] is False and v["reference_survival"] < 0.9
+    assert v["verdict"].startswith("infeasible") and "400 ms frames" in v["verdict"]
+    short = v["need_frame_period_same_frames_s"]
+    assert short is not None and short < 0.4 and f"frames <= {short * 1e3:g} ms" in v["verdict"]
+    # and the reference confirms it: it does hold the rig it names
+    again = feasibility(model, period=short, latency=short, noise=(1e-3, 2e-3), episodes=3, duration=5.0, seed=0)
+    assert again["feasible"] is True
+
+
+def tmp_path_unused():
+    from pathlib import Path
+
+    return Path(os.devnull)
+
+
+def _one_line_error(capsys, argv, match):
+    rc = main(argv)
+    err = capsys.readouterr().err.strip()
+    assert rc == 2, err
+    assert len(err.splitlines()) == 1 and match in err, err
+
+
+@pytest.mark.parametrize("flag,value,match", [("--target", "0", "--target 0.0"), ("--target", "1.5", "--target 1.5"),
+                                              ("--iterations", "0", "--iterations")])
+def test_bad_numbers_one_line(tmp_path, capsys, flag, value, match):
+    _one_line_error(capsys, ["loop", "--rig", "ideal", "--out", str(tmp_path / "o"), flag, value], match)
+    assert not (tmp_path / "o").exists()
+
+
+def test_port_not_a_device_one_line(tmp_path, capsys):
+    f = tmp_path / "notes.txt"
+    f.write_text("x")
+    _one_line_error(capsys, ["loop", "--port", str(f), "--out", str(tmp_path / "o")], "is not a device")
+    _one_line_error(capsys, ["loop", "--port", str(tmp_path / "none"), "--out", str(tmp_path / "o")], "no such device")
+    assert not (tmp_path / "o").exists()
+
+
+def test_folder_holding_another_loop_one_line(tmp_path, capsys):
+    out = tmp_path / "o"
+    out.mkdir()
+    (out / "loop.json").write_text("{}")
+    _one_line_error(capsys, ["loop", "--rig", "ideal", "--out", str(out)], "holds another loop")
+    (out / "loop.json").unlink()
+    (out / "other.txt").write_text("x")
+    _one_line_error(capsys, ["loop", "--rig", "ideal", "--out", str(out)], "is not empty")
+
+
+def test_rig_that_never_answers_one_line(tmp_path, capsys):
+    master, slave = os.openpty()
+    try:
+        path = os.ttyname(slave)
+        _one_line_error(capsys, ["loop", "--port", path, "--out", str(tmp_path / "o"), "--timeout", "0.1"], path)
+    finally:
+        os.close(slave)
+        os.close(master)
+    doc = json.loads((tmp_path / "o" / "loop.json").read_text())
+    assert doc["status"] == "failed" and doc["iterations"][0]["current"] == "record"
