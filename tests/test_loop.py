@@ -139,3 +139,36 @@ def test_rig_that_never_answers_one_line(tmp_path, capsys):
         os.close(master)
     doc = json.loads((tmp_path / "o" / "loop.json").read_text())
     assert doc["status"] == "failed" and doc["iterations"][0]["current"] == "record"
+
+
+def test_ctrl_c_leaves_a_resumable_state(tmp_path, monkeypatch):
+    """Ctrl-C inside a step: loop.json says interrupted at that step; --resume sets the
+    step's folder aside (kept, renamed) and runs the step again."""
+    from s2r_sysid.loop import run as L
+
+    out = tmp_path / "loop"
+
+    def interrupted(config, device, d, *, stream):
+        d.mkdir(parents=True)
+        (d / "partial.mcap").write_bytes(b"x")
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(L, "step_record", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        run_loop(_tiny(out), stream=None)
+    doc = json.loads((out / "loop.json").read_text())
+    assert doc["status"] == "interrupted" and doc["iterations"][0]["current"] == "record"
+    assert doc["iterations"][0]["done"] == []
+
+    seen = []
+
+    def stop_here(config, device, d, *, stream):
+        seen.append(sorted(p.name for p in d.parent.iterdir()))
+        raise S2RError("stop here")
+
+    monkeypatch.setattr(L, "step_record", stop_here)
+    with pytest.raises(S2RError, match="stop here"):
+        run_loop(_tiny(out, resume=True), stream=None)
+    assert seen == [["record.interrupted-1"]]
+    assert (out / "iter1" / "record.interrupted-1" / "partial.mcap").read_bytes() == b"x"
+    assert json.loads((out / "loop.json").read_text())["status"] == "failed"
