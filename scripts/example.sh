@@ -27,4 +27,6 @@ echo "== 5/6 diagnose the gap"
 echo "== 6/6 see it: the identified model against a real recording (translucent: its open-loop prediction)"
 "$S2R" render logs/ini/validate/Experiment-2550.mcap --params "$OUT/fit/identified.json" --overlay \
     --out "$OUT/overlay.mp4"
+echo "next, with a rig (not run here: it trains and deploys, tens of minutes; docs/loop.md):"
+echo "  $S2R loop --port /dev/ttyACM0 --out runs/loop      # or --rig lagged: the virtual rig behind a pty"
 echo "done: $OUT/fit/identified.json, $OUT/compare.json, $OUT/compare_arx.json, $OUT/diagnosis/report.html, $OUT/overlay.mp4"
