@@ -24,7 +24,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                        help="serve this virtual rig on a pty and run the loop through it (the real serial path)")
     p.add_argument("--set", action="append", default=[], metavar="P=V", help="override a --rig truth parameter")
     p.add_argument("--out", required=True, metavar="DIR", help="the loop's folder (new, or with --resume)")
-    p.add_argument("--target", type=float, default=0.95, help="rig survival to stop at, in (0, 1] (default: %(default)s)")
+    p.add_argument("--target", type=float, default=0.95,
+                   help="rig survival to stop at, in (0, 1] (default: %(default)s)")
     p.add_argument("--iterations", type=int, default=4, help="(default: %(default)s)")
     p.add_argument("--episodes", type=int, default=10, help="deployment episodes per iteration (default: %(default)s)")
     p.add_argument("--episode-s", type=float, default=30.0, metavar="S",
@@ -39,11 +40,17 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--diagnose", choices=DIAGNOSE_MODES, default="full",
                    help="full forward selection, quick (a few candidates, fewer windows) or off (fit every effect; "
                    "no shrink) (default: %(default)s)")
-    p.add_argument("--no-diagnose", dest="diagnose", action="store_const", const="off", help="same as --diagnose off")
-    p.add_argument("--reset", type=float, default=3.0, metavar="S", help="pause between episodes (default: %(default)s)")
+    p.add_argument("--no-diagnose", dest="diagnose", action="store_const", const="off",
+                   help="same as --diagnose off")
+    p.add_argument("--reset", type=float, default=3.0, metavar="S",
+                   help="pause between episodes (default: %(default)s)")
     p.add_argument("--timeout", type=float, default=1.0, metavar="S", help="(default: %(default)s)")
     p.add_argument("--track-half-length", type=float, default=None, metavar="M", help="the measured track half length")
+    p.add_argument("--period", type=float, default=None, metavar="S",
+                   help="frame period the recordings ask for (default: --rig's own, else 0.02)")
     p.add_argument("--seed", type=int, default=0, help="(default: %(default)s)")
+    p.add_argument("--force", action="store_true",
+                   help="go on when a recorded log fails a data check (units, theta's sign), with a warning")
     p.add_argument("--resume", action="store_true", help="continue the loop in --out")
     p.set_defaults(func=_run)
 
@@ -56,7 +63,8 @@ def _run(args) -> int:
                         episodes=args.episodes, budget_min=args.budget, seeds=args.seeds, resume=args.resume,
                         diagnose=args.diagnose, timesteps=args.timesteps, record_s=args.record_s,
                         episode_s=args.episode_s, reset_s=args.reset, seed=args.seed,
-                        timeout=args.timeout, track_half_length=args.track_half_length,
+                        timeout=args.timeout, period=args.period, force=args.force,
+                        track_half_length=args.track_half_length,
                         overrides=parse_assignments(args.set, what="--set"))
     result = run_loop(config)
     print(result.summary())

@@ -83,6 +83,10 @@ class LoopConfig:
     timeout: float = 1.0
     ack_timeout: float = 0.25
     track_half_length: float | None = None
+    #: the frame period the recordings ask the device for, s (default: a served preset's own, else 0.02)
+    period: float | None = None
+    #: ``--force``: go on when a log fails a data check (``logio.checks``), with a warning
+    force: bool = False
     #: ``--set`` on a served rig (refused until ``rig serve`` takes overrides)
     overrides: Mapping[str, float] = field(default_factory=dict)
 
@@ -116,6 +120,8 @@ class LoopConfig:
         check_range("--reset", self.reset_s, low=0.0, high=600.0, unit="s")
         check_range("--reference-episodes", self.reference_episodes, low=1, high=10_000, integer=True)
         check_range("--reference-s", self.reference_s, low=0.0, high=600.0, low_open=True, unit="s")
+        if self.period is not None:
+            check_range("--period", self.period, low=0.005, high=1.0, unit="s")
         check_range("--seed", self.seed, low=0, high=2**31 - 1, integer=True)
 
 
@@ -164,8 +170,8 @@ def _open_state(config: LoopConfig) -> tuple[Path, dict]:
             raise S2RError(f"--resume: {state_path} does not exist; there is no loop to continue in --out {out}")
         state = read_json(state_path, what="loop state")
         if not isinstance(state, dict) or state.get("format") != FORMAT:
-            raise S2RError(f"{state_path}: field 'format' is {state.get('format') if isinstance(state, dict) else state!r}"
-                           f"; expected {FORMAT!r}")
+            got = state.get("format") if isinstance(state, dict) else state
+            raise S2RError(f"{state_path}: field 'format' is {got!r}; expected {FORMAT!r}")
         if state.get("identity") != _identity(config):
             raise S2RError(f"--resume: {state_path} is a loop on {state.get('identity')}, not on "
                            f"{_identity(config)}")
@@ -186,11 +192,31 @@ class _Interrupted(Exception):
     pass
 
 
+def measured_track(config: LoopConfig) -> float | None:
+    """The measured track half length: ``--track-half-length``, else a served preset's own."""
+    if config.track_half_length is not None or config.rig is None:
+        return config.track_half_length
+    from s2r_sysid.rig.presets import get_preset
+
+    return float(get_preset(config.rig).track_half_length)
+
+
+def record_period(config: LoopConfig) -> float:
+    """The frame period of the recordings: ``--period``, else a served preset's, else 0.02 s."""
+    if config.period is not None:
+        return float(config.period)
+    if config.rig is not None:
+        from s2r_sysid.rig.presets import get_preset
+
+        return round(float(get_preset(config.rig).clock.period), 3)
+    return 0.02
+
+
 def _runtime(config: LoopConfig, port: str, log: Path, **kw):
     from s2r_sysid.deploy.runtime import RuntimeConfig
 
     return RuntimeConfig(port=port, log=str(log), baud=config.baud, timeout=config.timeout,
-                         ack_timeout=config.ack_timeout, track_half_length=config.track_half_length,
+                         ack_timeout=config.ack_timeout, track_half_length=measured_track(config),
                          reset_s=config.reset_s, **{"seed": config.seed, **kw})
 
 
@@ -209,6 +235,7 @@ def step_record(config: LoopConfig, device: Device, d: Path, *, stream) -> dict:
     for k, exp in enumerate(RECORD_EXPERIMENTS):
         with device.session() as port:
             rc = _runtime(config, port, d / f"record-{exp}.mcap", experiment=exp, episodes=1, duration=config.record_s,
+                          period=record_period(config),
                           zero="upright" if config.rig is not None else None, seed=config.seed + k)
             res = run_record(rc, stream=stream)
         logs.append(_runtime_summary(res))
@@ -233,7 +260,7 @@ def step_diagnose(config: LoopConfig, logs: list[str], d: Path, *, stream) -> di
     if config.diagnose == "off":
         return {"mode": "off", "selected": None, "shrink": None,
                 "note": "diagnose off: every catalogue effect is fitted and nothing is said of the shrink"}
-    episodes = read_episodes_checked(logs)
+    episodes = read_episodes_checked(logs, force=config.force)
     candidates = QUICK_CANDIDATES if config.diagnose == "quick" else None
     dg = diagnose_episodes(episodes, candidates=candidates, seed=config.seed, workers=1,
                            max_windows=80 if config.diagnose == "quick" else 160, progress=stream)
@@ -254,7 +281,7 @@ def step_fit(config: LoopConfig, logs: list[str], effects, d: Path, *, stream) -
     from s2r_sysid.identify.result import FitStatus
 
     eff = "all" if effects is None else (",".join(effects) if effects else "none")
-    fc = FitConfig(logs=tuple(logs), effects=eff, out=str(d), seed=config.seed)
+    fc = FitConfig(logs=tuple(logs), effects=eff, out=str(d), seed=config.seed, force=config.force)
     res = run_fit(fc, progress=stream, stdout=io.StringIO())
     out = {"identified": str(d / "identified.json"), "effects": list(res.effects), "status": str(res.status.value),
            "params": {k: float(v) for k, v in res.parameter_set(default_catalogue()).to_dict().items()}}
@@ -450,7 +477,8 @@ class LoopResult:
         for it in its:
             dep = it.get("deploy") or {}
             feas = it.get("feasibility") or {}
-            lines.append(f"iteration {it['index']}: effects {', '.join((it.get('fit') or {}).get('effects', [])) or 'none'}"
+            effects = ", ".join((it.get("fit") or {}).get("effects", [])) or "none"
+            lines.append(f"iteration {it['index']}: effects {effects}"
                          f"; {feas.get('verdict', 'no feasibility check')}"
                          + (f"; rig survival {dep['survival']:.0%}" if 'survival' in dep else "")
                          + f"; {it.get('decision') or 'unfinished'}")
