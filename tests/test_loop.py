@@ -154,8 +154,9 @@ def test_ctrl_c_leaves_a_resumable_state(tmp_path, monkeypatch):
         raise KeyboardInterrupt
 
     monkeypatch.setattr(L, "step_record", interrupted)
-    with pytest.raises(KeyboardInterrupt):
+    with pytest.raises(KeyboardInterrupt) as exc:
         run_loop(_tiny(out), stream=None)
+    assert "--resume" in exc.value.__notes__[-1]
     doc = json.loads((out / "loop.json").read_text())
     assert doc["status"] == "interrupted" and doc["iterations"][0]["current"] == "record"
     assert doc["iterations"][0]["done"] == []

@@ -514,8 +514,10 @@ def run_loop(config: LoopConfig, *, stream=sys.stderr) -> LoopResult:
         state["status"] = "running"
         _iterate(config, out, state, device, t0, stream=stream)
         state["status"] = "done"
-    except KeyboardInterrupt:
+    except KeyboardInterrupt as exc:
         state["status"] = "interrupted"
+        note = f"the loop's state is in {out / 'loop.json'}: continue it with --resume"
+        exc.__notes__ = [*getattr(exc, "__notes__", ()), note]  # add_note is Python >= 3.11
         raise
     except S2RError as exc:
         state["status"] = "failed"
