@@ -127,6 +127,9 @@ def test_folder_holding_another_loop_one_line(tmp_path, capsys):
     (out / "loop.json").unlink()
     (out / "other.txt").write_text("x")
     _one_line_error(capsys, ["loop", "--rig", "ideal", "--out", str(out)], "is not empty")
+    _one_line_error(capsys, ["loop", "--rig", "ideal", "--out", str(out), "--resume"], "no loop to continue")
+    (out / "loop.json").write_text('{"format": "s2r-loop/1", "identity": {"port": null, "rig": "bench"}}')
+    _one_line_error(capsys, ["loop", "--rig", "ideal", "--out", str(out), "--resume"], "is a loop on")
 
 
 def test_rig_that_never_answers_one_line(tmp_path, capsys):
