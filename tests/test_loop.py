@@ -176,3 +176,28 @@ def test_ctrl_c_leaves_a_resumable_state(tmp_path, monkeypatch):
     assert seen == [["record.interrupted-1"]]
     assert (out / "iter1" / "record.interrupted-1" / "partial.mcap").read_bytes() == b"x"
     assert json.loads((out / "loop.json").read_text())["status"] == "failed"
+
+
+def test_resume_with_more_iterations_goes_on_with_the_data_so_far(tmp_path, monkeypatch):
+    from s2r_sysid.jsonio import write_json
+    from s2r_sysid.loop import run as L
+
+    out = tmp_path / "loop"
+    out.mkdir()
+    state = L._new_state(_tiny(out))
+    state.update(status="done", decision="iterations")
+    state["iterations"] = [{"index": 1, "done": list(STEPS), "decision": "iterations",
+                            "record": {"logs": [{"log": "a.mcap"}, {"log": "b.mcap"}]},
+                            "deploy": {"log": "d1.mcap", "survival": 0.0}}]
+    write_json(out / "loop.json", state)
+
+    def stop(config, logs, d, *, stream):
+        raise S2RError(f"stop at diagnose with {logs}")
+
+    monkeypatch.setattr(L, "step_diagnose", stop)
+    with pytest.raises(S2RError, match=r"\['a.mcap', 'b.mcap', 'd1.mcap'\]"):
+        run_loop(_tiny(out, iterations=2, resume=True), stream=None)
+    doc = json.loads((out / "loop.json").read_text())
+    assert [it["index"] for it in doc["iterations"]] == [1, 2]
+    assert doc["iterations"][0]["decision"] == "continue" and doc["iterations"][1]["done"] == ["record"]
+    assert doc["config"]["iterations"] == 2 and len(doc["resumed"]) == 1

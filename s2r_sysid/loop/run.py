@@ -188,10 +188,6 @@ def _open_state(config: LoopConfig) -> tuple[Path, dict]:
 # --- the steps --------------------------------------------------------------------------
 
 
-class _Interrupted(Exception):
-    pass
-
-
 def measured_track(config: LoopConfig) -> float | None:
     """The measured track half length: ``--track-half-length``, else a served preset's own."""
     if config.track_half_length is not None or config.rig is None:
@@ -506,6 +502,16 @@ def run_loop(config: LoopConfig, *, stream=sys.stderr) -> LoopResult:
     out, state = _open_state(config)
     out.mkdir(parents=True, exist_ok=True)
     write_config(out / "loop.config.json", config, command="loop")
+    if config.resume:
+        from s2r_sysid.jsonio import to_jsonable
+
+        its = state["iterations"]
+        if state["decision"] == "iterations" and its and len(its) < config.iterations:
+            its[-1]["decision"] = "continue"  # more iterations asked for: go on with the data so far
+            state["status"], state["decision"] = "running", None
+        if state["status"] != "done":
+            state.setdefault("resumed", []).append({"config": to_jsonable(config), "at_wall_s": state["wall_s"]})
+            state["config"] = to_jsonable(config)
     if state["status"] == "done":
         return LoopResult(state, out / "loop.json")
     t0 = time.monotonic() - float(state.get("wall_s", 0.0))
