@@ -47,6 +47,8 @@ def test_tiny_loop_on_served_ideal_rig(tmp_path):
     assert it["decision"] == want and doc["decision"] == want == result.decision
     # the served rig's motor is off at the end
     assert doc["rig_motor_u_at_end"] == 0.0
+    report = (out / "report.html").read_text()
+    assert f"Iteration 1: {want}" in report and "iter1/train/train-seed0/curve.png" in report
 
     # the folder now holds a loop: refused without --resume; --resume of a finished loop does nothing
     with pytest.raises(S2RError, match="holds another loop"):

@@ -179,7 +179,7 @@ def _open_state(config: LoopConfig) -> tuple[Path, dict]:
     if state_path.exists():
         raise S2RError(f"--out {out}: holds another loop ({state_path}); continue it with --resume or choose "
                        "another folder")
-    check_output_dir(out, option="--out", files=("loop.json", "loop.config.json"))
+    check_output_dir(out, option="--out", files=("loop.json", "loop.config.json", "report.html"))
     if out.is_dir() and any(out.iterdir()):
         raise S2RError(f"--out {out}: is not empty; the loop writes into a new or empty folder")
     return out, _new_state(config)
@@ -260,10 +260,13 @@ def step_diagnose(config: LoopConfig, logs: list[str], d: Path, *, stream) -> di
     candidates = QUICK_CANDIDATES if config.diagnose == "quick" else None
     dg = diagnose_episodes(episodes, candidates=candidates, seed=config.seed, workers=1,
                            max_windows=80 if config.diagnose == "quick" else 160, progress=stream)
+    from s2r_sysid.diagnose.diagnose import write_diagnosis_report
+
     doc = dg.to_json()
     d.mkdir(parents=True, exist_ok=True)
     write_json(d / "diagnosis.json", doc)
-    return {"mode": config.diagnose, "json": str(d / "diagnosis.json"), "selected": list(dg.selected),
+    _, html = write_diagnosis_report(dg, d / "report")
+    return {"mode": config.diagnose, "json": str(d / "diagnosis.json"), "report": str(html), "selected": list(dg.selected),
             "heldout_error": doc["heldout_error"], "shrink": doc["heldout_error"]["shrink"],
             "candidates": list(candidates) if candidates else "all", "remaining": doc["remaining"],
             "pairs_needed": [p["text"] for p in doc["pairs_needed"]]}
@@ -483,6 +486,52 @@ class LoopResult:
         return "\n".join(lines)
 
 
+def write_report(out: Path, state: dict) -> Path:
+    """``DIR/report.html``: per iteration the data, the diagnosis (its own report linked), the
+    fit, the feasibility verdict, the training curves and the rig survival, and the decision."""
+    import html
+
+    def link(path, text=None):
+        rel = os.path.relpath(path, out)
+        return f'<a href="{html.escape(rel)}">{html.escape(text or rel)}</a>'
+
+    e = html.escape
+    parts = [f"<h1>s2r-sysid loop: {e(str(state.get('decision') or state.get('status')))}</h1>"]
+    if state.get("verdict"):
+        parts.append(f"<p><b>{e(state['verdict'])}</b></p>")
+    if state.get("error"):
+        parts.append(f"<p>error: {e(state['error'])}</p>")
+    for it in state["iterations"]:
+        parts.append(f"<h2>Iteration {it['index']}: {e(str(it.get('decision') or 'unfinished'))}</h2><ul>")
+        parts.append("<li>data: " + ", ".join(link(p, Path(p).name) for p in it.get("data", [])) + "</li>")
+        dg = it.get("diagnose")
+        if dg:
+            shrink = f"held-out shrink {dg['shrink']:.0%}" if dg.get("shrink") is not None else "no shrink"
+            rep = f" ({link(dg['report'], 'report')})" if dg.get("report") else ""
+            parts.append(f"<li>diagnose ({e(dg['mode'])}): {e(', '.join(dg.get('selected') or []) or '-')}; "
+                         f"{shrink}{rep}</li>")
+        if it.get("fit"):
+            parts.append(f"<li>fit: {e(', '.join(it['fit']['effects']) or 'no effects')} "
+                         f"({link(it['fit']['identified'])})</li>")
+        if it.get("feasibility"):
+            parts.append(f"<li>feasibility: {e(it['feasibility']['verdict'])}</li>")
+        if it.get("deploy") and "survival" in it["deploy"]:
+            dep = it["deploy"]
+            ends = ", ".join(f"{x['reason']} {x['seconds']:.1f} s" for x in dep["episodes"])
+            parts.append(f"<li>rig survival {dep['survival']:.0%} ({e(ends)}; {link(dep['log'])})</li>")
+        if it.get("seconds"):
+            parts.append("<li>wall s: " + e(", ".join(f"{k} {v:.0f}" for k, v in it["seconds"].items())) + "</li>")
+        parts.append("</ul>")
+        for run in (it.get("train") or {}).get("runs", []):
+            parts.append(f"<p>training, seed {run['seed']}: {run['timesteps']} steps, {run['seconds']:.0f} s</p>"
+                         f'<img src="{e(os.path.relpath(run["curve"], out))}" width="480">')
+    doc = ("<!doctype html><html><head><meta charset=\"utf-8\"><title>s2r-sysid loop</title></head><body>"
+           + "\n".join(parts) + "</body></html>\n")
+    from s2r_sysid.outputs import write_text
+
+    return write_text(out / "report.html", doc)
+
+
 def _set_aside(d: Path) -> None:
     """An interrupted step's folder, kept under a new name so the retry writes afresh."""
     if d.exists():
@@ -534,6 +583,7 @@ def run_loop(config: LoopConfig, *, stream=sys.stderr) -> LoopResult:
         if device.motor_u is not None:
             state["rig_motor_u_at_end"] = device.motor_u
         _write_state(out, state)
+        write_report(out, state)
     return LoopResult(state, out / "loop.json")
 
 
