@@ -517,7 +517,7 @@ def write_report(out: Path, state: dict) -> Path:
             parts.append(f"<li>feasibility: {e(it['feasibility']['verdict'])}</li>")
         if it.get("deploy") and "survival" in it["deploy"]:
             dep = it["deploy"]
-            ends = ", ".join(f"{x['reason']} {x['seconds']:.1f} s" for x in dep["episodes"])
+            ends = ", ".join(f"{x['reason']} {x['seconds']:.1f} s" for x in dep.get("episodes", []))
             parts.append(f"<li>rig survival {dep['survival']:.0%} ({e(ends)}; {link(dep['log'])})</li>")
         if it.get("seconds"):
             parts.append("<li>wall s: " + e(", ".join(f"{k} {v:.0f}" for k, v in it["seconds"].items())) + "</li>")
@@ -583,7 +583,11 @@ def run_loop(config: LoopConfig, *, stream=sys.stderr) -> LoopResult:
         if device.motor_u is not None:
             state["rig_motor_u_at_end"] = device.motor_u
         _write_state(out, state)
-        write_report(out, state)
+        try:  # the report must never hide the loop's own outcome
+            write_report(out, state)
+        except Exception as exc:  # noqa: BLE001
+            if stream is not None:
+                print(f"s2r-sysid: warning: {out / 'report.html'} not written: {exc!r}", file=stream)
     return LoopResult(state, out / "loop.json")
 
 
