@@ -203,3 +203,11 @@ def test_resume_with_more_iterations_goes_on_with_the_data_so_far(tmp_path, monk
     assert [it["index"] for it in doc["iterations"]] == [1, 2]
     assert doc["iterations"][0]["decision"] == "continue" and doc["iterations"][1]["done"] == ["record"]
     assert doc["config"]["iterations"] == 2 and len(doc["resumed"]) == 1
+
+
+def test_budget_stops_before_the_next_step(tmp_path):
+    res = run_loop(_tiny(tmp_path / "loop", budget_min=1e-9), stream=None)
+    doc = json.loads((tmp_path / "loop" / "loop.json").read_text())
+    assert res.decision == doc["decision"] == "budget" and doc["status"] == "done"
+    assert "before record of iteration 1" in doc["verdict"] and doc["iterations"][0]["done"] == []
+    assert not (tmp_path / "loop" / "iter1").exists()
