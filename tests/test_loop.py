@@ -211,3 +211,15 @@ def test_budget_stops_before_the_next_step(tmp_path):
     assert res.decision == doc["decision"] == "budget" and doc["status"] == "done"
     assert "before record of iteration 1" in doc["verdict"] and doc["iterations"][0]["done"] == []
     assert not (tmp_path / "loop" / "iter1").exists()
+
+
+def test_a_noisy_sensor_is_named_when_a_quiet_one_would_do():
+    from s2r_sysid.randomize.train import TrainConfig, resolve_model
+
+    model = resolve_model(TrainConfig(out=tmp_path_unused(), model="nominal", effects=("cart_viscous", "pivot_damping",
+                                                                                       "motor_lag")))
+    model["track_half_length"] = 0.6
+    v = feasibility(model, period=0.02, latency=0.02, noise=(1e-3, 0.3), episodes=3, duration=5.0, seed=0)
+    assert v["feasible"] is False and v["reference_survival_quiet"] >= 0.9
+    assert "a quieter sensor: theta noise <= 2 mrad" in v["verdict"]
+    assert v["need_frame_period_s"] is None and v["need_latency_s"] is None

@@ -51,6 +51,9 @@ DIAGNOSE_MODES = ("full", "quick", "off")
 QUICK_CANDIDATES = ("latency", "motor_lag", "cart_viscous", "pivot_damping")
 #: The reference balances a rig when it survives this fraction of its simulated episodes.
 FEASIBLE_SURVIVAL = 0.9
+#: The measurement noise std ``(x m, theta rad)`` of a quiet sensor: what an infeasible rig is
+#: searched with (the frame period and latency it would need), the frontier study's low point.
+QUIET_NOISE = (1e-3, 2e-3)
 #: The steps of one iteration, in order.
 STEPS = ("record", "diagnose", "fit", "feasibility", "train", "deploy", "decision")
 DECISIONS = ("continue", "target_reached", "infeasible", "iterations", "budget", "line_lost")
@@ -266,7 +269,8 @@ def step_diagnose(config: LoopConfig, logs: list[str], d: Path, *, stream) -> di
     d.mkdir(parents=True, exist_ok=True)
     write_json(d / "diagnosis.json", doc)
     _, html = write_diagnosis_report(dg, d / "report")
-    return {"mode": config.diagnose, "json": str(d / "diagnosis.json"), "report": str(html), "selected": list(dg.selected),
+    return {"mode": config.diagnose, "json": str(d / "diagnosis.json"), "report": str(html),
+            "selected": list(dg.selected),
             "heldout_error": doc["heldout_error"], "shrink": doc["heldout_error"]["shrink"],
             "candidates": list(candidates) if candidates else "all", "remaining": doc["remaining"],
             "pairs_needed": [p["text"] for p in doc["pairs_needed"]]}
@@ -358,27 +362,41 @@ def feasibility(model: Mapping, *, period: float, latency: float, noise: tuple[f
                           f"{episodes} simulated episodes at {period * 1e3:g} ms frames, "
                           f"{latency * 1e3:.0f} ms latency")
         return out
+    # the timing, with a quiet sensor: the noise estimate includes the motion at slow frames
+    out_noise = tuple(noise)
+    quiet = (min(noise[0], QUIET_NOISE[0]), min(noise[1], QUIET_NOISE[1]))
+    quiet_surv = surv if quiet == tuple(noise) else _reference_survival(model, period=period, latency=latency,
+                                                                        noise=quiet, **kw)
+    out.update(quiet_noise=list(quiet), reference_survival_quiet=quiet_surv)
+    noise = quiet
+    grid = quiet_surv < FEASIBLE_SURVIVAL  # a quiet sensor is not enough: the timing must change
     need_period = None
-    for p in sorted({round(period * f, 4) for f in (0.8, 0.6, 0.4, 0.25, 0.15, 0.1, 0.05)}, reverse=True):
+    shorter = sorted({round(period * f, 4) for f in (0.8, 0.6, 0.4, 0.25, 0.15, 0.1, 0.05)}, reverse=True)
+    for p in shorter if grid else ():
         if p >= 0.005 and _reference_survival(model, period=p, latency=latency, noise=noise, **kw) >= FEASIBLE_SURVIVAL:
             need_period = p
             break
     frames = latency / period  # the latency in frames, kept when the frames get shorter
     need_period_scaled = None
-    if latency > 0:
-        for p in sorted({round(period * f, 4) for f in (0.8, 0.6, 0.4, 0.25, 0.15, 0.1, 0.05)}, reverse=True):
+    if latency > 0 and grid:
+        for p in shorter:
             if p >= 0.005 and _reference_survival(model, period=p, latency=frames * p, noise=noise,
                                                   **kw) >= FEASIBLE_SURVIVAL:
                 need_period_scaled = p
                 break
     need_latency = None
-    for frac in (0.75, 0.5, 0.25, 0.0):
+    for frac in (0.75, 0.5, 0.25, 0.0) if grid else ():
         lat = latency * frac
         if lat < latency and _reference_survival(model, period=period, latency=lat, noise=noise,
                                                  **kw) >= FEASIBLE_SURVIVAL:
             need_latency = lat
             break
     parts = []
+    if quiet_surv >= FEASIBLE_SURVIVAL:
+        parts.append(f"a quieter sensor: theta noise <= {quiet[1] * 1e3:g} mrad (estimated "
+                     f"{out['noise_theta_rad'] * 1e3:.2g} mrad), at which the reference holds {quiet_surv:.0%} at "
+                     "these frames and latency")
+    quietly = f" (with theta noise {quiet[1] * 1e3:.2g} mrad)" if grid and quiet != tuple(out_noise) else ""
     if need_period is not None:
         parts.append(f"frames <= {need_period * 1e3:g} ms at this latency ({latency * 1e3:.0f} ms)")
     if need_period_scaled is not None:
@@ -386,14 +404,14 @@ def feasibility(model: Mapping, *, period: float, latency: float, noise: tuple[f
     if need_latency is not None:
         parts.append(f"latency <= {need_latency * 1e3:.0f} ms at {period * 1e3:g} ms frames")
     if not parts:
-        parts.append(f"less noise than theta {noise[1] * 1e3:.2g} mrad or a different rig: neither frames down to "
+        parts.append(f"a different rig: even with theta noise {noise[1] * 1e3:.2g} mrad, neither frames down to "
                      f"{max(0.05 * period, 0.005) * 1e3:g} ms (at this latency, or at {frames:.2g} frame(s) of "
                      "latency) nor less latency let the reference balance")
     out.update(need_frame_period_s=need_period, need_frame_period_same_frames_s=need_period_scaled,
                need_latency_s=need_latency,
                verdict=f"infeasible: the reference (LQR + Kalman on the fit) balances only {surv:.0%} at "
                        f"{period * 1e3:g} ms frames, {latency * 1e3:.0f} ms latency; the rig would need "
-                       + ", or ".join(parts))
+                       + ", or ".join(parts) + quietly)
     return out
 
 
