@@ -396,7 +396,8 @@ def feasibility(model: Mapping, *, period: float, latency: float, noise: tuple[f
         parts.append(f"a quieter sensor: theta noise <= {quiet[1] * 1e3:g} mrad (estimated "
                      f"{out['noise_theta_rad'] * 1e3:.2g} mrad), at which the reference holds {quiet_surv:.0%} at "
                      "these frames and latency")
-    quietly = f" (with theta noise {quiet[1] * 1e3:.2g} mrad)" if grid and quiet != tuple(out_noise) else ""
+    found = any(v is not None for v in (need_period, need_period_scaled, need_latency))
+    quietly = f" (with theta noise {quiet[1] * 1e3:.2g} mrad)" if found and quiet != tuple(out_noise) else ""
     if need_period is not None:
         parts.append(f"frames <= {need_period * 1e3:g} ms at this latency ({latency * 1e3:.0f} ms)")
     if need_period_scaled is not None:
