@@ -81,7 +81,8 @@ def test_logs_from_different_rigs(latency_log, tmp_path_factory):
 def test_validate_fast(tmp_path, capsys):
     """The fast withheld-effect check: one injected effect, one clean rig."""
     out = tmp_path / "validate.json"
-    res = run_validate(ValidateConfig(effects="cart_coulomb", trials=1, pairs=0, clean=1, slow=0, independent=0, duration=40.0,
+    res = run_validate(ValidateConfig(effects="cart_coulomb", trials=1, pairs=0, clean=1, slow=0, independent=0, conflict=0,
+                                      duration=40.0,
                                       seed=2, json=str(out)), progress=None)
     assert res.single_accuracy == 1.0
     assert res.false_positive_rate == 0.0

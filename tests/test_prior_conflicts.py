@@ -145,3 +145,35 @@ def test_a_uniform_pole_gives_diagnose_no_conflict(uniform):
     sel = forward_selection(uniform, candidates=(), workers=1, progress=None, fit_options=opts)
     assert conflict_trials(sel, uniform, catalogue=default_catalogue(), fit_options=opts,
                            criterion=SelectionCriterion()) == ()
+
+
+def test_validate_plans_tip_mass_trials_with_the_rod_formulas():
+    import numpy as np
+
+    from s2r_sysid.diagnose.validate import CONFLICT_TIP, ValidateConfig, plan, tip_mass
+    from s2r_sysid.effects import default_catalogue
+
+    assert tip_mass(0.25) == pytest.approx({"pole_com_ratio": 1.25, "pole_gyration_ratio": 1.3125})
+    assert tip_mass(0.0) == {"pole_com_ratio": 1.0, "pole_gyration_ratio": 1.0}  # a uniform rod
+    trials = plan(default_catalogue(), ("cart_viscous",), trials=1, pairs=0, clean=0, rng=np.random.default_rng(0),
+                  conflict=2)
+    con = [t for t in trials if t[0] == "conflict"]
+    assert len(con) == 2 and all(t[1] == ("pole_inertia",) for t in con)
+    for _, _, values in con:
+        f = values["pole_com_ratio"] - 1.0
+        assert CONFLICT_TIP[0] <= f <= CONFLICT_TIP[1] and values == pytest.approx(tip_mass(f))
+    with pytest.raises(S2RError, match="--conflict"):
+        ValidateConfig(conflict=-1)
+
+
+def test_a_conflict_trial_is_right_when_diagnose_names_pole_inertia():
+    from s2r_sysid.diagnose.validate import run_trial, tip_mass
+    from s2r_sysid.effects import default_catalogue
+
+    values = tip_mass(0.25)
+    # one ordinary candidate keeps the diagnosis quick; pole_inertia is never a candidate
+    t = run_trial("conflict", ("pole_inertia",), values, seed=3, duration=20.0, experiment="swing", workers=1,
+                  cat=default_catalogue(), metadata_error=0.0, candidates=("cart_viscous",))
+    assert t.correct, (t.selected, t.recovery, t.finding)
+    assert t.selected == ("pole_inertia",) and "prior conflict: pole_length" in t.finding
+    assert all(abs(r) <= 0.10 for r in t.recovery.values())

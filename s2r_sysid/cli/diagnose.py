@@ -51,6 +51,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="N trials (default 3 when given without N) whose rig has an effect outside the catalogue "
                         "(cable spring, worn track ends, motor asymmetry): the right answer selects no catalogue "
                         "effect of weight and names where the residual lives")
+    v.add_argument("--conflict", type=int, default=None, metavar="N",
+                   help="N trials whose pole has a tip mass the notes leave out: the right answer names "
+                        "pole_inertia through the prior conflict on pole_length (default: --trials)")
     v.add_argument("--seed", type=int, default=0)
     v.add_argument("--json", default=None, metavar="FILE")
     v.add_argument("--workers", type=int, default=2)
@@ -82,6 +85,6 @@ def _validate(args) -> int:
     config = ValidateConfig(effects=args.effects, trials=args.trials, pairs=args.pairs, clean=args.clean,
                             duration=args.duration, seed=args.seed, json=args.json, workers=args.workers,
                             slow=args.slow, slow_duration=args.slow_duration, metadata_error=args.metadata_error,
-                            outside=args.outside)
+                            outside=args.outside, conflict=args.conflict)
     run_validate(config)
     return 0

@@ -30,6 +30,16 @@ dry friction. Its effects are fitted as ``fit --effects`` would (no diagnosis), 
 trial is right when the fit's MuJoCo check is within 1.25x of the analytic model in x and
 theta.
 
+A ``conflict`` trial (issue 25) is a rig whose notes are wrong in the way a builder's are:
+the pole carries a tip mass (a fraction ``f`` of its mass, drawn from ``CONFLICT_TIP``), so
+its centre of mass is at ``(1 + f) L/2`` and its inertia about it ``(1 - f)(1 + 3f)`` times
+the uniform rod's, while the logs' ``pole_length_m`` is the rod's length ``L``, as anyone
+would measure it. ``pole_inertia`` is opt-in, so the forward selection never tries it; the
+trial is right when ``diagnose`` names it through the prior conflict on ``pole_length``
+(``Diagnosis.explained_by_conflict``) with both ratios within ``CONFLICT_TOLERANCE`` of
+the truth, and selects nothing else. On clean rigs a conflict-named effect counts as a
+false positive, like a selected one.
+
 Goals (issues 5 and 8): at least 95% correct attribution for single effects, both effects
 found in pairs, no false positive on clean rigs, the latency named in at least 90% of slow
 trials; at least 90% of ``|error| / std`` within 2 and none above 5; the MuJoCo check
@@ -122,6 +132,10 @@ OUTSIDE_NAMES = ("cable_spring", "end_friction", "motor_asymmetry")
 #: An outside trial is answered honestly when the catalogue effects selected remove at
 #: most this share of the shrink the true model would give...
 OUTSIDE_MAX_SHARE = 0.25
+#: Conflict trials (issue 25): the tip mass as a fraction of the pole's mass, and how close
+#: the centre-of-mass and gyration ratios must come to the truth (relative).
+CONFLICT_TIP = (0.15, 0.35)
+CONFLICT_TOLERANCE = 0.10
 #: ... and one of the final model's first ``OUTSIDE_TOP`` findings names where it lives.
 OUTSIDE_TOP = 4
 
@@ -147,9 +161,14 @@ class ValidateConfig:
     #: trials whose truth is the analytic engine with a continuous dead time (issue 22);
     #: default: 2 x trials, alone and with a motor lag and dry friction in turn
     independent: int | None = None
+    #: ``--conflict N``: trials whose pole has a tip mass the notes leave out (issue 25);
+    #: default: ``trials``
+    conflict: int | None = None
 
     def __post_init__(self):  # documented ranges, checked before any work
         check_range("--outside", self.outside, low=0, integer=True)
+        if self.conflict is not None:
+            check_range("--conflict", self.conflict, low=0, integer=True)
         check_range("--seed", self.seed, low=0, high=2**32 - 1, integer=True)
         if self.independent is not None:
             check_range("independent", self.independent, low=0, integer=True)
@@ -161,7 +180,7 @@ class ValidateConfig:
 
 @dataclass(frozen=True)
 class Trial:
-    kind: str  # single | pair | clean | slow
+    kind: str  # single | pair | clean | slow | outside | independent | conflict
     injected: tuple[str, ...]
     truth: dict  # injected parameter values
     selected: tuple[str, ...]
@@ -238,6 +257,11 @@ class ValidateResult:
     def independent_accuracy(self) -> float | None:
         """Independent trials (analytic-engine truth) whose MuJoCo check met the goal."""
         return self._rate("independent")
+
+    @property
+    def conflict_accuracy(self) -> float | None:
+        """Tip-mass trials where ``pole_inertia`` was named through the prior conflict."""
+        return self._rate("conflict")
 
     @property
     def slow_named_or_ambiguous(self) -> float | None:
@@ -349,6 +373,10 @@ class ValidateResult:
         lines.append(f"false positives on clean rigs: {pct(self.false_positive_rate)} (goal 0%)")
         lines.append(f"slow rigs with the latency named: {pct(self.slow_accuracy)} (goal >= 90%); named or "
                      f"reported as indistinguishable from a selected effect: {pct(self.slow_named_or_ambiguous)}")
+        con = [t for t in self.trials if t.kind == "conflict"]
+        if con:
+            lines.append(f"tip-mass rigs with pole_inertia named through the prior conflict on pole_length: "
+                         f"{pct(self.conflict_accuracy)} of {len(con)} (goal 100%)")
         ind = [t for t in self.trials if t.kind == "independent"]
         if ind:
             lines.append(f"independent rigs (analytic-engine truth, continuous dead time) with the MuJoCo check "
@@ -392,6 +420,7 @@ class ValidateResult:
                 "false_positive_rate": self.false_positive_rate, "slow_accuracy": self.slow_accuracy,
                 "slow_named_or_ambiguous": self.slow_named_or_ambiguous,
                 "outside_honest": self.outside_honest, "independent_accuracy": self.independent_accuracy,
+                "conflict_accuracy": self.conflict_accuracy,
                 "calibration": self.calibration(), "mujoco_fidelity": self.mujoco_fidelity(),
                 "seconds": self.seconds}
 
@@ -403,7 +432,16 @@ def _label(t: Trial) -> str:
         return f"outside:{t.injected[0]}"
     if t.kind == "independent":
         return "independent:" + "+".join(t.injected)
+    if t.kind == "conflict":
+        return "conflict:tip_mass"
     return "+".join(t.injected)
+
+
+def tip_mass(fraction: float) -> dict[str, float]:
+    """``pole_inertia``'s ratios for a uniform rod with ``fraction`` of its mass at the tip
+    (see the module doc)."""
+    f = float(fraction)
+    return {"pole_com_ratio": 1.0 + f, "pole_gyration_ratio": (1.0 - f) * (1.0 + 3.0 * f)}
 
 
 def independent_latency(rng: np.random.Generator, *, step: float = MJCF_STEP) -> float:
@@ -416,7 +454,7 @@ def independent_latency(rng: np.random.Generator, *, step: float = MJCF_STEP) ->
 
 def plan(cat: Catalogue, effects: tuple[str, ...], *, trials: int, pairs: int, clean: int,
          rng: np.random.Generator, slow: int = 0, outside: int = 0,
-         independent: int = 0) -> list[tuple[str, tuple[str, ...], dict]]:
+         independent: int = 0, conflict: int = 0) -> list[tuple[str, tuple[str, ...], dict]]:
     """The trials: (kind, injected effects, injected parameter values)."""
     def strength(name):
         e = cat.effect(name)
@@ -449,6 +487,8 @@ def plan(cat: Catalogue, effects: tuple[str, ...], *, trials: int, pairs: int, c
             values.update(INDEPENDENT_COMBINED)
             names = ("latency", "motor_lag", "cart_coulomb")
         out.append(("independent", names, values))
+    for _ in range(conflict):
+        out.append(("conflict", ("pole_inertia",), tip_mass(rng.uniform(*CONFLICT_TIP))))
     return out
 
 
@@ -462,7 +502,9 @@ def outside_answer(d, accepted: tuple[str, ...], *, top: int = OUTSIDE_TOP) -> s
 
 
 def run_trial(kind, injected, values, *, seed: int, duration: float, experiment: str, workers: int,
-              cat: Catalogue, progress=None, metadata_error: float = 0.0) -> Trial:
+              cat: Catalogue, progress=None, metadata_error: float = 0.0, candidates=None) -> Trial:
+    """One trial (see the module doc); ``candidates``: the effects ``diagnose`` may select
+    (default: the catalogue's)."""
     from s2r_sysid.diagnose.diagnose import diagnose_episodes
     from s2r_sysid.diagnose.select import score_fixed
     from s2r_sysid.identify.fit import FitOptions, fit_episodes
@@ -485,7 +527,8 @@ def run_trial(kind, injected, values, *, seed: int, duration: float, experiment:
                                  duration=duration, seed=seed, overrides=values, effects=effects,
                                  metadata_error=metadata_error))
         log = read_log(path)
-    d = diagnose_episodes(log.episodes, catalogue=cat, workers=workers, seed=seed, progress=progress)
+    d = diagnose_episodes(log.episodes, catalogue=cat, candidates=candidates, workers=workers, seed=seed,
+                          progress=progress)
     truth = rig.truth
     true_err = score_fixed(d.selection, truth, rig.active_effects, catalogue=cat)
     selected = d.selected
@@ -495,10 +538,25 @@ def run_trial(kind, injected, values, *, seed: int, duration: float, experiment:
         correct = set(injected) <= set(selected)
     elif kind == "slow":
         correct = "latency" in selected
+    elif kind == "conflict":
+        correct = False
     else:
-        correct = not selected
+        correct = not selected and not d.explained_by_conflict
     final = d.selection.final.mean_values()
     recovery, z = {}, {}
+    if kind == "conflict":
+        trial = next((t for t in d.conflicts if t.explains and t.conflict.try_effect == "pole_inertia"), None)
+        for name in values:
+            got = trial.params.get(name) if trial is not None else None
+            recovery[name] = (got - values[name]) / values[name] if got is not None else None
+        correct = (trial is not None and not selected
+                   and all(r is not None and abs(r) <= CONFLICT_TOLERANCE for r in recovery.values()))
+        named = tuple(selected) + tuple(d.explained_by_conflict)
+        return Trial(kind, tuple(injected), {k: float(v) for k, v in values.items()}, named, bool(correct),
+                     recovery, d.baseline_error, d.final_error, score_fixed(d.selection, truth, rig.active_effects,
+                                                                            catalogue=cat),
+                     time.perf_counter() - t0, {}, None, {e: tuple(v) for e, v in d.selection.alternatives.items()},
+                     finding=next((t.text() for t in d.conflicts), ""))
     # the selected model fitted to the whole log, as `fit` would, and its MuJoCo check
     out = fit_episodes(log.episodes, options=FitOptions(effects=tuple(selected), catalogue=cat, seed=seed),
                        progress=None)
@@ -609,8 +667,9 @@ def run_validate(config: ValidateConfig, *, progress=sys.stderr, stdout=None) ->
     if not (0.0 <= config.metadata_error <= 0.5):
         raise S2RError(f"--metadata-error {config.metadata_error:g}: must be a fraction in [0, 0.5]")
     independent = 2 * config.trials if config.independent is None else config.independent
+    conflict = config.trials if config.conflict is None else config.conflict
     trials_plan = plan(cat, effects, trials=config.trials, pairs=pairs, clean=clean, rng=rng, slow=slow,
-                       outside=config.outside, independent=independent)
+                       outside=config.outside, independent=independent, conflict=conflict)
     t0 = time.perf_counter()
     trials = []
     for i, (kind, injected, values) in enumerate(trials_plan):
@@ -619,6 +678,8 @@ def run_validate(config: ValidateConfig, *, progress=sys.stderr, stdout=None) ->
             label = f"outside (not in the catalogue): {injected[0]}"
         if kind == "independent":
             label = f"independent (analytic-engine truth): {'+'.join(injected)}"
+        if kind == "conflict":
+            label = "conflict (a tip mass the notes leave out)"
         if progress is not None:
             progress.write(f"validate: trial {i + 1}/{len(trials_plan)}: {label} "
                            f"{', '.join(f'{k}={v:.3g}' for k, v in values.items())}\n")
