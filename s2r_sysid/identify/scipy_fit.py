@@ -18,7 +18,7 @@ from scipy.sparse import lil_matrix
 from s2r_sysid.identify.casadi_fit import SolverOutput
 from s2r_sysid.identify.problem import FitProblem
 from s2r_sysid.identify.result import scipy_status
-from s2r_sysid.identify.windows import predict
+from s2r_sysid.identify.windows import predict, predict_batch
 
 
 def residuals(problem: FitProblem, xi: np.ndarray, zeta: np.ndarray) -> np.ndarray:
@@ -30,20 +30,39 @@ def residuals(problem: FitProblem, xi: np.ndarray, zeta: np.ndarray) -> np.ndarr
     return r.reshape(problem.windows.n, -1)
 
 
+def residuals_batch(problem: FitProblem, points) -> np.ndarray:
+    """(B, N, R): ``residuals`` at several ``(xi, zeta)`` points, simulated as one batch
+    (``windows.predict_batch``: the same arithmetic per window)."""
+    values = [problem.values(xi) for xi, _ in points]
+    states = np.stack([problem.states(zeta, v) for (_, zeta), v in zip(points, values)])
+    pred = predict_batch(problem.windows, values, problem.active, states)
+    r = (pred - problem.windows.y) / problem.sigma * problem.windows.mask[..., None]
+    return r.reshape(len(points), problem.windows.n, -1)
+
+
 def jacobian_blocks(problem: FitProblem, xi: np.ndarray, zeta: np.ndarray, *, step: float = 1e-6):
     """Residuals and central-difference Jacobian blocks (N, R, P), (N, R, 4)."""
-    r0 = residuals(problem, xi, zeta)
+    xi = np.asarray(xi, float)
+    zeta = np.asarray(zeta, float)
     npar = len(xi)
-    jp = np.empty(r0.shape + (npar,))
+    points = [(xi, zeta)]
     for j in range(npar):
         e = np.zeros(npar)
         e[j] = step
-        jp[..., j] = (residuals(problem, xi + e, zeta) - residuals(problem, xi - e, zeta)) / (2 * step)
-    jz = np.empty(r0.shape + (4,))
+        points += [(xi + e, zeta), (xi - e, zeta)]
     for i in range(4):
         dz = np.zeros((1, 4))
         dz[0, i] = step
-        jz[..., i] = (residuals(problem, xi, zeta + dz) - residuals(problem, xi, zeta - dz)) / (2 * step)
+        points += [(xi, zeta + dz), (xi, zeta - dz)]
+    rs = residuals_batch(problem, points)
+    r0 = rs[0]
+    jp = np.empty(r0.shape + (npar,))
+    for j in range(npar):
+        jp[..., j] = (rs[1 + 2 * j] - rs[2 + 2 * j]) / (2 * step)
+    jz = np.empty(r0.shape + (4,))
+    for i in range(4):
+        k = 1 + 2 * npar + 2 * i
+        jz[..., i] = (rs[k] - rs[k + 1]) / (2 * step)
     return r0, jp, jz
 
 

@@ -16,7 +16,7 @@ import numpy as np
 
 from s2r_sysid.effects.base import Effect
 from s2r_sysid.identify.problem import STATE_SCALE, measured_to_true
-from s2r_sysid.identify.windows import WindowSet, predict
+from s2r_sysid.identify.windows import WindowSet, predict, predict_batch
 from s2r_sysid.sim.analytic import GRAVITY
 from s2r_sysid.sim.ops import NUMPY
 
@@ -49,26 +49,33 @@ def estimate_states(windows: WindowSet, p: Mapping[str, float], effects: Sequenc
     sig = np.asarray(sigma, float)
     w = head.mask[..., None] / sig
 
-    def resid(zz):
-        g = guess + STATE_SCALE * zz
-        st = np.stack(measured_to_true(NUMPY, tuple(g.T), head.t[:, 0], p, effects), axis=-1)
-        pred = predict(head, p, effects, st, gravity=gravity)
-        return ((pred - head.y) * w).reshape(windows.n, -1)
+    def resid(*zs):
+        # one batch for several state sets (the Jacobian's columns): the same arithmetic
+        # per window, one pass of the integrator
+        st = []
+        for zz in zs:
+            g = guess + STATE_SCALE * zz
+            st.append(np.stack(measured_to_true(NUMPY, tuple(g.T), head.t[:, 0], p, effects), axis=-1))
+        pred = predict_batch(head, [p], effects, np.stack(st), gravity=gravity)
+        return [((pr - head.y) * w).reshape(windows.n, -1) for pr in pred]
 
     lam = 1e-3
-    r = resid(z)
+    r = resid(z)[0]
     cost = np.sum(r**2, axis=1)
     for _ in range(iterations):
         jac = np.empty(r.shape + (4,))
+        steps = []
         for i in range(4):
             dz = np.zeros(4)
             dz[i] = 1e-4
-            jac[..., i] = (resid(z + dz) - r) / 1e-4
+            steps.append(z + dz)
+        for i, ri in enumerate(resid(*steps)):
+            jac[..., i] = (ri - r) / 1e-4
         jtj = np.einsum("nri,nrj->nij", jac, jac) + lam * np.eye(4)
         jtr = np.einsum("nri,nr->ni", jac, r)
         step = -np.linalg.solve(jtj, jtr[..., None])[..., 0]
         z_new = z + step
-        r_new = resid(z_new)
+        r_new = resid(z_new)[0]
         cost_new = np.sum(r_new**2, axis=1)
         better = cost_new < cost
         z = np.where(better[:, None], z_new, z)

@@ -259,14 +259,44 @@ def simulate(windows: WindowSet, p, effects: Sequence[Effect], states0: np.ndarr
              gravity: float = analytic.GRAVITY, disturb=None) -> np.ndarray:
     """(N, M+1, 4) true states at the nodes, open loop from ``states0`` (N, 4);
     ``disturb``: process noise added after each interval (``analytic.integrate``)."""
-    u = windows.mean_commands(p, effects)
-    h = windows.h
-    force0 = windows.warmup_force(p, effects)
+    return simulate_batch(windows, [p], effects, np.asarray(states0)[None], gravity=gravity, disturb=disturb)[0]
+
+
+def simulate_batch(windows: WindowSet, ps: Sequence, effects: Sequence[Effect], states0: np.ndarray, *,
+                   gravity: float = analytic.GRAVITY, disturb=None) -> np.ndarray:
+    """(B, N, M+1, 4): ``simulate`` for ``B`` parameter sets ``ps`` (one per batch, or one
+    for all) and initial states ``states0`` (B, N, 4), integrated as one batch of ``B N``
+    windows (the same arithmetic element by element; the commands are computed once per
+    distinct parameter set). Finite-difference Jacobians use it: one pass instead of one
+    per column."""
+    states0 = np.asarray(states0, float)
+    b, n = states0.shape[0], windows.n
+    ps = list(ps) * b if len(ps) == 1 else list(ps)
+    if len(ps) != b:
+        raise ValueError(f"simulate_batch: {len(ps)} parameter sets for {b} batches of initial states")
+    us, forces, seen = [], [], []
+    for p in ps:
+        k = next((i for i, q in enumerate(seen) if q is p or q == p), None)
+        if k is None:
+            seen.append(p)
+            us.append(windows.mean_commands(p, effects))
+            forces.append(windows.warmup_force(p, effects))
+        else:
+            us.append(us[k])
+            forces.append(forces[k])
+    u = np.concatenate(us) if b > 1 else us[0]
+    force0 = None if forces[0] is None else (np.concatenate(forces) if b > 1 else forces[0])
+    h = np.tile(windows.h, (b, 1)) if b > 1 else windows.h
+    if len(seen) == 1:
+        pb = ps[0]
+    else:  # per-window parameter values (elementwise, like the states)
+        pb = {k: np.repeat(np.array([float(q[k]) for q in ps]), n) for k in ps[0]}
     nodes = analytic.integrate(
-        NUMPY, p, effects, tuple(states0.T), n_intervals=windows.n_intervals, n_sub=windows.n_sub,
-        h=lambda i: h[:, i], u_sub=lambda i, j: u[:, i, j], force0=force0, gravity=gravity, disturb=disturb,
+        NUMPY, pb, effects, tuple(states0.reshape(b * n, 4).T), n_intervals=windows.n_intervals,
+        n_sub=windows.n_sub, h=lambda i: h[:, i], u_sub=lambda i, j: u[:, i, j], force0=force0, gravity=gravity,
+        disturb=disturb,
     )
-    return np.stack([np.stack(s, axis=-1) for s in nodes], axis=1)
+    return np.stack([np.stack(s, axis=-1) for s in nodes], axis=1).reshape(b, n, windows.n_intervals + 1, 4)
 
 
 def predict(windows: WindowSet, p, effects: Sequence[Effect], states0: np.ndarray, *,
@@ -276,3 +306,16 @@ def predict(windows: WindowSet, p, effects: Sequence[Effect], states0: np.ndarra
     states = simulate(windows, p, effects, states0, gravity=gravity, disturb=disturb)
     xm, thm = analytic.measure(NUMPY, states[..., 0], states[..., 2], windows.t, p, effects)
     return np.stack([xm, thm], axis=-1)
+
+
+def predict_batch(windows: WindowSet, ps: Sequence, effects: Sequence[Effect], states0: np.ndarray, *,
+                  gravity: float = analytic.GRAVITY) -> np.ndarray:
+    """(B, N, M+1, 2): ``predict`` for ``B`` parameter sets and initial states at once
+    (``simulate_batch``)."""
+    states = simulate_batch(windows, ps, effects, states0, gravity=gravity)
+    ps = list(ps) * states.shape[0] if len(ps) == 1 else list(ps)
+    out = np.empty(states.shape[:-1] + (2,))
+    for k, p in enumerate(ps):
+        xm, thm = analytic.measure(NUMPY, states[k, ..., 0], states[k, ..., 2], windows.t, p, effects)
+        out[k, ..., 0], out[k, ..., 1] = xm, thm
+    return out
