@@ -94,26 +94,29 @@ def build_window_function(problem: FitProblem, k_sub: int, k_warm: int):
     mask = ca.SX.sym("mask", m + 1)
     t = ca.SX.sym("t", m + 1)
     sigma = ca.SX.sym("sigma", 2)
-    latency = p["latency"] if analytic.has_latency(effects) else 0.0
+    # The mean command over a substep and one RK4 substep are SX functions of their own,
+    # called at every substep: calling an SX function on SX arguments inlines it, so the
+    # window's expression is the same, but built in C++ rather than op by op in Python.
+    mean_cmd_fn = {k: _mean_command_function(ops, names, effects, k) for k in {k_sub, k_warm}}
 
     def mean_cmd(vals, a0, a1, base, k, length):
-        acc = 0.0
-        for q in range(k):
-            idx = base * k + q
-            ue = analytic.command_map(ops, vals[idx], p, effects)
-            overlap = ca.fmax(0.0, ca.fmin(length - latency, a1[idx]) - ca.fmax(-latency, a0[idx]))
-            acc = acc + ue * overlap
-        return acc / length
+        seg = slice(base * k, (base + 1) * k)
+        return mean_cmd_fn[k](vals[seg], a0[seg], a1[seg], length, pfull)
 
+    lag = analytic.has_motor_state(effects)
+    step_fn = _substep_function(ops, names, effects)
     force0 = None
-    if analytic.has_motor_state(effects):
+    if lag:
         u_warm = [mean_cmd(wu, w0, w1, q, k_warm, WARMUP_STEPS[q]) for q in range(n_w)]
         force0 = analytic.warmup_force(ops, p, u_warm, WARMUP_STEPS)
     state0 = measured_to_true(ops, [guess[i] + STATE_SCALE[i] * zeta[i] for i in range(4)], t[0], p, effects)
-    nodes = analytic.integrate(
-        ops, p, effects, state0, n_intervals=m, n_sub=s, h=lambda i: h[i],
-        u_sub=lambda i, j: mean_cmd(su, s0, s1, i * s + j, k_sub, h[i]), force0=force0,
-    )
+    state, force = ca.vertcat(*state0), force0 if lag else ca.SX(0.0)
+    nodes = [state0]
+    for i in range(m):
+        for j in range(s):
+            out = step_fn(state, force, mean_cmd(su, s0, s1, i * s + j, k_sub, h[i]), h[i], pfull)
+            state, force = out[:4], out[4]
+        nodes.append([state[c] for c in range(4)])
     res = []
     for j, st in enumerate(nodes):
         xm, thm = analytic.measure(ops, st[0], st[2], t[j], p, effects)
@@ -122,6 +125,46 @@ def build_window_function(problem: FitProblem, k_sub: int, k_warm: int):
     r = ca.vertcat(*res)
     inputs = [zeta, pfull, guess, h, su, s0, s1, wu, w0, w1, y, mask, t, sigma]
     return ca.Function("window", inputs, [r]), inputs
+
+
+def _mean_command_function(ops, names, effects, k: int):
+    """SX ``(values k, starts k, ends k, length, p) -> mean delayed mapped command`` over
+    one substep from its ``k`` command segments (``command_segments``)."""
+    import casadi as ca
+
+    vals, a0, a1 = (ca.SX.sym(nm, k) for nm in ("v", "a0", "a1"))
+    length = ca.SX.sym("length")
+    pfull = ca.SX.sym("p", len(names))
+    p = {n: pfull[i] for i, n in enumerate(names)}
+    latency = p["latency"] if analytic.has_latency(effects) else 0.0
+    acc = 0.0
+    for q in range(k):
+        ue = analytic.command_map(ops, vals[q], p, effects)
+        overlap = ca.fmax(0.0, ca.fmin(length - latency, a1[q]) - ca.fmax(-latency, a0[q]))
+        acc = acc + ue * overlap
+    return ca.Function("mean_command", [vals, a0, a1, length, pfull], [acc / length])
+
+
+def _substep_function(ops, names, effects):
+    """SX ``(state 4, motor force, mean command, h, p) -> [state 4; motor force]``: one
+    substep of ``analytic.integrate`` (the motor's exact lag step when ``motor_lag`` is
+    active, then RK4 under the applied force)."""
+    import casadi as ca
+
+    st = ca.SX.sym("state", 4)
+    force = ca.SX.sym("force")
+    u = ca.SX.sym("u")
+    h = ca.SX.sym("h")
+    pfull = ca.SX.sym("p", len(names))
+    p = {n: pfull[i] for i, n in enumerate(names)}
+    # the substep of analytic.integrate, step for step
+    target = p["force_max"] * u
+    if analytic.has_motor_state(effects):
+        applied, force_out = analytic.motor_step(ops, force, target, h, p["motor_tau"])
+    else:
+        applied, force_out = target, force
+    nxt = analytic.rk4_step(ops, tuple(st[c] for c in range(4)), applied, h, p, effects)
+    return ca.Function("substep", [st, force, u, h, pfull], [ca.vertcat(*nxt, force_out)])
 
 
 def _data_matrices(problem: FitProblem):
