@@ -6,7 +6,8 @@
 ``s2r_sysid.deploy.bench.run_bench_deploy``
 (imported when asked for). Their config is the module's ``BenchFitConfig`` /
 ``BenchDiagnoseConfig``, built from the options it has fields for (``json``, ``quick``,
-``seed``; ``fit`` also ``--solver casadi|scipy|mujoco|A,B|all`` and ``--duration S``);
+``seed``; ``fit`` also ``--solver casadi|scipy|mujoco|A,B|all`` and ``--duration S``; ``diagnose``
+also ``--preset bench|slow``, ``--duration S`` and ``--workers N``);
 a result with a ``table()`` method is printed.
 """
 
@@ -48,6 +49,15 @@ def register(subparsers) -> None:
                                 "solvers fit the same logs in one run, wall time also as a ratio to casadi's")
             p.add_argument("--duration", type=float, default=300.0, metavar="S",
                            help="seconds of virtual-rig data (default 300; --quick: 40)")
+        if name == "diagnose":
+            p.add_argument("--preset", default="bench",
+                           help="bench (default): 5 min of 50 Hz logs of the bench preset (goal < 60 s); slow: "
+                                "6 logs of swings on the slow, noisy preset (300 +- 100 ms frames, an 80 ms dead "
+                                "time; 9 min of logs, goal < 3 min)")
+            p.add_argument("--duration", type=float, default=None, metavar="S",
+                           help="seconds of virtual-rig logs in all (default: the preset's, 300 or 540; "
+                                "--quick: 60 or 120)")
+            p.add_argument("--workers", type=int, default=2, help="worker processes of the fits (default 2)")
         if name == "transfer":
             p.add_argument("--rigs", default="bench,lagged", help="virtual-rig presets (comma-separated)")
             p.add_argument("--seeds", type=int, default=3, help="training seeds per policy (default 3)")
@@ -93,7 +103,7 @@ def _run_later(args) -> int:
     fields = {f.name for f in dataclasses.fields(config_cls)} if dataclasses.is_dataclass(config_cls) else set()
     given = {"json": args.json, "quick": args.quick, "seed": args.seed}
     given.update({k: getattr(args, k) for k in ("solver", "duration", "rigs", "seeds", "timesteps", "episodes",
-                                                 "work", "policies") if hasattr(args, k)})
+                                                 "work", "policies", "preset", "workers") if hasattr(args, k)})
     config = config_cls(**{k: v for k, v in given.items() if k in fields})
     result = run(config)
     if hasattr(result, "table"):
