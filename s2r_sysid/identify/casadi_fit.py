@@ -270,15 +270,21 @@ def build_nlp(problem: FitProblem, *, threads: int = 2, cache: dict | None = Non
     names = problem.names
     free_idx = [names.index(f) for f in problem.free]
 
-    # per-window Jacobian and Gauss-Newton blocks, built in SX then mapped
-    z_s = ca.SX.sym("z", 4)
-    p_s = ca.SX.sym("pf", len(names))
-    d_s = [ca.SX.sym(f"d{i}", dm.shape[0]) for i, dm in enumerate(data)]
-    r_s = fwin(z_s, p_s, *d_s)
+    # per-window Jacobian and Gauss-Newton blocks, built in SX then mapped; the symbolic
+    # Jacobians are kept with the window function (the stages differ in loss and scales only)
+    if cache is not None and ("jacobian",) + key in cache:
+        z_s, p_s, d_s, r_s, jp_all, jz = cache[("jacobian",) + key]
+    else:
+        z_s = ca.SX.sym("z", 4)
+        p_s = ca.SX.sym("pf", len(names))
+        d_s = [ca.SX.sym(f"d{i}", dm.shape[0]) for i, dm in enumerate(data)]
+        r_s = fwin(z_s, p_s, *d_s)
+        jp_all, jz = ca.jacobian(r_s, p_s), ca.jacobian(r_s, z_s)
+        if cache is not None:
+            cache[("jacobian",) + key] = (z_s, p_s, d_s, r_s, jp_all, jz)
     free_scale = ca.DM([problem.scales[f] for f in problem.free])
     # d r / d xi: chain rule through p = start + scale * xi
-    jp = ca.jacobian(r_s, p_s)[:, free_idx] * ca.repmat(free_scale.T, r_s.shape[0], 1)
-    jz = ca.jacobian(r_s, z_s)
+    jp = jp_all[:, free_idx] * ca.repmat(free_scale.T, r_s.shape[0], 1)
     c = problem.loss_scale
     jw = ca.horzcat(jp, jz)
     if c is not None:
