@@ -118,3 +118,38 @@ def test_bench_diagnose_presets_are_checked_in_one_line(capsys):
     assert main(["bench", "diagnose", "--preset", "fast"]) == 2
     err = capsys.readouterr().err.strip()
     assert err.count("\n") == 0 and "--preset 'fast'" in err
+
+
+def test_bench_diagnose_slow_preset_builds_the_issue_case(monkeypatch, tmp_path, capsys):
+    """The slow preset's data: 6 logs of swings on the slow rig with the 80 ms dead time,
+    one rig measured once (every log carries the same metadata, so ``check_same_rig``
+    accepts them). The diagnosis is replaced here by a recorder: its time and answer are
+    the benchmark's to measure, not a unit test's."""
+    from types import SimpleNamespace
+
+    from s2r_sysid.diagnose import bench
+    from s2r_sysid.diagnose import diagnose as diagnose_module
+    from s2r_sysid.diagnose.compare import check_same_rig
+
+    seen = {}
+
+    def fake_diagnose(episodes, **kw):
+        seen["episodes"], seen["kw"] = list(episodes), kw
+        rank = SimpleNamespace(selected=True, params={"latency": 0.081})
+        sel = SimpleNamespace(evaluations={}, steps=())
+        return SimpleNamespace(selection=sel, ranking=(rank,), selected=("latency",), baseline_error=0.2,
+                               final_error=0.1)
+
+    monkeypatch.setattr(diagnose_module, "diagnose_episodes", fake_diagnose)
+    out = tmp_path / "b.json"
+    res = bench.run_bench_diagnose(bench.BenchDiagnoseConfig(preset="slow", duration=12.0, json=out, workers=1))
+    eps = seen["episodes"]
+    assert res.logs == 6 and len({ep.source for ep in eps}) == 6 and res.episodes == len(eps)
+    assert len({tuple(sorted(ep.rig.items())) for ep in eps}) == 1
+    check_same_rig(eps)
+    assert abs(float(eps[0].rig["truth_latency"]) - bench.SLOW_LATENCY) < 1e-12
+    assert res.truth == {"latency": bench.SLOW_LATENCY} and set(res.truth_effects) >= {"latency", "cart_coulomb"}
+    assert seen["kw"]["workers"] == 1
+    table = res.table()
+    assert "slow preset; 6 log(s)" in table and "goal < 180 s" in table and "latency: found 81.0 ms" in table
+    assert out.is_file()
