@@ -465,3 +465,17 @@ def test_cli_prints_the_device_and_exits_130(tmp_path, sig):
     assert f"s2r-sysid: interrupted ({signal.Signals(sig).name})" in err
     assert re.search(r"rig serve: \d+ frames sent", err) and "Traceback" not in err
     assert out == b""  # exactly the one line on stdout
+
+
+def test_serve_set_overrides_the_truth_and_refuses_unknown_names():
+    from s2r_sysid.errors import S2RError
+    from s2r_sysid.loop.run import LoopConfig
+    from s2r_sysid.rig.serve import ServeConfig, VirtualDevice
+
+    dev = VirtualDevice(ServeConfig("lagged", overrides={"latency": 0.06}))
+    assert dev.truth["latency"] == pytest.approx(0.06)
+    assert VirtualDevice(ServeConfig("lagged")).truth["latency"] != pytest.approx(0.06)
+    with pytest.raises(S2RError, match="latencyy"):
+        ServeConfig("lagged", overrides={"latencyy": 0.06})
+    with pytest.raises(S2RError, match="latencyy"):
+        LoopConfig(rig="lagged", out="never-made", overrides={"latencyy": 0.06})

@@ -77,7 +77,8 @@ def _serve(args) -> int:
         if value:
             raise S2RError(f"{flag}: only with --firmware")
     config = ServeConfig(args.preset, seed=args.seed, noise=args.noise, drop=args.drop,
-                         disconnect_after=args.disconnect_after, speed=args.speed, port=args.port)
+                         disconnect_after=args.disconnect_after, speed=args.speed, port=args.port,
+                         overrides=parse_assignments(args.set or (), what="--set"))
     handle = serve_in_thread(config)
     try:
         print(f"serving preset {config.preset} on {handle.path}", flush=True)
@@ -131,6 +132,9 @@ def register(subparsers) -> None:
     where.add_argument("--pty", action="store_true", help="serve on a new pseudo-terminal (default)")
     where.add_argument("--port", metavar="DEV", help="serve on this existing serial device")
     s.add_argument("--seed", type=int, default=0, metavar="N", help="random seed (physics, sensors, line faults)")
+    s.add_argument("--set", action="append", metavar="PARAM=VALUE",
+                   help="override a truth parameter of the preset (repeatable; an effect's parameter switches "
+                        "the effect on), as in rig run")
     s.add_argument("--noise", type=float, default=0.0, metavar="RATE",
                    help="probability per line sent of corrupting it (and RATE/10 of a burst of garbage bytes)")
     s.add_argument("--drop", type=float, default=0.0, metavar="RATE", help="probability per frame of not sending it")

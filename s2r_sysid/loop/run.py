@@ -90,7 +90,7 @@ class LoopConfig:
     period: float | None = None
     #: ``--force``: go on when a log fails a data check (``logio.checks``), with a warning
     force: bool = False
-    #: ``--set`` on a served rig (refused until ``rig serve`` takes overrides)
+    #: ``--set`` on a served rig: truth parameters of the preset (``rig serve --set``)
     overrides: Mapping[str, float] = field(default_factory=dict)
 
     def __post_init__(self):
@@ -98,13 +98,11 @@ class LoopConfig:
         if (self.port is None) == (self.rig is None):
             raise S2RError("give either --port DEV (a device) or --rig PRESET (the virtual rig served on a pty)")
         if self.rig is not None:
-            from s2r_sysid.rig.presets import PRESET_NAMES
+            from s2r_sysid.rig.presets import PRESET_NAMES, get_preset, resolve_truth
 
             if self.rig not in PRESET_NAMES:
                 raise S2RError(f"--rig {self.rig!r}: unknown preset; known: {', '.join(PRESET_NAMES)}")
-            if self.overrides:
-                raise S2RError(f"--set {','.join(f'{k}={v:g}' for k, v in self.overrides.items())}: rig serve "
-                               "does not take parameter overrides yet; use a preset as it is")
+            resolve_truth(get_preset(self.rig), overrides=self.overrides)  # unknown names, bounds: one line
         elif self.overrides:
             raise S2RError("--set changes the virtual rig; it needs --rig PRESET, not --port")
         t = self.target
@@ -471,7 +469,8 @@ class Device:
             return
         from s2r_sysid.rig.serve import ServeConfig, serve_in_thread
 
-        handle = serve_in_thread(ServeConfig(self.config.rig, seed=self.config.seed + self.sessions))
+        handle = serve_in_thread(ServeConfig(self.config.rig, seed=self.config.seed + self.sessions,
+                                             overrides=self.config.overrides))
         self.sessions += 1
         try:
             yield handle.path

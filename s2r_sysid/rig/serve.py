@@ -58,7 +58,8 @@ import threading
 import time
 import tty
 from collections import deque
-from dataclasses import KW_ONLY, dataclass
+from collections.abc import Mapping
+from dataclasses import KW_ONLY, dataclass, field
 from typing import NamedTuple
 
 import numpy as np
@@ -116,7 +117,9 @@ class ServeConfig:
     probability of not sending it (``seq`` still advances). ``disconnect_after``: wall s
     after the first ``START`` at which the device closes the line. ``speed``: simulated s
     per wall s. ``port``: serve on an existing serial device instead of a new pty.
-    ``engine``: the physics engine (``mujoco`` or ``analytic``)."""
+    ``engine``: the physics engine (``mujoco`` or ``analytic``). ``overrides``: ``--set``
+    parameter values of the truth (``presets.resolve_truth``: a parameter of an effect the
+    preset has off switches it on)."""
 
     preset: str
     _: KW_ONLY
@@ -127,9 +130,11 @@ class ServeConfig:
     speed: float = 1.0
     port: str | None = None
     engine: str = "mujoco"
+    overrides: Mapping[str, float] = field(default_factory=dict)
 
     def __post_init__(self):
-        get_preset(self.preset)
+        object.__setattr__(self, "overrides", dict(self.overrides))
+        resolve_truth(get_preset(self.preset), overrides=self.overrides)  # unknown names, bounds: one line
         if isinstance(self.seed, bool) or not isinstance(self.seed, int) or self.seed < 0:
             raise S2RError(f"--seed {self.seed!r}: must be an integer >= 0")
         check_range("--noise", self.noise, low=0.0, high=1.0)
@@ -191,7 +196,7 @@ class VirtualDevice:
         self.config = config
         self.preset = p = get_preset(config.preset)
         cat = builtin_catalogue()
-        self.truth, self.active = resolve_truth(p, catalogue=cat)
+        self.truth, self.active = resolve_truth(p, overrides=config.overrides, catalogue=cat)
         self.effects = cat.active(self.active)
         self.hooks = measure_hooks(self.effects)  # sensor effects on the true x, theta
         self.engine = make_engine(config.engine, self.truth, self.active, track_half_length=p.track_half_length,
