@@ -13,24 +13,21 @@ offset by pi, with the importer's ``--offset``, not as a flipped sign.
 
 from __future__ import annotations
 
-import json
 import math
 from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 import pytest
-from mcap.reader import make_reader
-from mcap.writer import Writer
 
 from s2r_sysid.cli import main
-from s2r_sysid.logio import contract as C
 from s2r_sysid.logio.checks import (DEG, OMEGA_MAX, THETA_DEG, check_log, check_theta_sign, commands_at_frames,
                                     enforce, theta_units)
 from s2r_sysid.logio.info import file_info
 from s2r_sysid.logio.reader import read_log
 from s2r_sysid.rig.run import RigConfig, simulate
 from tests.conftest import BUNDLED_INI
+from tests.logedit import rewrite_log
 from tests.test_log_import import write_ini_csv
 
 DEG_FIX = f"--scale theta={DEG!r}"
@@ -39,32 +36,8 @@ PI_FIX = f"--offset theta={math.pi!r}"
 
 def retheta(src: Path, dst: Path, fn) -> Path:
     """``src`` copied to ``dst`` with each measurement's theta replaced by ``fn(theta_c)``,
-    ``theta_c`` the logged (wrapped) theta made continuous over the whole file, as a rig
-    with a counting encoder logs it."""
-    with open(src, "rb") as f:
-        reader = make_reader(f)
-        metadata = [(m.name, dict(m.metadata)) for m in reader.iter_metadata()]
-        messages = [(ch.topic, msg.log_time, msg.data) for _, ch, msg in reader.iter_messages(log_time_order=True)]
-    prev = cont = None
-    with open(dst, "wb") as f:
-        w = Writer(f)
-        w.start(profile=C.VERSION)
-        for name, data in metadata:
-            w.add_metadata(name, data)
-        channels: dict[str, int] = {}
-        for topic, t, data in messages:
-            if topic not in channels:
-                channels[topic] = w.register_channel(topic, C.MESSAGE_ENCODING, 0)
-            if topic == C.TOPIC_MEASUREMENT:
-                doc = json.loads(data)
-                th = float(doc["theta"])
-                cont = th if prev is None else cont + math.remainder(th - prev, 2 * math.pi)
-                prev = th
-                doc["theta"] = float(fn(cont))
-                data = json.dumps(doc).encode()
-            w.add_message(channels[topic], log_time=t, publish_time=t, data=data)
-        w.finish()
-    return dst
+    ``theta_c`` the logged theta made continuous (``logedit.rewrite_log``)."""
+    return rewrite_log(src, dst, theta=fn)
 
 
 def wrap(th):
