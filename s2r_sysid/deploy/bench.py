@@ -62,12 +62,29 @@ class BenchDeployResult:
                                                   for f in self.figures]}
 
 
-def run_bench_deploy(config: BenchDeployConfig) -> BenchDeployResult:
+def lqr_balance(port: str, *, log, truth, active, period: float, duration: float, track_half_length: float,
+                timeout: float | None = None):
+    """One balance episode of the LQR + Kalman reference on the rig's ``truth`` over the
+    serial device ``port``, logged to ``log``: the ``RuntimeResult``."""
+    from s2r_sysid.control import ReferenceController
     from s2r_sysid.deploy.runtime import RuntimeConfig, run_episodes
+
+    ctrl = ReferenceController(params=dict(truth), effects=active, control_period=period)
+
+    def factory():
+        ctrl.reset()
+        return ctrl.act
+
+    extra = {} if timeout is None else {"timeout": timeout}
+    return run_episodes(RuntimeConfig(port=port, log=str(log), duration=duration, reset_s=0.0, policy="lqr", **extra),
+                        factory, control_period=period, kind="balance",
+                        rig={"track_half_length_m": track_half_length}, balance=True, stream=None)
+
+
+def run_bench_deploy(config: BenchDeployConfig) -> BenchDeployResult:
     from s2r_sysid.outputs import check_output_file
     from s2r_sysid.rig.presets import get_preset, resolve_truth
     from s2r_sysid.rig.serve import ServeConfig, serve_in_thread
-    from s2r_sysid.control import ReferenceController
 
     if config.json is not None:
         check_output_file(config.json, option="--json")
@@ -78,17 +95,9 @@ def run_bench_deploy(config: BenchDeployConfig) -> BenchDeployResult:
     with tempfile.TemporaryDirectory(prefix="s2r-bench-deploy-") as tmp:
         for noise, drop in ((0.0, 0.0), (0.05, 0.05)):
             handle = serve_in_thread(ServeConfig(preset="bench", seed=config.seed, noise=noise, drop=drop))
-            ctrl = ReferenceController(params=dict(truth), effects=active, control_period=PERIOD_S)
-
-            def factory(ctrl=ctrl):
-                ctrl.reset()
-                return ctrl.act
-
             try:
-                res = run_episodes(RuntimeConfig(port=handle.path, log=str(Path(tmp) / f"run-{noise}.mcap"),
-                                                 duration=duration, reset_s=0.0, policy="lqr"),
-                                   factory, control_period=PERIOD_S, kind="balance",
-                                   rig={"track_half_length_m": preset.track_half_length}, balance=True, stream=None)
+                res = lqr_balance(handle.path, log=Path(tmp) / f"run-{noise}.mcap", truth=truth, active=active,
+                                  period=PERIOD_S, duration=duration, track_half_length=preset.track_half_length)
             finally:
                 handle.stop()
                 handle.join(timeout=10)
@@ -105,4 +114,4 @@ def run_bench_deploy(config: BenchDeployConfig) -> BenchDeployResult:
     return result
 
 
-__all__ = ["BenchDeployConfig", "BenchDeployResult", "DeployFigure", "run_bench_deploy"]
+__all__ = ["BenchDeployConfig", "BenchDeployResult", "DeployFigure", "lqr_balance", "run_bench_deploy"]

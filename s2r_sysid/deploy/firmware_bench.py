@@ -81,11 +81,10 @@ def _quantiles(v) -> tuple[float, float]:
 
 
 def run_bench_deploy_firmware(config: BenchFirmwareConfig) -> BenchFirmwareResult:
-    from s2r_sysid.deploy.runtime import RuntimeConfig, run_episodes
+    from s2r_sysid.deploy.bench import lqr_balance
     from s2r_sysid.outputs import check_output_file
     from s2r_sysid.rig.firmware import FirmwareConfig, build_firmware, build_harness, serve_firmware_in_thread
     from s2r_sysid.rig.presets import get_preset, resolve_truth
-    from s2r_sysid.control import ReferenceController
 
     if config.json is not None:
         check_output_file(config.json, option="--json")
@@ -98,17 +97,10 @@ def run_bench_deploy_firmware(config: BenchFirmwareConfig) -> BenchFirmwareResul
         for period_ms in PERIODS_MS:
             period = period_ms / 1000.0
             handle = serve_firmware_in_thread(FirmwareConfig("bench", elf=elf, harness=harness, seed=config.seed))
-            ctrl = ReferenceController(params=dict(truth), effects=active, control_period=period)
-
-            def factory(ctrl=ctrl):
-                ctrl.reset()
-                return ctrl.act
-
             try:
-                res = run_episodes(RuntimeConfig(port=handle.path, log=str(Path(tmp) / f"run-{period_ms}.mcap"),
-                                                 duration=duration, reset_s=0.0, policy="lqr", timeout=5.0),
-                                   factory, control_period=period, kind="balance",
-                                   rig={"track_half_length_m": preset.track_half_length}, balance=True, stream=None)
+                res = lqr_balance(handle.path, log=Path(tmp) / f"run-{period_ms}.mcap", truth=truth, active=active,
+                                  period=period, duration=duration, track_half_length=preset.track_half_length,
+                                  timeout=5.0)
             finally:
                 handle.stop()
                 stats = handle.join(timeout=30)
