@@ -224,3 +224,24 @@ def test_check_range_messages():
         check_range("--x", float("nan"), low=0.0)
     with pytest.raises(S2RError, match=r"--n 1.5: must be an integer >= 1"):
         check_range("--n", 1.5, low=1, integer=True)
+
+
+# --- an effect the catalogue does not know, wherever identified.json is read ------------------
+
+
+def test_an_unknown_effect_in_identified_json_is_refused_by_every_reader(logs, capsys, tmp_path):
+    from s2r_sysid.deploy.runner import load_policy
+    from s2r_sysid.identify.model import identified_model
+    from s2r_sysid.identify.result import read_fit
+
+    bad = _fit_file(tmp_path / "identified.json", effects=["cart_viscous", "cart_viscouss"])
+    for read in (read_fit, identified_model, lambda p: load_policy(f"lqr:{p}")):
+        with pytest.raises(S2RError) as exc:
+            read(bad)
+        msg = str(exc.value)
+        assert "\n" not in msg and str(bad) in msg and "'effects'" in msg and "'cart_viscouss'" in msg
+        assert "did you mean 'cart_viscous'" in msg
+    msg = _one_line_error(["compare", logs["a"], "--params", bad, "--horizons", "0.1,0.5"], capsys)
+    assert "identified.json" in msg and "'cart_viscouss'" in msg
+    # an effect of the catalogue given to the reader is known there
+    assert read_fit(_fit_file(tmp_path / "ok.json")).effects == ("cart_viscous",)

@@ -136,17 +136,14 @@ def nominal_model(path: str | os.PathLike | None = None, *, catalogue: Catalogue
 
 def identified_model(fit, *, catalogue: Catalogue | None = None, name: str = "identified") -> ModelSpec:
     """An identified model from an ``identified.json`` path (``s2r-fit/1``) or a ``FitResult``."""
-    from s2r_sysid.identify.result import FitResult, FitStatus, read_fit
+    from s2r_sysid.identify.result import FitResult, FitStatus, check_effects, read_fit
 
     cat = catalogue or default_catalogue()
     if isinstance(fit, FitResult):
         result, src = fit, "fit result"
+        check_effects(result.effects, cat, source=src)
     else:
-        result, src = read_fit(fit), os.path.basename(str(fit))
-    unknown = [e for e in result.effects if e not in cat.names]
-    if unknown:
-        raise S2RError(f"{src}: field 'effects' names {unknown[0]!r}, which is not in the effect catalogue "
-                       f"({', '.join(cat.names)})")
+        result, src = read_fit(fit, catalogue=cat), os.path.basename(str(fit))
     for e in result.effects:
         lost = [n for n in cat.effect(e).parameter_names if n not in result.values]
         if lost:

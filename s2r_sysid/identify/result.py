@@ -275,8 +275,23 @@ def _read_prior(path, name: str, doc) -> Prior | None:
     return Prior(float(doc["mean"]), float(doc["std"]), str(doc.get("source", "")))
 
 
-def read_fit(path) -> FitResult:
-    """Load an ``identified.json`` (s2r-fit/1), with one-line errors naming the field."""
+def check_effects(effects, catalogue: Catalogue, *, source) -> None:
+    """A one-line error naming ``source`` (the file), field ``effects`` and the first effect
+    name that ``catalogue`` does not know (it would otherwise be dropped without a word: a
+    model, controller or policy built without it)."""
+    import difflib
+
+    for name in effects:
+        if name not in catalogue.names:
+            near = difflib.get_close_matches(name, catalogue.names, n=1)
+            hint = f"did you mean {near[0]!r}?" if near else f"known: {', '.join(catalogue.names)}"
+            raise S2RError(f"{source}: field 'effects' names an unknown effect {name!r}; {hint}")
+
+
+def read_fit(path, *, catalogue: Catalogue | None = None) -> FitResult:
+    """Load an ``identified.json`` (s2r-fit/1), with one-line errors naming the field; an
+    effect that ``catalogue`` (default: ``effects.default_catalogue()``, plug-ins included)
+    does not know is one of them (``check_effects``)."""
     p = Path(path)
     doc = read_json(p, what="fit result")
     if not isinstance(doc, dict) or doc.get("format") != FORMAT:
@@ -306,6 +321,11 @@ def read_fit(path) -> FitResult:
     effects = doc.get("effects")
     if not isinstance(effects, list) or not all(isinstance(e, str) for e in effects):
         raise S2RError(f"{p}: field 'effects' must be a list of effect names, got {effects!r}")
+    if catalogue is None:
+        from s2r_sysid.effects import default_catalogue
+
+        catalogue = default_catalogue()
+    check_effects(effects, catalogue, source=p)
     metrics = doc.get("metrics") or {}
 
     def rmse(key):

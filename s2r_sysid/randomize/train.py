@@ -202,10 +202,9 @@ def _base_model(config: TrainConfig) -> dict:
     if config.model == "identified":
         from s2r_sysid.identify.result import FitStatus, read_fit
 
-        fit = read_fit(config.params)
+        fit = read_fit(config.params, catalogue=cat)  # also refuses an effect the catalogue does not know
         if fit.status is FitStatus.FAILED:
             raise S2RError(f"{config.params}: field 'status' is 'failed'; train on a fit that converged")
-        check_fit_effects(fit, cat, source=config.params)
         pset = fit.parameter_set(cat)
         return {"name": "identified", "source": str(config.params), "params": pset.to_dict(),
                 "effects": list(fit.effects), "track_half_length": fit.track_half_length, "fit": fit}
@@ -216,18 +215,6 @@ def _base_model(config: TrainConfig) -> dict:
     spec = nominal_model(catalogue=cat)
     return {"name": "nominal", "source": "models/cartpole.xml", "params": dict(spec.values),
             "effects": list(spec.effects), "track_half_length": None, "fit": None}
-
-
-def check_fit_effects(fit, catalogue, *, source) -> None:
-    """A one-line error for an effect name of ``fit`` that ``catalogue`` does not know (it
-    would otherwise be dropped without a word, and the policy trained without it)."""
-    import difflib
-
-    for name in fit.effects:
-        if name not in catalogue.names:
-            near = difflib.get_close_matches(name, catalogue.names, n=1)
-            hint = f"did you mean {near[0]!r}?" if near else f"known: {', '.join(catalogue.names)}"
-            raise S2RError(f"{source}: field 'effects' names an unknown effect {name!r}; {hint}")
 
 
 DEFAULT_CONTROL_PERIOD = 0.02
