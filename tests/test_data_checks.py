@@ -209,3 +209,65 @@ def test_log_import_with_the_suggested_fixes_is_clean_and_fit_catches_a_flipped_
     rc = main(["log", "import", str(csv), *IMPORT_MAP, *scales, "--sign", "theta=-1", "--out", str(tmp_path / "b")])
     assert rc == 0 and "contradict" not in capsys.readouterr().out
     assert check_log(read_log(tmp_path / "b" / "raw.mcap")) == []
+
+
+# --- a host's arrival times are not sample times ------------------------------------------------
+
+
+def _served_fall(path, *, seed: int, sign: float = 1.0, late: float = 0.1, delay: float = 1e-3):
+    """2 s of a pole released near upright under a chirp and a PD hold of the cart, logged
+    as ``record`` logs a served rig: x in whole mm, each frame stamped when a loaded host
+    read it (0.2 ms + an exponential delay of mean ``delay`` after the sample; with
+    probability ``late`` a read late, together with the next frame) and the device's
+    sample time as ``publish_time``. ``sign`` -1: theta logged with the wrong sign."""
+    from s2r_sysid.logio.writer import LogWriter
+    from s2r_sysid.rig.engine import command_map, make_engine
+    from s2r_sysid.rig.presets import get_preset, resolve_truth
+
+    p = get_preset("ideal")
+    truth, active = resolve_truth(p)
+    eng = make_engine("analytic", truth, active, track_half_length=p.track_half_length)
+    eng.reset(0.0, 0.02)
+    rng = np.random.default_rng(seed)
+    t0 = 1_700_000_000 * 10**9
+
+    def run_to(t):
+        while eng.time + eng.dt <= t + 1e-9:
+            eng.step()
+
+    n = 100
+    sampled = 0.02 * np.arange(n)
+    read = sampled + 2e-4 + rng.exponential(delay, n)
+    together = np.flatnonzero(rng.random(n - 1) < late)
+    read[together] = read[together + 1]  # read together with the next frame: one stamp, file order kept
+    read = np.minimum.accumulate(read[::-1])[::-1]
+    with LogWriter(path, rig={"track_half_length_m": p.track_half_length}) as w:
+        w.start_episode(t0, "chirp")
+        for k in range(n):
+            run_to(sampled[k])
+            x, xd, th, _ = eng.state()
+            x = round(x, 3)
+            w.measurement(t0 + int(read[k] * 1e9), x=x, theta=sign * th, publish_time_ns=t0 + int(sampled[k] * 1e9))
+            if k + 1 < n and read[k + 1] == read[k]:
+                continue  # the host acts on the newer frame only
+            u = float(np.clip(0.5 * math.sin(2 * math.pi * (0.5 + 2.0 * sampled[k]) * sampled[k]) - 2.0 * x
+                              - 0.5 * xd, -1, 1))
+            run_to(read[k] + 3e-4)
+            eng.send(command_map(u, truth, active))
+            w.command(t0 + int((read[k] + 3e-4) * 1e9), u=u)
+        w.end_episode(t0 + 2 * 10**9, "end_of_run")
+    return path
+
+
+@pytest.mark.parametrize("seed", [1, 4, 5])
+def test_arrival_jitter_neither_refuses_a_fall_from_upright_nor_hides_a_flipped_sign(tmp_path, seed):
+    # the derivatives of x and theta are taken over the rig's sample times (publish_time),
+    # not over when a loaded host read the frames: that jitter is common to x and theta, so
+    # the regressions saw a coupling of either sign (a served chirp from upright was called
+    # "flipped", t = 4.4) or, as here, no cart acceleration from u at all (the flip passed)
+    log = read_log(_served_fall(tmp_path / "fall.mcap", seed=seed))
+    e = log.episodes[0]
+    assert np.any(np.diff(e.t_meas) == 0) and e.theta_unwrapped.min() < -math.pi  # read late; over the bottom
+    assert [p.text for p in check_log(log)] == []
+    flipped = check_log(read_log(_served_fall(tmp_path / "flipped.mcap", seed=seed, sign=-1.0)))
+    assert [(p.field, p.fix, p.refuse) for p in flipped] == [("theta", "--sign theta=-1", True)]

@@ -17,6 +17,7 @@ from pathlib import Path
 import pytest
 
 from s2r_sysid.deploy.runtime import RuntimeConfig, run_deploy, run_episodes, run_record
+from s2r_sysid.logio.checks import check_log
 from s2r_sysid.logio.reader import read_log
 from s2r_sysid.rig.presets import get_preset, resolve_truth
 from s2r_sysid.rig.serve import ServeConfig, serve_in_thread
@@ -150,12 +151,16 @@ def test_each_limit_stops_the_motor_and_ends_the_log(device, tmp_path, kind, rea
 
 def test_record_a_chirp(device, tmp_path):
     dev = device()
-    res = run_record(_config(dev.path, tmp_path / "chirp.mcap", experiment="chirp", duration=2.0), stream=None)
+    # the served rig's pole is held upright at ZERO (and falls from there)
+    res = run_record(_config(dev.path, tmp_path / "chirp.mcap", experiment="chirp", duration=2.0, zero="upright"),
+                     stream=None)
     assert [e.reason for e in res.episodes] == ["end_of_run"]
     log = read_log(res.log)
     assert log.episodes[0].start_reason == "chirp"
     assert log.messages["/cartpole/command"] > 80 and max(abs(log.episodes[0].u)) > 0.1
     assert _motor_stopped(dev)
+    # the data checks (over the device's sample times, not the host's arrival times) pass it
+    assert [p.text for p in check_log(log)] == []
 
 
 def test_an_existing_log_is_kept(device, truth_fit, tmp_path):

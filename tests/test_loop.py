@@ -14,11 +14,8 @@ from s2r_sysid.loop.run import FORMAT, STEPS, LoopConfig, feasibility, run_loop
 
 
 def _tiny(out, **kw):
-    # force: 2 s recordings are too short for the data checks to be sure (under load the
-    # theta-sign regression over 100 frames once called a served chirp "flipped", t = 4.4);
-    # the tiny loop tests the plumbing, not the checks
     base = dict(rig="ideal", iterations=1, episodes=1, episode_s=0.5, record_s=2.0, timesteps=300,
-                diagnose="off", reset_s=0.0, reference_episodes=2, reference_s=3.0, target=0.5, force=True)
+                diagnose="off", reset_s=0.0, reference_episodes=2, reference_s=3.0, target=0.5)
     base.update(kw)
     return LoopConfig(str(out), **base)
 

@@ -42,6 +42,12 @@ angle and confounds it). Over the virtual rig's presets and experiments and the 
 INI recordings the coupling check never contradicted correct data and always contradicted
 flipped data, and the gravity check where identifiable told a pi offset from a flip.
 
+Sample times: the physics checks take derivatives of x and theta over the frames' sample
+times (``Episode.t_sample``: the rig's ``publish_time`` where every frame has one, else the
+host's arrival time). Arrival times carry the host's read jitter, common to x and theta, which
+shows as a coupling of either sign (a served chirp falling from upright was called "sign
+flipped") or hides a real flip when it drowns the cart check.
+
 Degrees or continuous radians: a wrapped angle stays within +-pi, but the contract also
 allows a continuous theta, which a pole that goes over the top takes anywhere. Beyond
 ``THETA_DEG`` the data decide (``theta_units``) by what radians cannot do: turn faster
@@ -534,16 +540,19 @@ def check_episodes(log: str, episodes: Sequence, *, track_half_length: float | N
     def pooled(name):
         return np.concatenate([np.asarray(getattr(e, name), float) for e in eps]) if eps else np.zeros(0)
 
+    # the physics checks take derivatives: over the rig's sample times where the log has them
+    # (Episode.t_sample), not over the host's arrival times (its read jitter is common to x
+    # and theta and shows as a coupling of either sign, or as a turn rate no pole has)
     def recordings():  # for telling continuous radians from degrees, only if theta needs it
-        return [(e.t_meas, e.x, e.theta, commands_at_frames(e.t_meas, e.t_cmd, e.u) if e.t_cmd.size else None)
+        return [(e.t_sample, e.x, e.theta, commands_at_frames(e.t_sample, e.t_cmd, e.u) if e.t_cmd.size else None)
                 for e in eps]
 
     out = check_values(log, t=[e.t_meas for e in eps], x=pooled("x"), theta=pooled("theta"), u=pooled("u"),
                        track_half_length=track_half_length, recordings=recordings)
     # the sign check needs SI data: skip it when the units are already refused
     if signs and not any(p.refuse for p in out):
-        p = check_theta_sign(log, ((e.t_meas, e.x, e.theta_unwrapped, commands_at_frames(e.t_meas, e.t_cmd, e.u))
-                                   for e in eps if e.t_cmd.size))
+        p = check_theta_sign(log, ((e.t_sample, e.x, e.theta_unwrapped,
+                                    commands_at_frames(e.t_sample, e.t_cmd, e.u)) for e in eps if e.t_cmd.size))
         if p is not None:
             out.append(p)
     return out

@@ -66,6 +66,22 @@ class Episode:
         return out
 
     @property
+    def t_sample(self) -> np.ndarray:
+        """When each frame was *sampled*, s since the episode start: the rig's own sample
+        time (``publish_time``) where the log has one for every frame and it increases,
+        else ``t_meas`` (when the frame arrived). Derivatives of x and theta need the
+        sample instants: arrival times carry the host's read jitter (a frame read late, two
+        read at once), the same for x and theta, and a pole turning at 10 rad/s moves
+        10 mrad in 1 ms of it."""
+        pub = self.fields.get("publish_time")
+        if pub is None:
+            return self.t_meas
+        pub = np.asarray(pub, float)
+        if pub.size != self.t_meas.size or not np.all(np.isfinite(pub)) or np.any(np.diff(pub) <= 0):
+            return self.t_meas
+        return pub
+
+    @property
     def frame_period(self) -> float:
         """Median measurement interval, s."""
         d = np.diff(self.t_meas)
