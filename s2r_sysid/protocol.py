@@ -23,6 +23,9 @@ BAUD = 115200
 MAX_LINE = 120  # bytes before the \n
 REASONS = ("no_checksum", "checksum", "syntax", "range", "too_long", "unknown_type")
 U_SCALE = 1000  # u field: 1/1000 of full command
+#: a device clock within this fraction of the host's keeps real time: the host logs on its own
+#: clock (beyond it, on the device's); a virtual device refuses a speed this close to 1 but not 1
+REALTIME_TOLERANCE = 0.05
 
 U32 = (0, 2**32 - 1)
 
@@ -314,6 +317,6 @@ class LineReader:
         return sum(self.counts.values())
 
 
-__all__ = ["BAUD", "DEVICE_MESSAGES", "EVENTS", "FLAGS", "HOST_COMMANDS", "MAX_LINE", "PROTOCOL", "REASONS",
+__all__ = ["BAUD", "DEVICE_MESSAGES", "EVENTS", "FLAGS", "HOST_COMMANDS", "MAX_LINE", "PROTOCOL", "REALTIME_TOLERANCE", "REASONS",
            "U_SCALE", "VERSION", "Ack", "Command", "Err", "Event", "Frame", "Hello", "LineReader", "ProtocolError",
            "crc8", "encode", "encode_command", "encode_frame", "hello_minor", "parse_line", "split_line"]

@@ -14,6 +14,7 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from s2r_sysid.deploy.runtime import RuntimeConfig, run_deploy, run_episodes, run_record
@@ -161,6 +162,28 @@ def test_record_a_chirp(device, tmp_path):
     assert _motor_stopped(dev)
     # the data checks (over the device's sample times, not the host's arrival times) pass it
     assert [p.text for p in check_log(log)] == []
+
+
+def test_a_recording_of_a_sped_up_device_is_on_the_device_clock(device, tmp_path):
+    # rig serve --speed 2: the device's 2 s are 1 s of the host's; the log's times are the
+    # device's (frames 20 ms apart, none repeated, commands after their frames), and it passes
+    # the data checks and makes the fit's windows (at --speed 4 the host, 4 times slower than
+    # the physics, can lose the cart to the track limit: a control problem, not a clock one)
+    from s2r_sysid.identify.windows import make_windows
+
+    dev = device(preset="ideal", speed=2.0)
+    res = run_record(_config(dev.path, tmp_path / "fast.mcap", experiment="chirp", duration=2.0, zero="upright"),
+                     stream=None)
+    assert [e.reason for e in res.episodes] == ["end_of_run"]
+    log = read_log(res.log)
+    e = log.episodes[0]
+    d = np.diff(e.t_meas)
+    assert d.min() > 0 and abs(np.median(d) - 0.02) < 1e-3 and 1.9 < e.duration < 2.1
+    assert e.t_cmd.size > 80 and np.all(np.diff(e.t_cmd) > 0)
+    assert np.all(np.searchsorted(e.t_meas, e.t_cmd) > 0)  # every command after a frame
+    assert [p.text for p in check_log(log)] == []
+    assert len(make_windows(log.episodes, window_s=0.5).start) >= 3
+    assert _motor_stopped(dev)
 
 
 def test_an_existing_log_is_kept(device, truth_fit, tmp_path):

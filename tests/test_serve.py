@@ -155,7 +155,7 @@ def test_config_is_checked():
         ServeConfig("nope")
     for kw, opt in [({"noise": 1.5}, "--noise 1.5"), ({"drop": -0.1}, "--drop -0.1"), ({"speed": 0}, "--speed 0"),
                     ({"speed": 101}, "--speed 101"), ({"disconnect_after": 0.0}, "--disconnect-after 0.0"),
-                    ({"seed": -1}, "--seed -1")]:
+                    ({"seed": -1}, "--seed -1"), ({"speed": 1.02}, "--speed 1.02: within 5% of real time")]:
         with pytest.raises(S2RError, match=re.escape(opt)) as e:
             ServeConfig("bench", **kw)
         assert "\n" not in str(e.value)

@@ -141,8 +141,9 @@ def register(subparsers) -> None:
     s.add_argument("--disconnect-after", type=float, default=None, metavar="S",
                    help="close the line S s (wall time) after the first START")
     s.add_argument("--speed", type=float, default=1.0, metavar="X",
-                   help="simulated seconds per wall second, in (0, 100] (with --firmware: at most this; "
-                        "simavr may be slower, and the host follows the emulated clock)")
+                   help="simulated seconds per wall second, in (0, 100], 1 or more than 5%% from it (with "
+                        "--firmware: at most this; simavr may be slower); deploy and record then log on the "
+                        "device's clock")
     s.add_argument("--firmware", nargs="?", const="", default=None, metavar="ELF",
                    help="run the Uno firmware in simavr (firmware/hil/) on the rig's physics: ELF, or "
                         "firmware/build/s2r_uno.elf built with make -C firmware")

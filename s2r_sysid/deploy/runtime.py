@@ -21,6 +21,15 @@ measurement: it is kept in ``/cartpole/raw``, counted as ``incomplete``, and not
 Lines are read as they come; when more than one frame is waiting after a command was computed, only the newest is acted on and the
 older ones are logged and counted as ``skipped`` (a late frame's command would be stale).
 
+**Time.** Before the first episode two ``ZERO`` requests 0.1 s apart measure the device
+clock against the host's (``device_rate``). A device in real time (within 5 %, or not shown
+to be off it): the log is on the host's clock, a frame at its line's arrival with its own
+``t_us`` as ``publish_time``. A device that is not (``rig serve --speed 2``, the firmware
+under simavr): the log follows the device clock, on which the physics ran (``LogClock``):
+frames at their ``t_us``, each host instant after a frame at the frame's time plus the host
+time since its line arrived times the rate; the ``clock`` metadata record says so. The
+runner's ``t`` is the device clock either way; ``latency_s`` is host (wall) time.
+
 **Bad lines** (garbage, partial, checksum failures) and dropped frames (gaps in ``seq``)
 are counted and logged, never fatal.
 
@@ -270,6 +279,85 @@ class _Clock:
         return (t_us + self._wraps * U_WRAP - self._first) * 1e-6
 
 
+#: ``|device s per host s - 1|`` within which the device keeps real time: the log is on the
+#: host's clock (``rig serve`` refuses a ``--speed`` this close to 1 but not 1)
+REALTIME_TOLERANCE = P.REALTIME_TOLERANCE
+#: host s between the two ``ZERO`` requests that measure the device clock's rate
+RATE_PROBE_S = 0.1
+
+
+class DeviceRate(NamedTuple):
+    """The device clock against the host's: ``rate`` device s per host s, within
+    ``[low, high]`` (the events happened between a request's sending and their arrival)."""
+
+    rate: float
+    low: float
+    high: float
+
+    @property
+    def real_time(self) -> bool:
+        """Not shown to be off real time by more than ``REALTIME_TOLERANCE``."""
+        return self.low <= 1.0 + REALTIME_TOLERANCE and self.high >= 1.0 - REALTIME_TOLERANCE
+
+
+class LogClock:
+    """Host instants (``time.time_ns()``) -> the log's times (ns).
+
+    ``rate``: the device clock's (``device_rate``). A device in real time (``rate`` None, or
+    ``DeviceRate.real_time``): the host's clock itself, and frames are stamped when their
+    line arrived (the contract's ``log_time``). A device shown not to be (``rig serve --speed
+    4``, the firmware under simavr at 0.1-0.5 of real time): the log follows the device clock,
+    on which the physics ran: a frame is stamped with its own ``t_us`` (on the log's epoch),
+    a host instant after it with the frame's stamp plus the host time since its line arrived
+    times the rate; each stamp of the clock is later than the one before."""
+
+    def __init__(self, rate: DeviceRate | None = None):
+        self.device = rate is not None and not rate.real_time
+        self.rate = rate.rate if self.device else 1.0
+        self._ref: tuple[int, int] | None = None  # (host ns, log ns)
+        self._last = -1
+
+    def __call__(self, host_ns: int | None = None) -> int:
+        w = time.time_ns() if host_ns is None else int(host_ns)
+        if not self.device:
+            return w
+        if self._ref is None:
+            self._ref = (w, w)
+        t = max(self._ref[1] + int(round((w - self._ref[0]) * self.rate)), self._last + 1)
+        self._last = t
+        return t
+
+    def follow(self, host_ns: int, log_ns: int) -> None:
+        """The device's ``log_ns`` was at host instant ``host_ns`` (a frame's line arrived)."""
+        if self.device:
+            self._ref = (int(host_ns), int(log_ns))
+
+
+def device_rate(link: Link, *, probe_s: float = RATE_PROBE_S) -> DeviceRate | None:
+    """The device clock's rate: the device times of the ``EVENT ZEROED`` of two ``ZERO``
+    requests ``probe_s`` host s apart, each between its request's sending and its arrival
+    (None when an event was lost; the device is stopped, and each episode's own ``ZERO``
+    sets the angle's zero again)."""
+    marks = []
+    for k in range(2):
+        if k:
+            link.drain(probe_s)
+        sent = time.time_ns()
+        link.request("ZERO")
+        ev = [(t_ns, msg.t_us) for t_ns, _line, msg in link.take_pending()
+              if isinstance(msg, P.Event) and msg.name == "ZEROED"]
+        if not ev:
+            return None
+        marks.append((sent, *ev[-1]))
+    (s0, a0, d0), (s1, a1, d1) = marks
+    dev_s = ((d1 - d0) % U_WRAP) * 1e-6
+    shortest, longest = (s1 - a0) * 1e-9, (a1 - s0) * 1e-9
+    if shortest <= 0 or dev_s <= 0:
+        return None
+    mid = 0.5 * ((s1 + a1) - (s0 + a0)) * 1e-9
+    return DeviceRate(dev_s / mid, dev_s / longest, dev_s / shortest)
+
+
 @dataclass
 class _Tally:
     frames: int = 0
@@ -329,6 +417,7 @@ class Link:
         self.closed = False
         self.started = False  # START sent and not yet stopped
         self.hello_line = b""  # the raw line of the last valid HELLO
+        self.clock = LogClock()  # host instants -> log times (run_episodes sets the device's rate)
 
     def close(self) -> None:
         if not self.closed:
@@ -365,7 +454,7 @@ class Link:
                 now = time.time_ns()
                 for line, msg in self.reader.feed(data):
                     if self.writer is not None:
-                        self.writer.raw(now, line.decode("latin-1"))
+                        self.writer.raw(self.clock(now), line.decode("latin-1"))
                     out.append((now, line, msg))
             if out or time.monotonic() >= end:
                 return out
@@ -492,6 +581,14 @@ def run_episodes(config: RuntimeConfig, controller_factory, *, control_period: f
         link.request("WATCHDOG", int(config.watchdog_ms))
         link.request("DEADBAND", int(round(config.deadband * P.U_SCALE)))
         link.request("PERIOD", period_ms)
+        rate = device_rate(link)
+        link.clock = LogClock(rate)
+        if link.clock.device:
+            writer.metadata("clock", {"device_s_per_host_s": f"{rate.rate:.4g}",
+                                      "log_time": "the device clock (frames at their t_us)"})
+            if stream is not None:
+                print(f"deploy: the device's clock runs {rate.rate:.3g} times the host's: the log follows the "
+                      "device clock", file=stream, flush=True)
         if stream is not None:
             print(f"deploy: {hello.device} {hello.firmware} ({hello.mode}) on {config.port}, {period_ms} ms frames",
                   file=stream, flush=True)
@@ -556,7 +653,7 @@ def _stop_motor(link: Link, *, writer=None, tally: _Tally | None = None) -> None
         if tally is not None:
             tally.stop_commands += 1
         if writer is not None:
-            writer.command(time.time_ns(), 0.0, stop=1)
+            writer.command(link.clock(), 0.0, stop=1)
     try:
         link.request("STOP")
     except (SerialLoss, S2RError):
@@ -592,15 +689,22 @@ def _episode(link: Link, writer, controller, tally: _Tally, *, config: RuntimeCo
     link.take_pending()  # nothing read before this episode's ZERO is of it
     link.request("ZERO")  # the pole is held still now (upright, or hanging for record): the angle's zero
     zero_us = None
-    for _t, _line, msg in link.take_pending():
+    log_clock = link.clock
+    zero_log = None  # the log time of ZEROED (device clock: the episode's frames count from it)
+    for t_ns, _line, msg in link.take_pending():
         if isinstance(msg, P.Event) and msg.name == "ZEROED":
             zero_us = msg.t_us
+            zero_log = log_clock(t_ns)
+            log_clock.follow(t_ns, zero_log)
     clock = _Clock(zero_us)  # t: device s since ZERO (since the first frame if its event was lost)
     convert = RawConverter(theta_zero=theta_zero)
     link.started = True  # from here on a stop sends U 0 and STOP, even if START's ACK is lost
     link.request("START")  # ... and released
-    t_start_ns = time.time_ns()
+    # on the device clock the episode starts at ZERO, the origin of its frames' t
+    t_start_ns = zero_log if log_clock.device and zero_log is not None else log_clock()
     writer.start_episode(t_start_ns, kind)
+    if zero_log is None:
+        zero_log = t_start_ns
     last_usable = time.monotonic()
     last_seq = None
     offset_ns = None
@@ -635,10 +739,17 @@ def _episode(link: Link, writer, controller, tally: _Tally, *, config: RuntimeCo
                     tally.dropped += (f.seq - last_seq - 1) % U_WRAP
                 last_seq = f.seq
                 t = clock(f.t_us)
-                # the device clock on the host's epoch: the smallest delay seen so far, so that
-                # no frame is stamped as sampled after it was received
-                off = t_ns - int(round(t * 1e9))
-                offset_ns = off if offset_ns is None else min(offset_ns, off)
+                if log_clock.device:  # the log follows the device clock: the frame at its t_us
+                    t_log = zero_log + int(round(t * 1e9))
+                    log_clock.follow(t_ns, t_log)
+                    published = t_log
+                else:
+                    # the device clock on the host's epoch: the smallest delay seen so far, so that
+                    # no frame is stamped as sampled after it was received
+                    t_log = t_ns
+                    off = t_ns - int(round(t * 1e9))
+                    offset_ns = off if offset_ns is None else min(offset_ns, off)
+                    published = offset_ns + int(round(t * 1e9))
                 state = convert(f, t)
                 tally.frames += 1
                 frames += 1
@@ -647,7 +758,7 @@ def _episode(link: Link, writer, controller, tally: _Tally, *, config: RuntimeCo
                     continue
                 last_usable = time.monotonic()
                 x, theta = state
-                writer.measurement(t_ns, x, theta, publish_time_ns=offset_ns + int(round(t * 1e9)), **_frame_fields(f))
+                writer.measurement(t_log, x, theta, publish_time_ns=published, **_frame_fields(f))
                 if i < len(frames_now) - 1:
                     tally.skipped += 1  # a newer frame is waiting: act on that one
                     continue
@@ -667,7 +778,7 @@ def _episode(link: Link, writer, controller, tally: _Tally, *, config: RuntimeCo
                         done_ns = time.time_ns()
                         tally.commands += 1
                         tally.latency.append((done_ns - t_ns) * 1e-9)
-                        writer.command(done_ns, 0.0, latency_s=(done_ns - t_ns) * 1e-9, period_check=1)
+                        writer.command(log_clock(done_ns), 0.0, latency_s=(done_ns - t_ns) * 1e-9, period_check=1)
                         continue
                     reason = "period_mismatch"
                     check_device_period(first, (t, f.seq), control_period, port=config.port)
@@ -687,7 +798,7 @@ def _episode(link: Link, writer, controller, tally: _Tally, *, config: RuntimeCo
                 tally.commands += 1
                 sent += 1
                 tally.latency.append((done_ns - t_ns) * 1e-9)
-                writer.command(done_ns, q / P.U_SCALE, latency_s=(done_ns - t_ns) * 1e-9)  # as sent: 1/1000 steps
+                writer.command(log_clock(done_ns), q / P.U_SCALE, latency_s=(done_ns - t_ns) * 1e-9)  # as sent
             if not acted and time.monotonic() - last_usable > config.timeout:
                 raise SerialLoss(f"no frame with a position and an angle for {config.timeout:g} s")
     except SerialLoss as exc:
@@ -705,12 +816,12 @@ def _episode(link: Link, writer, controller, tally: _Tally, *, config: RuntimeCo
         return EpisodeResult(reason, t, frames)
     finally:
         _stop_motor(link, writer=writer, tally=tally)
-        writer.end_episode(time.time_ns(), reason)
+        writer.end_episode(log_clock(), reason)
 
 
-__all__ = ["END_REASONS", "EXIT_CODES", "RECORD_ZERO", "ZERO_ANGLES", "Counts", "EpisodeResult", "Link",
-           "LineLostError", "RawConverter", "RuntimeConfig", "RuntimeResult", "check_hello", "open_link",
-           "run_deploy", "run_episodes", "run_record"]
+__all__ = ["END_REASONS", "EXIT_CODES", "RATE_PROBE_S", "REALTIME_TOLERANCE", "RECORD_ZERO", "ZERO_ANGLES", "Counts",
+           "DeviceRate", "EpisodeResult", "Link", "LineLostError", "LogClock", "RawConverter", "RuntimeConfig",
+           "RuntimeResult", "check_hello", "device_rate", "open_link", "run_deploy", "run_episodes", "run_record"]
 
 
 def run_deploy(config: RuntimeConfig, *, stream=sys.stderr) -> RuntimeResult:

@@ -66,6 +66,7 @@ import numpy as np
 
 from s2r_sysid.protocol import (
     FLAGS,
+    REALTIME_TOLERANCE,
     U32,
     Frame,
     LineReader,
@@ -140,6 +141,9 @@ class ServeConfig:
         check_range("--noise", self.noise, low=0.0, high=1.0)
         check_range("--drop", self.drop, low=0.0, high=1.0)
         check_range("--speed", self.speed, low=0.0, high=100.0, low_open=True)
+        if self.speed != 1 and abs(float(self.speed) - 1.0) <= REALTIME_TOLERANCE:
+            raise S2RError(f"--speed {self.speed!r}: within {REALTIME_TOLERANCE:.0%} of real time a host cannot tell "
+                           "it from 1 (its logs would be that far off); use 1, or a speed further from it")
         if self.disconnect_after is not None:
             check_range("--disconnect-after", self.disconnect_after, low=0.0, low_open=True, unit="s")
             if not math.isfinite(float(self.disconnect_after)):
