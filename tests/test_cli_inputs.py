@@ -233,9 +233,11 @@ def test_an_unknown_effect_in_identified_json_is_refused_by_every_reader(logs, c
     from s2r_sysid.deploy.runner import load_policy
     from s2r_sysid.identify.model import identified_model
     from s2r_sysid.identify.result import read_fit
+    from s2r_sysid.randomize.train import TrainConfig, resolve_model
 
     bad = _fit_file(tmp_path / "identified.json", effects=["cart_viscous", "cart_viscouss"])
-    for read in (read_fit, identified_model, lambda p: load_policy(f"lqr:{p}")):
+    train_model = lambda p: resolve_model(TrainConfig(out=tmp_path / "policy", params=p))  # noqa: E731
+    for read in (read_fit, identified_model, lambda p: load_policy(f"lqr:{p}"), train_model):
         with pytest.raises(S2RError) as exc:
             read(bad)
         msg = str(exc.value)
