@@ -78,10 +78,11 @@ def rigid_runs():
 def test_rigid_models_agree(rigid_runs, name):
     fine, shipped = rigid_runs[name][FINE_DT], rigid_runs[name][SHIPPED_DT]
     assert fine[0] < 2e-4 and fine[2] < 1e-3, f"dt=0.2 ms: x err {fine[0]:.2e} m, theta err {fine[2]:.2e} rad"
-    assert shipped[0] < 2e-3 and shipped[2] < 1e-2, f"dt=2 ms: x err {shipped[0]:.2e}, theta {shipped[2]:.2e}"
-    # first-order convergence: 10x smaller step, about 10x smaller error
+    # the shipped MJCF is RK4 (issue 22): at 2 ms already within 1 um / 10 urad, and a 10x
+    # smaller step is at least 100x closer (high order; the fine step nears rounding)
+    assert shipped[0] < 1e-6 and shipped[2] < 1e-5, f"dt=2 ms: x err {shipped[0]:.2e}, theta {shipped[2]:.2e}"
     for k in (0, 2):
-        assert 7.0 < shipped[k] / fine[k] < 13.0, f"component {k}: ratio {shipped[k] / fine[k]:.2f}"
+        assert shipped[k] / fine[k] > 100.0 or shipped[k] < 1e-10, f"component {k}: ratio {shipped[k] / fine[k]:.2f}"
 
 
 def test_analytic_reference_is_converged():

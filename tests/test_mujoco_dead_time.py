@@ -13,7 +13,8 @@ Findings pinned below:
   interpolation of the ctrl history delivers the exact per-step mean of the delayed
   zero-order hold, and the MJCF's error on a non-grid dead time is the error on the
   nearest grid dead time;
-* the loss is MuJoCo's semi-implicit Euler step, first order in the velocity-dependent
+* the loss was MuJoCo's semi-implicit Euler step (the shipped MJCF is now RK4; the
+  Euler model is built here from it with ``build_spec(integrator="Euler")``), first order in the velocity-dependent
   (centripetal) force ``m l sin(theta) theta_dot^2``, which it evaluates at the step's
   start velocity, half a step early in the leapfrog reading. It appears with no command
   and no effect at all, grows with the pole's rate, halves with the timestep, and
@@ -54,27 +55,43 @@ def _inputs(*, seed=0, batch=8, n=250, n_prior=60, rate=12.0, swing=1.0):
     return x0, u[:, n_prior:], u[:, :n_prior]
 
 
-def _error(p, effects, *, timestep=None, zero=False, **kw):
-    """RMSE (x m, theta rad) of the MJCF (leapfrog reading, as the check) against the
-    analytic model at a 0.25 ms RK4 substep (exact continuous dead time)."""
+@pytest.fixture(scope="module")
+def euler_model(tmp_path_factory):
+    """The shipped MJCF at ``integrator="Euler"`` (the model before issue 22's fix; the
+    writers realise every effect for the leapfrog reading of its step)."""
+    from s2r_sysid.sim.mujoco_model import default_model_path
+
+    text = default_model_path().read_text()
+    assert text.count('integrator="RK4"') == 1
+    path = tmp_path_factory.mktemp("euler") / "cartpole_euler.xml"
+    path.write_text(text.replace('integrator="RK4"', 'integrator="Euler"'))
+    return path
+
+
+def _error(p, effects, *, timestep=None, zero=False, model_path=None, **kw):
+    """RMSE (x m, theta rad) of the MJCF (leapfrog reading for an Euler model, as the
+    check) against the analytic model at a 0.25 ms RK4 substep (exact continuous dead
+    time). ``model_path``: default the shipped (RK4) model."""
     x0, u, prior = _inputs(**kw)
     if zero:
         u, prior = 0.0 * u, 0.0 * prior
     args = dict(x0=x0, controls=u, control_period=DT, u_prior=prior, effects=effects)
-    mj = rollout_batch(p, track_half_length=5, leapfrog=True, mapped_commands=True, timestep=timestep, **args)
+    mj = rollout_batch(p, track_half_length=5, leapfrog=True, mapped_commands=True, timestep=timestep,
+                       model_path=model_path, **args)
     an = rollout_analytic(p, substep=2.5e-4, **args)
     e = mj.states - an.states
     return float(np.sqrt(np.mean(e[..., 0] ** 2))), float(np.sqrt(np.mean(e[..., 2] ** 2)))
 
 
 @pytest.mark.parametrize("latency", NON_GRID)
-def test_fractional_dead_time_costs_nothing(latency):
-    """A non-grid dead time is realised no worse than the nearest grid one, to within 10 um
-    and 25 urad (5% and 2.5% of the bench noise), on slow and fast swings alike; on slow
-    ones both stay within 50 um / 75 urad of the truth (measured 7-38 um, 16-54 urad)."""
+def test_fractional_dead_time_costs_nothing(latency, euler_model):
+    """In the Euler model (where the loss was seen), a non-grid dead time is realised no
+    worse than the nearest grid one, to within 10 um and 25 urad (5% and 2.5% of the bench
+    noise), on slow and fast swings alike; on slow ones both stay within 50 um / 75 urad
+    of the truth (measured 7-38 um, 16-54 urad)."""
     grid = round(latency / DT) * DT
     for slow in (True, False):
-        kw = dict(rate=0.5, swing=0.1) if slow else {}
+        kw = dict(rate=0.5, swing=0.1, model_path=euler_model) if slow else dict(model_path=euler_model)
         ex, eth = _error(RIGID.replace(latency=latency), ["latency"], **kw)
         gx, gth = _error(RIGID.replace(latency=grid), ["latency"], **kw)
         assert ex < gx + 1e-5 and eth < gth + 2.5e-5, (slow, ex, eth, gx, gth)
@@ -82,28 +99,43 @@ def test_fractional_dead_time_costs_nothing(latency):
             assert ex < 5e-5 and eth < 7.5e-5, (ex, eth)
 
 
-def test_loss_is_the_euler_step_on_the_centripetal_force():
-    """With no command and no effect, fast swings (12 rad/s) cost the 2 ms MJCF as much
-    as a dead time does (0.26 mm); the error halves at 1 ms (first order in the step)
-    and nearly vanishes with a heavy cart (no centripetal coupling to the pole)."""
-    at2 = _error(RIGID, "none", zero=True)
-    at1 = _error(RIGID, "none", zero=True, timestep=0.001)
-    heavy = _error(RIGID.replace(mass_cart=20.0), "none", zero=True)
-    dead = _error(RIGID.replace(latency=0.0931), ["latency"])
+def test_loss_is_the_euler_step_on_the_centripetal_force(euler_model):
+    """With no command and no effect, fast swings (12 rad/s) cost the 2 ms Euler MJCF as
+    much as a dead time does (0.26 mm); the error halves at 1 ms (first order in the
+    step) and nearly vanishes with a heavy cart (no centripetal coupling to the pole)."""
+    at2 = _error(RIGID, "none", zero=True, model_path=euler_model)
+    at1 = _error(RIGID, "none", zero=True, timestep=0.001, model_path=euler_model)
+    heavy = _error(RIGID.replace(mass_cart=20.0), "none", zero=True, model_path=euler_model)
+    dead = _error(RIGID.replace(latency=0.0931), ["latency"], model_path=euler_model)
     assert at2[0] > 1e-4, at2  # far above the slow-swing error of a dead time
     assert 1.6 < at2[0] / at1[0] < 2.4 and 1.6 < at2[1] / at1[1] < 2.4, (at2, at1)
     assert heavy[0] < 0.3 * at2[0] and heavy[1] < 0.3 * at2[1], (heavy, at2)
     assert dead[0] < 1.5 * at2[0] and dead[1] < 1.5 * at2[1], (dead, at2)
 
 
-@pytest.mark.xfail(strict=True, reason="issue 22 open: MuJoCo's Euler step is first order in the centripetal "
-                   "force; at 2 ms fast swings cost 0.26 mm (half the bench noise is 0.1 mm). An RK4 MJCF "
-                   "(prototype, docs/effects.md) meets it; not yet written")
 @pytest.mark.parametrize("latency", NON_GRID)
-def test_non_grid_dead_time_within_half_the_noise_on_fast_swings(latency):
+def test_non_grid_dead_time_within_half_the_noise_on_fast_swings(latency, euler_model):
     """The goal: on fast swings (12 rad/s), every non-grid dead time within half the bench
-    noise of the truth, so the check's ratio stays near 1.12."""
+    noise of the truth in the shipped (RK4) MJCF, so the check's ratio stays near 1.12
+    (measured 1 um / 3 urad); the Euler model misses it (0.23-0.27 mm)."""
     ex, eth = _error(RIGID.replace(latency=latency), ["latency"])
+    assert ex < 0.5 * NOISE[0] and eth < 0.5 * NOISE[1], (ex, eth)
+    if latency == NON_GRID[0]:  # the test fails on the model before the fix
+        ex, _ = _error(RIGID.replace(latency=latency), ["latency"], model_path=euler_model)
+        assert ex > NOISE[0], ex
+
+
+@pytest.mark.parametrize("case", ["motor_lag", "back_emf", "combined"])
+def test_long_lag_saturated_back_emf_and_combined_within_half_the_noise(case):
+    """The shipped MJCF on fast swings: a 94 ms motor lag, the back-EMF envelope (1.8 s/m,
+    commands up to 0.8 saturate at speed) and 31.7 ms + 40 ms lag + 0.6 N dry friction
+    within half the bench noise of the truth (measured 0 / 0, 0 / 0, 20 um / 43 urad;
+    Euler: 0.26 / 0.29, 1.9 / 4.3, 0.24 / 0.27 mm / mrad)."""
+    p, eff = {"motor_lag": (RIGID.replace(motor_tau=0.094), ["motor_lag"]),
+              "back_emf": (RIGID.replace(back_emf=1.8), ["back_emf"]),
+              "combined": (RIGID.replace(latency=0.0317, motor_tau=0.04, cart_coulomb=0.6),
+                           ["latency", "motor_lag", "cart_coulomb"])}[case]
+    ex, eth = _error(p, eff)
     assert ex < 0.5 * NOISE[0] and eth < 0.5 * NOISE[1], (ex, eth)
 
 

@@ -43,7 +43,9 @@ def test_near_zero_effect_changes_nothing(effect, param, tiny):
 
 
 @pytest.mark.parametrize("values, effects, batch, tol_x, tol_th", [
-    ({}, "none", 16, 1e-4, 3e-4), ({"latency": 0.0006}, ["latency"], 16, 1e-4, 3e-4),
+    # a dead time under 1.5 steps is a first-order lag in the RK4 MJCF (at least 0.8 ms:
+    # RK4's stability), so 0.6 ms is 0.16 / 0.23 mm / mrad off (the Euler MJCF: within 0.1)
+    ({}, "none", 16, 1e-4, 3e-4), ({"latency": 0.0006}, ["latency"], 16, 2e-4, 3e-4),
     ({"latency": 0.051}, ["latency"], 16, 1e-4, 3e-4),
     ({"latency": 0.0505, "motor_tau": 0.001}, ["latency", "motor_lag"], 16, 1e-4, 3e-4),
     ({"motor_tau": 0.03}, ["motor_lag"], 16, 1e-4, 3e-4),
@@ -53,8 +55,8 @@ def test_near_zero_effect_changes_nothing(effect, param, tiny):
     ({"cart_coulomb": 1.0}, ["cart_coulomb"], 24, 1e-4, 2.5e-4),
 ])
 def test_mjcf_tracks_the_analytic_model(values, effects, batch, tol_x, tol_th):
-    """Same inputs, 0.5 s windows: MuJoCo (2 ms Euler, leapfrog reading) near the analytic
-    model (RK4). Timing: within 0.1 mm / 0.3 mrad RMS (the first-order reading was
+    """Same inputs, 0.5 s windows: the shipped MuJoCo model (2 ms RK4; figures below are of
+    the former 2 ms Euler with the leapfrog reading) near the analytic model (RK4). Timing: within 0.1 mm / 0.3 mrad RMS (the first-order reading was
     0.3-1.4 mm / 1.6-7 mrad). Friction: half the damping on the joint (implicit) and half
     on its passive tendon (explicit) measured 0.004 mm / 0.011 mrad at 1.5 N s/m (all
     implicit: 0.067 / 0.134); the two-piece midpoint dry friction 0.034 / 0.068 at 0.25 N

@@ -68,10 +68,11 @@ def test_latency_is_dead_time_from_rest():
     p = RIGID.replace(latency=0.04).with_effects(("latency",))
     res = rollout_batch(p, x0=HANG, controls=np.ones(10), control_period=PERIOD)
     force = res.measured["motor_force"][0]
-    # 0.04 s = 2 periods of nothing; then the half-step filter (leapfrog timing, see
-    # mujoco_model.actuator_timing) passes 2/3 in the first physics step, all within 0.02 s
-    assert np.all(force[:2] == 0) and math.isclose(force[2], 2 / 3 * p["force_max"], rel_tol=1e-9)
-    assert np.allclose(force[3:], p["force_max"], rtol=1e-4)
+    # 0.04 s = 2 periods of nothing; then the RK4 model's interpolated ctrl history (delay
+    # = latency + h/2, see mujoco_model.actuator_timing_continuous) is half way up its
+    # one-step ramp exactly at the delayed edge, and all the way one step later
+    assert np.all(force[:2] == 0) and math.isclose(force[2], 0.5 * p["force_max"], rel_tol=1e-9)
+    assert np.allclose(force[3:], p["force_max"], rtol=1e-12)
 
 
 @pytest.mark.parametrize("effects", ["latency,motor_lag", "all"])
@@ -102,11 +103,10 @@ def test_force0_sets_the_motor_state():
     p = RIGID.replace(motor_tau=0.1).with_effects(("motor_lag",))
     res = rollout_batch(p, x0=HANG, controls=np.zeros(5), control_period=PERIOD, force0=2.0)
     f = res.measured["motor_force"][0]
-    # act = force0 / force_max at t = 0; the reported force of a step is the activation at
-    # its end (actearly), so one physics step later
-    h = compile_models(p, effects=["motor_lag"]).timestep
-    assert math.isclose(f[0], 2.0 * math.exp(-h / 0.1), rel_tol=1e-5)
-    assert np.allclose(f, 2.0 * np.exp(-(res.t + h) / 0.1), rtol=1e-4)  # actearly: MuJoCo decays 1e-6/step off exp
+    # act = force0 / force_max at t = 0; the RK4 model's continuous filter reports the
+    # activation at the node itself (no actearly), an exponential decay to RK4's accuracy
+    assert f[0] == 2.0
+    assert np.allclose(f, 2.0 * np.exp(-res.t / 0.1), rtol=1e-8, atol=0)
 
 
 def test_mixed_batch_equals_single_rollouts():
@@ -126,9 +126,9 @@ def test_mixed_batch_equals_single_rollouts():
 def test_model_batch_reuse():
     mb = compile_models([NOMINAL, NOMINAL, NOMINAL.replace(latency=0.03)])
     assert isinstance(mb, ModelBatch) and len(mb) == 3
-    delay = mjm.actuator_timing(0.03, NOMINAL["motor_tau"], mb.timestep)[0]  # latency + less than a step
-    assert 0.03 < delay < 0.03 + mb.timestep
-    assert mb.models[0] is mb.models[1] and mb.nsample == math.ceil(delay / mb.timestep) + 2
+    delay = mjm.actuator_timing_continuous(0.03, NOMINAL["motor_tau"], mb.timestep)[0]  # latency + h/2
+    assert math.isclose(delay, 0.03 + 0.5 * mb.timestep)
+    assert mb.models[0] is mb.models[1] and mb.nsample == math.ceil(delay / mb.timestep) + 3
     x0, u = np.tile(HANG, (3, 1)), _u(10, seed=5, batch=3)
     a = rollout_batch(mb, x0=x0, controls=u, control_period=PERIOD)
     b = rollout_batch([NOMINAL, NOMINAL, NOMINAL.replace(latency=0.03)], x0=x0, controls=u, control_period=PERIOD)
@@ -245,16 +245,25 @@ def test_skipping_collision_detection_is_physics_neutral():
     assert np.abs(res.states[0, -1] - [d.qpos[0], d.qvel[0], d.qpos[1], d.qvel[1]]).max() < 1e-12
 
 
-def test_leapfrog_reading_starts_at_x0_and_tracks_the_analytic_model():
-    """``leapfrog=True``: node 0 is ``x0`` and the bare model agrees with the analytic one
-    to second order in the positions (the default first-order reading is about 30x
-    further off in theta here)."""
+def test_leapfrog_reading_starts_at_x0_and_tracks_the_analytic_model(tmp_path):
+    """``leapfrog=True`` on an Euler model: node 0 is ``x0`` and the bare model agrees with
+    the analytic one to second order in the positions (the default first-order reading is
+    about 30x further off in theta here). The shipped RK4 model has no reading to choose:
+    ``leapfrog`` changes nothing, and it is closer still."""
+    text = mjm.default_model_path().read_text()
+    euler = tmp_path / "euler.xml"
+    euler.write_text(text.replace('integrator="RK4"', 'integrator="Euler"'))
     x0, u = np.array([0.0, 0.3, np.pi - 0.4, 1.0]), 0.5 * np.sin(np.arange(25) * 0.7)
     an = rollout_analytic(RIGID, x0=x0, controls=u, control_period=PERIOD, effects="none", substep=5e-4)
-    lf = rollout_batch(RIGID, x0=x0, controls=u, control_period=PERIOD, effects="none", leapfrog=True)
-    raw = rollout_batch(RIGID, x0=x0, controls=u, control_period=PERIOD, effects="none")
+    kw = dict(x0=x0, controls=u, control_period=PERIOD, effects="none")
+    rk4 = rollout_batch(RIGID, **kw)
+    assert np.array_equal(rollout_batch(RIGID, leapfrog=True, **kw).states, rk4.states)
+    lf = rollout_batch(RIGID, leapfrog=True, model_path=euler, **kw)
+    raw = rollout_batch(RIGID, model_path=euler, **kw)
+    e_rk4 = np.abs(rk4.states[0] - an.states[0]).max(axis=0)
     assert np.array_equal(lf.states[0, 0], x0)
     assert np.array_equal(lf.measured["theta_dot"], lf.states[:, :, 3])
     e_lf = np.abs(lf.states[0] - an.states[0]).max(axis=0)
     e_raw = np.abs(raw.states[0] - an.states[0]).max(axis=0)
     assert e_lf[2] * 10 < e_raw[2] and e_lf[0] < e_raw[0], (e_lf, e_raw)
+    assert np.all(e_rk4 * 10 < e_lf), (e_rk4, e_lf)

@@ -13,12 +13,14 @@
 -->
 <mujoco model="s2r_cartpole">
   <compiler angle="radian" inertiafromgeom="false" autolimits="true"/>
-  <!-- timestep s; semi-implicit Euler with implicit joint damping, which is leapfrog (second
-       order in qpos) when qvel is read as the velocity half a step earlier and the actuator
-       carries the extra half step (see the motor below). No geom collides, so
-       contacts are off; the only constraints are the dry friction (two pieces) and the travel limit,
-       which PGS solves exactly in a few sweeps (no warm start needed). -->
-  <option timestep="0.002" gravity="0 0 -9.81" integrator="Euler" solver="PGS" iterations="4" ls_iterations="4">
+  <!-- timestep s; RK4: every force (the pole's centripetal coupling m l sin(theta) theta_dot^2
+       included) at each stage's own state, so the effects below are their continuous laws.
+       Semi-implicit Euler is first order in that velocity-dependent force: at 2 ms it cost
+       0.3 mm RMS on fast swings (issue 22, docs/effects.md); a model written at
+       integrator="Euler" is still realised for it (s2r_sysid.sim.mujoco_model). No geom
+       collides, so contacts are off; the only constraints are the dry friction (two pieces)
+       and the travel limit, which PGS solves exactly in a few sweeps (no warm start needed). -->
+  <option timestep="0.002" gravity="0 0 -9.81" integrator="RK4" solver="PGS" iterations="4" ls_iterations="4">
     <flag contact="disable" warmstart="disable"/>
   </option>
   <size memory="1M"/>
@@ -76,15 +78,16 @@
     <geom name="stop_pos" type="box" size="0.01 0.06 0.06" pos="0.37 0 0" material="mat_stop" contype="0" conaffinity="0"/>
 
     <body name="cart" pos="0 0 0">
-      <!-- x: m; range: track limits m. damping: half of cart_viscous N s/m (implicit in the
-           Euler step), the other half on the tendon slider_passive (explicit): together the
-           midpoint damping. frictionloss: the first of two clipped-linear pieces of the
-           regularised dry friction cart_coulomb * tanh(v / 0.01) N, the second on
-           slider_passive; solref/solimpfriction set the piece's slope as an implicit
-           midpoint (s2r_sysid.sim.mujoco_model._write_cart_coulomb). -->
+      <!-- x: m; range: track limits m. damping: half of cart_viscous N s/m, the other half on
+           the tendon slider_passive (the two halves matter for an Euler model: implicit and
+           explicit, together the midpoint; RK4 takes both at each stage). frictionloss: the
+           first of two clipped-linear pieces of the regularised dry friction
+           cart_coulomb * tanh(v / 0.01) N, the second on slider_passive; solref/solimpfriction
+           set the piece's slope, impedance at its floor: the clipped-linear law itself
+           (s2r_sysid.sim.mujoco_model._write_cart_coulomb). -->
       <joint name="slider" type="slide" axis="1 0 0" range="-0.3 0.3" limited="true"
-             damping="0.25" frictionloss="0.106499" solreffriction="-1 -24.2032"
-             solimpfriction="0.0242032 0.0242032 0.001 0.5 2" solreflimit="0.005 1"/>
+             damping="0.25" frictionloss="0.106499" solreffriction="-1 -24.8035"
+             solimpfriction="0.0001 0.0001 0.001 0.5 2" solreflimit="0.005 1"/>
       <!-- mass_cart kg (the pole's hinge adds no mass) -->
       <inertial pos="0 0 0" mass="0.5" diaginertia="0.001 0.001 0.001"/>
       <geom name="cart_body" type="box" size="0.05 0.04 0.025" material="mat_cart" contype="0" conaffinity="0"/>
@@ -112,10 +115,11 @@
   <tendon>
     <!-- passive tendons of coefficient 1 on each joint: MuJoCo's Euler step treats tendon
          damping explicitly (velocity half a step early in the leapfrog reading) and joint
-         damping implicitly (half a step late); half of each damping on either side is
-         second order. slider_passive also carries the second dry-friction piece. -->
-    <fixed name="slider_passive" damping="0.25" frictionloss="0.093501" solreffriction="-1 -8.92416"
-           solimpfriction="0.00892416 0.00892416 0.001 0.5 2">
+         damping implicitly (half a step late), so an Euler model halves each damping
+         between them (second order); under RK4 the split changes nothing.
+         slider_passive also carries the second dry-friction piece. -->
+    <fixed name="slider_passive" damping="0.25" frictionloss="0.093501" solreffriction="-1 -9.00452"
+           solimpfriction="0.0001 0.0001 0.001 0.5 2">
       <joint joint="slider" coef="1"/>
     </fixed>
     <fixed name="hinge_passive" damping="0.0005">
@@ -128,17 +132,15 @@
          stronger direction of motor_asymmetry); force N = force_max * act; back_emf adds
          biastype="affine" (biasprm[2] = force_max back_emf), forcerange and as much slider
          damping: the force is clipped to the drive's speed-dependent limit;
-         first-order filter dact/dt = (ctrl - act)/dynprm[0] (exact integration, actearly:
-         a step's force uses the activation at its end); delay s: native MuJoCo dead time,
-         linear interpolation of the ctrl history. The semi-implicit Euler step is read as
-         leapfrog, so the two together carry latency + motor_tau + timestep/2 of group
-         delay (s2r_sysid.sim.mujoco_model.actuator_timing): for the nominal latency 0.02 s
-         and motor_tau 0.03 s, delay = 0.02 + 0.001 + (0.03 - filter group delay) s and
-         dynprm = motor_tau; without motor lag the filter (timestep / ln 3) stands for the
-         half step and delay = latency. -->
+         continuous first-order filter dact/dt = (ctrl - act)/dynprm[0], dynprm = motor_tau
+         (integrated by RK4 with the state); delay s: native MuJoCo dead time, linear
+         interpolation of the ctrl history (one ctrl per step, the command's mean over it),
+         delay = latency + timestep/2 puts the interpolated ramp's centre on the command edge
+         (s2r_sysid.sim.mujoco_model.actuator_timing_continuous): for the nominal latency
+         0.02 s, delay = 0.021 s. -->
     <general name="motor" joint="slider" ctrlrange="-1.5 1.5" ctrllimited="true"
-             gainprm="5" biastype="none" dyntype="filterexact" dynprm="0.03" actearly="true"
-             delay="0.021988889711847075" nsample="13" interp="linear"/>
+             gainprm="5" biastype="none" dyntype="filter" dynprm="0.03" actearly="false"
+             delay="0.021" nsample="14" interp="linear"/>
   </actuator>
 
   <sensor>

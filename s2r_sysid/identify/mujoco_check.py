@@ -8,11 +8,12 @@ from the commands before the window), and scores it against the measurements and
 against the analytic prediction. The end stops are moved ``END_STOP_MARGIN`` out: the
 analytic model has none, and the check measures the dynamics, not an impact.
 
-The rollout reads MuJoCo's semi-implicit Euler as leapfrog (``rollout_batch(...,
-leapfrog=True)``; the MJCF's actuator timing is written for it, see
-``s2r_sysid.sim.mujoco_model.actuator_timing``): positions at the nodes are second-order
-accurate, so at the shipped 2 ms step the MJCF predicts the windows as well as the
-analytic model (RK4) does.
+The shipped MJCF is RK4 at 2 ms, its effects written as their continuous laws
+(``s2r_sysid.sim.mujoco_model.actuator_timing_continuous``, issue 22), so it predicts the
+windows as well as the analytic model (RK4) does. A model written at
+``integrator="Euler"`` is read as leapfrog (``rollout_batch(..., leapfrog=True)``, a
+no-op for RK4; its actuator timing is written for it, ``actuator_timing``): second order
+in the positions, except for the velocity-dependent centripetal force (first order).
 """
 
 from __future__ import annotations

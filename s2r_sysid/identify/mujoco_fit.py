@@ -12,10 +12,10 @@ The model is not the analytic one: every evaluation writes the parameters into
 rolls the compiled MJCF out with ``mujoco.rollout`` (``rollout.rollout_batch``), one
 rollout per window from its initial state, at the MJCF's timestep. As in
 ``mujoco_check``: the controls are the mean command over each physics step; latency and
-motor lag are the actuator's native delay and filter (``mujoco_model.actuator_timing``),
-their history and state filled by the rollout from the commands of the latency plus a
-motor warm-up (12 time constants, at most ``WARMUP_S``) before the window; MuJoCo's semi-implicit Euler is read as leapfrog
-(``rollout_batch(leapfrog=True)``), and its positions at the physics steps are
+motor lag are the actuator's native delay and filter (``mujoco_model.actuator_timing_continuous``
+for the shipped RK4 model), their history and state filled by the rollout from the commands of the latency plus a
+motor warm-up (12 time constants, at most ``WARMUP_S``) before the window; an Euler model is read as leapfrog
+(``rollout_batch(leapfrog=True)``; RK4 needs no reading), and its positions at the physics steps are
 interpolated to the measurement times (cubic Hermite with the rates). Parameters the
 MJCF does not hold are applied around the simulation as the analytic model applies
 them: command-side effects (``deadband``, any ``command`` hook) map the logged commands

@@ -59,7 +59,10 @@ class MujocoEngine:
         if not (isinstance(substeps, int) and 1 <= substeps <= 100):
             raise S2RError(f"MuJoCo engine substeps = {substeps!r} must be an integer in [1, 100]")
         dt = float(build_model(params, track_half_length=track_half_length).opt.timestep)
-        self.model = build_model(params, track_half_length=track_half_length, timestep=dt / substeps)
+        # the truth stays semi-implicit Euler at the fine substep (its error, first order,
+        # is below the presets' noise there; RK4 would cost 4x per substep)
+        self.model = build_model(params, track_half_length=track_half_length, timestep=dt / substeps,
+                                 integrator="Euler")
         self.data = mujoco.MjData(self.model)
         self.dt = dt
         self.substeps = substeps

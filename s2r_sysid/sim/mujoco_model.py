@@ -104,10 +104,60 @@ def actuator_timing(latency: float, motor_tau: float, timestep: float) -> tuple[
     return delay, _filter_tau(total - delay, h)
 
 
-def timing_from_actuator(delay: float, filter_tau: float, timestep: float) -> tuple[float, float]:
-    """``(latency s, motor_tau s)`` that ``actuator_timing`` maps to ``(delay, filter_tau)``
-    (exact unless a fraction of a step was moved between the two)."""
+def continuous_integrator(integrator) -> bool:
+    """Whether MuJoCo's ``integrator`` (an ``mjtIntegrator`` or its int) integrates the
+    model as a continuous ODE (``RK4``: every force, the centripetal one included, at the
+    stage's own state), so the MJCF's effects are written as their continuous laws;
+    otherwise (``Euler``, ``implicit``, ``implicitfast``) they are written for the
+    leapfrog reading of the semi-implicit step (``actuator_timing``)."""
+    return int(integrator) == int(mujoco.mjtIntegrator.mjINT_RK4)
+
+
+def actuator_timing_continuous(latency: float, motor_tau: float, timestep: float) -> tuple[float, float]:
+    """``(delay s, filter tau s)`` of the MJCF motor for a ``continuous_integrator`` (RK4)
+    at physics step ``timestep`` = ``h`` s: dead time ``latency`` s, first-order lag
+    ``motor_tau`` s.
+
+    Spec. The motor is a continuous ``filter`` (no ``actearly``): RK4 integrates
+    ``dact/dt = (ctrl - act) / tau`` with the rest of the state. The native ``delay``
+    reads the ctrl history (one ctrl per step, the command's mean over the step) by linear
+    interpolation at each RK4 stage: a ramp between two steps' ctrls centred half a step
+    after the first, so ``delay = latency + h/2`` puts the ramp's centre on the true
+    command edge. That is exact from ``delay = 2 h`` (``latency >= 1.5 h``); below, the
+    last stages of a step read past the newest sample of the history (clamped to it), and
+    the shorter the delay the more of the step does. So a motor lag under ``h/2`` becomes
+    a dead time of the same group delay, and a latency under ``1.5 h`` is: with a motor
+    lag, added to its time constant (the same group delay); without, dropped below
+    ``0.2 h``, a first-order lag of the same group delay up to ``0.875 h`` (at least
+    ``0.4 h``: RK4 is stable to ``h / tau`` 2.78), else ``delay = latency + h/2`` partly clamped (on
+    fast 0.8-amplitude command steps these cost up to 0.4 mm against the exact dead time;
+    from ``1.5 h`` about 1 um). ``timing_from_actuator(..., continuous=True)`` inverts it
+    exactly where the latency is a ``delay``."""
     h = float(timestep)
+    lat, tau = max(0.0, float(latency)), max(0.0, float(motor_tau))
+    if 0.0 < tau < 0.5 * h:
+        lat, tau = lat + tau, 0.0
+    if lat >= 1.5 * h or (tau == 0.0 and lat >= 0.875 * h):
+        return lat + 0.5 * h, tau
+    if tau > 0.0:
+        return 0.0, tau + lat
+    return 0.0, (max(lat, 0.4 * h) if lat >= 0.2 * h else 0.0)
+
+
+def history_samples(delay: float, timestep: float) -> int:
+    """The ctrl-history length (``nsample``) an actuator ``delay`` s needs at ``timestep``
+    s (0: no delay): the samples the interpolation reads at every RK4 stage, and a spare."""
+    return int(math.ceil(delay / timestep - 1e-9)) + 3 if delay > 0 else 0
+
+
+def timing_from_actuator(delay: float, filter_tau: float, timestep: float, *,
+                         continuous: bool = False) -> tuple[float, float]:
+    """``(latency s, motor_tau s)`` that ``actuator_timing`` maps to ``(delay, filter_tau)``
+    (exact unless a fraction of a step was moved between the two); ``continuous``: the
+    map of ``actuator_timing_continuous``."""
+    h = float(timestep)
+    if continuous:
+        return (max(0.0, float(delay) - 0.5 * h) if delay > 0 else 0.0), max(0.0, float(filter_tau))
     g = filter_group_delay(filter_tau, h)
     if filter_tau > 0.0 and abs(g - 0.5 * h) <= 1e-9 * h and (delay == 0.0 or delay >= h):
         return float(delay), 0.0  # the half-step filter alone: no motor lag
@@ -300,13 +350,22 @@ def _write_cart_coulomb(spec, value, params):
     ``qvel`` is ``v(t_k - h/2)`` (the leapfrog reading, ``actuator_timing``);
     stable at any slope. MuJoCo's default (``solref`` 0.02 s, ``d`` 0.9) made the stiction
     range about 50 N s/m whatever the force and let 10% of the other forces through: 3x
-    the analytic model's x error on dry-friction logs."""
+    the analytic model's x error on dry-friction logs.
+
+    With a ``continuous_integrator`` (RK4) the force is evaluated at every stage's own
+    velocity, so the piece is the plain clipped-linear law: ``d`` at MuJoCo's floor
+    (1e-4) and ``B = l``, ``f = -c_i v`` below the clip."""
     inv_mass = slider_inverse_mass(params)
     h = float(spec.option.timestep)
+    continuous = continuous_integrator(spec.option.integrator)
     elements = (_element(spec.joint, "slider", "joint"), _passive_tendon(spec, "slider"))
     for el, (share, factor) in zip(elements, COULOMB_PIECES):
         el.frictionloss = share * float(value)
         lam = max(share * factor * float(value) / COULOMB_VELOCITY_SCALE * inv_mass, 1e-9)
+        if continuous:  # RK4: the clipped-linear law itself at every stage (d at its floor)
+            el.solref_friction = [-1.0, -lam]
+            el.solimp_friction = [1e-4, 1e-4, 0.001, 0.5, 2.0]
+            continue
         k = 0.5 * lam * h
         d = min(max(k / (1.0 + k), 1e-4), 0.9999)  # MuJoCo's impedance range
         el.solref_friction = [-1.0, -lam / (1.0 + k)]
@@ -321,24 +380,28 @@ def _write_actuator_timing(spec, params):
     """The motor's dead time and lag, written together (``latency`` and ``motor_tau``
     share the actuator; either writer writes both, so their order does not matter):
     ``delay``/``nsample`` and an ``actearly`` ``filterexact`` filter from
-    ``actuator_timing`` at the spec's timestep (set the
-    timestep first). Either parameter missing from ``params`` counts as 0."""
+    ``actuator_timing`` at the spec's timestep, or with a ``continuous_integrator`` (RK4)
+    a ``filter`` from ``actuator_timing_continuous`` (set the timestep and the integrator
+    first). Either parameter missing from ``params`` counts as 0."""
     import mujoco
 
     act = _element(spec.actuator, "motor", "actuator")
     dt = float(spec.option.timestep)
-    delay, tau = actuator_timing(float(params.get("latency", 0.0)), float(params.get("motor_tau", 0.0)), dt)
+    continuous = continuous_integrator(spec.option.integrator)
+    timing = actuator_timing_continuous if continuous else actuator_timing
+    delay, tau = timing(float(params.get("latency", 0.0)), float(params.get("motor_tau", 0.0)), dt)
     act.delay = delay
-    act.nsample = int(math.ceil(delay / dt - 1e-9)) + 2 if delay > 0 else 0
+    act.nsample = history_samples(delay, dt)
+    act.interp = 1  # linear interpolation of the ctrl history
     dyn = list(act.dynprm)
     if tau > 0:
-        act.dyntype = mujoco.mjtDyn.mjDYN_FILTEREXACT
+        act.dyntype = mujoco.mjtDyn.mjDYN_FILTER if continuous else mujoco.mjtDyn.mjDYN_FILTEREXACT
         dyn[0] = tau
     else:
         act.dyntype = mujoco.mjtDyn.mjDYN_NONE
         dyn[0] = 1.0
     act.dynprm = dyn
-    act.actearly = True
+    act.actearly = not continuous
 
 
 def _write_motor_tau(spec, value, params):
@@ -463,14 +526,28 @@ def set_track_half_length(spec: mujoco.MjSpec, half_length: float) -> None:
     num.data = [float(half_length)]
 
 
+#: ``build_spec(integrator=...)`` names: MJCF's ``integrator`` values.
+INTEGRATORS: Mapping[str, int] = MappingProxyType({
+    "Euler": int(mujoco.mjtIntegrator.mjINT_EULER), "RK4": int(mujoco.mjtIntegrator.mjINT_RK4),
+    "implicit": int(mujoco.mjtIntegrator.mjINT_IMPLICIT),
+    "implicitfast": int(mujoco.mjtIntegrator.mjINT_IMPLICITFAST)})
+
+
 def build_spec(params: ParameterSet | None = None, *, path=None,
-               track_half_length: float | None = None, timestep: float | None = None) -> mujoco.MjSpec:
-    """MjSpec of the model with ``params`` written in (nominal if ``None``)."""
+               track_half_length: float | None = None, timestep: float | None = None,
+               integrator: str | None = None) -> mujoco.MjSpec:
+    """MjSpec of the model with ``params`` written in (nominal if ``None``); ``timestep``
+    s and ``integrator`` (a name of ``INTEGRATORS``) override the file's, before the
+    parameters are written (their realisation depends on both)."""
     spec = load_spec(path)
     if timestep is not None:
         if not (1e-5 <= timestep <= 0.05):
             raise S2RError(f"timestep = {timestep:g} s is outside [1e-05, 0.05] s")
         spec.option.timestep = timestep
+    if integrator is not None:
+        if integrator not in INTEGRATORS:
+            raise S2RError(f"integrator = {integrator!r} is not one of {', '.join(INTEGRATORS)}")
+        spec.option.integrator = INTEGRATORS[integrator]
     if params is None:
         params = builtin_catalogue().nominal()
     write_params(spec, params)
@@ -480,9 +557,11 @@ def build_spec(params: ParameterSet | None = None, *, path=None,
 
 
 def build_model(params: ParameterSet | None = None, *, path=None,
-                track_half_length: float | None = None, timestep: float | None = None) -> mujoco.MjModel:
-    """Compiled ``MjModel`` with ``params`` written in."""
-    spec = build_spec(params, path=path, track_half_length=track_half_length, timestep=timestep)
+                track_half_length: float | None = None, timestep: float | None = None,
+                integrator: str | None = None) -> mujoco.MjModel:
+    """Compiled ``MjModel`` with ``params`` written in (see ``build_spec``)."""
+    spec = build_spec(params, path=path, track_half_length=track_half_length, timestep=timestep,
+                      integrator=integrator)
     try:
         return spec.compile()
     except Exception as exc:
@@ -574,6 +653,8 @@ def read_field(model: mujoco.MjModel, name: str) -> float | None:
         tau = 0.0 if model.actuator_dyntype[act] == mujoco.mjtDyn.mjDYN_NONE else float(model.actuator_dynprm[act, 0])
         if model.actuator_actearly[act]:  # written by actuator_timing
             delay, tau = timing_from_actuator(delay, tau, float(model.opt.timestep))
+        elif continuous_integrator(model.opt.integrator):  # actuator_timing_continuous
+            delay, tau = timing_from_actuator(delay, tau, float(model.opt.timestep), continuous=True)
         return delay if name == "latency" else tau
     return None
 

@@ -23,7 +23,8 @@ model clips the same way);
 ``latency`` is the actuator's native ``delay``: its history buffer is part of the
 ``mjSTATE_FULLPHYSICS`` initial state (``mjSTATE_HISTORY``), and is filled from
 ``u_prior`` with ``mujoco.mj_initCtrlHistory``; ``motor_lag`` is
-``dyntype=filterexact`` (``act``, set from ``force0``); the frictions and damping are
+``dyntype=filter`` in the shipped RK4 model (``filterexact`` in an Euler one; ``act``,
+set from ``force0``, else MuJoCo's own recursion over the prior ctrl); the frictions and damping are
 joint ``damping``/``frictionloss``; ``back_emf`` is the actuator's affine velocity bias,
 ``forcerange`` and slider-tendon damping (``s2r_sysid.sim.mujoco_model._write_motor``); ``pole_inertia`` the
 pole's ``inertial``; ``theta_offset`` and ``angle_nonlinearity`` their ``measure`` hooks; ``gyro_bias`` is the sensor model ``GyroDrift``
@@ -437,8 +438,10 @@ def compile_models(params, *, effects: str | Sequence[str] | None = "all", catal
     _check_mujoco_realisable(cat.active(names))
     base = mjm.load_spec(model_path)
     dt = float(timestep) if timestep is not None else float(base.option.timestep)
-    delay_max = max(mjm.actuator_timing(p["latency"], p["motor_tau"], dt)[0] for p in plist)
-    nsample = int(math.ceil(delay_max / dt - 1e-9)) + 2 if delay_max > 0 else 0
+    timing = mjm.actuator_timing_continuous if mjm.continuous_integrator(base.option.integrator) \
+        else mjm.actuator_timing
+    delay_max = max(timing(p["latency"], p["motor_tau"], dt)[0] for p in plist)
+    nsample = mjm.history_samples(delay_max, dt)
     cache: dict[ParameterSet, mujoco.MjModel] = {}
     models = []
     for p in plist:
@@ -479,6 +482,8 @@ def _actuator_act0(m: mujoco.MjModel, prior: np.ndarray, dt: float) -> float:
     a = m.actuator("motor").id
     tau, delay = float(m.actuator_dynprm[a, 0]), float(m.actuator_delay[a])
     p_len = prior.size
+    if mjm.continuous_integrator(m.opt.integrator):
+        return _actuator_act0_rk4(prior, tau, delay / dt, dt)
     if delay > 0:
         steps = np.arange(p_len, dtype=float)
         c = np.interp(steps - delay / dt, steps, prior)  # clamped at the first sample
@@ -488,6 +493,27 @@ def _actuator_act0(m: mujoco.MjModel, prior: np.ndarray, dt: float) -> float:
     act = float(prior[0])
     for v in c:
         act = v + (act - v) * decay
+    return act
+
+
+def _actuator_act0_rk4(prior: np.ndarray, tau: float, delay_steps: float, dt: float) -> float:
+    """``_actuator_act0`` of a continuous ``filter`` under RK4: MuJoCo's stages (at 0,
+    h/2, h/2, h into each step) reading the ctrl history by linear interpolation
+    ``delay_steps`` steps back; during step ``j`` the newest sample is step ``j - 1``'s
+    (a reading past it is clamped to it; ``delay_steps`` 0: the step's own ctrl)."""
+    steps = np.arange(prior.size, dtype=float)
+    act = float(prior[0])
+    for j in range(prior.size):
+        if delay_steps > 0:
+            c0, c1, c2 = (float(np.interp(j + s - delay_steps, steps[:max(j, 1)], prior[:max(j, 1)]))
+                          for s in (0.0, 0.5, 1.0))
+        else:
+            c0 = c1 = c2 = float(prior[j])
+        k1 = (c0 - act) / tau
+        k2 = (c1 - (act + 0.5 * dt * k1)) / tau
+        k3 = (c1 - (act + 0.5 * dt * k2)) / tau
+        k4 = (c2 - (act + dt * k3)) / tau
+        act += dt / 6.0 * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
     return act
 
 
@@ -582,7 +608,9 @@ def rollout_batch(params, *, x0, controls, control_period: float,
     hooks (e.g. means over physics steps of mapped commands), clipped only to the
     actuator's ``ctrlrange`` +-``CTRL_LIMIT``; the hooks are not applied again.
 
-    ``leapfrog``: how MuJoCo's velocities are read. ``False`` (default, as ``mj_step``
+    ``leapfrog``: how the velocities of MuJoCo's semi-implicit Euler are read (a model at
+    ``integrator="RK4"``, the shipped one, is continuous already: no reading to choose,
+    ``leapfrog`` does nothing). ``False`` (default, as ``mj_step``
     and the gymnasium env use the model): ``x0`` velocities are ``qvel`` at ``t = 0`` and
     ``states`` report ``qvel``. ``True``: the second-order reading of MuJoCo's
     semi-implicit Euler (see ``mujoco_model.actuator_timing``), for comparisons with the
@@ -617,6 +645,8 @@ def rollout_batch(params, *, x0, controls, control_period: float,
                        f"physics steps (timestep {dt:g} s)")
     force = _warmup_force(batch, dt)
     fmax = batch.p["force_max"]
+    continuous = mjm.continuous_integrator(models[0].opt.integrator)
+    leapfrog = leapfrog and not continuous  # RK4's states are the continuous ones already
     if not leapfrog:
         force_half = None
     elif analytic.has_motor_state(batch.active):
