@@ -1,8 +1,8 @@
 """MuJoCo and the analytic model are one model: differences between them are effects.
 
 The analytic reference is RK4 with 0.5 ms substeps (its own error, against 0.25 ms, is
-below 1e-10 here). MuJoCo integrates with semi-implicit Euler, first order: its global
-error is C * dt. Measured over these scenarios (max over the trajectory):
+below 1e-10 here). The former Euler MJCF (semi-implicit Euler, first order: global error
+C * dt) measured over these scenarios (max over the trajectory):
 
 =====================  ==========================  ==========================
 scenario               dt = 0.002 s (shipped)      dt = 0.0002 s
@@ -12,14 +12,15 @@ hanging, driven, 2 s   x 0.58 mm, theta 2.7 mrad   x 0.058 mm, theta 0.27 mrad
 upright, driven, 0.5 s x 0.42 mm, theta 1.0 mrad   x 0.042 mm, theta 0.10 mrad
 =====================  ==========================  ==========================
 
-Tolerances: at dt = 0.2 ms, 0.2 mm and 1 mrad (about 3x the observed error); at the
-shipped 2 ms, 2 mm and 10 mrad. The decisive check is the ratio: the error shrinks 10x
-when dt does (first-order convergence), which a modelling mismatch (a wrong inertia, a
-sign, a missing term) would not do.
+(The table is of the former Euler MJCF at 2 and 0.2 ms.) The shipped MJCF is RK4 since
+issue 22: at 2 ms within 1 um / 10 urad of the analytic model, and half the step is at
+least 8x closer (fourth order), which a modelling mismatch (a wrong inertia, a sign, a
+missing term) would not be; the finer step is 1 ms. Tolerances: at the fine step, 0.2 mm
+and 1 mrad.
 
 Each effect alone, at a typical strength, moves both realisations the same way: the
-change it makes to x(t) and theta(t) agrees within 1% of its size at dt = 0.2 ms (0.1-0.2%
-observed) and within 5% at 2 ms (up to 2.2% observed) for viscous friction, pivot damping,
+change it makes to x(t) and theta(t) agrees within 1% of its size at the fine step (0.1-0.2%
+observed with Euler at 0.2 ms) and within 5% at 2 ms (up to 2.2% observed) for viscous friction, pivot damping,
 motor lag, latency (also a fraction of a MuJoCo step: MuJoCo interpolates its ctrl history
 linearly, the analytic model averages the delayed zero-order hold), deadband, a non-uniform
 pole (``pole_inertia``) and the motor asymmetry; gyro drift and the angle offset are the same
@@ -42,7 +43,9 @@ from s2r_sysid.sim.rollout import rollout_analytic, rollout_batch
 EVERY = builtin_catalogue().names
 
 PERIOD = 0.02
-FINE_DT = 0.0002
+#: the finer step: 1 ms (the shipped MJCF is RK4, already converged at 2 ms; at 1 ms it
+#: costs less than the former Euler check's 0.2 ms)
+FINE_DT = 0.001
 SHIPPED_DT = 0.002
 RK4_H = 0.0005
 TRACK = 5.0  # m: the end stops are out of reach in these checks
@@ -77,12 +80,12 @@ def rigid_runs():
 @pytest.mark.parametrize("name", list(_scenarios()))
 def test_rigid_models_agree(rigid_runs, name):
     fine, shipped = rigid_runs[name][FINE_DT], rigid_runs[name][SHIPPED_DT]
-    assert fine[0] < 2e-4 and fine[2] < 1e-3, f"dt=0.2 ms: x err {fine[0]:.2e} m, theta err {fine[2]:.2e} rad"
-    # the shipped MJCF is RK4 (issue 22): at 2 ms already within 1 um / 10 urad, and a 10x
-    # smaller step is at least 100x closer (high order; the fine step nears rounding)
+    assert fine[0] < 2e-4 and fine[2] < 1e-3, f"dt=1 ms: x err {fine[0]:.2e} m, theta err {fine[2]:.2e} rad"
+    # the shipped MJCF is RK4 (issue 22): at 2 ms already within 1 um / 10 urad, and half
+    # the step is at least 8x closer (fourth order: 16x) unless both are near rounding
     assert shipped[0] < 1e-6 and shipped[2] < 1e-5, f"dt=2 ms: x err {shipped[0]:.2e}, theta {shipped[2]:.2e}"
     for k in (0, 2):
-        assert shipped[k] / fine[k] > 100.0 or shipped[k] < 1e-10, f"component {k}: ratio {shipped[k] / fine[k]:.2f}"
+        assert shipped[k] / fine[k] > 8.0 or shipped[k] < 1e-10, f"component {k}: ratio {shipped[k] / fine[k]:.2f}"
 
 
 def test_analytic_reference_is_converged():
@@ -118,7 +121,7 @@ def _with(base, param, value):
     return base.replace(**(param if isinstance(param, dict) else {param: value}))
 
 
-@pytest.fixture(scope="module", params=[FINE_DT, SHIPPED_DT], ids=["dt0.2ms", "dt2ms"])
+@pytest.fixture(scope="module", params=[FINE_DT, SHIPPED_DT], ids=["dt1ms", "dt2ms"])
 def effect_runs(request):
     """Element 0: no effect; element i: effect i alone (the rest at their off values)."""
     x0, u = _scenarios()["hanging_driven"]
@@ -161,7 +164,7 @@ BACK_EMF = {
 }
 
 
-@pytest.mark.parametrize("dt, tol", [(FINE_DT, 0.01), (SHIPPED_DT, 0.05)], ids=["dt0.2ms", "dt2ms"])
+@pytest.mark.parametrize("dt, tol", [(FINE_DT, 0.01), (SHIPPED_DT, 0.05)], ids=["dt1ms", "dt2ms"])
 def test_back_emf_moves_both_models_the_same_way(dt, tol):
     """Bang-bang commands (|u| = 1) from hanging: the drive is at its speed-dependent
     limit much of the time. Each set against the same set without back_emf."""
@@ -185,7 +188,7 @@ def test_back_emf_moves_both_models_the_same_way(dt, tol):
             assert rel <= tol, f"{label}: {ch} change differs by {rel:.4f} of its size {size:.3g} (tol {tol})"
 
 
-@pytest.mark.parametrize("dt", [FINE_DT, SHIPPED_DT], ids=["dt0.2ms", "dt2ms"])
+@pytest.mark.parametrize("dt", [FINE_DT, SHIPPED_DT], ids=["dt1ms", "dt2ms"])
 def test_back_emf_changes_nothing_inside_the_drive_limit(dt):
     """Below the envelope the back-EMF bias and its compensating slider damping cancel
     exactly in MuJoCo (both act at the step's start velocity), so small commands give the

@@ -130,18 +130,24 @@ def test_observation_latency_in_steps():
 
 def test_actuator_latency_in_seconds():
     env = make(latency_s=0.04).unwrapped
-    assert env.model.actuator_delay[0] == pytest.approx(0.04) and env.params["latency"] == 0.04
+    # the RK4 model's delay is latency + h/2: the interpolated ctrl history's one-step ramp
+    # is centred on the delayed edge (mujoco_model.actuator_timing_continuous)
+    h = float(env.model.opt.timestep)
+    assert env.model.actuator_delay[0] == pytest.approx(0.04 + 0.5 * h) and env.params["latency"] == 0.04
     assert "latency" in env.effects
     zero = make(action_type="continuous").unwrapped
     env.reset(seed=0)
     zero.reset(seed=0)
-    # for 0.04 s (2 control periods) the motor still sees the command history (0)
+    # for 0.04 s (2 control periods) the motor sees the command history (0), but for the
+    # ramp's first half (its last RK4 stage of the second period)
+    dv = []
     for k in range(3):
         env.step(1)
         zero.step(np.array([0.0], dtype=np.float32))
-        if k < 2:
+        dv.append(env.state[1] - zero.state[1])
+        if k < 1:
             assert np.allclose(env.state, zero.state, rtol=0, atol=1e-12)
-    assert env.state[1] > zero.state[1] + 0.01
+    assert 0 < dv[1] < 0.1 * dv[2] and dv[2] > 0.01, dv
 
 
 def test_sensor_noise_per_channel():

@@ -42,7 +42,8 @@ def mujoco_check(windows: WindowSet, values: Mapping[str, float], effects: Seque
     w = windows.subset(idx)
     x0 = states0[idx]
     params = cat.params(values).with_effects(effects)
-    dt = float(mjm.load_spec().option.timestep)
+    spec = mjm.load_spec()
+    dt = float(spec.option.timestep)
     t_rel = w.t - w.t[:, :1]
     n_steps = int(np.ceil(t_rel[:, -1].max() / dt)) + 1
     latency = float(values["latency"]) if "latency" in effects else 0.0
@@ -61,15 +62,21 @@ def mujoco_check(windows: WindowSet, values: Mapping[str, float], effects: Seque
         controls[k] = sig.mean_delayed(a, a + dt)
         a = t0 - dt * np.arange(n_prior, 0, -1)
         prior[k] = sig.mean_delayed(a, a + dt)
-    # the motor filter starts where MuJoCo's own actuator would be after the prior commands
-    # (no force0); leapfrog: the fitted states are continuous-time (see rollout_batch). The
+    # an RK4 model's motor starts with the force the fit's own prediction starts from (the
+    # fitted initial states are fitted with it): the same initial state for both models,
+    # so the check measures the MJCF's dynamics, not the warm-up's discretisation (MuJoCo's
+    # own recursion over the prior commands put a 94 ms motor-lag rig at 1.43x, this
+    # 1.07x). An Euler model's discrete filter state is not that force (its timing carries
+    # the half step): it starts from MuJoCo's own recursion over the prior commands
+    force0 = w.warmup_force(params, active) if mjm.continuous_integrator(spec.option.integrator) else None
+    # leapfrog (an Euler model): the fitted states are continuous-time (see rollout_batch). The
     # controls are already mapped: every effect stays in the model (motor_asymmetry's
     # force range with back_emf), none maps them again, and the stronger direction of
     # motor_asymmetry keeps its gain above 1 (ctrlrange +-1.5, not the driver's +-1)
     res = rollout_batch(params, x0=x0, controls=controls, control_period=dt,
                         effects=tuple(effects), catalogue=cat, mapped_commands=True,
                         u_prior=prior, nthread=nthread, track_half_length=_wide(track_half_length),
-                        sensordata=False, leapfrog=True)
+                        sensordata=False, leapfrog=True, force0=force0)
     grid = res.t
     # MuJoCo's true states at the measurement times, through the analytic measurement
     # model (sensor-side effects such as the gyro drift run on time since episode start)
