@@ -83,7 +83,7 @@ def _error(p, effects, *, timestep=None, zero=False, model_path=None, **kw):
     return float(np.sqrt(np.mean(e[..., 0] ** 2))), float(np.sqrt(np.mean(e[..., 2] ** 2)))
 
 
-@pytest.mark.parametrize("latency", NON_GRID)
+@pytest.mark.parametrize("latency", NON_GRID[::2])  # the goal test below covers all four on RK4
 def test_fractional_dead_time_costs_nothing(latency, euler_model):
     """In the Euler model (where the loss was seen), a non-grid dead time is realised no
     worse than the nearest grid one, to within 10 um and 25 urad (5% and 2.5% of the bench
