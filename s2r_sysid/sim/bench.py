@@ -21,7 +21,7 @@ Also reported, not one of the four:
   issue 9); ``mujoco_rollout_states_only_steps_per_s`` is the headline figure (kept
   for readers of older files);
 * ``mj_step_floor_steps_per_s``: ``mujoco.mj_step`` (``nstep`` in C, one thread) on the
-  bare rigid model (no effect, no sensor, no contact): this machine's floor for one
+  bare rigid model at the MJCF's own integrator (RK4 since issue 22; no effect, no sensor, no contact): this machine's floor for one
   thread, measured in the same run; ``ratios_to_floor`` gives the rollouts against it
   (above 1 with more than one rollout thread).
 
