@@ -41,7 +41,7 @@ LAYERS: tuple[tuple[str, ...], ...] = (
     ("control", "protocol"),
     ("sim", "logio"),
     ("effects", "params"),
-    ("errors", "outputs", "jsonio", "interrupt", "processes"),
+    ("errors", "outputs", "jsonio", "interrupt", "processes", "progress"),
 )
 #: What ``import s2r_sysid`` alone loads.
 PACKAGE_IMPORTS = ("s2r_sysid.sim", "s2r_sysid.sim.registration")

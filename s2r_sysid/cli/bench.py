@@ -67,6 +67,8 @@ def register(subparsers) -> None:
                            help="which policies to train (also: identified+randomize-nopredictor)")
             p.add_argument("--work", type=Path, default=None, metavar="DIR",
                            help="keep logs, fits and policies here (default: a temporary folder)")
+            p.add_argument("--no-progress", action="store_true",
+                           help="no progress bar (none either when the output is not a terminal)")
         if name == "deploy":
             p.add_argument("--firmware", action="store_true",
                            help="through the Uno firmware in simavr (rig serve --firmware): frames/s at 115200 "
@@ -111,6 +113,8 @@ def _run_later(args) -> int:
     given = {"json": args.json, "quick": args.quick, "seed": args.seed}
     given.update({k: getattr(args, k) for k in ("solver", "duration", "rigs", "seeds", "timesteps", "episodes",
                                                  "work", "policies", "preset", "workers") if hasattr(args, k)})
+    if hasattr(args, "no_progress"):
+        given["progress"] = not args.no_progress
     config = config_cls(**{k: v for k, v in given.items() if k in fields})
     result = run(config)
     if hasattr(result, "table"):

@@ -57,6 +57,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     v.add_argument("--seed", type=int, default=0)
     v.add_argument("--json", default=None, metavar="FILE")
     v.add_argument("--workers", type=int, default=2)
+    v.add_argument("--no-progress", action="store_true",
+                   help="no progress bar (none either when the output is not a terminal)")
     v.set_defaults(func=_validate)
 
 
@@ -85,6 +87,6 @@ def _validate(args) -> int:
     config = ValidateConfig(effects=args.effects, trials=args.trials, pairs=args.pairs, clean=args.clean,
                             duration=args.duration, seed=args.seed, json=args.json, workers=args.workers,
                             slow=args.slow, slow_duration=args.slow_duration, metadata_error=args.metadata_error,
-                            outside=args.outside, conflict=args.conflict)
+                            outside=args.outside, conflict=args.conflict, progress=not args.no_progress)
     run_validate(config)
     return 0

@@ -48,6 +48,8 @@ def register(sub: argparse._SubParsersAction) -> None:
         s.add_argument("--json", default=None, metavar="FILE", help="also write the result JSON here")
         s.add_argument("--reuse", default=None, metavar="TRIALS.JSONL",
                        help="take identical trials from an earlier (or interrupted) run's trials.jsonl")
+        s.add_argument("--no-progress", action="store_true",
+                       help="no progress bar (none either when the output is not a terminal)")
         if name == "frontier":
             s.add_argument("--params", default=None, metavar="FILE",
                            help="identified.json (s2r-fit/1): the truth (default: models/cartpole.xml)")
@@ -77,6 +79,7 @@ def _run(args) -> int:
                          seeds=args.seeds, seed=args.seed, timesteps=args.timesteps, episodes=args.episodes,
                          preset=args.preset, workers=args.workers, ray=args.ray, quick=args.quick,
                          json=Path(args.json) if args.json else None,
-                         reuse=Path(args.reuse) if args.reuse else None, **extra)
+                         reuse=Path(args.reuse) if args.reuse else None, progress=not args.no_progress,
+                         **extra)
     run_study(config)
     return 0

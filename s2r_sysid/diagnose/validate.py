@@ -164,6 +164,8 @@ class ValidateConfig:
     #: ``--conflict N``: trials whose pole has a tip mass the notes leave out (issue 25);
     #: default: ``trials``
     conflict: int | None = None
+    #: A progress bar on a terminal (``--no-progress``: none).
+    progress: bool = True
 
     def __post_init__(self):  # documented ranges, checked before any work
         check_range("--outside", self.outside, low=0, integer=True)
@@ -646,6 +648,7 @@ def _run_outside_trial(injected, values, *, seed, duration, experiment, workers,
 
 def run_validate(config: ValidateConfig, *, progress=sys.stderr, stdout=None) -> ValidateResult:
     from s2r_sysid.jsonio import write_config, write_json
+    from s2r_sysid.progress import Progress
     from s2r_sysid.outputs import check_output_file, sidecar
 
     stdout = stdout if stdout is not None else sys.stdout
@@ -672,34 +675,34 @@ def run_validate(config: ValidateConfig, *, progress=sys.stderr, stdout=None) ->
                        outside=config.outside, independent=independent, conflict=conflict)
     t0 = time.perf_counter()
     trials = []
-    for i, (kind, injected, values) in enumerate(trials_plan):
-        label = kind if kind in ("clean", "slow") else "+".join(injected)
-        if kind == "outside":
-            label = f"outside (not in the catalogue): {injected[0]}"
-        if kind == "independent":
-            label = f"independent (analytic-engine truth): {'+'.join(injected)}"
-        if kind == "conflict":
-            label = "conflict (a tip mass the notes leave out)"
-        if progress is not None:
-            progress.write(f"validate: trial {i + 1}/{len(trials_plan)}: {label} "
-                           f"{', '.join(f'{k}={v:.3g}' for k, v in values.items())}\n")
-            progress.flush()
-        duration = config.slow_duration if kind == "slow" else config.duration
-        t_trial = time.perf_counter()
-        try:
-            trials.append(run_trial(kind, injected, values, seed=config.seed * 1000 + i, duration=duration,
-                                    experiment=config.experiment, workers=config.workers, cat=cat,
-                                    metadata_error=config.metadata_error))
-        except S2RError as exc:  # a diagnosis that cannot answer is a wrong answer, not the end
-            trials.append(Trial(kind, tuple(injected), {k: float(v) for k, v in values.items()}, (), False, {},
-                                float("nan"), float("nan"), float("nan"), time.perf_counter() - t_trial,
-                                error=str(exc)))
-        if progress is not None:
+    bar = Progress(total=len(trials_plan), desc="validate", unit="trial", stream=progress, enabled=config.progress)
+    with bar:
+        for i, (kind, injected, values) in enumerate(trials_plan):
+            label = kind if kind in ("clean", "slow") else "+".join(injected)
+            if kind == "outside":
+                label = f"outside (not in the catalogue): {injected[0]}"
+            if kind == "independent":
+                label = f"independent (analytic-engine truth): {'+'.join(injected)}"
+            if kind == "conflict":
+                label = "conflict (a tip mass the notes leave out)"
+            bar.write(f"validate: trial {i + 1}/{len(trials_plan)}: {label} "
+                      f"{', '.join(f'{k}={v:.3g}' for k, v in values.items())}")
+            duration = config.slow_duration if kind == "slow" else config.duration
+            t_trial = time.perf_counter()
+            try:
+                trials.append(run_trial(kind, injected, values, seed=config.seed * 1000 + i, duration=duration,
+                                        experiment=config.experiment, workers=config.workers, cat=cat,
+                                        metadata_error=config.metadata_error))
+            except S2RError as exc:  # a diagnosis that cannot answer is a wrong answer, not the end
+                trials.append(Trial(kind, tuple(injected), {k: float(v) for k, v in values.items()}, (), False, {},
+                                    float("nan"), float("nan"), float("nan"), time.perf_counter() - t_trial,
+                                    error=str(exc)))
             t = trials[-1]
             what = f"failed: {t.error}" if t.error else f"selected {', '.join(t.selected) or 'none'}"
             if t.mujoco_ratio:
                 what += f"; MuJoCo/analytic x {t.mujoco_ratio['x']:.2f}, theta {t.mujoco_ratio['theta']:.2f}"
-            progress.write(f"validate:   {what} -> {'correct' if t.correct else 'WRONG'} ({t.seconds:.0f} s)\n")
+            bar.write(f"validate:   {what} -> {'correct' if t.correct else 'WRONG'} ({t.seconds:.0f} s)")
+            bar.update(1, correct=f"{sum(tr.correct for tr in trials)}/{len(trials)}")
     result = ValidateResult(tuple(trials), effects, time.perf_counter() - t0, config)
     stdout.write(result.table() + "\n")
     if config.json:

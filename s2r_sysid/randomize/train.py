@@ -29,6 +29,7 @@ from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from types import MappingProxyType
+from typing import NamedTuple
 
 import numpy as np
 
@@ -336,11 +337,27 @@ def _require_sb3():
                        "'s2r-sysid[train]' (make setup installs them)") from None
 
 
-class _Progress:
-    """SB3 callback: a text progress bar with the running episode length, the learning
-    curve rows, checkpoints and an early stop on Ctrl-C."""
+class GreedyScore(NamedTuple):
+    """One evaluation of the greedy policy: mean episode length (frames) and the share of
+    episodes that lasted to their end (``survival``, in [0, 1])."""
 
-    def __init__(self, *, total: int, stream, every_s: float, checkpoint_dir: Path, checkpoint_every: int,
+    frames: float
+    survival: float
+
+
+def _as_score(value) -> GreedyScore:
+    """A scorer's answer as a ``GreedyScore`` (a bare number: frames, survival unknown)."""
+    if isinstance(value, GreedyScore):
+        return value
+    return GreedyScore(float(value), math.nan)
+
+
+class _Progress:
+    """SB3 callback: the progress bar (``s2r_sysid.progress``: steps, ETA, episodes, the
+    running episode length and the last evaluation's survival), the learning curve rows,
+    the evaluations (the best weights kept) and checkpoints."""
+
+    def __init__(self, *, total: int, stream, every_s: float = 0.5, checkpoint_dir: Path, checkpoint_every: int,
                  curve: list, start: int, scorer=None, eval_every: int = 0, on_checkpoint=None):
         from stable_baselines3.common.callbacks import BaseCallback
 
@@ -355,25 +372,46 @@ class _Progress:
         self.dir, self.every = checkpoint_dir, checkpoint_every
         self.curve, self.start = curve, start
         self.recent: list[float] = []
-        self._last = 0.0
-        self._done = False
         self._next_ckpt = (start // checkpoint_every + 1) * checkpoint_every
         self.scorer, self.eval_every = scorer, eval_every
         self.on_checkpoint = on_checkpoint
         self._next_eval = (start // eval_every + 1) * eval_every if eval_every else None
-        self.evals: list[tuple[int, float]] = []
+        self.evals: list[tuple[int, float]] = []  # (step, mean frames)
+        self.survivals: list[float] = []  # the survival of each evaluation (nan: not known)
         self.best: tuple[float, int, dict] | None = None  # (score, step, q-network state)
+        self.bar = None
+
+    def open_bar(self) -> None:
+        from s2r_sysid.progress import Progress
+
+        self.bar = Progress(total=self.total, desc="train", unit="step", stream=self.stream, initial=self.start)
+
+    def close_bar(self) -> None:
+        if self.bar is not None:
+            self.bar.close()
+
+    def postfix(self) -> dict:
+        post = {"episodes": len(self.curve)}
+        if self.recent:
+            post["length"] = f"{np.mean(self.recent):.0f}"
+        if self.survivals and math.isfinite(self.survivals[-1]):
+            post["eval survival"] = f"{self.survivals[-1] * 100:.0f}%"
+        elif self.evals:
+            post["eval length"] = f"{self.evals[-1][1]:.0f}"
+        return post
 
     def evaluate(self, model) -> float:
-        """Score the greedy policy now; keep its weights if it is the best so far (ties: the later)."""
+        """Score the greedy policy now; keep its weights if it is the best so far (ties:
+        the later). Returns the mean episode length (frames)."""
         import copy
 
         n = int(model.num_timesteps)
-        score = self.scorer(model)
-        self.evals.append((n, score))
-        if self.best is None or score >= self.best[0]:
-            self.best = (score, n, copy.deepcopy(model.q_net.state_dict()))
-        return score
+        score = _as_score(self.scorer(model))
+        self.evals.append((n, score.frames))
+        self.survivals.append(score.survival)
+        if self.best is None or score.frames >= self.best[0]:
+            self.best = (score.frames, n, copy.deepcopy(model.q_net.state_dict()))
+        return score.frames
 
     def on_step(self, cb) -> bool:
         n = cb.model.num_timesteps
@@ -393,40 +431,33 @@ class _Progress:
             if self.on_checkpoint is not None:
                 self.on_checkpoint()
             self._next_ckpt += self.every
-        now = time.monotonic()
-        done = n >= self.total and not self._done
-        if self.stream is not None and (now - self._last >= self.every_s or done):
-            self._last = now
-            self._done = self._done or done
-            frac = min(1.0, n / self.total)
-            bar = "#" * int(30 * frac)
-            mean = f"{np.mean(self.recent):6.1f}" if self.recent else "     -"
-            self.stream.write(f"\rtrain [{bar:<30}] {n:>9d}/{self.total} steps, episode length (last 50) {mean}")
-            self.stream.flush()
+        if self.bar is not None:
+            self.bar.goto(n, **self.postfix())
         return True
 
 
 def greedy_scorer(make_env, *, episodes: int, seed: int):
-    """A function scoring a DQN's greedy policy: the mean episode length (frames) over
-    ``episodes`` episodes of a fresh environment from ``make_env``, with fixed seeds (the
-    same episodes at every evaluation)."""
+    """A function scoring a DQN's greedy policy: ``GreedyScore`` (the mean episode length,
+    frames, and the share of episodes that lasted to their end) over ``episodes`` episodes
+    of a fresh environment from ``make_env``, with fixed seeds (the same episodes at every
+    evaluation)."""
     from s2r_sysid.deploy.runner import greedy_policy
 
     env = make_env()
 
-    def score(model) -> float:
+    def score(model) -> GreedyScore:
         predict = greedy_policy(model)
-        lengths = []
+        lengths, survived = [], 0
         for i in range(episodes):
             obs, _ = env.reset(seed=seed + i)
-            n, done = 0, False
-            while not done:
+            n, term, trunc = 0, False, False
+            while not (term or trunc):
                 obs, _, term, trunc, _ = env.step(predict(obs))
                 n += 1
-                done = term or trunc
             lengths.append(n)
+            survived += int(not term)
         model.q_net.train()  # back to training mode for SB3
-        return float(np.mean(lengths))
+        return GreedyScore(float(np.mean(lengths)), survived / episodes)
 
     return score
 
@@ -605,14 +636,16 @@ def train(config: TrainConfig, *, stream=STDERR) -> dict:
                         model.observation_space.shape, model.action_space.n, where="train")
     scorer = (greedy_scorer(lambda: make_env(config, model_info, sampler=sampler), episodes=config.eval_episodes,
                             seed=config.seed * 1000 + 500_000) if config.eval_every else None)
-    prog = _Progress(total=config.timesteps, stream=stream if config.progress else None, every_s=1.0,
+    prog = _Progress(total=config.timesteps, stream=stream if config.progress else None,
                      checkpoint_dir=ckpt_dir, checkpoint_every=config.checkpoint_every, curve=curve, start=start,
                      scorer=scorer, eval_every=config.eval_every,
                      on_checkpoint=lambda: write_config(ckpt_dir / CHECKPOINT_CONFIG, config, command="train"))
     remaining = max(0, config.timesteps - start)
-    model.learn(total_timesteps=remaining, callback=prog.callback, reset_num_timesteps=resume_from is None)
-    if stream is not None and config.progress:
-        stream.write("\n")
+    prog.open_bar()
+    try:
+        model.learn(total_timesteps=remaining, callback=prog.callback, reset_num_timesteps=resume_from is None)
+    finally:
+        prog.close_bar()
     selected = None
     if scorer is not None:
         last = prog.evaluate(model) if not prog.evals or prog.evals[-1][0] != model.num_timesteps else prog.evals[-1][1]

@@ -43,6 +43,8 @@ class BenchTransferConfig:
     duration: float = 240.0
     work: Path | None = None
     policies: str = ",".join(POLICIES)
+    #: A progress bar on a terminal (``--no-progress``: none).
+    progress: bool = True
 
     def __post_init__(self):
         if self.quick:
@@ -121,6 +123,7 @@ def run_bench_transfer(config: BenchTransferConfig, *, stream=sys.stderr) -> Tra
     from s2r_sysid.jsonio import write_json
     from s2r_sysid.randomize.train import TrainConfig, train
     from s2r_sysid.outputs import check_distinct_outputs, check_output_file
+    from s2r_sysid.progress import Progress
     from s2r_sysid.rig.run import RigConfig, run_rig
 
     check_distinct_outputs(files=[("--json", config.json)], folders=[("--work", config.work)])  # before the work
@@ -129,32 +132,34 @@ def run_bench_transfer(config: BenchTransferConfig, *, stream=sys.stderr) -> Tra
     work = Path(config.work) if config.work else Path(tempfile.mkdtemp(prefix="s2r-transfer-"))
     rows = []
     fits = {}
-    for rig in config.rig_names:
-        log = run_rig(RigConfig(out=work / rig / "log.mcap", preset=rig, experiment="mixed",
-                                duration=config.duration, seed=config.seed))
-        t0 = time.perf_counter()
-        fit = run_fit(FitConfig(logs=(str(log),), effects="all", out=str(work / rig / "fit"), seed=config.seed))
-        fits[rig] = {"seconds": time.perf_counter() - t0, "status": fit.status.value,
-                     "values": fit.values, "effects": list(fit.effects)}
-        params = work / rig / "fit" / "identified.json"
-        for s in range(config.seeds):
-            seed = config.seed + s
-            for pol in config.policy_names:
-                out = work / rig / f"{pol.replace('+', '-')}-{seed}"
-                tc = TrainConfig(out=out, params=params if pol.startswith("identified") else None,
-                                 model=None if pol.startswith("identified") else pol,
-                                 randomize="randomize" in pol, timesteps=config.timesteps, seed=seed,
-                                 predictor="none" if pol.endswith("nopredictor") else "model",
-                                 episode_s=config.episode_s, progress=False,
-                                 checkpoint_every=max(config.timesteps, 1))
-                summary = train(tc, stream=None)
-                ev = evaluate_on_rig(load_policy(out / "policy.zip"), rig, episodes=config.episodes,
-                                     duration=config.episode_s, seed=10_000 + seed)
-                med = float(np.median([e.seconds for e in ev.ends]))
-                rows.append(TransferRow(rig, pol, seed, ev.survival, med, summary["seconds"]))
-                if stream is not None:
-                    print(f"{rig} {pol} seed {seed}: {ev.format()} (trained in {summary['seconds']:.0f} s)",
-                          file=stream, flush=True)
+    total = len(config.rig_names) * config.seeds * len(config.policy_names)
+    with Progress(total=total, desc="transfer", unit="policy", stream=stream, enabled=config.progress) as bar:
+        for rig in config.rig_names:
+            log = run_rig(RigConfig(out=work / rig / "log.mcap", preset=rig, experiment="mixed",
+                                    duration=config.duration, seed=config.seed))
+            t0 = time.perf_counter()
+            fit = run_fit(FitConfig(logs=(str(log),), effects="all", out=str(work / rig / "fit"), seed=config.seed),
+                          progress=None if bar.shown else stream)  # the fit's own lines would break the bar
+            fits[rig] = {"seconds": time.perf_counter() - t0, "status": fit.status.value,
+                         "values": fit.values, "effects": list(fit.effects)}
+            params = work / rig / "fit" / "identified.json"
+            for s in range(config.seeds):
+                seed = config.seed + s
+                for pol in config.policy_names:
+                    out = work / rig / f"{pol.replace('+', '-')}-{seed}"
+                    tc = TrainConfig(out=out, params=params if pol.startswith("identified") else None,
+                                     model=None if pol.startswith("identified") else pol,
+                                     randomize="randomize" in pol, timesteps=config.timesteps, seed=seed,
+                                     predictor="none" if pol.endswith("nopredictor") else "model",
+                                     episode_s=config.episode_s, progress=False,
+                                     checkpoint_every=max(config.timesteps, 1))
+                    summary = train(tc, stream=None)
+                    ev = evaluate_on_rig(load_policy(out / "policy.zip"), rig, episodes=config.episodes,
+                                         duration=config.episode_s, seed=10_000 + seed)
+                    med = float(np.median([e.seconds for e in ev.ends]))
+                    rows.append(TransferRow(rig, pol, seed, ev.survival, med, summary["seconds"]))
+                    bar.write(f"{rig} {pol} seed {seed}: {ev.format()} (trained in {summary['seconds']:.0f} s)")
+                    bar.update(1, survival=f"{ev.survival * 100:.0f}%")
     result = TransferResult(config, tuple(rows), fits)
     if config.json is not None:
         write_json(config.json, result.to_json())

@@ -89,6 +89,8 @@ class StudyConfig:
     json: Path | None = None
     #: ``trials.jsonl`` of an earlier run: identical trials are taken from it, not run again.
     reuse: Path | None = None
+    #: A progress bar on a terminal (``--no-progress``: none).
+    progress: bool = True
     #: frontier only: the truth (``identified.json``; default the nominal MJCF), frame
     #: periods (s), theta noise levels (rad), command levels, track half-length (m).
     params: Path | None = None
@@ -323,7 +325,7 @@ def _run_study(config: StudyConfig, *, stream=None) -> dict:
     print(f"study {config.study}: {len(trials)} trials on {where}", file=stream, flush=True)
     t0 = time.perf_counter()
     results = run_trials(trials, workers=config.workers, ray=config.ray, progress=out / "trials.jsonl",
-                         reuse=reuse, stream=stream)
+                         reuse=reuse, stream=stream, show_progress=config.progress)
     wall = time.perf_counter() - t0
     if config.study == "frontier":
         doc = dict(summarise_frontier(config, trials, layout, results), wall_s=wall)

@@ -187,10 +187,15 @@ def read_progress(path: Path) -> dict[str, TrialResult]:
 
 
 def run_trials(trials: Sequence[Trial], *, workers: int, ray: str | None = None, progress: Path | None = None,
-               reuse: Mapping[str, TrialResult] | None = None, stream=sys.stderr) -> list[TrialResult]:
+               reuse: Mapping[str, TrialResult] | None = None, stream=sys.stderr,
+               show_progress: bool = True) -> list[TrialResult]:
     """Run ``trials``; results in trial order. ``ray``: ``None`` (process pool), ``"local"``
     or a Ray cluster address. ``reuse``: results of identical trials already run
-    (``read_progress``); those trials are not run again."""
+    (``read_progress``); those trials are not run again. On ``stream``: one line per
+    finished trial and, when ``show_progress`` and it is a terminal, a progress bar
+    (``s2r_sysid.progress``: trials done, ETA, the last trial's survival)."""
+    from s2r_sysid.progress import Progress
+
     check_workers(workers)
     trials = list(trials)
     done: dict[int, TrialResult] = {}
@@ -201,28 +206,30 @@ def run_trials(trials: Sequence[Trial], *, workers: int, ray: str | None = None,
         if r is not None:
             reused[t.index] = r._replace(index=t.index)
 
-    def finished(res: TrialResult) -> None:
-        done[res.index] = res
-        tr = next(t for t in trials if t.index == res.index)
-        if progress is not None:
-            with open(progress, "a") as f:
-                f.write(json.dumps({"trial": tr._asdict(), "result": res._asdict()}) + "\n")
-        if stream is not None:
-            how = f", trained {res.timesteps} steps in {res.train_s:.0f} s" if tr.kind == "dqn" else ""
-            print(f"[{len(done)}/{len(trials)} {time.perf_counter() - t0:6.0f} s] {tr.group}, {tr.kind} seed "
-                  f"{tr.seed}: survived {res.survival * 100:.0f}% of {len(res.balance_s)}{how}", file=stream,
-                  flush=True)
+    with Progress(total=len(trials), desc="study", unit="trial", stream=stream, enabled=show_progress) as bar:
+        def finished(res: TrialResult) -> None:
+            done[res.index] = res
+            tr = next(t for t in trials if t.index == res.index)
+            if progress is not None:
+                with open(progress, "a") as f:
+                    f.write(json.dumps({"trial": tr._asdict(), "result": res._asdict()}) + "\n")
+            if stream is not None:
+                how = f", trained {res.timesteps} steps in {res.train_s:.0f} s" if tr.kind == "dqn" else ""
+                count = "" if bar.shown else f"[{len(done)}/{len(trials)} {time.perf_counter() - t0:6.0f} s] "
+                bar.write(f"{count}{tr.group}, {tr.kind} seed {tr.seed}: survived {res.survival * 100:.0f}% of "
+                          f"{len(res.balance_s)}{how}")
+            bar.update(1, survival=f"{res.survival * 100:.0f}%")
 
-    for r in reused.values():
-        finished(r)
-    todo = [t for t in trials if t.index not in reused]
-    if todo and ray is not None:
-        _run_ray(todo, address=ray, workers=workers, finished=finished)
-    elif todo and (workers == 1 or len(todo) == 1):
-        for tr in todo:
-            finished(run_trial(tr))
-    elif todo:
-        _run_pool(todo, workers=workers, finished=finished)
+        for r in reused.values():
+            finished(r)
+        todo = [t for t in trials if t.index not in reused]
+        if todo and ray is not None:
+            _run_ray(todo, address=ray, workers=workers, finished=finished)
+        elif todo and (workers == 1 or len(todo) == 1):
+            for tr in todo:
+                finished(run_trial(tr))
+        elif todo:
+            _run_pool(todo, workers=workers, finished=finished)
     return [done[t.index] for t in trials]
 
 
