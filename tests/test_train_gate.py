@@ -72,3 +72,31 @@ def test_every_long_command_has_no_progress():
     for argv in (["train", "--no-progress"], ["study", "frontier", "--no-progress"],
                  ["validate", "--no-progress"], ["bench", "transfer", "--no-progress"]):
         assert parser.parse_args(argv).no_progress is True, argv
+
+
+# ---- budget in simulated seconds (section 2) ----------------------------------------------
+
+
+def test_the_default_budget_is_simulated_seconds_at_the_frame_period(tmp_path):
+    from s2r_sysid.randomize.train import DEFAULT_BUDGET_S, DEFAULT_TIMESTEPS_RANGE, TrainConfig, resolve_timesteps
+
+    cfg = TrainConfig(out=tmp_path / "o")
+    lo, hi = DEFAULT_TIMESTEPS_RANGE
+    assert resolve_timesteps(cfg, 0.02)[0] == round(DEFAULT_BUDGET_S / 0.02) == 200_000  # a 20 ms rig is not starved
+    assert resolve_timesteps(cfg, 0.04)[0] == 100_000  # the same simulated time, half the steps
+    assert resolve_timesteps(cfg, 0.4)[0] == lo  # slow frames: DQN's floor
+    assert resolve_timesteps(cfg, 0.002)[0] == hi  # fast frames: the time cap
+    assert resolve_timesteps(TrainConfig(out=tmp_path / "o", budget_s=30.0), 0.02) == (
+        1500, "--budget-s 30 s at 0.02 s frames")
+    assert resolve_timesteps(TrainConfig(out=tmp_path / "o", timesteps=1234), 0.3) == (1234, "--timesteps")
+
+
+@pytest.mark.parametrize("kwargs, needle", [
+    (dict(timesteps=100, budget_s=10.0), "exclude each other"),
+    (dict(budget_s=-1.0), "--budget-s"), (dict(budget_s=math.nan), "--budget-s"), (dict(budget_s=0.0), "--budget-s")])
+def test_bad_budgets_are_one_line(tmp_path, kwargs, needle):
+    from s2r_sysid.randomize.train import TrainConfig
+
+    with pytest.raises(S2RError, match=needle) as err:
+        TrainConfig(out=tmp_path / "o", **kwargs)
+    assert "\n" not in str(err.value)

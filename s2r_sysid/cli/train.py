@@ -19,7 +19,11 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--randomize", action="store_true",
                    help="domain randomisation around the model's values (the fit's std, widened)")
     p.add_argument("--dr", default=None, metavar="FILE", help="randomisation file (s2r-dr/1) instead of the default")
-    p.add_argument("--timesteps", type=int, default=100_000)
+    p.add_argument("--timesteps", type=int, default=None,
+                   help="training steps (default: the --budget-s budget at the frame period)")
+    p.add_argument("--budget-s", type=float, default=None, metavar="S",
+                   help="training budget in simulated seconds, steps = S / frame period (default 4000 s, within "
+                        "50000-300000 steps: 200000 at 20 ms frames)")
     p.add_argument("--envs", type=int, default=1, help="vectorised environments")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--preset", choices=("study", "tuned"), default="tuned", help="DQN hyperparameters")
@@ -66,7 +70,7 @@ def _run(args) -> int:
     config = TrainConfig(
         out=Path(args.out) if args.out else default_train_dir(),
         params=Path(args.params) if args.params else None, model=args.model, randomize=args.randomize,
-        timesteps=args.timesteps, envs=args.envs, seed=args.seed, preset=args.preset,
+        timesteps=args.timesteps, budget_s=args.budget_s, envs=args.envs, seed=args.seed, preset=args.preset,
         dr=Path(args.dr) if args.dr else None, actions=args.actions, control_period=args.control_period,
         history=args.history, predictor=args.predictor, estimator=args.estimator,
         estimator_noise=parse_floats(args.estimator_noise, what="--estimator-noise", example="0.001,0.002")

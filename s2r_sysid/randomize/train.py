@@ -61,7 +61,12 @@ class TrainConfig:
     params: Path | None = None
     model: str | None = None
     randomize: bool = False
-    timesteps: int = 100_000
+    #: Training steps; ``None``: the budget ``budget_s`` in simulated seconds at the frame
+    #: period (``resolve_timesteps``).
+    timesteps: int | None = None
+    #: Training budget in simulated seconds (steps = budget / frame period); ``None``: the
+    #: default ``DEFAULT_BUDGET_S``, within ``DEFAULT_TIMESTEPS_RANGE`` steps.
+    budget_s: float | None = None
     envs: int = 1
     seed: int = 0
     preset: str = "tuned"
@@ -112,7 +117,14 @@ class TrainConfig:
             raise S2RError(f"--model {self.model!r}; expected one of {', '.join(MODELS)}")
         if self.preset not in PRESETS:
             raise S2RError(f"--preset {self.preset!r}; expected one of {', '.join(PRESETS)}")
-        for name, v, lo, hi in (("--timesteps", self.timesteps, 1, 100_000_000), ("--envs", self.envs, 1, 64),
+        if self.timesteps is not None and self.budget_s is not None:
+            raise S2RError(f"--timesteps {self.timesteps!r} and --budget-s {self.budget_s!r} exclude each other: "
+                           "give the budget in steps or in simulated seconds")
+        if self.budget_s is not None and (isinstance(self.budget_s, bool) or not isinstance(self.budget_s, (int, float))
+                                          or not (math.isfinite(self.budget_s) and 0 < self.budget_s <= 1e7)):
+            raise S2RError(f"--budget-s {self.budget_s!r} must be a number of simulated seconds in (0, 1e7]")
+        for name, v, lo, hi in (("--timesteps", 1 if self.timesteps is None else self.timesteps, 1, 100_000_000),
+                                ("--envs", self.envs, 1, 64),
                                 ("--seed", self.seed, 0, 2**32 - 1), ("--history", self.history, 0, 64),
                                 ("--checkpoint-every", self.checkpoint_every, 1, 100_000_000),
                                 ("--eval-every", self.eval_every, 0, 100_000_000),
@@ -232,6 +244,23 @@ def check_fit_effects(fit, catalogue, *, source) -> None:
 
 
 DEFAULT_CONTROL_PERIOD = 0.02
+#: The default training budget, simulated seconds: 200 000 steps at 20 ms frames.
+DEFAULT_BUDGET_S = 4000.0
+#: The default budget's steps stay in this range: at least what DQN needs to learn at all
+#: (slow frames), at most what trains in about 10 min on one core (fast frames).
+DEFAULT_TIMESTEPS_RANGE = (50_000, 300_000)
+
+
+def resolve_timesteps(config: TrainConfig, period: float) -> tuple[int, str]:
+    """``(training steps, where they came from)``: ``--timesteps``; else ``--budget-s`` at
+    ``period``; else ``DEFAULT_BUDGET_S`` at ``period``, within ``DEFAULT_TIMESTEPS_RANGE``."""
+    if config.timesteps is not None:
+        return int(config.timesteps), "--timesteps"
+    if config.budget_s is not None:
+        return max(1, int(round(config.budget_s / period))), f"--budget-s {config.budget_s:g} s at {period:g} s frames"
+    lo, hi = DEFAULT_TIMESTEPS_RANGE
+    steps = min(hi, max(lo, int(round(DEFAULT_BUDGET_S / period))))
+    return steps, f"default {DEFAULT_BUDGET_S:g} s at {period:g} s frames, within {lo}-{hi} steps"
 
 
 def logs_control_period(paths) -> float | None:
@@ -508,7 +537,7 @@ def _latest_checkpoint(d: Path) -> Path | None:
 
 #: What ``--resume`` may change: where and how it shows progress, how often it saves, and
 #: how far it trains (only further). Any other field must be the run's own.
-RESUME_MAY_CHANGE = ("out", "resume", "progress", "checkpoint_every", "timesteps")
+RESUME_MAY_CHANGE = ("out", "resume", "progress", "checkpoint_every", "timesteps", "budget_s")
 #: The resolved config of a run, saved beside its checkpoints (``--resume`` compares it).
 CHECKPOINT_CONFIG = "train.config.json"
 
@@ -577,9 +606,12 @@ def train(config: TrainConfig, *, stream=STDERR) -> dict:
     out = Path(config.out)
     model_info = resolve_model(config)  # the inputs' one-line errors come before torch's import
     period, period_source = control_period_and_source(config, model_info)
-    config = dataclasses.replace(config, control_period=period)
+    steps, steps_source = resolve_timesteps(config, period)
+    config = dataclasses.replace(config, control_period=period, timesteps=steps)
     if stream is not None and period_source != "--control-period":
         stream.write(f"train: {period:g} s frames ({period_source})\n")
+    if stream is not None and steps_source != "--timesteps":
+        stream.write(f"train: {steps} steps ({steps_source})\n")
     _require_sb3()
     import torch
     from stable_baselines3 import DQN
@@ -678,7 +710,8 @@ def train(config: TrainConfig, *, stream=STDERR) -> dict:
                + (" with randomisation" if sampler is not None else "") + f", seed {config.seed}")
     venv.close()
     last = [r[2] for r in curve[-50:]]
-    return {"config": config, "control_period_source": period_source, "policy": str(out / "policy.zip"),
+    return {"config": config, "control_period_source": period_source, "timesteps_source": steps_source,
+            "policy": str(out / "policy.zip"),
             "seconds": seconds, "timesteps": int(model.num_timesteps),
             "episodes": len(curve), "mean_length_last_50": float(np.mean(last)) if last else math.nan}
 
