@@ -100,3 +100,103 @@ def test_bad_budgets_are_one_line(tmp_path, kwargs, needle):
     with pytest.raises(S2RError, match=needle) as err:
         TrainConfig(out=tmp_path / "o", **kwargs)
     assert "\n" not in str(err.value)
+
+
+# ---- the evaluation gate (section 2) ----------------------------------------------------
+
+
+class _Model:
+    def __init__(self):
+        import torch
+
+        self.q_net = torch.nn.Linear(2, 2)
+        self.num_timesteps = 0
+
+
+class _Callback:
+    def __init__(self, model):
+        self.model, self.locals = model, {"infos": ()}
+
+
+def _progress(scores, *, stop_at):
+    from pathlib import Path
+
+    from s2r_sysid.randomize.train import _Progress
+
+    return _Progress(total=100, stream=None, checkpoint_dir=Path("/nonexistent"), checkpoint_every=10**9, curve=[],
+                     start=0, scorer=lambda model: next(scores), eval_every=10, stop_at=stop_at)
+
+
+def test_training_stops_at_the_first_evaluation_that_passes_and_ranks_survival_first():
+    pytest.importorskip("stable_baselines3", reason="training needs the train extra (stable-baselines3)")
+    from s2r_sysid.randomize.train import GreedyScore
+
+    scores = iter([GreedyScore(300.0, 0.5), GreedyScore(400.0, 0.4), GreedyScore(350.0, 0.9),
+                   GreedyScore(500.0, 1.0), GreedyScore(500.0, 1.0)])
+    m = _Model()
+    prog = _progress(scores, stop_at=0.9)
+    go = []
+    for step in (10, 20, 30, 40):
+        m.num_timesteps = step
+        go.append(prog.on_step(_Callback(m)))
+        if not go[-1]:
+            break
+    assert go == [True, True, False]  # 90% at step 30 passes: stop there
+    assert prog.stopped_at == 30 and prog.best[1] == 30 and prog.best_survival == 0.9
+    assert prog.best[1] != 20  # 400 frames but 40%: survival ranks first
+
+
+def test_training_goes_on_while_no_evaluation_passes():
+    pytest.importorskip("stable_baselines3", reason="training needs the train extra (stable-baselines3)")
+    from s2r_sysid.randomize.train import GreedyScore
+
+    scores = iter([GreedyScore(100.0, 0.8)] * 5)
+    m = _Model()
+    prog = _progress(scores, stop_at=0.95)
+    for step in (10, 20, 30):
+        m.num_timesteps = step
+        assert prog.on_step(_Callback(m))
+    assert prog.stopped_at is None and prog.best[1] == 30  # ties: the later
+
+
+def _read(path):
+    return json.loads(path.read_text())
+
+
+def test_a_policy_that_never_passes_exits_0_and_records_passed_false(tmp_path, capsys):
+    pytest.importorskip("stable_baselines3", reason="training needs the train extra (stable-baselines3)")
+    from s2r_sysid.cli import main
+
+    out = tmp_path / "p"
+    rc = main(["train", "--model", "nominal", "--timesteps", "400", "--eval-every", "200", "--eval-episodes", "2",
+               "--target-survival", "1", "--checkpoint-every", "400", "--no-progress",
+               "--out", str(out)])
+    assert rc == 0
+    text = capsys.readouterr()
+    assert "passed: false" in text.out + text.err
+    side, res = _read(out / "policy.json")["training"], _read(out / "train.result.json")
+    for doc in (side, res):
+        assert doc["passed"] is False and 0.0 <= doc["survival"] < 1.0 and doc["target_survival"] == 1.0
+        assert doc["stopped_early_at"] is None
+    assert res["timesteps"] >= 400 and side["selected"]["survival"] == res["survival"]
+
+
+def test_a_policy_that_passes_stops_early_and_records_passed_true(tmp_path):
+    pytest.importorskip("stable_baselines3", reason="training needs the train extra (stable-baselines3)")
+    from s2r_sysid.randomize.train import TrainConfig, run_train
+
+    # 0.1 s episodes (5 frames): the untrained greedy policy cannot drop the pole in time
+    out = tmp_path / "p"
+    res = run_train(TrainConfig(out=out, model="nominal", timesteps=2000, eval_every=200, eval_episodes=2,
+                                episode_s=0.1, checkpoint_every=2000, progress=False), stream=None)
+    assert res["passed"] is True and res["survival"] == 1.0 and res["stopped_early_at"] == 200
+    assert res["timesteps"] < 2000
+    assert _read(out / "policy.json")["training"]["passed"] is True
+
+
+def test_a_bad_target_is_one_line(tmp_path):
+    from s2r_sysid.randomize.train import TrainConfig
+
+    for bad in (0.0, 1.5, math.nan, True):
+        with pytest.raises(S2RError, match="--target-survival"):
+            TrainConfig(out=tmp_path / "o", target_survival=bad)

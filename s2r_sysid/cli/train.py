@@ -45,6 +45,11 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="score the greedy policy on fixed training-environment episodes this often and keep "
                         "the best (0: keep the last)")
     p.add_argument("--eval-episodes", type=int, default=10, help="episodes per evaluation (default 10)")
+    p.add_argument("--target-survival", type=float, default=0.95, metavar="SHARE",
+                   help="the evaluation gate: the policy passes when this share of the evaluation episodes lasts "
+                        "to the end (default 0.95); training stops at the first evaluation that passes")
+    p.add_argument("--no-early-stop", action="store_true",
+                   help="train the whole budget even after an evaluation passed (the best weights are kept)")
     p.add_argument("--latency", type=float, default=None, metavar="S",
                    help="actuator dead time, s, instead of the model's (0: none); the predictor knows it")
     p.add_argument("--effects", default=None, metavar="LIST",
@@ -75,7 +80,8 @@ def _run(args) -> int:
         history=args.history, predictor=args.predictor, estimator=args.estimator,
         estimator_noise=parse_floats(args.estimator_noise, what="--estimator-noise", example="0.001,0.002")
         if args.estimator_noise else None, checkpoint_every=args.checkpoint_every,
-        eval_every=args.eval_every, eval_episodes=args.eval_episodes,
+        eval_every=args.eval_every, eval_episodes=args.eval_episodes, target_survival=args.target_survival,
+        stop_early=not args.no_early_stop,
         resume=args.resume, progress=not args.no_progress, latency=args.latency, effects=args.effects,
         sensor_noise=parse_floats(args.sensor_noise, what="--sensor-noise", example="0.001,0.002") if args.sensor_noise else None,
         track_half_length=args.track_half_length, hyperparameters=parse_assignments(args.hp, what="--hp"))

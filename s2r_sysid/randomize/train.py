@@ -90,6 +90,10 @@ class TrainConfig:
     #: one is the policy written (0: the last one).
     eval_every: int = 10_000
     eval_episodes: int = 10
+    #: The evaluation gate: a policy passes when this share of the evaluation episodes lasts
+    #: to the end; training stops at the first evaluation that passes (``stop_early``).
+    target_survival: float = 0.95
+    stop_early: bool = True
     resume: bool = False
     progress: bool = True
     #: Conditions of the study sweeps, over the model's own: actuator dead time, s (0: none);
@@ -131,6 +135,9 @@ class TrainConfig:
                                 ("--eval-episodes", self.eval_episodes, 1, 10_000)):
             if isinstance(v, bool) or not isinstance(v, int) or not lo <= v <= hi:
                 raise S2RError(f"{name} {v!r} must be an integer in [{lo}, {hi}]")
+        if (isinstance(self.target_survival, bool) or not isinstance(self.target_survival, (int, float))
+                or not (math.isfinite(self.target_survival) and 0 < self.target_survival <= 1)):
+            raise S2RError(f"--target-survival {self.target_survival!r} must be a share in (0, 1]")
         if self.control_period is not None and not (
                 math.isfinite(self.control_period) and 0.002 <= self.control_period <= 2.0):
             raise S2RError(f"--control-period {self.control_period!r} s must be in [0.002, 2] s")
@@ -387,7 +394,8 @@ class _Progress:
     the evaluations (the best weights kept) and checkpoints."""
 
     def __init__(self, *, total: int, stream, every_s: float = 0.5, checkpoint_dir: Path, checkpoint_every: int,
-                 curve: list, start: int, scorer=None, eval_every: int = 0, on_checkpoint=None):
+                 curve: list, start: int, scorer=None, eval_every: int = 0, on_checkpoint=None,
+                 stop_at: float | None = None):
         from stable_baselines3.common.callbacks import BaseCallback
 
         outer = self
@@ -408,6 +416,10 @@ class _Progress:
         self.evals: list[tuple[int, float]] = []  # (step, mean frames)
         self.survivals: list[float] = []  # the survival of each evaluation (nan: not known)
         self.best: tuple[float, int, dict] | None = None  # (score, step, q-network state)
+        self.best_survival = math.nan
+        #: stop training at the first evaluation whose survival reaches this share (None: never)
+        self.stop_at = stop_at
+        self.stopped_at: int | None = None  # the step training stopped at, early
         self.bar = None
 
     def open_bar(self) -> None:
@@ -430,17 +442,25 @@ class _Progress:
         return post
 
     def evaluate(self, model) -> float:
-        """Score the greedy policy now; keep its weights if it is the best so far (ties:
-        the later). Returns the mean episode length (frames)."""
+        """Score the greedy policy now; keep its weights if it is the best so far: the
+        higher survival, then the longer mean episode (ties: the later). Returns the mean
+        episode length (frames)."""
         import copy
 
         n = int(model.num_timesteps)
         score = _as_score(self.scorer(model))
         self.evals.append((n, score.frames))
         self.survivals.append(score.survival)
-        if self.best is None or score.frames >= self.best[0]:
+        rank = _rank(score.survival, score.frames)
+        if self.best is None or rank >= _rank(self.best_survival, self.best[0]):
             self.best = (score.frames, n, copy.deepcopy(model.q_net.state_dict()))
+            self.best_survival = score.survival
         return score.frames
+
+    def passes(self) -> bool:
+        """The last evaluation reached ``stop_at``."""
+        return (self.stop_at is not None and bool(self.survivals) and math.isfinite(self.survivals[-1])
+                and self.survivals[-1] >= self.stop_at)
 
     def on_step(self, cb) -> bool:
         n = cb.model.num_timesteps
@@ -449,9 +469,12 @@ class _Progress:
             if ep is not None:
                 self.curve.append((n, len(self.curve) + 1, int(ep["l"]), float(ep["r"])))
                 self.recent = (self.recent + [float(ep["l"])])[-50:]
+        stop = False
         if self._next_eval is not None and n >= self._next_eval:
             self.evaluate(cb.model)
             self._next_eval += self.eval_every
+            if self.passes() and n < self.total:
+                self.stopped_at, stop = int(n), True
         if n >= self._next_ckpt:
             self.dir.mkdir(parents=True, exist_ok=True)
             cb.model.save(str(self.dir / f"step-{n:09d}.zip"))
@@ -462,7 +485,11 @@ class _Progress:
             self._next_ckpt += self.every
         if self.bar is not None:
             self.bar.goto(n, **self.postfix())
-        return True
+        return not stop
+
+
+def _rank(survival: float, frames: float) -> tuple[float, float]:
+    return (survival if math.isfinite(survival) else -1.0, frames)
 
 
 def greedy_scorer(make_env, *, episodes: int, seed: int):
@@ -671,7 +698,8 @@ def train(config: TrainConfig, *, stream=STDERR) -> dict:
     prog = _Progress(total=config.timesteps, stream=stream if config.progress else None,
                      checkpoint_dir=ckpt_dir, checkpoint_every=config.checkpoint_every, curve=curve, start=start,
                      scorer=scorer, eval_every=config.eval_every,
-                     on_checkpoint=lambda: write_config(ckpt_dir / CHECKPOINT_CONFIG, config, command="train"))
+                     on_checkpoint=lambda: write_config(ckpt_dir / CHECKPOINT_CONFIG, config, command="train"),
+                     stop_at=config.target_survival if config.stop_early else None)
     remaining = max(0, config.timesteps - start)
     prog.open_bar()
     try:
@@ -679,15 +707,27 @@ def train(config: TrainConfig, *, stream=STDERR) -> dict:
     finally:
         prog.close_bar()
     selected = None
+    gate = {"passed": None, "survival": None, "target_survival": config.target_survival, "stopped_early_at": None}
     if scorer is not None:
-        last = prog.evaluate(model) if not prog.evals or prog.evals[-1][0] != model.num_timesteps else prog.evals[-1][1]
+        if not prog.evals or prog.evals[-1][0] != model.num_timesteps:
+            prog.evaluate(model)
+        last, last_survival = prog.evals[-1][1], prog.survivals[-1]
         best_score, best_step, best_state = prog.best
-        if best_score > last:  # the last weights score worse than an earlier evaluation: keep the best
+        keep_best = best_step != int(model.num_timesteps)  # an earlier evaluation ranks above the last weights
+        if keep_best:
             model.q_net.load_state_dict(best_state)
             model.q_net_target.load_state_dict(best_state)
-        selected = {"step": best_step if best_score > last else int(model.num_timesteps),
-                    "score_frames": max(best_score, last), "last_score_frames": last,
-                    "evaluations": [list(e) for e in prog.evals]}
+        survival = prog.best_survival
+        selected = {"step": best_step, "score_frames": best_score, "last_score_frames": last,
+                    "survival": survival, "last_survival": last_survival,
+                    "evaluations": [list(e) for e in prog.evals], "survivals": list(prog.survivals)}
+        gate = dict(gate, passed=bool(survival >= config.target_survival), survival=survival,
+                    stopped_early_at=prog.stopped_at)
+        if stream is not None:
+            stream.write(f"train: passed: {str(gate['passed']).lower()}: evaluation survival {survival * 100:.0f}% "
+                         f"of {config.eval_episodes} held-out episodes (target {config.target_survival * 100:.0f}%) "
+                         f"at step {best_step}" + (f"; stopped early at step {prog.stopped_at}"
+                                                   if prog.stopped_at is not None else "") + "\n")
     seconds = time.perf_counter() - t0
     import stable_baselines3
 
@@ -695,7 +735,7 @@ def train(config: TrainConfig, *, stream=STDERR) -> dict:
     training = {"preset": config.preset, "hyperparameters": dict(PRESETS[config.preset], **config.hyperparameters),
                 "timesteps": int(model.num_timesteps), "envs": config.envs, "seed": config.seed,
                 "episode_s": config.episode_s, "seconds": seconds, "episodes": len(curve),
-                "selected": selected,
+                "selected": selected, **gate,
                 "versions": _versions(stable_baselines3.__version__, torch.__version__)}
     mdl = {k: v for k, v in model_info.items() if k != "fit"}
     spec = PolicySpec(est, levels, config.control_period, mdl,
@@ -713,7 +753,7 @@ def train(config: TrainConfig, *, stream=STDERR) -> dict:
     return {"config": config, "control_period_source": period_source, "timesteps_source": steps_source,
             "policy": str(out / "policy.zip"),
             "seconds": seconds, "timesteps": int(model.num_timesteps),
-            "episodes": len(curve), "mean_length_last_50": float(np.mean(last)) if last else math.nan}
+            "episodes": len(curve), "mean_length_last_50": float(np.mean(last)) if last else math.nan, **gate}
 
 
 def _versions(sb3: str, torch_version: str) -> dict:
@@ -751,6 +791,9 @@ def run_train(config: TrainConfig, *, stream=STDERR) -> dict:
     resolved = resolved_config(summary.pop("config"), summary["control_period_source"])
     write_config(Path(config.out) / "train.config.json", resolved, command="train")
     write_json(Path(config.out) / "train.result.json", summary)
+    gate = "" if summary["passed"] is None else (
+        f"; passed: {str(summary['passed']).lower()}, evaluation survival {summary['survival'] * 100:.0f}%")
     print(f"policy: {summary['policy']} ({summary['timesteps']} steps, {summary['episodes']} episodes, "
-          f"{summary['seconds']:.0f} s; mean episode length of the last 50: {summary['mean_length_last_50']:.0f})")
+          f"{summary['seconds']:.0f} s; mean episode length of the last 50: {summary['mean_length_last_50']:.0f}"
+          f"{gate})")
     return summary
