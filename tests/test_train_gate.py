@@ -168,9 +168,9 @@ def test_a_policy_that_never_passes_exits_0_and_records_passed_false(tmp_path, c
     from s2r_sysid.cli import main
 
     out = tmp_path / "p"
-    rc = main(["train", "--model", "nominal", "--timesteps", "400", "--eval-every", "200", "--eval-episodes", "2",
-               "--target-survival", "1", "--checkpoint-every", "400", "--no-progress",
-               "--out", str(out)])
+    rc = main(["train", "--model", "nominal", "--preset", "study", "--predictor", "none", "--timesteps", "200",
+               "--eval-every", "100", "--eval-episodes", "2", "--target-survival", "1", "--checkpoint-every", "400",
+               "--no-progress", "--out", str(out)])
     assert rc == 0
     text = capsys.readouterr()
     assert "passed: false" in text.out + text.err
@@ -178,7 +178,7 @@ def test_a_policy_that_never_passes_exits_0_and_records_passed_false(tmp_path, c
     for doc in (side, res):
         assert doc["passed"] is False and 0.0 <= doc["survival"] < 1.0 and doc["target_survival"] == 1.0
         assert doc["stopped_early_at"] is None
-    assert res["timesteps"] >= 400 and side["selected"]["survival"] == res["survival"]
+    assert res["timesteps"] == 200 and side["selected"]["survival"] == res["survival"]
 
 
 def test_a_policy_that_passes_stops_early_and_records_passed_true(tmp_path):
@@ -187,10 +187,11 @@ def test_a_policy_that_passes_stops_early_and_records_passed_true(tmp_path):
 
     # 0.1 s episodes (5 frames): the untrained greedy policy cannot drop the pole in time
     out = tmp_path / "p"
-    res = run_train(TrainConfig(out=out, model="nominal", timesteps=2000, eval_every=200, eval_episodes=2,
-                                episode_s=0.1, checkpoint_every=2000, progress=False), stream=None)
-    assert res["passed"] is True and res["survival"] == 1.0 and res["stopped_early_at"] == 200
-    assert res["timesteps"] < 2000
+    res = run_train(TrainConfig(out=out, model="nominal", preset="study", predictor="none", timesteps=2000,
+                                eval_every=100, eval_episodes=2, episode_s=0.1, checkpoint_every=2000,
+                                progress=False), stream=None)
+    assert res["passed"] is True and res["survival"] == 1.0 and res["stopped_early_at"] == 100
+    assert res["timesteps"] == 100
     assert _read(out / "policy.json")["training"]["passed"] is True
 
 
@@ -200,3 +201,59 @@ def test_a_bad_target_is_one_line(tmp_path):
     for bad in (0.0, 1.5, math.nan, True):
         with pytest.raises(S2RError, match="--target-survival"):
             TrainConfig(out=tmp_path / "o", target_survival=bad)
+
+
+# ---- train --seeds N (section 2) --------------------------------------------------------
+
+
+def test_seeds_0_is_one_line(tmp_path, capsys):
+    from s2r_sysid.cli import main
+    from s2r_sysid.randomize.train import TrainConfig
+
+    with pytest.raises(S2RError, match=r"--seeds 0 must be an integer in \[1, 64\]"):
+        TrainConfig(out=tmp_path / "o", seeds=0)
+    rc = main(["train", "--model", "nominal", "--seeds", "0", "--out", str(tmp_path / "o")])
+    err = capsys.readouterr().err.strip()
+    assert rc != 0 and "--seeds 0" in err and len(err.splitlines()) == 1
+    assert not (tmp_path / "o").exists()
+    with pytest.raises(S2RError, match="--resume with --seeds 2"):
+        TrainConfig(out=tmp_path / "o", seeds=2, resume=True)
+
+
+def test_seeds_train_in_their_own_folders_and_the_best_held_out_one_is_kept(tmp_path, capsys):
+    pytest.importorskip("stable_baselines3", reason="training needs the train extra (stable-baselines3)")
+    from s2r_sysid.randomize.train import SELECTION_SEED, TrainConfig, run_train
+
+    out = tmp_path / "p"
+    summary = run_train(TrainConfig(out=out, model="nominal", preset="study", predictor="none", timesteps=64,
+                                    seed=3, seeds=2, workers=1, eval_every=0, select_episodes=2, episode_s=0.5,
+                                    checkpoint_every=300, progress=False), stream=None)
+    for s in (3, 4):
+        for name in ("policy.zip", "policy.json", "train.config.json", "train.result.json"):
+            assert (out / f"seed-{s}" / name).is_file(), name
+        assert _read(out / f"seed-{s}" / "policy.json")["training"]["seed"] == s
+    sel = _read(out / "policy.json")["training"]["selection"]
+    assert [r["seed"] for r in sel["seeds"]] == [3, 4] and sel["episode_seed"] == SELECTION_SEED
+    best = max(sel["seeds"], key=lambda r: (r["held_out_survival"], r["held_out_frames"], -r["seed"]))
+    assert sel["chosen_seed"] == best["seed"] == summary["chosen_seed"]
+    chosen = out / f"seed-{best['seed']}"
+    assert (out / "policy.zip").read_bytes() == (chosen / "policy.zip").read_bytes()
+    assert _read(out / "train.result.json")["chosen_seed"] == best["seed"]
+    assert _read(out / "train.config.json")["config"]["seeds"] == 2
+    table = capsys.readouterr().out
+    assert "<- chosen" in table and table.count("held-out") >= 1
+    from s2r_sysid.deploy.runner import load_policy
+
+    assert load_policy(out / "policy.zip").control_period == 0.02  # the runner takes the chosen copy
+
+
+def test_a_seed_job_pickles_for_the_process_pool(tmp_path):
+    import pickle
+
+    from s2r_sysid.randomize.train import TrainConfig, _config_kwargs, _train_seed
+
+    cfg = TrainConfig(out=tmp_path / "o", model="nominal", seeds=2, hyperparameters={"gamma": 0.9})
+    job = {"config": dict(_config_kwargs(cfg), out=tmp_path / "o" / "seed-0", seeds=1)}
+    again = TrainConfig(**pickle.loads(pickle.dumps(job))["config"])
+    assert again.hyperparameters == {"gamma": 0.9} and again.seeds == 1
+    assert pickle.loads(pickle.dumps(_train_seed)) is _train_seed  # a module-level function

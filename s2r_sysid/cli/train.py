@@ -25,7 +25,14 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="training budget in simulated seconds, steps = S / frame period (default 4000 s, within "
                         "50000-300000 steps: 200000 at 20 ms frames)")
     p.add_argument("--envs", type=int, default=1, help="vectorised environments")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=int, default=0, help="the (first) seed")
+    p.add_argument("--seeds", type=int, default=1, metavar="N",
+                   help="train N seeds (--seed .. --seed + N - 1) in parallel, each in --out/seed-S/, and keep the "
+                        "one that balances best on held-out randomised episodes none of them trained on")
+    p.add_argument("--workers", type=int, default=None,
+                   help="with --seeds N: processes at once (default: one per core, at most N; 1: in this process)")
+    p.add_argument("--select-episodes", type=int, default=20, metavar="N",
+                   help="with --seeds N: held-out episodes that pick the best seed (default 20)")
     p.add_argument("--preset", choices=("study", "tuned"), default="tuned", help="DQN hyperparameters")
     p.add_argument("--actions", type=int, default=2, help="command levels evenly spaced in [-1, 1] (2: bang-bang)")
     p.add_argument("--control-period", type=float, default=None, metavar="S",
@@ -75,7 +82,8 @@ def _run(args) -> int:
     config = TrainConfig(
         out=Path(args.out) if args.out else default_train_dir(),
         params=Path(args.params) if args.params else None, model=args.model, randomize=args.randomize,
-        timesteps=args.timesteps, budget_s=args.budget_s, envs=args.envs, seed=args.seed, preset=args.preset,
+        timesteps=args.timesteps, budget_s=args.budget_s, envs=args.envs, seed=args.seed, seeds=args.seeds,
+        workers=args.workers, select_episodes=args.select_episodes, preset=args.preset,
         dr=Path(args.dr) if args.dr else None, actions=args.actions, control_period=args.control_period,
         history=args.history, predictor=args.predictor, estimator=args.estimator,
         estimator_noise=parse_floats(args.estimator_noise, what="--estimator-noise", example="0.001,0.002")

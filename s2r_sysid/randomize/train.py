@@ -22,6 +22,7 @@ gradient steps), which solves it reliably.
 from __future__ import annotations
 
 import csv
+import dataclasses
 import math
 import sys
 import time
@@ -94,6 +95,13 @@ class TrainConfig:
     #: to the end; training stops at the first evaluation that passes (``stop_early``).
     target_survival: float = 0.95
     stop_early: bool = True
+    #: ``--seeds N``: N policies, seeds ``seed`` .. ``seed + N - 1``, each in ``out/seed-S/``,
+    #: trained on ``workers`` processes (``None``: one per core, at most N); the one that
+    #: balances best on ``select_episodes`` held-out episodes (``SELECTION_SEED``) is copied
+    #: to ``out`` (``train_seeds``).
+    seeds: int = 1
+    workers: int | None = None
+    select_episodes: int = 20
     resume: bool = False
     progress: bool = True
     #: Conditions of the study sweeps, over the model's own: actuator dead time, s (0: none);
@@ -132,7 +140,9 @@ class TrainConfig:
                                 ("--seed", self.seed, 0, 2**32 - 1), ("--history", self.history, 0, 64),
                                 ("--checkpoint-every", self.checkpoint_every, 1, 100_000_000),
                                 ("--eval-every", self.eval_every, 0, 100_000_000),
-                                ("--eval-episodes", self.eval_episodes, 1, 10_000)):
+                                ("--eval-episodes", self.eval_episodes, 1, 10_000),
+                                ("--seeds", self.seeds, 1, 64), ("--select-episodes", self.select_episodes, 1, 10_000),
+                                ("--workers", 1 if self.workers is None else self.workers, 1, 64)):
             if isinstance(v, bool) or not isinstance(v, int) or not lo <= v <= hi:
                 raise S2RError(f"{name} {v!r} must be an integer in [{lo}, {hi}]")
         if (isinstance(self.target_survival, bool) or not isinstance(self.target_survival, (int, float))
@@ -143,6 +153,9 @@ class TrainConfig:
             raise S2RError(f"--control-period {self.control_period!r} s must be in [0.002, 2] s")
         if not (math.isfinite(self.episode_s) and 0 < self.episode_s <= 600):
             raise S2RError(f"--episode-s {self.episode_s!r} must be in (0, 600] s")
+        if self.seeds > 1 and self.resume:
+            raise S2RError(f"--resume with --seeds {self.seeds}: resume each seed's run on its own "
+                           "(--out DIR/seed-S --seed S --resume)")
         if self.dr is not None and not self.randomize:
             raise S2RError("--dr FILE needs --randomize")
         if self.latency is not None and not (math.isfinite(self.latency) and 0 <= self.latency <= 5.0):
@@ -781,10 +794,143 @@ def resolved_config(config: TrainConfig, control_period_source: str) -> dict:
     return dict(to_jsonable(config), control_period_source=control_period_source)
 
 
+#: First episode seed of the held-out evaluation that picks the best of ``--seeds N``: beyond
+#: every training seed (< 2**32 + 64) and every evaluation-gate seed (``seed * 1000 + 500000``).
+SELECTION_SEED = 2**45
+#: Files of the chosen seed's run copied to ``--out`` by ``--seeds N``.
+CHOSEN_FILES = ("policy.zip", "policy.json", "randomize.json", "curve.csv", "curve.png")
+
+
+def _config_kwargs(config: TrainConfig) -> dict:
+    """``config``'s fields as plain values (a ``TrainConfig(**kw)`` rebuilds it; pickles)."""
+    kw = {f.name: getattr(config, f.name) for f in dataclasses.fields(config)}
+    kw["hyperparameters"] = dict(kw["hyperparameters"])
+    return kw
+
+
+def _train_seed(job: dict) -> dict:
+    """One seed of ``--seeds N`` (a process-pool job): train it in its folder, then score its
+    greedy policy on the held-out selection episodes."""
+    from stable_baselines3 import DQN
+
+    from s2r_sysid.jsonio import write_config, write_json
+
+    config = TrainConfig(**job["config"])
+    summary = train(config, stream=None)
+    resolved = resolved_config(summary["config"], summary["control_period_source"])
+    write_config(Path(config.out) / "train.config.json", resolved, command="train")
+    write_json(Path(config.out) / "train.result.json", {k: v for k, v in summary.items() if k != "config"})
+    model_info = resolve_model(config)
+    config = dataclasses.replace(config, control_period=summary["config"].control_period)
+    sampler = make_sampler_for(config, model_info)
+    scorer = greedy_scorer(lambda: make_env(config, model_info, sampler=sampler), episodes=config.select_episodes,
+                           seed=SELECTION_SEED)
+    model = DQN.load(str(Path(config.out) / "policy.zip"), device="cpu")
+    held_out = scorer(model)
+    return {"seed": config.seed, "out": str(config.out), "policy": summary["policy"],
+            "seconds": summary["seconds"], "timesteps": summary["timesteps"], "episodes": summary["episodes"],
+            "passed": summary["passed"], "survival": summary["survival"],
+            "stopped_early_at": summary["stopped_early_at"],
+            "held_out_survival": held_out.survival, "held_out_frames": held_out.frames,
+            "summary": {k: v for k, v in summary.items() if k != "config"},
+            "resolved": resolved}
+
+
+def train_seeds(config: TrainConfig, *, stream=STDERR) -> dict:
+    """``train --seeds N``: each seed trained in ``out/seed-S/`` (a process pool of
+    ``workers``), scored on the same ``select_episodes`` held-out episodes (randomised as in
+    training, seeds from ``SELECTION_SEED``: none of the runs trained or was gated on them);
+    the best (held-out survival, then mean episode length; ties: the lower seed) is copied
+    to ``out`` (``CHOSEN_FILES``). Returns the summary with every seed's figures."""
+    import os
+    import shutil
+
+    from s2r_sysid.jsonio import read_json, write_json
+    from s2r_sysid.outputs import check_output_dir
+    from s2r_sysid.processes import ProcessPool
+    from s2r_sysid.progress import Progress
+
+    stream = sys.stderr if stream == STDERR else stream
+    out = Path(config.out)
+    model_info = resolve_model(config)  # the inputs' one-line errors before any work
+    make_sampler_for(dataclasses.replace(config, control_period=resolve_control_period(config, model_info)),
+                     model_info)
+    if (out / "policy.zip").exists():
+        raise S2RError(f"--out {out}: policy.zip exists there; choose another --out")
+    inputs = tuple(p for p in (config.params, config.dr) if p is not None)
+    check_output_dir(out, option="--out", inputs=inputs, files=TRAIN_FILES)
+    seeds = [config.seed + i for i in range(config.seeds)]
+    for s in seeds:
+        if (out / f"seed-{s}" / "policy.zip").exists():
+            raise S2RError(f"--out {out}: seed-{s}/policy.zip exists there; choose another --out")
+    _require_sb3()
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+    workers = min(config.seeds, config.workers if config.workers is not None else max(1, cores))
+    jobs = [{"config": dict(_config_kwargs(config), out=out / f"seed-{s}", seed=s, seeds=1, progress=False)}
+            for s in seeds]
+    results: dict[int, dict] = {}
+    t0 = time.perf_counter()
+    if stream is not None:
+        stream.write(f"train: {config.seeds} seeds ({seeds[0]}-{seeds[-1]}) on "
+                     + ("this process" if workers == 1 else f"a pool of {workers} processes") + "\n")
+    with Progress(total=len(jobs), desc="train", unit="seed", stream=stream, enabled=config.progress) as bar:
+        def finished(r: dict) -> None:
+            results[r["seed"]] = r
+            gate = "not evaluated" if r["passed"] is None else (
+                f"passed: {str(r['passed']).lower()} ({r['survival'] * 100:.0f}%)")
+            bar.write(f"train: seed {r['seed']}: {r['timesteps']} steps in {r['seconds']:.0f} s, gate {gate}, "
+                      f"held-out survival {r['held_out_survival'] * 100:.0f}% of {config.select_episodes}")
+            bar.update(1, survival=f"{r['held_out_survival'] * 100:.0f}%")
+
+        if workers == 1:
+            for job in jobs:
+                finished(_train_seed(job))
+        else:
+            # spawn, not fork: training imports torch, which must not inherit a forked parent's threads
+            with ProcessPool(workers, context="spawn") as pool:
+                for _, r in pool.imap_unordered(_train_seed, jobs):
+                    finished(r)
+    per_seed = [results[s] for s in seeds]
+    best = max(per_seed, key=lambda r: (r["held_out_survival"], r["held_out_frames"], -r["seed"]))
+    chosen = Path(best["out"])
+    for name in CHOSEN_FILES:
+        if name != "policy.json" and (chosen / name).is_file():
+            shutil.copyfile(chosen / name, out / name)
+    selection = {"chosen_seed": best["seed"], "episodes": config.select_episodes, "episode_seed": SELECTION_SEED,
+                 "seeds": [{k: r[k] for k in ("seed", "out", "passed", "survival", "held_out_survival",
+                                              "held_out_frames", "timesteps", "seconds")} for r in per_seed]}
+    side = read_json(chosen / "policy.json", what="policy sidecar")
+    side["training"] = dict(side.get("training") or {}, selection=selection)
+    write_json(out / "policy.json", side)
+    summary = dict(best["summary"], policy=str(out / "policy.zip"), seconds=time.perf_counter() - t0,
+                   chosen_seed=best["seed"], held_out_survival=best["held_out_survival"], selection=selection,
+                   workers=workers)
+    return {"config": config, "resolved": dict(best["resolved"], seeds=config.seeds, seed=config.seed,
+                                               out=str(out), workers=workers),
+            "summary": summary, "seeds": per_seed}
+
+
 def run_train(config: TrainConfig, *, stream=STDERR) -> dict:
-    """``s2r-sysid train``: checks, trains, writes the outputs and ``train.config.json``."""
+    """``s2r-sysid train``: checks, trains, writes the outputs and ``train.config.json``
+    (``--seeds N``: ``train_seeds``)."""
     from s2r_sysid.jsonio import write_config, write_json
     from s2r_sysid.outputs import no_leftovers
+
+    if config.seeds > 1:
+        with no_leftovers(config.out):
+            done = train_seeds(config, stream=stream)
+        summary = done["summary"]
+        write_config(Path(config.out) / "train.config.json", done["resolved"], command="train")
+        write_json(Path(config.out) / "train.result.json", summary)
+        print(f"{'seed':>6} {'steps':>8} {'train s':>8} {'gate':>14} {'held-out survival':>18}")
+        for r in done["seeds"]:
+            gate = "-" if r["passed"] is None else f"{str(r['passed']).lower()} {r['survival'] * 100:.0f}%"
+            mark = "  <- chosen" if r["seed"] == summary["chosen_seed"] else ""
+            print(f"{r['seed']:>6} {r['timesteps']:>8} {r['seconds']:>8.0f} {gate:>14} "
+                  f"{r['held_out_survival'] * 100:>17.0f}%{mark}")
+        print(f"policy: {summary['policy']} (seed {summary['chosen_seed']} of {config.seeds} seeds, held-out survival "
+              f"{summary['held_out_survival'] * 100:.0f}% of {config.select_episodes}; {summary['seconds']:.0f} s)")
+        return summary
 
     with no_leftovers(config.out):  # a refused or failed run leaves no empty --out behind
         summary = dict(train(config, stream=stream))
