@@ -257,3 +257,54 @@ def test_a_seed_job_pickles_for_the_process_pool(tmp_path):
     again = TrainConfig(**pickle.loads(pickle.dumps(job))["config"])
     assert again.hyperparameters == {"gamma": 0.9} and again.seeds == 1
     assert pickle.loads(pickle.dumps(_train_seed)) is _train_seed  # a module-level function
+
+
+# ---- sensor-noise ranges from the fit's residual scale (section 2) ------------------------
+
+
+def _fit_with_noise(tmp_path, noise):
+    from tests.conftest import REPO
+
+    src = json.loads((REPO / "docs" / "results" / "ini" / "identified.json").read_text())
+    src["noise"] = None if noise is None else {"x": noise[0], "theta": noise[1]}
+    path = tmp_path / "identified.json"
+    path.write_text(json.dumps(src))
+    return path
+
+
+def test_sensor_noise_ranges_come_from_the_fit_residual_scale(tmp_path):
+    from s2r_sysid.randomize.distribution import read_distribution
+    from s2r_sysid.randomize.train import TrainConfig, make_sampler_for, resolve_model
+
+    shipped = read_distribution()
+    lo, hi = shipped.noise_from_fit
+    assert lo < 1 < hi
+    noisy = _fit_with_noise(tmp_path, (0.001, 0.02))  # a 20 mrad rig: no --dr file needed
+    cfg = TrainConfig(out=tmp_path / "o", params=noisy, randomize=True, control_period=0.02)
+    d = make_sampler_for(cfg, resolve_model(cfg)).distribution
+    assert d.noise_theta == pytest.approx((lo * 0.02, hi * 0.02)) and d.noise_x == pytest.approx((lo * 0.001, hi * 0.001))
+    assert d.noise_theta[1] > shipped.noise_theta[1]  # wider than the file's fixed range
+    # the file's fixed ranges without a residual scale, --sensor-noise over both
+    (tmp_path / "old").mkdir()
+    old = _fit_with_noise(tmp_path / "old", None)
+    cfg = TrainConfig(out=tmp_path / "o", params=old, randomize=True, control_period=0.02)
+    d = make_sampler_for(cfg, resolve_model(cfg)).distribution
+    assert d.noise_theta == shipped.noise_theta and d.noise_x == shipped.noise_x
+    cfg = TrainConfig(out=tmp_path / "o", params=noisy, randomize=True, control_period=0.02,
+                      sensor_noise=(0.0005, 0.004))
+    d = make_sampler_for(cfg, resolve_model(cfg)).distribution
+    assert d.noise_theta == (0.004, 0.004) and d.noise_x == (0.0005, 0.0005)
+
+
+def test_from_fit_round_trips_and_a_bad_one_is_one_line(tmp_path):
+    from s2r_sysid.randomize.distribution import Distribution, read_distribution
+
+    d = read_distribution()
+    assert Distribution.from_json(d.to_json(), where=d.source) == d
+    assert d.to_json()["sensor_noise"]["from_fit"] == list(d.noise_from_fit)
+    without = Distribution.from_json({"format": "s2r-dr/1", "sensor_noise": {"x": [0, 0.001], "theta": [0, 0.002]}})
+    assert without.noise_from_fit is None and without.with_fit_noise((0.001, 0.02)) is without
+    for bad in ([2.0, 1.0], [-1.0, 1.0], "wide", [0.5, math.nan]):
+        with pytest.raises(S2RError, match="sensor_noise.from_fit") as err:
+            Distribution.from_json({"format": "s2r-dr/1", "sensor_noise": {"from_fit": bad}}, where="my-dr.json")
+        assert "my-dr.json" in str(err.value) and "\n" not in str(err.value)

@@ -15,7 +15,10 @@ the policy. Its fields:
     nominal one; ``jitter_s``: each frame's interval varies uniformly by this much.
 ``sensor_noise``
     ``x`` m and ``theta`` rad: ``[low, high]`` ranges of the Gaussian noise std, drawn per
-    episode.
+    episode. ``from_fit``: ``[low, high]`` factors; around a fit that has a residual scale
+    (``identified.json`` ``noise``) the ranges are these factors times that scale, channel
+    by channel, instead of ``x`` and ``theta`` (which stay the ranges for a fit without it,
+    and for models that are not fits).
 ``initial_state``
     ``low``/``high``: the four initial state variables are uniform in this range.
 
@@ -75,6 +78,8 @@ class Distribution:
     jitter_s: float = 0.001
     noise_x: tuple[float, float] = (0.0, 0.001)
     noise_theta: tuple[float, float] = (0.0, 0.005)
+    #: ``sensor_noise.from_fit``: factors on the fit's residual scale (``None``: the fixed ranges).
+    noise_from_fit: tuple[float, float] | None = None
     init_low: float = -0.05
     init_high: float = 0.05
     source: str = "default"
@@ -125,6 +130,8 @@ class Distribution:
             jitter_s=_num(f"{where}: control_period.jitter_s", per.get("jitter_s", d.jitter_s), lo=0.0, hi=0.1),
             noise_x=_range(f"{where}: sensor_noise.x", noise.get("x", list(d.noise_x)), hi=1.0),
             noise_theta=_range(f"{where}: sensor_noise.theta", noise.get("theta", list(d.noise_theta)), hi=1.0),
+            noise_from_fit=None if noise.get("from_fit") is None else _range(
+                f"{where}: sensor_noise.from_fit", noise.get("from_fit"), hi=10.0),
             init_low=_num(f"{where}: initial_state.low", init.get("low", d.init_low), lo=-0.5, hi=0.5),
             init_high=_num(f"{where}: initial_state.high", init.get("high", d.init_high), lo=-0.5, hi=0.5),
             source=str(where),
@@ -138,9 +145,24 @@ class Distribution:
                            "clip_sigma": self.clip_sigma,
                            "overrides": {k: {"low": a, "high": b} for k, (a, b) in self.overrides.items()}},
             "control_period": {"rel_spread": self.period_rel_spread, "jitter_s": self.jitter_s},
-            "sensor_noise": {"x": list(self.noise_x), "theta": list(self.noise_theta)},
+            "sensor_noise": dict({"x": list(self.noise_x), "theta": list(self.noise_theta)},
+                                 **({} if self.noise_from_fit is None else {"from_fit": list(self.noise_from_fit)})),
             "initial_state": {"low": self.init_low, "high": self.init_high},
         }
+
+
+    def with_fit_noise(self, noise: tuple[float, float] | None) -> Distribution:
+        """The sensor-noise ranges around a fit's residual scale ``noise`` ``(x m, theta rad)``:
+        ``from_fit`` times it (clipped to 1), or this distribution as it is without
+        ``from_fit`` or without ``noise``."""
+        import dataclasses
+
+        if self.noise_from_fit is None or noise is None:
+            return self
+        lo, hi = self.noise_from_fit
+        nx, nt = (float(v) for v in noise)
+        return dataclasses.replace(self, noise_x=(min(1.0, lo * nx), min(1.0, hi * nx)),
+                                   noise_theta=(min(1.0, lo * nt), min(1.0, hi * nt)))
 
 
 def read_distribution(path=None) -> Distribution:
@@ -251,10 +273,12 @@ def make_sampler(values: Mapping[str, float], stds: Mapping[str, float | None], 
 
 def sampler_from_fit(fit, *, control_period: float, distribution: Distribution, catalogue=None,
                      values: Mapping[str, float] | None = None, effects=None) -> Sampler:
-    """A sampler around an identified ``FitResult`` (its values and calibrated std);
+    """A sampler around an identified ``FitResult`` (its values and calibrated std, and its
+    residual scale for the sensor-noise ranges: ``Distribution.with_fit_noise``);
     ``values``/``effects`` replace the fit's (e.g. a latency set for a study)."""
     return make_sampler(fit.values if values is None else values, {p.name: p.std for p in fit.params},
                         effects=fit.effects if effects is None else effects,
-                        control_period=control_period, distribution=distribution, catalogue=catalogue,
+                        control_period=control_period, distribution=distribution.with_fit_noise(fit.noise),
+                        catalogue=catalogue,
                         identifiable={p.name: p.identifiable for p in fit.params},
                         fixed=tuple(p.name for p in fit.params if p.fixed))

@@ -338,7 +338,7 @@ def make_sampler_for(config: TrainConfig, model: dict):
         import dataclasses
 
         nx, nt = config.sensor_noise
-        dist = dataclasses.replace(dist, noise_x=(nx, nx), noise_theta=(nt, nt))
+        dist = dataclasses.replace(dist, noise_x=(nx, nx), noise_theta=(nt, nt), noise_from_fit=None)
     if model["fit"] is not None:
         return sampler_from_fit(model["fit"], control_period=config.control_period, distribution=dist,
                                 values=model["params"], effects=model["effects"])

@@ -66,7 +66,8 @@ def frontier_trials(config, out: Path):
                 name = f"T{period * 1000:g}ms-lat-{lat}-noise{noise * 1000:g}mrad"
                 label = f"T {period * 1000:g} ms, latency {lat}, noise {noise * 1000:g} mrad"
                 dr = dataclasses.replace(base, unidentified_rel_range=TRUTH_REL_RANGE, period_rel_spread=0.05,
-                                         noise_x=(0.5 * NOISE_X, 1.5 * NOISE_X), noise_theta=(0.5 * noise, 1.5 * noise))
+                                         noise_x=(0.5 * NOISE_X, 1.5 * NOISE_X), noise_theta=(0.5 * noise, 1.5 * noise),
+                                         noise_from_fit=None)  # the point's noise, not the truth fit's
                 dr_path = out / "dr" / f"{name}.json"
                 train = dict(params=str(config.params) if config.params else None,
                              model=None if config.params else "nominal",
