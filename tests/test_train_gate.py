@@ -308,3 +308,17 @@ def test_from_fit_round_trips_and_a_bad_one_is_one_line(tmp_path):
         with pytest.raises(S2RError, match="sensor_noise.from_fit") as err:
             Distribution.from_json({"format": "s2r-dr/1", "sensor_noise": {"from_fit": bad}}, where="my-dr.json")
         assert "my-dr.json" in str(err.value) and "\n" not in str(err.value)
+
+
+# ---- the one-line errors of "Done when" through the command line ----------------------------
+
+
+@pytest.mark.parametrize("value", ["-0.001,0.02", "nan,0.02", "0.001,-1"])
+def test_a_negative_or_nan_measurement_noise_override_is_one_line_on_the_command_line(tmp_path, capsys, value):
+    from s2r_sysid.cli import main
+
+    rc = main(["train", "--model", "nominal", "--estimator", "kalman", f"--estimator-noise={value}",
+               "--out", str(tmp_path / "o")])
+    err = capsys.readouterr().err.strip()
+    assert rc != 0 and "--estimator-noise" in err and len(err.splitlines()) == 1
+    assert not (tmp_path / "o").exists()
