@@ -12,6 +12,10 @@ raised in the caller while it holds one of them can leave ``shutdown`` waiting f
 (CI saw ``study`` still running 30 s after Ctrl-C). Here the calling process has no
 threads and no shared locks: the only state is one pipe per worker.
 
+The other place jobs run: ``run_ray(fn, jobs, address=...)``, each job a Ray Tune trial
+of one CPU on an in-process Ray instance or a cluster (``study --ray``, ``train --seeds N
+--ray``), with ``check_ray_address`` first.
+
 A job's exception is raised again in the caller, with the worker's traceback as its
 ``__cause__``. A worker that dies (killed, out of memory) raises ``RuntimeError``. A
 worker whose parent has gone (the parent was killed with SIGKILL) exits by itself.
@@ -27,6 +31,7 @@ from multiprocessing.connection import wait
 from typing import Any
 
 from s2r_sysid import interrupt
+from s2r_sysid.errors import S2RError
 
 POLL_S = 1.0  # s: how often an idle worker checks that its parent is still there
 
@@ -139,4 +144,126 @@ class ProcessPool:
         self._workers = []
 
 
-__all__ = ["ProcessPool", "WorkerTraceback"]
+#: Seconds a Ray cluster address has to answer before ``--ray ADDRESS`` gives up.
+RAY_CONNECT_TIMEOUT_S = 10.0
+
+
+def check_ray_address(address: str, *, timeout: float = RAY_CONNECT_TIMEOUT_S) -> None:
+    """A one-line error, within ``timeout`` seconds, when the Ray cluster ``address``
+    (``HOST:PORT``, ``ray://HOST:PORT``) cannot be reached: its host does not resolve, or
+    nothing answers on its port. ``local`` and ``auto`` (Ray finds the cluster) pass."""
+    import socket
+
+    text = str(address).strip()
+    if text in ("local", "auto"):
+        return
+    rest = text.split("://", 1)[1] if "://" in text else text
+    host, sep, port_text = rest.rpartition(":")
+    host = host.strip("[]")
+    if not sep or not host or not port_text.isdigit() or not 0 < int(port_text) < 65536:
+        raise S2RError(f"--ray {address!r}: expected local, auto or HOST:PORT of a Ray cluster (e.g. 10.0.0.5:6379)")
+    port = int(port_text)
+    try:
+        infos = socket.getaddrinfo(host, port, type=socket.SOCK_STREAM)
+    except (socket.gaierror, UnicodeError) as exc:
+        why = getattr(exc, "strerror", None) or exc
+        raise S2RError(f"--ray {address}: cannot resolve the host {host!r} ({why})") from None
+    try:
+        with socket.create_connection((infos[0][4][0], port), timeout=timeout):
+            pass
+    except TimeoutError:
+        raise S2RError(f"--ray {address}: no answer from {host} port {port} within {timeout:g} s; is a Ray head "
+                       "node running there (ray start --head)?") from None
+    except OSError as exc:
+        raise S2RError(f"--ray {address}: cannot connect to {host} port {port} ({exc.strerror or exc}); is a Ray "
+                       "head node running there (ray start --head)?") from None
+
+
+def _ray_job(config: dict) -> dict:
+    """A Ray Tune function trainable: ``config["fn"]`` (``"module:function"``) of the job
+    ``config["item"]["job"]``, its result as JSON text with the job's index."""
+    import importlib
+    import json
+
+    module, _, name = config["fn"].partition(":")
+    item = config["item"]
+    return {"index": item["index"], "result": json.dumps(getattr(importlib.import_module(module), name)(item["job"]))}
+
+
+def run_ray(fn: str, jobs: list, *, address: str, workers: int, finished, describe=repr,
+            name: str = "s2r-jobs") -> None:
+    """Run ``fn(job)`` for each of ``jobs`` (JSON values) as Ray Tune trials of one CPU each, on
+    an in-process Ray instance of ``workers`` CPUs (``address="local"``) or the cluster at
+    ``address`` (checked first: ``check_ray_address``); ``fn`` is ``"module:function"``,
+    importable where the trials run, returning JSON values. ``finished(result)`` is called
+    once per job as its result arrives. Ray Tune's SIGINT handler is switched off, so
+    Ctrl-C interrupts as in any command; a job that ends without a result raises
+    ``S2RError`` naming it (``describe(job)``)."""
+    import json
+    import tempfile
+
+    from s2r_sysid.interrupt import check
+
+    check_ray_address(address)
+    if address != "local":  # Ray's own waits for a cluster (read when ray is imported): about as long
+        os.environ.setdefault("RAY_gcs_server_request_timeout_seconds", str(int(RAY_CONNECT_TIMEOUT_S)))
+        os.environ.setdefault("RAY_gcs_server_port_wait_time_s", str(max(1, int(RAY_CONNECT_TIMEOUT_S / 3))))
+    # Tune's SIGINT handler would swallow Ctrl-C and end the trials as failures (exit 2)
+    os.environ["TUNE_DISABLE_SIGINT_HANDLER"] = "1"
+    try:
+        import ray
+        from ray import tune
+    except ImportError:
+        raise S2RError("--ray needs Ray Tune: pip install 's2r-sysid[ray]'") from None
+    started = not ray.is_initialized()
+    if started:
+        kw = dict(include_dashboard=False, log_to_driver=False, configure_logging=False)
+        try:
+            if address == "local":
+                ray.init(num_cpus=workers, **kw)
+            else:
+                ray.init(address=address, **kw)
+        except (ConnectionError, TimeoutError) as exc:
+            why = " ".join(str(exc).split())
+            raise S2RError(f"--ray {address}: cannot connect to a Ray cluster there ({why[:300]})") from None
+    reported: set[int] = set()
+    try:
+        check()  # a Ctrl-C that ray.init swallowed
+    except KeyboardInterrupt:
+        if started:
+            ray.shutdown()
+        raise
+
+    class Report(tune.Callback):
+        """Each job's result as it arrives; a Ctrl-C
+        that Ray swallowed stops the run at Tune's next step."""
+
+        def on_step(self, iteration, trials, **info):
+            check()
+
+        def on_trial_result(self, iteration, trials, trial, result, **info):
+            if "result" in result and result.get("index") not in reported:
+                reported.add(result["index"])
+                finished(json.loads(result["result"]))
+
+    try:
+        with tempfile.TemporaryDirectory(prefix="s2r-ray-") as storage:
+            tuner = tune.Tuner(tune.with_resources(_ray_job, {"cpu": 1}),
+                               param_space={"fn": fn, "item": tune.grid_search([{"index": i, "job": j}
+                                                                                for i, j in enumerate(jobs)])},
+                               run_config=tune.RunConfig(storage_path=storage, name=name, verbose=0,
+                                                         callbacks=[Report()]))
+            grid = tuner.fit()
+            check()  # Tune handles Ctrl-C itself and returns what it has: still an interruption
+            for r in grid:
+                if r.error is not None or "result" not in (r.metrics or {}):
+                    raise S2RError(f"Ray trial {describe(r.config['item']['job'])} ended without a result: {r.error}")
+                if r.metrics["index"] not in reported:
+                    reported.add(r.metrics["index"])
+                    finished(json.loads(r.metrics["result"]))
+    finally:
+        if started:
+            ray.shutdown()
+
+
+__all__ = ["ProcessPool", "WorkerTraceback", "RAY_CONNECT_TIMEOUT_S", "check_ray_address", "run_ray"]

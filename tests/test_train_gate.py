@@ -250,13 +250,29 @@ def test_seeds_train_in_their_own_folders_and_the_best_held_out_one_is_kept(tmp_
 def test_a_seed_job_pickles_for_the_process_pool(tmp_path):
     import pickle
 
-    from s2r_sysid.randomize.train import TrainConfig, _config_kwargs, _train_seed
+    from s2r_sysid.randomize.train import TrainConfig, _config_kwargs, _seed_config, _train_seed
 
     cfg = TrainConfig(out=tmp_path / "o", model="nominal", seeds=2, hyperparameters={"gamma": 0.9})
     job = {"config": dict(_config_kwargs(cfg), out=tmp_path / "o" / "seed-0", seeds=1)}
     again = TrainConfig(**pickle.loads(pickle.dumps(job))["config"])
     assert again.hyperparameters == {"gamma": 0.9} and again.seeds == 1
     assert pickle.loads(pickle.dumps(_train_seed)) is _train_seed  # a module-level function
+    from s2r_sysid.jsonio import to_jsonable
+
+    cfg = TrainConfig(out=tmp_path / "o", model="nominal", seeds=2, effects="cart_viscous,latency",
+                      sensor_noise=(0.001, 0.02), hyperparameters={"gamma": 0.9})
+    text = json.loads(json.dumps(to_jsonable({"config": _config_kwargs(cfg)})))  # a Ray job is JSON
+    assert _seed_config(text) == cfg
+
+
+def test_ray_needs_seeds_and_a_bad_address_is_one_line_before_work(tmp_path):
+    from s2r_sysid.randomize.train import TrainConfig, run_train
+
+    with pytest.raises(S2RError, match="--ray local: Ray runs the seeds of --seeds N"):
+        TrainConfig(out=tmp_path / "o", ray="local")
+    with pytest.raises(S2RError, match="--ray 'nowhere': expected local, auto or HOST:PORT"):
+        run_train(TrainConfig(out=tmp_path / "o", model="nominal", seeds=2, ray="nowhere"), stream=None)
+    assert not (tmp_path / "o").exists()
 
 
 # ---- sensor-noise ranges from the fit's residual scale (section 2) ------------------------

@@ -33,6 +33,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="with --seeds N: processes at once (default: one per core, at most N; 1: in this process)")
     p.add_argument("--select-episodes", type=int, default=20, metavar="N",
                    help="with --seeds N: held-out episodes that pick the best seed (default 20)")
+    p.add_argument("--ray", default=None, metavar="ADDRESS|local",
+                   help="with --seeds N: each seed a Ray Tune trial on this cluster ('local': start one here) "
+                        "instead of the process pool")
     p.add_argument("--preset", choices=("study", "tuned"), default="tuned", help="DQN hyperparameters")
     p.add_argument("--actions", type=int, default=2, help="command levels evenly spaced in [-1, 1] (2: bang-bang)")
     p.add_argument("--control-period", type=float, default=None, metavar="S",
@@ -83,7 +86,7 @@ def _run(args) -> int:
         out=Path(args.out) if args.out else default_train_dir(),
         params=Path(args.params) if args.params else None, model=args.model, randomize=args.randomize,
         timesteps=args.timesteps, budget_s=args.budget_s, envs=args.envs, seed=args.seed, seeds=args.seeds,
-        workers=args.workers, select_episodes=args.select_episodes, preset=args.preset,
+        workers=args.workers, select_episodes=args.select_episodes, ray=args.ray, preset=args.preset,
         dr=Path(args.dr) if args.dr else None, actions=args.actions, control_period=args.control_period,
         history=args.history, predictor=args.predictor, estimator=args.estimator,
         estimator_noise=parse_floats(args.estimator_noise, what="--estimator-noise", example="0.001,0.002")

@@ -102,6 +102,9 @@ class TrainConfig:
     seeds: int = 1
     workers: int | None = None
     select_episodes: int = 20
+    #: ``--seeds N --ray ADDRESS|local``: the seeds as Ray Tune trials (``processes.run_ray``)
+    #: instead of the process pool.
+    ray: str | None = None
     resume: bool = False
     progress: bool = True
     #: Conditions of the study sweeps, over the model's own: actuator dead time, s (0: none);
@@ -153,6 +156,8 @@ class TrainConfig:
             raise S2RError(f"--control-period {self.control_period!r} s must be in [0.002, 2] s")
         if not (math.isfinite(self.episode_s) and 0 < self.episode_s <= 600):
             raise S2RError(f"--episode-s {self.episode_s!r} must be in (0, 600] s")
+        if self.ray is not None and self.seeds < 2:
+            raise S2RError(f"--ray {self.ray}: Ray runs the seeds of --seeds N; give --seeds 2 or more")
         if self.seeds > 1 and self.resume:
             raise S2RError(f"--resume with --seeds {self.seeds}: resume each seed's run on its own "
                            "(--out DIR/seed-S --seed S --resume)")
@@ -808,6 +813,22 @@ def _config_kwargs(config: TrainConfig) -> dict:
     return kw
 
 
+def _train_seed_json(job: dict) -> dict:
+    """``_train_seed`` with JSON values in and out (a Ray job: ``processes.run_ray``)."""
+    from s2r_sysid.jsonio import to_jsonable
+
+    return to_jsonable(_train_seed(job))
+
+
+def _seed_config(job: dict) -> TrainConfig:
+    """The ``TrainConfig`` of a seed's job (its paths as text in a Ray job's JSON)."""
+    kw = dict(job["config"])
+    for k in ("out", "params", "dr"):
+        if kw.get(k) is not None:
+            kw[k] = Path(kw[k])
+    return TrainConfig(**kw)
+
+
 def _train_seed(job: dict) -> dict:
     """One seed of ``--seeds N`` (a process-pool job): train it in its folder, then score its
     greedy policy on the held-out selection episodes."""
@@ -815,7 +836,7 @@ def _train_seed(job: dict) -> dict:
 
     from s2r_sysid.jsonio import write_config, write_json
 
-    config = TrainConfig(**job["config"])
+    config = _seed_config(job)
     summary = train(config, stream=None)
     resolved = resolved_config(summary["config"], summary["control_period_source"])
     write_config(Path(config.out) / "train.config.json", resolved, command="train")
@@ -847,7 +868,8 @@ def train_seeds(config: TrainConfig, *, stream=STDERR) -> dict:
 
     from s2r_sysid.jsonio import read_json, write_json
     from s2r_sysid.outputs import check_output_dir
-    from s2r_sysid.processes import ProcessPool
+    from s2r_sysid.jsonio import to_jsonable
+    from s2r_sysid.processes import ProcessPool, check_ray_address, run_ray
     from s2r_sysid.progress import Progress
 
     stream = sys.stderr if stream == STDERR else stream
@@ -863,6 +885,8 @@ def train_seeds(config: TrainConfig, *, stream=STDERR) -> dict:
     for s in seeds:
         if (out / f"seed-{s}" / "policy.zip").exists():
             raise S2RError(f"--out {out}: seed-{s}/policy.zip exists there; choose another --out")
+    if config.ray is not None:
+        check_ray_address(config.ray)  # before anything is written
     _require_sb3()
     cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
     workers = min(config.seeds, config.workers if config.workers is not None else max(1, cores))
@@ -871,8 +895,9 @@ def train_seeds(config: TrainConfig, *, stream=STDERR) -> dict:
     results: dict[int, dict] = {}
     t0 = time.perf_counter()
     if stream is not None:
-        stream.write(f"train: {config.seeds} seeds ({seeds[0]}-{seeds[-1]}) on "
-                     + ("this process" if workers == 1 else f"a pool of {workers} processes") + "\n")
+        where = (f"Ray ({config.ray})" if config.ray is not None else
+                 "this process" if workers == 1 else f"a pool of {workers} processes")
+        stream.write(f"train: {config.seeds} seeds ({seeds[0]}-{seeds[-1]}) on {where}\n")
     with Progress(total=len(jobs), desc="train", unit="seed", stream=stream, enabled=config.progress) as bar:
         def finished(r: dict) -> None:
             results[r["seed"]] = r
@@ -882,7 +907,11 @@ def train_seeds(config: TrainConfig, *, stream=STDERR) -> dict:
                       f"held-out survival {r['held_out_survival'] * 100:.0f}% of {config.select_episodes}")
             bar.update(1, survival=f"{r['held_out_survival'] * 100:.0f}%")
 
-        if workers == 1:
+        if config.ray is not None:
+            run_ray("s2r_sysid.randomize.train:_train_seed_json", to_jsonable(jobs), address=config.ray,
+                    workers=workers, finished=finished, name="s2r-train-seeds",
+                    describe=lambda job: f"seed {job['config']['seed']}")
+        elif workers == 1:
             for job in jobs:
                 finished(_train_seed(job))
         else:

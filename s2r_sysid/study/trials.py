@@ -40,6 +40,7 @@ from pathlib import Path
 from typing import NamedTuple
 
 from s2r_sysid.errors import S2RError
+from s2r_sysid.processes import RAY_CONNECT_TIMEOUT_S, check_ray_address  # noqa: F401  (re-exported: study --ray)
 
 TRIAL_KINDS = ("dqn", "reference")
 
@@ -137,11 +138,6 @@ def run_trial(trial: Trial | Mapping) -> TrialResult:
         ev = evaluate_in_env(runner, env, episodes=trial.episodes, duration=trial.episode_s, seed=trial.eval_seed,
                              harness=trial.group)
     return TrialResult(trial.index, ev.survival, [round(e.seconds, 4) for e in ev.ends], curve, steps, seconds)
-
-
-def _ray_trainable(config: dict) -> dict:
-    """A Ray Tune function trainable: one trial, its result as JSON text."""
-    return {"result": json.dumps(run_trial(config["trial"])._asdict())}
 
 
 def default_workers() -> int:
@@ -242,109 +238,17 @@ def _run_pool(trials, *, workers: int, finished) -> None:
             finished(result)
 
 
-#: Seconds a Ray cluster address has to answer before ``study --ray ADDRESS`` gives up.
-RAY_CONNECT_TIMEOUT_S = 10.0
-
-
-def check_ray_address(address: str, *, timeout: float = RAY_CONNECT_TIMEOUT_S) -> None:
-    """A one-line error, within ``timeout`` seconds, when the Ray cluster ``address``
-    (``HOST:PORT``, ``ray://HOST:PORT``) cannot be reached: its host does not resolve, or
-    nothing answers on its port. ``local`` and ``auto`` (Ray finds the cluster) pass."""
-    import socket
-
-    text = str(address).strip()
-    if text in ("local", "auto"):
-        return
-    rest = text.split("://", 1)[1] if "://" in text else text
-    host, sep, port_text = rest.rpartition(":")
-    host = host.strip("[]")
-    if not sep or not host or not port_text.isdigit() or not 0 < int(port_text) < 65536:
-        raise S2RError(f"--ray {address!r}: expected local, auto or HOST:PORT of a Ray cluster (e.g. 10.0.0.5:6379)")
-    port = int(port_text)
-    try:
-        infos = socket.getaddrinfo(host, port, type=socket.SOCK_STREAM)
-    except (socket.gaierror, UnicodeError) as exc:
-        why = getattr(exc, "strerror", None) or exc
-        raise S2RError(f"--ray {address}: cannot resolve the host {host!r} ({why})") from None
-    try:
-        with socket.create_connection((infos[0][4][0], port), timeout=timeout):
-            pass
-    except TimeoutError:
-        raise S2RError(f"--ray {address}: no answer from {host} port {port} within {timeout:g} s; is a Ray head "
-                       "node running there (ray start --head)?") from None
-    except OSError as exc:
-        raise S2RError(f"--ray {address}: cannot connect to {host} port {port} ({exc.strerror or exc}); is a Ray "
-                       "head node running there (ray start --head)?") from None
+def run_trial_json(trial: Mapping) -> dict:
+    """``run_trial`` with JSON values in and out (a Ray job: ``processes.run_ray``)."""
+    return run_trial(trial)._asdict()
 
 
 def _run_ray(trials, *, address: str, workers: int, finished) -> None:
-    import tempfile
+    from s2r_sysid.processes import run_ray
 
-    from s2r_sysid.interrupt import check
-
-    check_ray_address(address)
-    if address != "local":  # Ray's own waits for a cluster (read when ray is imported): about as long
-        os.environ.setdefault("RAY_gcs_server_request_timeout_seconds", str(int(RAY_CONNECT_TIMEOUT_S)))
-        os.environ.setdefault("RAY_gcs_server_port_wait_time_s", str(max(1, int(RAY_CONNECT_TIMEOUT_S / 3))))
-    # Tune's SIGINT handler would swallow Ctrl-C and end the trials as failures (exit 2)
-    os.environ["TUNE_DISABLE_SIGINT_HANDLER"] = "1"
-    try:
-        import ray
-        from ray import tune
-    except ImportError:
-        raise S2RError("--ray needs Ray Tune: pip install 's2r-sysid[ray]'") from None
-    started = not ray.is_initialized()
-    if started:
-        kw = dict(include_dashboard=False, log_to_driver=False, configure_logging=False)
-        try:
-            if address == "local":
-                ray.init(num_cpus=workers, **kw)
-            else:
-                ray.init(address=address, **kw)
-        except (ConnectionError, TimeoutError) as exc:
-            why = " ".join(str(exc).split())
-            raise S2RError(f"--ray {address}: cannot connect to a Ray cluster there ({why[:300]})") from None
-    reported: set[int] = set()
-    try:
-        check()  # a Ctrl-C that ray.init swallowed
-    except KeyboardInterrupt:
-        if started:
-            ray.shutdown()
-        raise
-
-    class Report(tune.Callback):
-        """Each trial's result as it arrives (progress lines, ``trials.jsonl``); a Ctrl-C
-        that Ray swallowed stops the run at Tune's next step."""
-
-        def on_step(self, iteration, trials, **info):
-            check()
-
-        def on_trial_result(self, iteration, trials, trial, result, **info):
-            if "result" in result:
-                res = TrialResult(**json.loads(result["result"]))
-                if res.index not in reported:
-                    reported.add(res.index)
-                    finished(res)
-
-    try:
-        with tempfile.TemporaryDirectory(prefix="s2r-ray-") as storage:
-            tuner = tune.Tuner(tune.with_resources(_ray_trainable, {"cpu": 1}),
-                               param_space={"trial": tune.grid_search([dict(t._asdict()) for t in trials])},
-                               run_config=tune.RunConfig(storage_path=storage, name="s2r-study", verbose=0,
-                                                         callbacks=[Report()]))
-            grid = tuner.fit()
-            check()  # Tune handles Ctrl-C itself and returns what it has: still an interruption
-            for r in grid:
-                if r.error is not None or "result" not in (r.metrics or {}):
-                    raise S2RError(f"Ray trial {r.config['trial']['group']!r} (seed {r.config['trial']['seed']}) "
-                                   f"ended without a result: {r.error}")
-                res = TrialResult(**json.loads(r.metrics["result"]))
-                if res.index not in reported:
-                    reported.add(res.index)
-                    finished(res)
-    finally:
-        if started:
-            ray.shutdown()
+    run_ray("s2r_sysid.study.trials:run_trial_json", [dict(t._asdict()) for t in trials], address=address,
+            workers=workers, finished=lambda d: finished(TrialResult(**d)), name="s2r-study",
+            describe=lambda job: f"{job['group']!r} (seed {job['seed']})")
 
 
 def mean_ci(values: Sequence[float], *, level: float = 0.95) -> tuple[float, float]:
