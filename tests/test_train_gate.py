@@ -263,6 +263,12 @@ def test_a_seed_job_pickles_for_the_process_pool(tmp_path):
                       sensor_noise=(0.001, 0.02), hyperparameters={"gamma": 0.9})
     text = json.loads(json.dumps(to_jsonable({"config": _config_kwargs(cfg)})))  # a Ray job is JSON
     assert _seed_config(text) == cfg
+    from s2r_sysid.randomize.train import seed_jobs
+
+    jobs = seed_jobs(TrainConfig(out=tmp_path / "o", model="nominal", seed=7, seeds=3, ray="local", workers=2))
+    configs = [_seed_config(json.loads(json.dumps(to_jsonable(j)))) for j in jobs]
+    assert [(c.seed, c.seeds, c.ray, c.progress, c.out) for c in configs] == [
+        (s, 1, None, False, tmp_path / "o" / f"seed-{s}") for s in (7, 8, 9)]  # alone, quiet, in its own folder
 
 
 def test_ray_needs_seeds_and_a_bad_address_is_one_line_before_work(tmp_path):

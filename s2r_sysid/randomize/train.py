@@ -820,6 +820,12 @@ def _train_seed_json(job: dict) -> dict:
     return to_jsonable(_train_seed(job))
 
 
+def seed_jobs(config: TrainConfig) -> list[dict]:
+    """The jobs of ``--seeds N``: one ``train`` run per seed in ``out/seed-S/``, quiet, alone."""
+    return [{"config": dict(_config_kwargs(config), out=Path(config.out) / f"seed-{s}", seed=s, seeds=1,
+                            progress=False, ray=None)} for s in range(config.seed, config.seed + config.seeds)]
+
+
 def _seed_config(job: dict) -> TrainConfig:
     """The ``TrainConfig`` of a seed's job (its paths as text in a Ray job's JSON)."""
     kw = dict(job["config"])
@@ -890,8 +896,7 @@ def train_seeds(config: TrainConfig, *, stream=STDERR) -> dict:
     _require_sb3()
     cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
     workers = min(config.seeds, config.workers if config.workers is not None else max(1, cores))
-    jobs = [{"config": dict(_config_kwargs(config), out=out / f"seed-{s}", seed=s, seeds=1, progress=False)}
-            for s in seeds]
+    jobs = seed_jobs(config)
     results: dict[int, dict] = {}
     t0 = time.perf_counter()
     if stream is not None:
