@@ -22,6 +22,7 @@ gradient steps), which solves it reliably.
 from __future__ import annotations
 
 import csv
+import dataclasses
 import math
 import sys
 import time
@@ -29,6 +30,7 @@ from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from types import MappingProxyType
+from typing import NamedTuple
 
 import numpy as np
 
@@ -60,7 +62,12 @@ class TrainConfig:
     params: Path | None = None
     model: str | None = None
     randomize: bool = False
-    timesteps: int = 100_000
+    #: Training steps; ``None``: the budget ``budget_s`` in simulated seconds at the frame
+    #: period (``resolve_timesteps``).
+    timesteps: int | None = None
+    #: Training budget in simulated seconds (steps = budget / frame period); ``None``: the
+    #: default ``DEFAULT_BUDGET_S``, within ``DEFAULT_TIMESTEPS_RANGE`` steps.
+    budget_s: float | None = None
     envs: int = 1
     seed: int = 0
     preset: str = "tuned"
@@ -84,6 +91,20 @@ class TrainConfig:
     #: one is the policy written (0: the last one).
     eval_every: int = 10_000
     eval_episodes: int = 10
+    #: The evaluation gate: a policy passes when this share of the evaluation episodes lasts
+    #: to the end; training stops at the first evaluation that passes (``stop_early``).
+    target_survival: float = 0.95
+    stop_early: bool = True
+    #: ``--seeds N``: N policies, seeds ``seed`` .. ``seed + N - 1``, each in ``out/seed-S/``,
+    #: trained on ``workers`` processes (``None``: one per core, at most N); the one that
+    #: balances best on ``select_episodes`` held-out episodes (``SELECTION_SEED``) is copied
+    #: to ``out`` (``train_seeds``).
+    seeds: int = 1
+    workers: int | None = None
+    select_episodes: int = 20
+    #: ``--seeds N --ray ADDRESS|local``: the seeds as Ray Tune trials (``processes.run_ray``)
+    #: instead of the process pool.
+    ray: str | None = None
     resume: bool = False
     progress: bool = True
     #: Conditions of the study sweeps, over the model's own: actuator dead time, s (0: none);
@@ -111,18 +132,35 @@ class TrainConfig:
             raise S2RError(f"--model {self.model!r}; expected one of {', '.join(MODELS)}")
         if self.preset not in PRESETS:
             raise S2RError(f"--preset {self.preset!r}; expected one of {', '.join(PRESETS)}")
-        for name, v, lo, hi in (("--timesteps", self.timesteps, 1, 100_000_000), ("--envs", self.envs, 1, 64),
+        if self.timesteps is not None and self.budget_s is not None:
+            raise S2RError(f"--timesteps {self.timesteps!r} and --budget-s {self.budget_s!r} exclude each other: "
+                           "give the budget in steps or in simulated seconds")
+        if self.budget_s is not None and (isinstance(self.budget_s, bool) or not isinstance(self.budget_s, (int, float))
+                                          or not (math.isfinite(self.budget_s) and 0 < self.budget_s <= 1e7)):
+            raise S2RError(f"--budget-s {self.budget_s!r} must be a number of simulated seconds in (0, 1e7]")
+        for name, v, lo, hi in (("--timesteps", 1 if self.timesteps is None else self.timesteps, 1, 100_000_000),
+                                ("--envs", self.envs, 1, 64),
                                 ("--seed", self.seed, 0, 2**32 - 1), ("--history", self.history, 0, 64),
                                 ("--checkpoint-every", self.checkpoint_every, 1, 100_000_000),
                                 ("--eval-every", self.eval_every, 0, 100_000_000),
-                                ("--eval-episodes", self.eval_episodes, 1, 10_000)):
+                                ("--eval-episodes", self.eval_episodes, 1, 10_000),
+                                ("--seeds", self.seeds, 1, 64), ("--select-episodes", self.select_episodes, 1, 10_000),
+                                ("--workers", 1 if self.workers is None else self.workers, 1, 64)):
             if isinstance(v, bool) or not isinstance(v, int) or not lo <= v <= hi:
                 raise S2RError(f"{name} {v!r} must be an integer in [{lo}, {hi}]")
+        if (isinstance(self.target_survival, bool) or not isinstance(self.target_survival, (int, float))
+                or not (math.isfinite(self.target_survival) and 0 < self.target_survival <= 1)):
+            raise S2RError(f"--target-survival {self.target_survival!r} must be a share in (0, 1]")
         if self.control_period is not None and not (
                 math.isfinite(self.control_period) and 0.002 <= self.control_period <= 2.0):
             raise S2RError(f"--control-period {self.control_period!r} s must be in [0.002, 2] s")
         if not (math.isfinite(self.episode_s) and 0 < self.episode_s <= 600):
             raise S2RError(f"--episode-s {self.episode_s!r} must be in (0, 600] s")
+        if self.ray is not None and self.seeds < 2:
+            raise S2RError(f"--ray {self.ray}: Ray runs the seeds of --seeds N; give --seeds 2 or more")
+        if self.seeds > 1 and self.resume:
+            raise S2RError(f"--resume with --seeds {self.seeds}: resume each seed's run on its own "
+                           "(--out DIR/seed-S --seed S --resume)")
         if self.dr is not None and not self.randomize:
             raise S2RError("--dr FILE needs --randomize")
         if self.latency is not None and not (math.isfinite(self.latency) and 0 <= self.latency <= 5.0):
@@ -218,6 +256,23 @@ def _base_model(config: TrainConfig) -> dict:
 
 
 DEFAULT_CONTROL_PERIOD = 0.02
+#: The default training budget, simulated seconds: 200 000 steps at 20 ms frames.
+DEFAULT_BUDGET_S = 4000.0
+#: The default budget's steps stay in this range: at least what DQN needs to learn at all
+#: (slow frames), at most what trains in about 10 min on one core (fast frames).
+DEFAULT_TIMESTEPS_RANGE = (50_000, 300_000)
+
+
+def resolve_timesteps(config: TrainConfig, period: float) -> tuple[int, str]:
+    """``(training steps, where they came from)``: ``--timesteps``; else ``--budget-s`` at
+    ``period``; else ``DEFAULT_BUDGET_S`` at ``period``, within ``DEFAULT_TIMESTEPS_RANGE``."""
+    if config.timesteps is not None:
+        return int(config.timesteps), "--timesteps"
+    if config.budget_s is not None:
+        return max(1, int(round(config.budget_s / period))), f"--budget-s {config.budget_s:g} s at {period:g} s frames"
+    lo, hi = DEFAULT_TIMESTEPS_RANGE
+    steps = min(hi, max(lo, int(round(DEFAULT_BUDGET_S / period))))
+    return steps, f"default {DEFAULT_BUDGET_S:g} s at {period:g} s frames, within {lo}-{hi} steps"
 
 
 def logs_control_period(paths) -> float | None:
@@ -275,7 +330,7 @@ def make_sampler_for(config: TrainConfig, model: dict):
         import dataclasses
 
         nx, nt = config.sensor_noise
-        dist = dataclasses.replace(dist, noise_x=(nx, nx), noise_theta=(nt, nt))
+        dist = dataclasses.replace(dist, noise_x=(nx, nx), noise_theta=(nt, nt), noise_from_fit=None)
     if model["fit"] is not None:
         return sampler_from_fit(model["fit"], control_period=config.control_period, distribution=dist,
                                 values=model["params"], effects=model["effects"])
@@ -323,12 +378,29 @@ def _require_sb3():
                        "'s2r-sysid[train]' (make setup installs them)") from None
 
 
-class _Progress:
-    """SB3 callback: a text progress bar with the running episode length, the learning
-    curve rows, checkpoints and an early stop on Ctrl-C."""
+class GreedyScore(NamedTuple):
+    """One evaluation of the greedy policy: mean episode length (frames) and the share of
+    episodes that lasted to their end (``survival``, in [0, 1])."""
 
-    def __init__(self, *, total: int, stream, every_s: float, checkpoint_dir: Path, checkpoint_every: int,
-                 curve: list, start: int, scorer=None, eval_every: int = 0, on_checkpoint=None):
+    frames: float
+    survival: float
+
+
+def _as_score(value) -> GreedyScore:
+    """A scorer's answer as a ``GreedyScore`` (a bare number: frames, survival unknown)."""
+    if isinstance(value, GreedyScore):
+        return value
+    return GreedyScore(float(value), math.nan)
+
+
+class _Progress:
+    """SB3 callback: the progress bar (``s2r_sysid.progress``: steps, ETA, episodes, the
+    running episode length and the last evaluation's survival), the learning curve rows,
+    the evaluations (the best weights kept) and checkpoints."""
+
+    def __init__(self, *, total: int, stream, every_s: float = 0.5, checkpoint_dir: Path, checkpoint_every: int,
+                 curve: list, start: int, scorer=None, eval_every: int = 0, on_checkpoint=None,
+                 stop_at: float | None = None):
         from stable_baselines3.common.callbacks import BaseCallback
 
         outer = self
@@ -342,25 +414,58 @@ class _Progress:
         self.dir, self.every = checkpoint_dir, checkpoint_every
         self.curve, self.start = curve, start
         self.recent: list[float] = []
-        self._last = 0.0
-        self._done = False
         self._next_ckpt = (start // checkpoint_every + 1) * checkpoint_every
         self.scorer, self.eval_every = scorer, eval_every
         self.on_checkpoint = on_checkpoint
         self._next_eval = (start // eval_every + 1) * eval_every if eval_every else None
-        self.evals: list[tuple[int, float]] = []
+        self.evals: list[tuple[int, float]] = []  # (step, mean frames)
+        self.survivals: list[float] = []  # the survival of each evaluation (nan: not known)
         self.best: tuple[float, int, dict] | None = None  # (score, step, q-network state)
+        self.best_survival = math.nan
+        #: stop training at the first evaluation whose survival reaches this share (None: never)
+        self.stop_at = stop_at
+        self.stopped_at: int | None = None  # the step training stopped at, early
+        self.bar = None
+
+    def open_bar(self) -> None:
+        from s2r_sysid.progress import Progress
+
+        self.bar = Progress(total=self.total, desc="train", unit="step", stream=self.stream, initial=self.start)
+
+    def close_bar(self) -> None:
+        if self.bar is not None:
+            self.bar.close()
+
+    def postfix(self) -> dict:
+        post = {"episodes": len(self.curve)}
+        if self.recent:
+            post["length"] = f"{np.mean(self.recent):.0f}"
+        if self.survivals and math.isfinite(self.survivals[-1]):
+            post["eval survival"] = f"{self.survivals[-1] * 100:.0f}%"
+        elif self.evals:
+            post["eval length"] = f"{self.evals[-1][1]:.0f}"
+        return post
 
     def evaluate(self, model) -> float:
-        """Score the greedy policy now; keep its weights if it is the best so far (ties: the later)."""
+        """Score the greedy policy now; keep its weights if it is the best so far: the
+        higher survival, then the longer mean episode (ties: the later). Returns the mean
+        episode length (frames)."""
         import copy
 
         n = int(model.num_timesteps)
-        score = self.scorer(model)
-        self.evals.append((n, score))
-        if self.best is None or score >= self.best[0]:
-            self.best = (score, n, copy.deepcopy(model.q_net.state_dict()))
-        return score
+        score = _as_score(self.scorer(model))
+        self.evals.append((n, score.frames))
+        self.survivals.append(score.survival)
+        rank = _rank(score.survival, score.frames)
+        if self.best is None or rank >= _rank(self.best_survival, self.best[0]):
+            self.best = (score.frames, n, copy.deepcopy(model.q_net.state_dict()))
+            self.best_survival = score.survival
+        return score.frames
+
+    def passes(self) -> bool:
+        """The last evaluation reached ``stop_at``."""
+        return (self.stop_at is not None and bool(self.survivals) and math.isfinite(self.survivals[-1])
+                and self.survivals[-1] >= self.stop_at)
 
     def on_step(self, cb) -> bool:
         n = cb.model.num_timesteps
@@ -369,9 +474,12 @@ class _Progress:
             if ep is not None:
                 self.curve.append((n, len(self.curve) + 1, int(ep["l"]), float(ep["r"])))
                 self.recent = (self.recent + [float(ep["l"])])[-50:]
+        stop = False
         if self._next_eval is not None and n >= self._next_eval:
             self.evaluate(cb.model)
             self._next_eval += self.eval_every
+            if self.passes() and n < self.total:
+                self.stopped_at, stop = int(n), True
         if n >= self._next_ckpt:
             self.dir.mkdir(parents=True, exist_ok=True)
             cb.model.save(str(self.dir / f"step-{n:09d}.zip"))
@@ -380,40 +488,37 @@ class _Progress:
             if self.on_checkpoint is not None:
                 self.on_checkpoint()
             self._next_ckpt += self.every
-        now = time.monotonic()
-        done = n >= self.total and not self._done
-        if self.stream is not None and (now - self._last >= self.every_s or done):
-            self._last = now
-            self._done = self._done or done
-            frac = min(1.0, n / self.total)
-            bar = "#" * int(30 * frac)
-            mean = f"{np.mean(self.recent):6.1f}" if self.recent else "     -"
-            self.stream.write(f"\rtrain [{bar:<30}] {n:>9d}/{self.total} steps, episode length (last 50) {mean}")
-            self.stream.flush()
-        return True
+        if self.bar is not None:
+            self.bar.goto(n, **self.postfix())
+        return not stop
+
+
+def _rank(survival: float, frames: float) -> tuple[float, float]:
+    return (survival if math.isfinite(survival) else -1.0, frames)
 
 
 def greedy_scorer(make_env, *, episodes: int, seed: int):
-    """A function scoring a DQN's greedy policy: the mean episode length (frames) over
-    ``episodes`` episodes of a fresh environment from ``make_env``, with fixed seeds (the
-    same episodes at every evaluation)."""
+    """A function scoring a DQN's greedy policy: ``GreedyScore`` (the mean episode length,
+    frames, and the share of episodes that lasted to their end) over ``episodes`` episodes
+    of a fresh environment from ``make_env``, with fixed seeds (the same episodes at every
+    evaluation)."""
     from s2r_sysid.deploy.runner import greedy_policy
 
     env = make_env()
 
-    def score(model) -> float:
+    def score(model) -> GreedyScore:
         predict = greedy_policy(model)
-        lengths = []
+        lengths, survived = [], 0
         for i in range(episodes):
             obs, _ = env.reset(seed=seed + i)
-            n, done = 0, False
-            while not done:
+            n, term, trunc = 0, False, False
+            while not (term or trunc):
                 obs, _, term, trunc, _ = env.step(predict(obs))
                 n += 1
-                done = term or trunc
             lengths.append(n)
+            survived += int(not term)
         model.q_net.train()  # back to training mode for SB3
-        return float(np.mean(lengths))
+        return GreedyScore(float(np.mean(lengths)), survived / episodes)
 
     return score
 
@@ -464,7 +569,7 @@ def _latest_checkpoint(d: Path) -> Path | None:
 
 #: What ``--resume`` may change: where and how it shows progress, how often it saves, and
 #: how far it trains (only further). Any other field must be the run's own.
-RESUME_MAY_CHANGE = ("out", "resume", "progress", "checkpoint_every", "timesteps")
+RESUME_MAY_CHANGE = ("out", "resume", "progress", "checkpoint_every", "timesteps", "budget_s")
 #: The resolved config of a run, saved beside its checkpoints (``--resume`` compares it).
 CHECKPOINT_CONFIG = "train.config.json"
 
@@ -533,9 +638,12 @@ def train(config: TrainConfig, *, stream=STDERR) -> dict:
     out = Path(config.out)
     model_info = resolve_model(config)  # the inputs' one-line errors come before torch's import
     period, period_source = control_period_and_source(config, model_info)
-    config = dataclasses.replace(config, control_period=period)
+    steps, steps_source = resolve_timesteps(config, period)
+    config = dataclasses.replace(config, control_period=period, timesteps=steps)
     if stream is not None and period_source != "--control-period":
         stream.write(f"train: {period:g} s frames ({period_source})\n")
+    if stream is not None and steps_source != "--timesteps":
+        stream.write(f"train: {steps} steps ({steps_source})\n")
     _require_sb3()
     import torch
     from stable_baselines3 import DQN
@@ -592,24 +700,39 @@ def train(config: TrainConfig, *, stream=STDERR) -> dict:
                         model.observation_space.shape, model.action_space.n, where="train")
     scorer = (greedy_scorer(lambda: make_env(config, model_info, sampler=sampler), episodes=config.eval_episodes,
                             seed=config.seed * 1000 + 500_000) if config.eval_every else None)
-    prog = _Progress(total=config.timesteps, stream=stream if config.progress else None, every_s=1.0,
+    prog = _Progress(total=config.timesteps, stream=stream if config.progress else None,
                      checkpoint_dir=ckpt_dir, checkpoint_every=config.checkpoint_every, curve=curve, start=start,
                      scorer=scorer, eval_every=config.eval_every,
-                     on_checkpoint=lambda: write_config(ckpt_dir / CHECKPOINT_CONFIG, config, command="train"))
+                     on_checkpoint=lambda: write_config(ckpt_dir / CHECKPOINT_CONFIG, config, command="train"),
+                     stop_at=config.target_survival if config.stop_early else None)
     remaining = max(0, config.timesteps - start)
-    model.learn(total_timesteps=remaining, callback=prog.callback, reset_num_timesteps=resume_from is None)
-    if stream is not None and config.progress:
-        stream.write("\n")
+    prog.open_bar()
+    try:
+        model.learn(total_timesteps=remaining, callback=prog.callback, reset_num_timesteps=resume_from is None)
+    finally:
+        prog.close_bar()
     selected = None
+    gate = {"passed": None, "survival": None, "target_survival": config.target_survival, "stopped_early_at": None}
     if scorer is not None:
-        last = prog.evaluate(model) if not prog.evals or prog.evals[-1][0] != model.num_timesteps else prog.evals[-1][1]
+        if not prog.evals or prog.evals[-1][0] != model.num_timesteps:
+            prog.evaluate(model)
+        last, last_survival = prog.evals[-1][1], prog.survivals[-1]
         best_score, best_step, best_state = prog.best
-        if best_score > last:  # the last weights score worse than an earlier evaluation: keep the best
+        keep_best = best_step != int(model.num_timesteps)  # an earlier evaluation ranks above the last weights
+        if keep_best:
             model.q_net.load_state_dict(best_state)
             model.q_net_target.load_state_dict(best_state)
-        selected = {"step": best_step if best_score > last else int(model.num_timesteps),
-                    "score_frames": max(best_score, last), "last_score_frames": last,
-                    "evaluations": [list(e) for e in prog.evals]}
+        survival = prog.best_survival
+        selected = {"step": best_step, "score_frames": best_score, "last_score_frames": last,
+                    "survival": survival, "last_survival": last_survival,
+                    "evaluations": [list(e) for e in prog.evals], "survivals": list(prog.survivals)}
+        gate = dict(gate, passed=bool(survival >= config.target_survival), survival=survival,
+                    stopped_early_at=prog.stopped_at)
+        if stream is not None:
+            stream.write(f"train: passed: {str(gate['passed']).lower()}: evaluation survival {survival * 100:.0f}% "
+                         f"of {config.eval_episodes} held-out episodes (target {config.target_survival * 100:.0f}%) "
+                         f"at step {best_step}" + (f"; stopped early at step {prog.stopped_at}"
+                                                   if prog.stopped_at is not None else "") + "\n")
     seconds = time.perf_counter() - t0
     import stable_baselines3
 
@@ -617,7 +740,7 @@ def train(config: TrainConfig, *, stream=STDERR) -> dict:
     training = {"preset": config.preset, "hyperparameters": dict(PRESETS[config.preset], **config.hyperparameters),
                 "timesteps": int(model.num_timesteps), "envs": config.envs, "seed": config.seed,
                 "episode_s": config.episode_s, "seconds": seconds, "episodes": len(curve),
-                "selected": selected,
+                "selected": selected, **gate,
                 "versions": _versions(stable_baselines3.__version__, torch.__version__)}
     mdl = {k: v for k, v in model_info.items() if k != "fit"}
     spec = PolicySpec(est, levels, config.control_period, mdl,
@@ -632,9 +755,10 @@ def train(config: TrainConfig, *, stream=STDERR) -> dict:
                + (" with randomisation" if sampler is not None else "") + f", seed {config.seed}")
     venv.close()
     last = [r[2] for r in curve[-50:]]
-    return {"config": config, "control_period_source": period_source, "policy": str(out / "policy.zip"),
+    return {"config": config, "control_period_source": period_source, "timesteps_source": steps_source,
+            "policy": str(out / "policy.zip"),
             "seconds": seconds, "timesteps": int(model.num_timesteps),
-            "episodes": len(curve), "mean_length_last_50": float(np.mean(last)) if last else math.nan}
+            "episodes": len(curve), "mean_length_last_50": float(np.mean(last)) if last else math.nan, **gate}
 
 
 def _versions(sb3: str, torch_version: str) -> dict:
@@ -662,16 +786,181 @@ def resolved_config(config: TrainConfig, control_period_source: str) -> dict:
     return dict(to_jsonable(config), control_period_source=control_period_source)
 
 
+#: First episode seed of the held-out evaluation that picks the best of ``--seeds N``: beyond
+#: every training seed (< 2**32 + 64) and every evaluation-gate seed (``seed * 1000 + 500000``).
+SELECTION_SEED = 2**45
+#: Files of the chosen seed's run copied to ``--out`` by ``--seeds N``.
+CHOSEN_FILES = ("policy.zip", "policy.json", "randomize.json", "curve.csv", "curve.png")
+
+
+def _config_kwargs(config: TrainConfig) -> dict:
+    """``config``'s fields as plain values (a ``TrainConfig(**kw)`` rebuilds it; pickles)."""
+    kw = {f.name: getattr(config, f.name) for f in dataclasses.fields(config)}
+    kw["hyperparameters"] = dict(kw["hyperparameters"])
+    return kw
+
+
+def _train_seed_json(job: dict) -> dict:
+    """``_train_seed`` with JSON values in and out (a Ray job: ``processes.run_ray``)."""
+    from s2r_sysid.jsonio import to_jsonable
+
+    return to_jsonable(_train_seed(job))
+
+
+def seed_jobs(config: TrainConfig) -> list[dict]:
+    """The jobs of ``--seeds N``: one ``train`` run per seed in ``out/seed-S/``, quiet, alone."""
+    return [{"config": dict(_config_kwargs(config), out=Path(config.out) / f"seed-{s}", seed=s, seeds=1,
+                            progress=False, ray=None)} for s in range(config.seed, config.seed + config.seeds)]
+
+
+def _seed_config(job: dict) -> TrainConfig:
+    """The ``TrainConfig`` of a seed's job (its paths as text in a Ray job's JSON)."""
+    kw = dict(job["config"])
+    for k in ("out", "params", "dr"):
+        if kw.get(k) is not None:
+            kw[k] = Path(kw[k])
+    return TrainConfig(**kw)
+
+
+def _train_seed(job: dict) -> dict:
+    """One seed of ``--seeds N`` (a process-pool job): train it in its folder, then score its
+    greedy policy on the held-out selection episodes."""
+    from stable_baselines3 import DQN
+
+    from s2r_sysid.jsonio import write_config, write_json
+
+    config = _seed_config(job)
+    summary = train(config, stream=None)
+    resolved = resolved_config(summary["config"], summary["control_period_source"])
+    write_config(Path(config.out) / "train.config.json", resolved, command="train")
+    write_json(Path(config.out) / "train.result.json", {k: v for k, v in summary.items() if k != "config"})
+    model_info = resolve_model(config)
+    config = dataclasses.replace(config, control_period=summary["config"].control_period)
+    sampler = make_sampler_for(config, model_info)
+    scorer = greedy_scorer(lambda: make_env(config, model_info, sampler=sampler), episodes=config.select_episodes,
+                           seed=SELECTION_SEED)
+    model = DQN.load(str(Path(config.out) / "policy.zip"), device="cpu")
+    held_out = scorer(model)
+    return {"seed": config.seed, "out": str(config.out), "policy": summary["policy"],
+            "seconds": summary["seconds"], "timesteps": summary["timesteps"], "episodes": summary["episodes"],
+            "passed": summary["passed"], "survival": summary["survival"],
+            "stopped_early_at": summary["stopped_early_at"],
+            "held_out_survival": held_out.survival, "held_out_frames": held_out.frames,
+            "summary": {k: v for k, v in summary.items() if k != "config"},
+            "resolved": resolved}
+
+
+def train_seeds(config: TrainConfig, *, stream=STDERR) -> dict:
+    """``train --seeds N``: each seed trained in ``out/seed-S/`` (a process pool of
+    ``workers``), scored on the same ``select_episodes`` held-out episodes (randomised as in
+    training, seeds from ``SELECTION_SEED``: none of the runs trained or was gated on them);
+    the best (held-out survival, then mean episode length; ties: the lower seed) is copied
+    to ``out`` (``CHOSEN_FILES``). Returns the summary with every seed's figures."""
+    import os
+    import shutil
+
+    from s2r_sysid.jsonio import read_json, write_json
+    from s2r_sysid.outputs import check_output_dir
+    from s2r_sysid.jsonio import to_jsonable
+    from s2r_sysid.processes import ProcessPool, check_ray_address, run_ray
+    from s2r_sysid.progress import Progress
+
+    stream = sys.stderr if stream == STDERR else stream
+    out = Path(config.out)
+    model_info = resolve_model(config)  # the inputs' one-line errors before any work
+    make_sampler_for(dataclasses.replace(config, control_period=resolve_control_period(config, model_info)),
+                     model_info)
+    if (out / "policy.zip").exists():
+        raise S2RError(f"--out {out}: policy.zip exists there; choose another --out")
+    inputs = tuple(p for p in (config.params, config.dr) if p is not None)
+    check_output_dir(out, option="--out", inputs=inputs, files=TRAIN_FILES)
+    seeds = [config.seed + i for i in range(config.seeds)]
+    for s in seeds:
+        if (out / f"seed-{s}" / "policy.zip").exists():
+            raise S2RError(f"--out {out}: seed-{s}/policy.zip exists there; choose another --out")
+    if config.ray is not None:
+        check_ray_address(config.ray)  # before anything is written
+    _require_sb3()
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+    workers = min(config.seeds, config.workers if config.workers is not None else max(1, cores))
+    jobs = seed_jobs(config)
+    results: dict[int, dict] = {}
+    t0 = time.perf_counter()
+    if stream is not None:
+        where = (f"Ray ({config.ray})" if config.ray is not None else
+                 "this process" if workers == 1 else f"a pool of {workers} processes")
+        stream.write(f"train: {config.seeds} seeds ({seeds[0]}-{seeds[-1]}) on {where}\n")
+    with Progress(total=len(jobs), desc="train", unit="seed", stream=stream, enabled=config.progress) as bar:
+        def finished(r: dict) -> None:
+            results[r["seed"]] = r
+            gate = "not evaluated" if r["passed"] is None else (
+                f"passed: {str(r['passed']).lower()} ({r['survival'] * 100:.0f}%)")
+            bar.write(f"train: seed {r['seed']}: {r['timesteps']} steps in {r['seconds']:.0f} s, gate {gate}, "
+                      f"held-out survival {r['held_out_survival'] * 100:.0f}% of {config.select_episodes}")
+            bar.update(1, survival=f"{r['held_out_survival'] * 100:.0f}%")
+
+        if config.ray is not None:
+            run_ray("s2r_sysid.randomize.train:_train_seed_json", to_jsonable(jobs), address=config.ray,
+                    workers=workers, finished=finished, name="s2r-train-seeds",
+                    describe=lambda job: f"seed {job['config']['seed']}")
+        elif workers == 1:
+            for job in jobs:
+                finished(_train_seed(job))
+        else:
+            # spawn, not fork: training imports torch, which must not inherit a forked parent's threads
+            with ProcessPool(workers, context="spawn") as pool:
+                for _, r in pool.imap_unordered(_train_seed, jobs):
+                    finished(r)
+    per_seed = [results[s] for s in seeds]
+    best = max(per_seed, key=lambda r: (r["held_out_survival"], r["held_out_frames"], -r["seed"]))
+    chosen = Path(best["out"])
+    for name in CHOSEN_FILES:
+        if name != "policy.json" and (chosen / name).is_file():
+            shutil.copyfile(chosen / name, out / name)
+    selection = {"chosen_seed": best["seed"], "episodes": config.select_episodes, "episode_seed": SELECTION_SEED,
+                 "seeds": [{k: r[k] for k in ("seed", "out", "passed", "survival", "held_out_survival",
+                                              "held_out_frames", "timesteps", "seconds")} for r in per_seed]}
+    side = read_json(chosen / "policy.json", what="policy sidecar")
+    side["training"] = dict(side.get("training") or {}, selection=selection)
+    write_json(out / "policy.json", side)
+    summary = dict(best["summary"], policy=str(out / "policy.zip"), seconds=time.perf_counter() - t0,
+                   chosen_seed=best["seed"], held_out_survival=best["held_out_survival"], selection=selection,
+                   workers=workers)
+    return {"config": config, "resolved": dict(best["resolved"], seeds=config.seeds, seed=config.seed,
+                                               out=str(out), workers=workers),
+            "summary": summary, "seeds": per_seed}
+
+
 def run_train(config: TrainConfig, *, stream=STDERR) -> dict:
-    """``s2r-sysid train``: checks, trains, writes the outputs and ``train.config.json``."""
+    """``s2r-sysid train``: checks, trains, writes the outputs and ``train.config.json``
+    (``--seeds N``: ``train_seeds``)."""
     from s2r_sysid.jsonio import write_config, write_json
     from s2r_sysid.outputs import no_leftovers
+
+    if config.seeds > 1:
+        with no_leftovers(config.out):
+            done = train_seeds(config, stream=stream)
+        summary = done["summary"]
+        write_config(Path(config.out) / "train.config.json", done["resolved"], command="train")
+        write_json(Path(config.out) / "train.result.json", summary)
+        print(f"{'seed':>6} {'steps':>8} {'train s':>8} {'gate':>14} {'held-out survival':>18}")
+        for r in done["seeds"]:
+            gate = "-" if r["passed"] is None else f"{str(r['passed']).lower()} {r['survival'] * 100:.0f}%"
+            mark = "  <- chosen" if r["seed"] == summary["chosen_seed"] else ""
+            print(f"{r['seed']:>6} {r['timesteps']:>8} {r['seconds']:>8.0f} {gate:>14} "
+                  f"{r['held_out_survival'] * 100:>17.0f}%{mark}")
+        print(f"policy: {summary['policy']} (seed {summary['chosen_seed']} of {config.seeds} seeds, held-out survival "
+              f"{summary['held_out_survival'] * 100:.0f}% of {config.select_episodes}; {summary['seconds']:.0f} s)")
+        return summary
 
     with no_leftovers(config.out):  # a refused or failed run leaves no empty --out behind
         summary = dict(train(config, stream=stream))
     resolved = resolved_config(summary.pop("config"), summary["control_period_source"])
     write_config(Path(config.out) / "train.config.json", resolved, command="train")
     write_json(Path(config.out) / "train.result.json", summary)
+    gate = "" if summary["passed"] is None else (
+        f"; passed: {str(summary['passed']).lower()}, evaluation survival {summary['survival'] * 100:.0f}%")
     print(f"policy: {summary['policy']} ({summary['timesteps']} steps, {summary['episodes']} episodes, "
-          f"{summary['seconds']:.0f} s; mean episode length of the last 50: {summary['mean_length_last_50']:.0f})")
+          f"{summary['seconds']:.0f} s; mean episode length of the last 50: {summary['mean_length_last_50']:.0f}"
+          f"{gate})")
     return summary
