@@ -42,6 +42,11 @@ ratio``                        ``mass_pole L^2/12`` (effect ``pole_inertia``; of
                                potentiometer's taper or loaded divider; effect
                                ``angle_nonlinearity``; |angle_bow| < 1 keeps it
                                monotonic; off: 0)
+``cart_static_     N          static friction above the Coulomb level: ``F_s =
+excess``                       cart_coulomb + cart_static_excess`` (effect
+                               ``stribeck``; >= 0, so ``F_s >= F_c``; off: 0)
+``stribeck_        m/s        Stribeck velocity ``v_s``: the excess falls off as
+velocity``                     ``exp(-(x_dot / v_s)^2)`` (effect ``stribeck``)
 ==================  =========  ======================================================
 
 Each effect at its off value is exactly the model without it (``pole_inertia`` at ratios
@@ -91,6 +96,9 @@ class Parameter:
     #: ``s2r_sysid.sim.mujoco_model`` (``mjcf_writer``). ``None`` and no built-in writer: not
     #: in MJCF, applied by the simulator, e.g. a command or sensor transform.
     mjcf: SpecWriter | None = field(default=None, repr=False, compare=False)
+    #: What the lower bound means, appended to the error for a value below it (e.g. that
+    #: a static-friction excess below 0 puts ``F_s`` under ``F_c``).
+    below_note: str = field(default="", compare=False)
 
     def __post_init__(self):
         if not self.name.isidentifier():
@@ -116,9 +124,10 @@ class Parameter:
         except (TypeError, ValueError):
             raise S2RError(f"{where}parameter {self.name} = {value!r} is not a number") from None
         if not math.isfinite(v) or not (self.lower <= v <= self.upper):
+            note = f": {self.below_note}" if self.below_note and v < self.lower else ""
             raise S2RError(
                 f"{where}parameter {self.name} = {v:g} is outside its bounds "
-                f"[{self.lower:g}, {self.upper:g}] {self.unit}"
+                f"[{self.lower:g}, {self.upper:g}] {self.unit}{note}"
             )
         return v
 
@@ -166,6 +175,14 @@ EFFECT_PARAMETERS: tuple[Parameter, ...] = (
     Parameter("angle_bow", "1", 0.0, -0.5, 0.5,
               "bow of the angle sensor: theta_measured = theta + angle_bow sin(theta), exact upright and hanging",
               effect="angle_nonlinearity", off_value=0.0, scale=0.05),
+    Parameter("cart_static_excess", "N", 0.1, 0.0, 50.0,
+              "static friction above the Coulomb level: F_s = cart_coulomb + cart_static_excess",
+              effect="stribeck", off_value=0.0, scale=0.2,
+              below_note="static friction F_s = cart_coulomb + cart_static_excess cannot be below the "
+                         "Coulomb level cart_coulomb: give the excess F_s - F_c >= 0"),
+    Parameter("stribeck_velocity", "m/s", 0.05, 0.005, 1.0,
+              "Stribeck velocity: the static excess falls off as exp(-(x_dot / stribeck_velocity)^2)",
+              effect="stribeck", off_value=0.05, scale=0.05),
 )
 
 #: The canonical parameters, in their contract order.

@@ -27,7 +27,9 @@ sensor transform in both (exact). The back-EMF envelope agrees within 1% / 5% on
 commands (0.2% / 2% observed), alone and with motor lag, latency, asymmetry and viscous
 friction. Dry
 friction agrees within 15% (4-7% observed, at any dt): the analytic one is regularised
-with tanh(v / 0.01 m/s), MuJoCo's frictionloss is near-ideal stiction.
+with tanh(v / 0.01 m/s), MuJoCo's frictionloss is near-ideal stiction. The Stribeck dip
+(frictionloss at the static level, less a clipped-linear anti-dissipative actuator bias)
+agrees within 15%, alone and on top of a Coulomb level (4-6% observed).
 """
 
 from __future__ import annotations
@@ -110,7 +112,15 @@ EFFECTS = {
     "motor_asymmetry": ("motor_asymmetry", 0.15, 0.01, 0.05),
     # the same sensor transform, of each model's own true angle (0.04% at 0.2 ms observed)
     "angle_nonlinearity": ("angle_bow", -0.12, 0.01, 0.05),
+    # the static excess alone (no Coulomb level): the slider's frictionloss at it, less the
+    # clipped-linear dip actuator (5-7% observed, like the dry friction)
+    "stribeck": ({"cart_static_excess": 0.4, "stribeck_velocity": 0.08}, None, 0.15, 0.15),
 }
+
+
+#: cart_coulomb alone, then with the Stribeck dip on it (appended to the fixture's batch).
+STRIBECK_ON_COULOMB = (RIGID.replace(cart_coulomb=0.5),
+                       RIGID.replace(cart_coulomb=0.5, cart_static_excess=0.4, stribeck_velocity=0.08))
 
 
 def _with(base, param, value):
@@ -119,9 +129,10 @@ def _with(base, param, value):
 
 @pytest.fixture(scope="module", params=[FINE_DT, SHIPPED_DT], ids=["dt0.2ms", "dt2ms"])
 def effect_runs(request):
-    """Element 0: no effect; element i: effect i alone (the rest at their off values)."""
+    """Element 0: no effect; element i: effect i alone (the rest at their off values); then
+    the two of ``STRIBECK_ON_COULOMB``."""
     x0, u = _scenarios()["hanging_driven"]
-    sets = [RIGID] + [_with(RIGID, p, v) for p, v, _, _ in EFFECTS.values()]
+    sets = [RIGID] + [_with(RIGID, p, v) for p, v, _, _ in EFFECTS.values()] + list(STRIBECK_ON_COULOMB)
     mj = rollout_batch(sets, x0=x0, controls=u, control_period=PERIOD, effects=EVERY, timestep=request.param,
                        track_half_length=TRACK, nthread=2)
     an = rollout_analytic(sets, x0=x0, controls=u, control_period=PERIOD, effects=EVERY, substep=RK4_H)
@@ -200,3 +211,24 @@ def test_back_emf_changes_nothing_inside_the_drive_limit(dt):
     assert np.ptp(mj.states[0, :, 0]) > 0.05  # the cart moves
     for k in (0, 2):
         assert np.max(np.abs(mj.states[1, :, k] - mj.states[0, :, k])) < 1e-9
+
+
+def test_stribeck_on_coulomb_moves_both_models_the_same_way(effect_runs):
+    """The Stribeck dip on top of a Coulomb level (the way it is used): the change from
+    cart_coulomb alone to cart_coulomb + stribeck agrees like the dry friction does (4-6%
+    observed at either dt), and the MJCF carries the dip as the ``stribeck`` actuator."""
+    from s2r_sysid.sim import mujoco_model as mjm
+
+    _, mj, an = effect_runs
+    off, on = len(EFFECTS) + 1, len(EFFECTS) + 2  # STRIBECK_ON_COULOMB, appended by the fixture
+    for ch in ("x", "theta"):
+        d_an = an.measured[ch][on] - an.measured[ch][off]
+        d_mj = mj.measured[ch][on] - mj.measured[ch][off]
+        size = np.abs(d_an).max()
+        assert size > 0.005, f"stribeck hardly moves {ch} ({size:.3g}); scenario too weak"
+        rel = np.abs(d_mj - d_an).max() / size
+        assert rel <= 0.15, f"stribeck on coulomb: {ch} change differs by {rel:.3f} of its size {size:.3g}"
+    m_off, m_on = (mjm.build_model(p) for p in STRIBECK_ON_COULOMB)
+    assert m_on.nu == 2 and m_off.nu == 1  # off: the model as it was
+    assert mjm.read_field(m_on, "cart_coulomb") == pytest.approx(0.5)
+    assert mjm.read_field(m_on, "cart_static_excess") == pytest.approx(0.4)

@@ -1,5 +1,5 @@
 """The extended effects (issue 14): pole_inertia, theta_offset, motor_asymmetry, back_emf,
-angle_nonlinearity.
+angle_nonlinearity; stribeck (issue 25).
 
 Each at its off value is exactly the model without it; each does what its equation says;
 numpy and casadi evaluate the same expressions. MuJoCo against the analytic model:
@@ -28,11 +28,12 @@ def _acc(p, names, state, force):
 
 def test_catalogue_names_and_off_values():
     assert EXTENDED_EFFECTS == ("pole_inertia", "theta_offset", "motor_asymmetry", "back_emf",
-                                "angle_nonlinearity")
+                                "angle_nonlinearity", "stribeck")
     assert CAT.names == REQUIRED_EFFECTS + EXTENDED_EFFECTS
     off = {d.name: d.off_value for d in CAT.parameters if d.effect in EXTENDED_EFFECTS}
     assert off == {"pole_com_ratio": 1.0, "pole_gyration_ratio": 1.0, "theta_offset": 0.0,
-                   "motor_asymmetry": 0.0, "back_emf": 0.0, "angle_bow": 0.0}
+                   "motor_asymmetry": 0.0, "back_emf": 0.0, "angle_bow": 0.0,
+                   "cart_static_excess": 0.0, "stribeck_velocity": 0.05}
 
 
 def test_off_values_are_exactly_the_current_model():
@@ -151,12 +152,25 @@ def test_back_emf_envelope():
     assert up == pytest.approx(1.25 * fmax) and down == pytest.approx(-0.75 * fmax)
 
 
+def test_stribeck_law():
+    """Friction ``F_c + (F_s - F_c) exp(-(v/v_st)^2)`` against the motion once past the
+    regularisation: F_s near rest, F_c at speed, on top of cart_coulomb's term."""
+    p = BASE.replace(cart_coulomb=0.4, cart_static_excess=0.3, stribeck_velocity=0.05)
+    eff = CAT.active(("cart_coulomb", "stribeck"))
+    for v, level in ((0.05, 0.4 + 0.3 * np.exp(-1.0)), (0.5, 0.4), (-0.05, 0.4 + 0.3 * np.exp(-1.0))):
+        f, _ = analytic.generalized_forces(NUMPY, (0.0, v, 0.0, 0.0), p, eff)
+        assert f == pytest.approx(-level * np.tanh(v / 0.01), rel=1e-12, abs=1e-6)
+    f0, _ = analytic.generalized_forces(NUMPY, (0.0, 0.03, 0.0, 0.0), p, eff)
+    assert -f0 > 0.4 + 0.3 * 0.6  # near rest the static level, not the Coulomb one
+
+
 def test_numpy_and_casadi_agree():
     import casadi as ca
 
     names = REQUIRED_EFFECTS + EXTENDED_EFFECTS
     p = CAT.nominal().replace(pole_com_ratio=1.3, pole_gyration_ratio=1.8, theta_offset=0.04,
-                              motor_asymmetry=0.1, back_emf=1.2, cart_coulomb=0.0)
+                              motor_asymmetry=0.1, back_emf=1.2, cart_coulomb=0.0, cart_static_excess=0.3,
+                              stribeck_velocity=0.3)
     eff = CAT.active(names)
     cops = casadi_ops()
     sym = {k: ca.SX.sym(k) for k in p}

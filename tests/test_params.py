@@ -19,7 +19,8 @@ from s2r_sysid.sim.rollout import rollout_analytic, rollout_batch
 
 #: Parameters with a model field that ``read_field`` reads back.
 FIELD_PARAMS = ("mass_cart", "mass_pole", "pole_length", "force_max", "cart_viscous", "cart_coulomb",
-                "pivot_damping", "latency", "motor_tau", "pole_com_ratio", "pole_gyration_ratio", "back_emf")
+                "pivot_damping", "latency", "motor_tau", "pole_com_ratio", "pole_gyration_ratio", "back_emf",
+                "cart_static_excess", "stribeck_velocity")
 
 
 def _random_set(rng: np.random.Generator) -> ParameterSet:
@@ -86,6 +87,29 @@ def test_out_of_bounds_names_value_and_range(name, value):
         ParameterSet.from_mapping({name: value})
     msg = str(exc.value)
     assert name in msg and f"[{d.lower:g}, {d.upper:g}]" in msg and d.unit in msg and "\n" not in msg
+
+
+def test_static_friction_below_coulomb_is_one_line():
+    """F_s < F_c is a negative ``cart_static_excess``: --fix (``identify.fit._resolve``
+    checks it with ``Parameter.check``), --prior and the rig's --set say so in one line,
+    naming the value and what the bound means."""
+    from s2r_sysid.identify.priors import parse_priors
+    from s2r_sysid.rig.presets import get_preset, resolve_truth
+
+    cat = builtin_catalogue()
+    excess = cat.parameter("cart_static_excess")
+    for call, where in ((lambda: excess.check(-0.2, source="--fix"), "--fix"),
+                        (lambda: parse_priors(["cart_static_excess=-0.2+-0.05"], catalogue=cat), "--prior"),
+                        (lambda: resolve_truth(get_preset("bench"), overrides={"cart_static_excess": -0.2},
+                                               effects="all,stribeck", catalogue=cat), "--set")):
+        with pytest.raises(S2RError) as exc:
+            call()
+        msg = str(exc.value)
+        assert where in msg and "cart_static_excess = -0.2" in msg and "F_s" in msg and "\n" not in msg
+    # above the bound: the plain bounds message
+    with pytest.raises(S2RError) as exc:
+        cat.params({"cart_static_excess": 60.0})
+    assert "F_s" not in str(exc.value) and "[0, 50] N" in str(exc.value)
 
 
 def test_unknown_effect_names_it():

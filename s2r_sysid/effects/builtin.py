@@ -1,4 +1,4 @@
-"""The built-in effect catalogue: the seven required effects and five extended ones.
+"""The built-in effect catalogue: the seven required effects and six extended ones.
 
 ==================  ========  ====================================================
 effect              kind      term (analytic model; MuJoCo realisation)
@@ -29,6 +29,13 @@ effect              kind      term (analytic model; MuJoCo realisation)
                               half a step old)
 ``angle_nonlin-     sensor    ``theta_meas = theta + angle_bow sin(theta)`` (same
 earity``                      transform around ``mujoco.rollout``)
+``stribeck``        dynamics  ``-cart_static_excess exp(-(x_dot/v_st)^2) tanh(x_dot
+                              / v_s)`` on top of ``cart_coulomb``: static friction
+                              ``F_s = cart_coulomb + cart_static_excess`` falling
+                              to ``cart_coulomb`` over ``v_st =
+                              stribeck_velocity`` (the slider's frictionloss at
+                              ``F_s``, less an anti-dissipative clipped-linear
+                              actuator bias ``stribeck``; opt-in)
 ==================  ========  ====================================================
 
 ``pole_inertia`` is the one effect in the rigid-body equations themselves
@@ -75,6 +82,16 @@ def _viscous_force(ops, s, p):
 
 def _coulomb_force(ops, s, p):
     return -p["cart_coulomb"] * ops.tanh(s[1] / COULOMB_VELOCITY_SCALE)
+
+
+def _stribeck_force(ops, s, p):
+    """The static friction's excess over the Coulomb level, ``cart_static_excess``, at
+    rest, falling off as ``exp(-(x_dot / stribeck_velocity)^2)`` (Stribeck's Gaussian
+    law), regularised at 0 like ``cart_coulomb`` (its tanh): added to ``cart_coulomb``'s
+    term, the friction is ``-(F_c + (F_s - F_c) exp(-(v/v_st)^2)) tanh(v/v_s)``."""
+    v = s[1]
+    r = v / p["stribeck_velocity"]
+    return -p["cart_static_excess"] * ops.exp(-r * r) * ops.tanh(v / COULOMB_VELOCITY_SCALE)
 
 
 def _pivot_torque(ops, s, p):
@@ -201,12 +218,23 @@ BUILTIN_EFFECTS: tuple[Effect, ...] = (
         measure=_angle_bow_measure,
         typical={"angle_bow": (-0.15, -0.06)},
     ),
+    Effect(
+        "stribeck", EffectKind.DYNAMICS,
+        "static friction above the Coulomb level, falling off with speed (Stribeck dip)",
+        (_param("cart_static_excess"), _param("stribeck_velocity")),
+        cart_force=_stribeck_force,
+        typical={"cart_static_excess": (0.3, 0.6), "stribeck_velocity": (0.04, 0.1)},
+        # opt-in: it extends cart_coulomb (its excess and velocity mean nothing without the
+        # Coulomb level they sit on) and costs a two-parameter candidate in every
+        # diagnosis; name it with all: --effects all,stribeck
+        in_all=False,
+    ),
 )
 
 #: The seven effects of the original catalogue (the bench fits exactly these).
 REQUIRED_EFFECTS: tuple[str, ...] = tuple(e.name for e in BUILTIN_EFFECTS[:7])
-#: The effects added for real rigs (issue 14); ``pole_inertia`` and ``theta_offset`` are
-#: opt-in (not in ``all``).
+#: The effects added for real rigs (issue 14; ``stribeck``: issue 25); ``pole_inertia``,
+#: ``theta_offset`` and ``stribeck`` are opt-in (not in ``all``).
 EXTENDED_EFFECTS: tuple[str, ...] = tuple(e.name for e in BUILTIN_EFFECTS[7:])
 
 

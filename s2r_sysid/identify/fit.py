@@ -177,8 +177,9 @@ def _resolve(episodes: Sequence[Episode], opt: FitOptions) -> _Setup:
 
 def _windows(episodes: Sequence[Episode], opt: FitOptions, setup: _Setup) -> WindowSet:
     # RK4 substeps: 20 ms resolve the pendulum and the motor; the regularised dry friction
-    # is stiff (slope cart_coulomb / 0.01 m/s), so with it 10 ms
-    h_max = 0.01 if "cart_coulomb" in setup.eff else 0.02
+    # is stiff (slope cart_coulomb / 0.01 m/s), so with it (or the Stribeck excess, on the
+    # same tanh) 10 ms
+    h_max = 0.01 if "cart_coulomb" in setup.eff or "stribeck" in setup.eff else 0.02
     windows = make_windows(episodes, window_s=opt.window_s, h_max=h_max)
     if opt.max_windows is not None and windows.n > opt.max_windows:
         # an even, seeded subsample (same seed, same windows)
@@ -384,6 +385,8 @@ RATIO_DEFS = (
     ("cart_coulomb/mass_total", "m/s^2", lambda v: v["cart_coulomb"] / (v["mass_cart"] + v["mass_pole"]),
      "cart_coulomb"),
     ("pivot_damping/mass_pole", "m^2/s", lambda v: v["pivot_damping"] / v["mass_pole"], "pivot_damping"),
+    # the static friction F_s itself (the fit's unknown is its excess over F_c, >= 0)
+    ("static_friction", "N", lambda v: v["cart_coulomb"] + v["cart_static_excess"], "stribeck"),
 )
 
 

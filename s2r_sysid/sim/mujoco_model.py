@@ -283,9 +283,12 @@ def slider_inverse_mass(params) -> float:
     return pivot / ((params["mass_cart"] + m) * pivot - (m * com) ** 2)
 
 
-def _write_cart_coulomb(spec, value, params):
-    """Dry friction ``cart_coulomb`` N: ``frictionloss`` on the slider and on its passive
-    tendon, regularised like the analytic ``-cart_coulomb tanh(v / v_s)``.
+def _write_dry_friction(spec, params):
+    """Dry friction: ``frictionloss`` on the slider and on its passive tendon, regularised
+    like the analytic ``-F tanh(v / v_s)``, at the static level ``F = cart_coulomb +
+    cart_static_excess`` (``stribeck``; the excess 0 if absent), and the Stribeck dip
+    (``_write_stribeck``). ``cart_coulomb``, ``cart_static_excess`` and
+    ``stribeck_velocity`` share them; each of their writers writes all.
 
     Spec. MuJoCo solves a friction-loss force as ``f = -(d a0 + B v) / (d A + (1 - d)
     A0)`` clipped to ``+-frictionloss`` (``a0``: the acceleration without it, other
@@ -301,6 +304,7 @@ def _write_cart_coulomb(spec, value, params):
     stable at any slope. MuJoCo's default (``solref`` 0.02 s, ``d`` 0.9) made the stiction
     range about 50 N s/m whatever the force and let 10% of the other forces through: 3x
     the analytic model's x error on dry-friction logs."""
+    value = float(params.get("cart_coulomb", 0.0)) + float(params.get("cart_static_excess", 0.0))
     inv_mass = slider_inverse_mass(params)
     h = float(spec.option.timestep)
     elements = (_element(spec.joint, "slider", "joint"), _passive_tendon(spec, "slider"))
@@ -311,6 +315,65 @@ def _write_cart_coulomb(spec, value, params):
         d = min(max(k / (1.0 + k), 1e-4), 0.9999)  # MuJoCo's impedance range
         el.solref_friction = [-1.0, -lam / (1.0 + k)]
         el.solimp_friction = [d, d, 0.001, 0.5, 2.0]
+
+
+def _write_cart_coulomb(spec, value, params):
+    """Dry friction ``cart_coulomb`` N: see ``_write_dry_friction``."""
+    _write_dry_friction(spec, params)
+
+
+#: The Stribeck dip in MuJoCo: ``1 - exp(-(v/v_st)^2)`` as ``clip(STRIBECK_SLOPE v / v_st,
+#: +-1)``, its least-squares fit over ``|v| <= 4 v_st`` by one clipped-linear piece through 0
+#: (RMS 0.036 of the excess; two pieces: 0.033, not worth a second actuator).
+STRIBECK_SLOPE = 0.59535298
+
+#: Name of the bias-only actuator that realises the Stribeck dip (added after ``motor``).
+STRIBECK_ACTUATOR = "stribeck"
+
+
+def _write_stribeck(spec, value, params):
+    """The Stribeck dip: the static excess ``E = cart_static_excess`` N falls off as
+    ``exp(-(v/v_st)^2)`` (``v_st = stribeck_velocity``).
+
+    Spec. ``_write_dry_friction`` puts the slider's frictionloss at the static level
+    ``cart_coulomb + E``; the friction's fall to ``cart_coulomb`` with speed is anti-
+    dissipative, which no friction element is, so it is a bias-only actuator
+    ``STRIBECK_ACTUATOR`` on the slider: its ctrl clamped to +-1e-12 (it does nothing), ``biastype="affine"``
+    with ``biasprm[2] = E STRIBECK_SLOPE / v_st`` and ``forcerange`` +-E, i.e. ``+E
+    clip(STRIBECK_SLOPE v / v_st, +-1)`` along the motion, the piecewise-linear fit of ``E (1 -
+    exp(-(v/v_st)^2)) sign(v)``. Analytic ``-(F_c + E exp(-(v/v_st)^2)) tanh(v / v_s)`` is
+    ``-(F_c + E) tanh(v/v_s) + E (1 - exp(-(v/v_st)^2)) tanh(v/v_s)``, and the last tanh is
+    1 wherever ``1 - exp`` is not tiny (``v_st >> v_s``). The bias is explicit (the step's
+    start velocity, like the back-EMF bias). The actuator is added only when ``E > 0``
+    (an off effect leaves the model as it was) and after ``motor`` (whose ctrl stays
+    ``ctrl[0]``); the rollouts give it ctrl 0."""
+    import mujoco
+
+    _write_dry_friction(spec, params)
+    excess = float(params.get("cart_static_excess", 0.0))
+    act = spec.actuator(STRIBECK_ACTUATOR)
+    if excess <= 0.0:
+        if act is not None:
+            spec.delete(act)
+        return
+    if act is None:
+        act = spec.add_actuator()
+        act.name = STRIBECK_ACTUATOR
+        act.target = "slider"
+        act.trntype = mujoco.mjtTrn.mjTRN_JOINT
+    # a gain of 0 would do, but MuJoCo 4.1's compiler then zeroes biasprm[2]: gain 1 on a
+    # ctrl clamped to +-1e-12, so a stray ctrl does nothing
+    act.gaintype = mujoco.mjtGain.mjGAIN_FIXED
+    act.gainprm = [1.0] + [0.0] * (len(act.gainprm) - 1)
+    act.ctrllimited = mujoco.mjtLimited.mjLIMITED_TRUE
+    act.ctrlrange = [-1e-12, 1e-12]
+    bias = [0.0] * len(act.biasprm)
+    bias[2] = excess * STRIBECK_SLOPE / float(params["stribeck_velocity"])
+    act.biastype = mujoco.mjtBias.mjBIAS_AFFINE
+    act.biasprm = bias
+    act.dyntype = mujoco.mjtDyn.mjDYN_NONE
+    act.forcelimited = mujoco.mjtLimited.mjLIMITED_TRUE
+    act.forcerange = [-excess, excess]
 
 
 def _write_pivot_damping(spec, value, params):
@@ -358,7 +421,7 @@ BUILTIN_WRITERS: Mapping[str, SpecWriter] = MappingProxyType({
     "force_max": _write_force_max, "cart_viscous": _write_cart_viscous, "cart_coulomb": _write_cart_coulomb,
     "pivot_damping": _write_pivot_damping, "latency": _write_latency, "motor_tau": _write_motor_tau,
     "pole_com_ratio": _write_pole, "pole_gyration_ratio": _write_pole, "motor_asymmetry": _write_motor_param,
-    "back_emf": _write_motor_param,
+    "back_emf": _write_motor_param, "cart_static_excess": _write_stribeck, "stribeck_velocity": _write_stribeck,
 })
 
 
@@ -565,8 +628,14 @@ def read_field(model: mujoco.MjModel, name: str) -> float | None:
         return emf / float(model.actuator_gainprm[act, 0])
     if name == "cart_viscous":  # less the back-EMF's share of the slider damping (_write_motor)
         return float(model.dof_damping[slider]) + _tendon_field(model, "slider", model.tendon_damping) - emf
-    if name == "cart_coulomb":
-        return float(model.dof_frictionloss[slider]) + _tendon_field(model, "slider", model.tendon_frictionloss)
+    excess = _stribeck_excess(model)
+    if name == "cart_coulomb":  # less the Stribeck excess (_write_dry_friction)
+        return float(model.dof_frictionloss[slider]) + _tendon_field(model, "slider", model.tendon_frictionloss) \
+            - excess
+    if name == "cart_static_excess":
+        return excess
+    if name == "stribeck_velocity" and excess > 0.0:
+        return excess * STRIBECK_SLOPE / float(model.actuator_biasprm[model.actuator(STRIBECK_ACTUATOR).id, 2])
     if name == "pivot_damping":
         return float(model.dof_damping[hinge]) + _tendon_field(model, "hinge", model.tendon_damping)
     if name in ("latency", "motor_tau"):
@@ -576,6 +645,16 @@ def read_field(model: mujoco.MjModel, name: str) -> float | None:
             delay, tau = timing_from_actuator(delay, tau, float(model.opt.timestep))
         return delay if name == "latency" else tau
     return None
+
+
+def _stribeck_excess(model: mujoco.MjModel) -> float:
+    """``cart_static_excess`` of a compiled model: the ``stribeck`` actuator's force limit
+    (0 without it)."""
+    try:
+        aid = model.actuator(STRIBECK_ACTUATOR).id
+    except KeyError:
+        return 0.0
+    return float(model.actuator_forcerange[aid, 1])
 
 
 def _site_z(model: mujoco.MjModel, name: str) -> float | None:

@@ -25,7 +25,9 @@ model clips the same way);
 ``u_prior`` with ``mujoco.mj_initCtrlHistory``; ``motor_lag`` is
 ``dyntype=filterexact`` (``act``, set from ``force0``); the frictions and damping are
 joint ``damping``/``frictionloss``; ``back_emf`` is the actuator's affine velocity bias,
-``forcerange`` and slider-tendon damping (``s2r_sysid.sim.mujoco_model._write_motor``); ``pole_inertia`` the
+``forcerange`` and slider-tendon damping (``s2r_sysid.sim.mujoco_model._write_motor``); ``stribeck``
+the slider's frictionloss at the static level and a bias-only actuator (ctrl 0) for the
+dip (``_write_stribeck``); ``pole_inertia`` the
 pole's ``inertial``; ``theta_offset`` and ``angle_nonlinearity`` their ``measure`` hooks; ``gyro_bias`` is the sensor model ``GyroDrift``
 (``s2r_sysid.effects.sensors.chain_from_effects``) on the ``theta`` channel. User
 ``measure`` hooks, then user sensor models (``sensors``), follow.
@@ -547,16 +549,23 @@ def _run_group(models: Sequence[mujoco.MjModel], states0: np.ndarray, ctrl: np.n
     datas = [mujoco.MjData(m0) for _ in range(max(1, nthread))]
     mlist = list(models)
     cur = np.ascontiguousarray(states0)
+
+    def controls(c2):  # (G, S) motor ctrl -> (G, S, nu): the bias-only actuators get 0
+        c3 = c2[:, :, None]
+        if m0.nu > 1:
+            c3 = np.concatenate([c3, np.zeros(c2.shape + (m0.nu - 1,))], axis=2)
+        return np.ascontiguousarray(c3)
+
     with mj_rollout.Rollout(nthread=nthread if nthread > 1 else 0) as runner:
         for k0 in range(0, t_len, k_chunk):
             k1 = min(t_len, k0 + k_chunk)
-            c = np.ascontiguousarray(np.repeat(ctrl[:, k0:k1], n, axis=1)[:, :, None])
+            c = controls(np.repeat(ctrl[:, k0:k1], n, axis=1))
             st, sd = runner.rollout(mlist, datas, cur, c)
             node_states[:, k0 + 1:k1 + 1] = st[:, n - 1::n]
             next_states[:, k0:k1] = st[:, ::n]
             node_sd[:, k0:k1] = sd[:, ::n]
             cur = np.ascontiguousarray(st[:, -1])
-        st, sd = runner.rollout(mlist, datas, cur, np.ascontiguousarray(ctrl[:, -1:, None]))
+        st, sd = runner.rollout(mlist, datas, cur, controls(ctrl[:, -1:]))
         next_states[:, t_len] = st[:, 0]
         node_sd[:, t_len] = sd[:, 0]
     return node_states, next_states, node_sd
