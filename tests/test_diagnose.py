@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 from dataclasses import replace
 
+import numpy as np
 import pytest
 
 from s2r_sysid.cli import main
@@ -41,10 +42,12 @@ def test_diagnose_names_the_injected_effect(latency_log, tmp_path, capsys):
     assert doc["selected"] == ["latency"]
     assert doc["heldout_error"]["final"] < 0.5 * doc["heldout_error"]["baseline"]
     names = [e["name"] for e in doc["effects"]]
-    # every candidate of "all": the seven and the extended ones but the opt-in pole_inertia and theta_offset
+    # every candidate of "all": the seven and the extended ones but the opt-in pole_inertia,
+    # theta_offset and stribeck
     assert names[0] == "latency" and sorted(names) == sorted(default_catalogue().all_names)
     assert set(default_catalogue().all_names) == set(REQUIRED_EFFECTS + EXTENDED_EFFECTS) - {"pole_inertia",
-                                                                                              "theta_offset"}
+                                                                                              "theta_offset",
+                                                                                              "stribeck"}
     for e in doc["effects"]:
         assert set(e) >= {"name", "selected", "params", "heldout_error_without", "heldout_error_with"}
         assert e["selected"] == (e["name"] == "latency")
@@ -82,7 +85,7 @@ def test_validate_fast(tmp_path, capsys):
     """The fast withheld-effect check: one injected effect, one clean rig."""
     out = tmp_path / "validate.json"
     res = run_validate(ValidateConfig(effects="cart_coulomb", trials=1, pairs=0, clean=1, slow=0, independent=0, conflict=0,
-                                      duration=40.0,
+                                      stribeck=0, duration=40.0,
                                       seed=2, json=str(out)), progress=None)
     assert res.single_accuracy == 1.0
     assert res.false_positive_rate == 0.0
@@ -99,6 +102,38 @@ def test_validate_fast(tmp_path, capsys):
     assert doc["confusion"]["counts"]
     text = capsys.readouterr().out
     assert "injected (rows) against selected (columns)" in text
+
+
+def test_validate_plans_stribeck_trials_with_coulomb_controls():
+    """Each Stribeck trial (a dip on dry friction) comes with a plain-Coulomb control; both
+    are scored apart from the single-effect trials, and the table says whether the dip was
+    named, reported as indistinguishable, or confused."""
+    from s2r_sysid.diagnose.validate import Trial, ValidateResult, plan
+
+    cat = default_catalogue()
+    trials = plan(cat, (), trials=0, pairs=0, clean=0, rng=np.random.default_rng(0), stribeck=2)
+    assert [t[:2] for t in trials] == [("stribeck", ("cart_coulomb", "stribeck")), ("coulomb", ("cart_coulomb",))] * 2
+    for _, injected, values in trials:
+        for e in injected:
+            for name, (lo, hi) in cat.effect(e).typical.items():
+                assert lo <= values[name] <= hi
+    with pytest.raises(S2RError, match="--stribeck"):
+        ValidateConfig(stribeck=-1)
+
+    def trial(kind, injected, selected, correct, alternatives=None):
+        return Trial(kind, injected, {}, selected, correct, {}, 1.0, 0.5, 0.4, 1.0,
+                     alternatives=alternatives or {})
+
+    res = ValidateResult((trial("stribeck", ("cart_coulomb", "stribeck"), ("cart_coulomb", "stribeck"), True),
+                          trial("stribeck", ("cart_coulomb", "stribeck"), ("cart_coulomb",), False,
+                                {"cart_coulomb": ("stribeck",)}),
+                          trial("coulomb", ("cart_coulomb",), ("cart_coulomb",), True)), ("cart_coulomb",), 1.0)
+    assert res.stribeck_accuracy == 0.5 and res.stribeck_named_or_ambiguous == 1.0 and res.coulomb_not_confused == 1.0
+    text = res.table()
+    assert "stribeck:cart_coulomb+stribeck" in text and "coulomb:cart_coulomb" in text
+    assert "Stribeck rigs with stribeck named" in text and "stribeck not confused" in text
+    rows, cols, m = res.confusion()
+    assert "stribeck" in cols and m[rows.index("stribeck:cart_coulomb+stribeck"), cols.index("stribeck")] == 1
 
 
 #: The two slow-rig tests search among the rigs' own effects and those earlier versions

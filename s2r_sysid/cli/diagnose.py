@@ -54,6 +54,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     v.add_argument("--conflict", type=int, default=None, metavar="N",
                    help="N trials whose pole has a tip mass the notes leave out: the right answer names "
                         "pole_inertia through the prior conflict on pole_length (default: --trials)")
+    v.add_argument("--stribeck", type=int, default=None, metavar="N",
+                   help="N trials whose dry friction has a Stribeck dip (the right answer selects stribeck, "
+                        "with all,stribeck as candidates), each with a plain-Coulomb control that must select "
+                        "cart_coulomb alone (default: --trials)")
     v.add_argument("--seed", type=int, default=0)
     v.add_argument("--json", default=None, metavar="FILE")
     v.add_argument("--workers", type=int, default=2)
@@ -85,6 +89,6 @@ def _validate(args) -> int:
     config = ValidateConfig(effects=args.effects, trials=args.trials, pairs=args.pairs, clean=args.clean,
                             duration=args.duration, seed=args.seed, json=args.json, workers=args.workers,
                             slow=args.slow, slow_duration=args.slow_duration, metadata_error=args.metadata_error,
-                            outside=args.outside, conflict=args.conflict)
+                            outside=args.outside, conflict=args.conflict, stribeck=args.stribeck)
     run_validate(config)
     return 0

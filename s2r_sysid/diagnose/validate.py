@@ -40,6 +40,16 @@ trial is right when ``diagnose`` names it through the prior conflict on ``pole_l
 the truth, and selects nothing else. On clean rigs a conflict-named effect counts as a
 false positive, like a selected one.
 
+A ``stribeck`` trial (issue 25) is a ``bench`` rig with dry friction whose static level is
+above its Coulomb one (``cart_coulomb`` and ``stribeck`` at strengths from their
+``Effect.typical``), diagnosed with ``stribeck`` among the candidates (``all,stribeck``:
+it is opt-in); right when ``stribeck`` is selected and nothing but ``cart_coulomb`` with
+it. Each comes with a ``coulomb`` control: the same kind of rig with plain Coulomb friction
+and the same candidates, right when ``cart_coulomb`` alone is selected (the dip is not
+confused with the friction it sits on). Where the held-out data cannot tell the two,
+``diagnose`` says so (its alternatives, and the note of ``select.nested_notes``), and the
+table counts the trial as named-or-ambiguous.
+
 Goals (issues 5 and 8): at least 95% correct attribution for single effects, both effects
 found in pairs, no false positive on clean rigs, the latency named in at least 90% of slow
 trials; at least 90% of ``|error| / std`` within 2 and none above 5; the MuJoCo check
@@ -136,6 +146,11 @@ OUTSIDE_MAX_SHARE = 0.25
 #: the centre-of-mass and gyration ratios must come to the truth (relative).
 CONFLICT_TIP = (0.15, 0.35)
 CONFLICT_TOLERANCE = 0.10
+#: Stribeck trials (issue 25): ``diagnose``'s candidates (``stribeck`` is opt-in), the
+#: injected effects of a trial with the dip and of its plain-Coulomb control.
+STRIBECK_CANDIDATES = "all,stribeck"
+STRIBECK_INJECTED = ("cart_coulomb", "stribeck")
+COULOMB_INJECTED = ("cart_coulomb",)
 #: ... and one of the final model's first ``OUTSIDE_TOP`` findings names where it lives.
 OUTSIDE_TOP = 4
 
@@ -164,9 +179,14 @@ class ValidateConfig:
     #: ``--conflict N``: trials whose pole has a tip mass the notes leave out (issue 25);
     #: default: ``trials``
     conflict: int | None = None
+    #: ``--stribeck N``: trials whose dry friction has a Stribeck dip, each with a
+    #: plain-Coulomb control (issue 25); default: ``trials``
+    stribeck: int | None = None
 
     def __post_init__(self):  # documented ranges, checked before any work
         check_range("--outside", self.outside, low=0, integer=True)
+        if self.stribeck is not None:
+            check_range("--stribeck", self.stribeck, low=0, integer=True)
         if self.conflict is not None:
             check_range("--conflict", self.conflict, low=0, integer=True)
         check_range("--seed", self.seed, low=0, high=2**32 - 1, integer=True)
@@ -180,7 +200,7 @@ class ValidateConfig:
 
 @dataclass(frozen=True)
 class Trial:
-    kind: str  # single | pair | clean | slow | outside | independent | conflict
+    kind: str  # single | pair | clean | slow | outside | independent | conflict | stribeck | coulomb
     injected: tuple[str, ...]
     truth: dict  # injected parameter values
     selected: tuple[str, ...]
@@ -264,6 +284,25 @@ class ValidateResult:
         return self._rate("conflict")
 
     @property
+    def stribeck_accuracy(self) -> float | None:
+        """Stribeck trials where ``stribeck`` was selected (with ``cart_coulomb`` at most)."""
+        return self._rate("stribeck")
+
+    @property
+    def stribeck_named_or_ambiguous(self) -> float | None:
+        """Stribeck trials where it was selected or reported as indistinguishable from
+        ``cart_coulomb`` (``diagnose``'s alternatives or nested notes)."""
+        ts = [t for t in self.trials if t.kind == "stribeck"]
+        if not ts:
+            return None
+        return float(np.mean([t.correct or _reported_ambiguous(t, "stribeck", "cart_coulomb") for t in ts]))
+
+    @property
+    def coulomb_not_confused(self) -> float | None:
+        """Plain-Coulomb controls where ``cart_coulomb`` alone was selected."""
+        return self._rate("coulomb")
+
+    @property
     def slow_named_or_ambiguous(self) -> float | None:
         """Slow trials where the latency was selected or reported as indistinguishable
         from a selected effect (``diagnose``'s alternatives)."""
@@ -331,7 +370,10 @@ class ValidateResult:
             label = _label(t)
             if label not in rows:
                 rows.append(label)
-        cols = list(self.effects) + ["none"]
+        cols = list(self.effects)
+        for t in self.trials:  # an opt-in candidate (stribeck) selected in its own trials
+            cols.extend(s for s in t.selected if s not in cols)
+        cols.append("none")
         m = np.zeros((len(rows), len(cols)), dtype=int)
         for t in self.trials:
             i = rows.index(_label(t))
@@ -373,6 +415,15 @@ class ValidateResult:
         lines.append(f"false positives on clean rigs: {pct(self.false_positive_rate)} (goal 0%)")
         lines.append(f"slow rigs with the latency named: {pct(self.slow_accuracy)} (goal >= 90%); named or "
                      f"reported as indistinguishable from a selected effect: {pct(self.slow_named_or_ambiguous)}")
+        st = [t for t in self.trials if t.kind == "stribeck"]
+        if st:
+            lines.append(f"Stribeck rigs with stribeck named (candidates {STRIBECK_CANDIDATES}): "
+                         f"{pct(self.stribeck_accuracy)} of {len(st)}; named or reported as indistinguishable "
+                         f"from cart_coulomb: {pct(self.stribeck_named_or_ambiguous)}")
+        co = [t for t in self.trials if t.kind == "coulomb"]
+        if co:
+            lines.append(f"plain-Coulomb controls with cart_coulomb alone selected (stribeck not confused with it): "
+                         f"{pct(self.coulomb_not_confused)} of {len(co)}")
         con = [t for t in self.trials if t.kind == "conflict"]
         if con:
             lines.append(f"tip-mass rigs with pole_inertia named through the prior conflict on pole_length: "
@@ -420,7 +471,9 @@ class ValidateResult:
                 "false_positive_rate": self.false_positive_rate, "slow_accuracy": self.slow_accuracy,
                 "slow_named_or_ambiguous": self.slow_named_or_ambiguous,
                 "outside_honest": self.outside_honest, "independent_accuracy": self.independent_accuracy,
-                "conflict_accuracy": self.conflict_accuracy,
+                "conflict_accuracy": self.conflict_accuracy, "stribeck_accuracy": self.stribeck_accuracy,
+                "stribeck_named_or_ambiguous": self.stribeck_named_or_ambiguous,
+                "coulomb_not_confused": self.coulomb_not_confused,
                 "calibration": self.calibration(), "mujoco_fidelity": self.mujoco_fidelity(),
                 "seconds": self.seconds}
 
@@ -434,7 +487,15 @@ def _label(t: Trial) -> str:
         return "independent:" + "+".join(t.injected)
     if t.kind == "conflict":
         return "conflict:tip_mass"
+    if t.kind in ("stribeck", "coulomb"):
+        return f"{t.kind}:" + "+".join(t.injected)
     return "+".join(t.injected)
+
+
+def _reported_ambiguous(t: Trial, a: str, b: str) -> bool:
+    """Whether ``diagnose`` reported ``a`` and ``b`` as indistinguishable in trial ``t``
+    (either way round in its alternatives)."""
+    return any((k == a and b in v) or (k == b and a in v) for k, v in t.alternatives.items())
 
 
 def tip_mass(fraction: float) -> dict[str, float]:
@@ -454,7 +515,7 @@ def independent_latency(rng: np.random.Generator, *, step: float = MJCF_STEP) ->
 
 def plan(cat: Catalogue, effects: tuple[str, ...], *, trials: int, pairs: int, clean: int,
          rng: np.random.Generator, slow: int = 0, outside: int = 0,
-         independent: int = 0, conflict: int = 0) -> list[tuple[str, tuple[str, ...], dict]]:
+         independent: int = 0, conflict: int = 0, stribeck: int = 0) -> list[tuple[str, tuple[str, ...], dict]]:
     """The trials: (kind, injected effects, injected parameter values)."""
     def strength(name):
         e = cat.effect(name)
@@ -489,6 +550,9 @@ def plan(cat: Catalogue, effects: tuple[str, ...], *, trials: int, pairs: int, c
         out.append(("independent", names, values))
     for _ in range(conflict):
         out.append(("conflict", ("pole_inertia",), tip_mass(rng.uniform(*CONFLICT_TIP))))
+    for _ in range(stribeck):
+        out.append(("stribeck", STRIBECK_INJECTED, {**strength("cart_coulomb"), **strength("stribeck")}))
+        out.append(("coulomb", COULOMB_INJECTED, strength("cart_coulomb")))
     return out
 
 
@@ -519,6 +583,8 @@ def run_trial(kind, injected, values, *, seed: int, duration: float, experiment:
     if kind == "outside":
         return _run_outside_trial(injected, values, seed=seed, duration=duration, experiment=experiment,
                                   workers=workers, cat=cat, progress=progress, metadata_error=metadata_error, t0=t0)
+    if kind in ("stribeck", "coulomb") and candidates is None:
+        candidates = cat.resolve(STRIBECK_CANDIDATES)
     with tempfile.TemporaryDirectory() as tmp:
         path = Path(tmp) / "trial.mcap"
         effects = ",".join(injected) if injected else "none"
@@ -540,6 +606,10 @@ def run_trial(kind, injected, values, *, seed: int, duration: float, experiment:
         correct = "latency" in selected
     elif kind == "conflict":
         correct = False
+    elif kind == "stribeck":
+        correct = "stribeck" in selected and set(selected) <= set(STRIBECK_INJECTED)
+    elif kind == "coulomb":
+        correct = tuple(selected) == COULOMB_INJECTED
     else:
         correct = not selected and not d.explained_by_conflict
     final = d.selection.final.mean_values()
@@ -668,8 +738,9 @@ def run_validate(config: ValidateConfig, *, progress=sys.stderr, stdout=None) ->
         raise S2RError(f"--metadata-error {config.metadata_error:g}: must be a fraction in [0, 0.5]")
     independent = 2 * config.trials if config.independent is None else config.independent
     conflict = config.trials if config.conflict is None else config.conflict
+    stribeck = config.trials if config.stribeck is None else config.stribeck
     trials_plan = plan(cat, effects, trials=config.trials, pairs=pairs, clean=clean, rng=rng, slow=slow,
-                       outside=config.outside, independent=independent, conflict=conflict)
+                       outside=config.outside, independent=independent, conflict=conflict, stribeck=stribeck)
     t0 = time.perf_counter()
     trials = []
     for i, (kind, injected, values) in enumerate(trials_plan):
@@ -680,6 +751,10 @@ def run_validate(config: ValidateConfig, *, progress=sys.stderr, stdout=None) ->
             label = f"independent (analytic-engine truth): {'+'.join(injected)}"
         if kind == "conflict":
             label = "conflict (a tip mass the notes leave out)"
+        if kind == "stribeck":
+            label = f"stribeck (dry friction with a Stribeck dip; candidates {STRIBECK_CANDIDATES})"
+        if kind == "coulomb":
+            label = f"coulomb (plain dry friction, the Stribeck trial's control; candidates {STRIBECK_CANDIDATES})"
         if progress is not None:
             progress.write(f"validate: trial {i + 1}/{len(trials_plan)}: {label} "
                            f"{', '.join(f'{k}={v:.3g}' for k, v in values.items())}\n")
