@@ -136,6 +136,31 @@ def test_validate_plans_stribeck_trials_with_coulomb_controls():
     assert "stribeck" in cols and m[rows.index("stribeck:cart_coulomb+stribeck"), cols.index("stribeck")] == 1
 
 
+@pytest.mark.parametrize("improvement, p, said", [(0.08, 0.2, True), (0.02, 0.001, True), (0.08, 0.001, False),
+                                                  (0.02, 0.2, False), (-0.01, 0.001, False)])
+def test_a_refinement_the_data_neither_show_nor_exclude_is_reported(improvement, p, said):
+    """stribeck refines cart_coulomb: added to a final model with cart_coulomb, a gain that
+    passes one of the two tests but not both is reported as not distinguishable (nested);
+    both tests passed would have selected it, neither says nothing."""
+    from s2r_sysid.diagnose.select import CandidateScore, SelectionCriterion, Step, _nested_alternatives
+
+    cat = default_catalogue()
+    assert cat.effect("stribeck").refines == "cart_coulomb"
+    final = ("cart_coulomb",)
+    steps = [Step((), 0.2, {"cart_coulomb": CandidateScore(0.01, 0.95, 1e-20)}, "cart_coulomb", True),
+             Step(final, 0.01, {"stribeck": CandidateScore(0.01 * (1 - improvement), improvement, p),
+                                "cart_viscous": CandidateScore(0.0099, 0.01, 0.3)}, None, False)]
+    lines = []
+    out = _nested_alternatives(final, steps, cat, SelectionCriterion(), {}, lines.append)
+    assert bool(out) == said and len(lines) == int(said)
+    if said:
+        alt = out["cart_coulomb"]["stribeck"]
+        assert alt.nested and alt.p_value == p and "cannot tell cart_coulomb with stribeck" in lines[0]
+    # not a refinement of anything selected: nothing
+    assert _nested_alternatives(("latency",), [replace(steps[1], current=("latency",))], cat, SelectionCriterion(),
+                                {}, lines.append) == {}
+
+
 #: The two slow-rig tests search among the rigs' own effects and those earlier versions
 #: took for them (a motor lag for the dead time, a deadband and the gyro drift for the
 #: dead time plus dry friction, Coulomb for viscous friction), not the whole catalogue:

@@ -326,8 +326,14 @@ def summary_text(d: Diagnosis) -> str:
              f"({100 * (1 - d.final_error / d.baseline_error) if d.baseline_error > 0 else 0:.1f}% smaller)",
              f"selected effects: {', '.join(d.selected) or 'none'}"]
     for e, alts in d.selection.alternatives.items():
-        alt = ", ".join(f"{f} (held-out {a.heldout_error:.4f}, p={a.p_value:.2g})" for f, a in alts.items())
-        lines.append(f"  {e} is not distinguishable from {alt} on held-out data; the training fit prefers {e}")
+        swaps = {f: a for f, a in alts.items() if not a.nested}
+        if swaps:
+            alt = ", ".join(f"{f} (held-out {a.heldout_error:.4f}, p={a.p_value:.2g})" for f, a in swaps.items())
+            lines.append(f"  {e} is not distinguishable from {alt} on held-out data; the training fit prefers {e}")
+        for f, a in alts.items():
+            if a.nested:
+                lines.append(f"  {e} is not distinguishable from {e} with {f} on held-out data (held-out "
+                             f"{a.heldout_error:.4f}, p={a.p_value:.2g}: one test of two passed); {e} alone is kept")
     if d.explained_by_conflict:
         lines.append(f"named by a prior conflict: {', '.join(d.explained_by_conflict)}")
     lines.append("where the gap lies (base model):")

@@ -30,6 +30,12 @@
    so this is the likelihood comparison of AIC), is kept. The multiple-shooting fit sees every frame
    of the training logs with per-window states, so it separates the two where a few
    seconds of open-loop prediction from three noisy frames cannot.
+6. Nested alternatives: an unselected effect that refines a selected one
+   (``Effect.refines``: ``stribeck`` on ``cart_coulomb``) and, added to the final model,
+   passed one of the two tests of significance but not both (a gain of at least
+   ``min_improvement`` with ``p >= alpha``, or ``p < alpha`` with a smaller gain) is one the
+   data neither show nor exclude: ``Selection.alternatives`` lists it under the effect it
+   refines (``Alternative.nested``), and the simpler model is kept.
 
 Held-out data: the ``heldout`` episodes if given, else k-fold by episode (long episodes
 are cut into pieces first, and the episodes are dealt to the folds longest first, each to
@@ -284,8 +290,11 @@ class CandidateScore(NamedTuple):
 class Alternative(NamedTuple):
     """An effect the held-out data cannot tell from a selected one."""
 
-    heldout_error: float  # of the model with the two swapped
-    p_value: float  # two-sided paired test
+    heldout_error: float  # of the model with the two swapped (nested: with the refinement added)
+    p_value: float  # two-sided paired test (nested: one-sided, the refinement's gain)
+    #: True: the refinement of the selected effect (``Effect.refines``), added to it rather
+    #: than swapped in (step 6 of the module doc)
+    nested: bool = False
 
 
 class _FoldScore(NamedTuple):
@@ -593,6 +602,7 @@ def forward_selection(episodes: Sequence[Episode], *, heldout: Sequence[Episode]
                     break
         selected, current, alternatives = _alternatives(selected, current, steps, evaluations, cat, fold_list,
                                                         scale, crit, evaluate_many, say)
+        alternatives = _nested_alternatives(selected, steps, cat, crit, alternatives, say)
     except BaseException:  # Ctrl-C, SIGTERM or an error: do not wait for the running fits
         if pool is not None:
             pool.kill()
@@ -650,6 +660,29 @@ def _alternatives(selected, current, steps, evaluations, cat, fold_list, scale, 
                 break
             out.setdefault(e, {})[f] = Alternative(float(ev.error), float(p))
     return selected, current, out
+
+
+def _nested_alternatives(selected, steps, cat: Catalogue, crit: SelectionCriterion, alternatives: dict,
+                         say) -> dict:
+    """Step 6 of the module doc: refinements of a selected effect that the held-out data
+    neither show nor exclude, from the last (failed) step's scores on the final model."""
+    last = next((st for st in reversed(steps) if st.action == "add" and st.current == tuple(selected)), None)
+    if last is None:
+        return alternatives
+    out = {k: dict(v) for k, v in alternatives.items()}
+    for f, score in last.candidates.items():
+        if "+" in f or f in selected:
+            continue
+        base = cat.effect(f).refines
+        if base not in selected:
+            continue
+        big, sure = score.improvement >= crit.min_improvement, score.p_value < crit.alpha
+        if score.improvement > 0 and big != sure:
+            say(f"diagnose: {f} on {base} lowers the held-out error by {100 * score.improvement:.1f}% "
+                f"(p={score.p_value:.2g}): significant in {'size' if big else 'the paired test'} only, so the data "
+                f"cannot tell {base} with {f} from {base} alone; {base} alone is kept")
+            out.setdefault(base, {})[f] = Alternative(float(score.heldout_error_with), float(score.p_value), True)
+    return out
 
 
 def _shows_structure(ev: Evaluation, fold_list, cat: Catalogue) -> bool:

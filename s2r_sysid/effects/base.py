@@ -71,6 +71,10 @@ class Effect:
     #: False: an opt-in effect, left out of ``all`` (``--effects all``, ``diagnose``'s
     #: candidates) and used only when named, e.g. ``--effects all,NAME``.
     in_all: bool = True
+    #: The effect this one refines (its parameters sit on that one's, e.g. ``stribeck`` on
+    #: ``cart_coulomb``): ``diagnose`` reports when the held-out data cannot tell the
+    #: refined model from the plain one (``diagnose.select``, nested alternatives).
+    refines: str | None = None
 
     def __post_init__(self):
         if not self.name.isidentifier():

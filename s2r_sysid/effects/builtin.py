@@ -224,6 +224,7 @@ BUILTIN_EFFECTS: tuple[Effect, ...] = (
         (_param("cart_static_excess"), _param("stribeck_velocity")),
         cart_force=_stribeck_force,
         typical={"cart_static_excess": (0.3, 0.6), "stribeck_velocity": (0.04, 0.1)},
+        refines="cart_coulomb",
         # opt-in: it extends cart_coulomb (its excess and velocity mean nothing without the
         # Coulomb level they sit on) and costs a two-parameter candidate in every
         # diagnosis; name it with all: --effects all,stribeck
