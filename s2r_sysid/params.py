@@ -175,7 +175,7 @@ EFFECT_PARAMETERS: tuple[Parameter, ...] = (
     Parameter("angle_bow", "1", 0.0, -0.5, 0.5,
               "bow of the angle sensor: theta_measured = theta + angle_bow sin(theta), exact upright and hanging",
               effect="angle_nonlinearity", off_value=0.0, scale=0.05),
-    Parameter("cart_static_excess", "N", 0.1, 0.0, 50.0,
+    Parameter("cart_static_excess", "N", 0.0, 0.0, 50.0,
               "static friction above the Coulomb level: F_s = cart_coulomb + cart_static_excess",
               effect="stribeck", off_value=0.0, scale=0.2,
               below_note="static friction F_s = cart_coulomb + cart_static_excess cannot be below the "
