@@ -281,3 +281,25 @@ def test_docstring_follows_gymnasium_layout():
     assert env.action_space == gym.spaces.Discrete(2) and "``Discrete(2)``" in doc
     assert CartPoleMuJoCoEnv(action_type="continuous").action_space == gym.spaces.Box(-1, 1, (1,), np.float32)
     assert "``Box(-1, 1, (1,), float32)``" in doc
+
+
+def test_the_training_env_has_the_stribeck_dip():
+    """The env is built from the MJCF writers: with ``stribeck`` on, its model carries the
+    dip actuator (ctrl 0) and the cart moves as rollout_batch says, not as plain Coulomb."""
+    from s2r_sysid.effects import builtin_catalogue
+
+    cat = builtin_catalogue()
+    u = 0.15 * np.sin(np.arange(15) / 3.0)
+    xs = []
+    for excess in (0.0, 0.5):
+        p = cat.nominal().replace(cart_coulomb=0.3, cart_static_excess=excess, stribeck_velocity=0.05)
+        env = CartPoleMuJoCoEnv(params=p, effects="cart_coulomb,stribeck", action_type="continuous")
+        assert env.model.nu == (2 if excess else 1)
+        env.reset(seed=0)
+        start = env.data.qpos.copy(), env.data.qvel.copy()
+        x = [float(env.step(np.array([v]))[0][0]) for v in u]
+        xs.append(np.array(x))
+        ref = rollout_batch(p, x0=[start[0][0], start[1][0], start[0][1], start[1][1]], controls=u,
+                            control_period=env.control_period, effects="cart_coulomb,stribeck", nthread=0)
+        assert np.allclose(x, ref.states[0, 1:, 0], atol=1e-6)
+    assert np.abs(xs[1] - xs[0]).max() > 1e-3
