@@ -119,6 +119,9 @@ def test_validate_plans_stribeck_trials_with_coulomb_controls():
                 assert lo <= values[name] <= hi
     with pytest.raises(S2RError, match="--stribeck"):
         ValidateConfig(stribeck=-1)
+    # mass trials: clean rigs, the logs' cart mass 20% high then low
+    assert plan(cat, (), trials=0, pairs=0, clean=0, rng=np.random.default_rng(0), mass=2) == [
+        ("mass", (), {"mass_cart_kg": 1.2}), ("mass", (), {"mass_cart_kg": 0.8})]
 
     def trial(kind, injected, selected, correct, alternatives=None):
         return Trial(kind, injected, {}, selected, correct, {}, 1.0, 0.5, 0.4, 1.0,

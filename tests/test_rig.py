@@ -314,3 +314,24 @@ def test_a_sensor_effect_bends_the_logged_angle_only(tmp_path):
     assert np.ptp(th) > 1.0
     assert np.allclose(bowed.theta_unwrapped, th - 0.14 * np.sin(th), atol=1e-6)
     assert np.max(np.abs(bowed.theta_unwrapped - th)) > 0.05
+
+
+def test_metadata_scale_makes_one_hand_measured_value_wrong(tmp_path):
+    """``metadata_scale`` (``rig run --metadata-scale``): a builder's wrong scale reading;
+    the other keys and the truth keys stay as they were; a key that is not hand-measured,
+    or an absurd factor, is one line."""
+    from s2r_sysid.errors import S2RError
+    from s2r_sysid.rig.presets import get_preset, resolve_truth
+    from s2r_sysid.rig.run import RigConfig, rig_metadata
+
+    preset = get_preset("bench")
+    truth, active = resolve_truth(preset)
+    plain = rig_metadata(RigConfig(out=tmp_path / "a.mcap"), preset, truth, active)
+    wrong = rig_metadata(RigConfig(out=tmp_path / "a.mcap", metadata_scale={"mass_cart_kg": 1.2}), preset, truth,
+                         active)
+    assert wrong["mass_cart_kg"] == pytest.approx(1.2 * truth["mass_cart"])
+    assert {k: v for k, v in wrong.items() if k != "mass_cart_kg"} == {k: v for k, v in plain.items()
+                                                                         if k != "mass_cart_kg"}
+    for bad, what in (({"mass_cart": 1.2}, "not a hand-measured"), ({"mass_pole_kg": 9.0}, r"\[0.2, 5\]")):
+        with pytest.raises(S2RError, match=what):
+            RigConfig(out=tmp_path / "a.mcap", metadata_scale=bad)

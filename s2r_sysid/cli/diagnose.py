@@ -58,6 +58,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="N trials whose dry friction has a Stribeck dip (the right answer selects stribeck, "
                         "with all,stribeck as candidates), each with a plain-Coulomb control that must select "
                         "cart_coulomb alone (default: --trials)")
+    v.add_argument("--mass", type=int, default=0, metavar="N",
+                   help="N clean rigs whose logs' cart mass is 20%% off (high, low in turn): the right answer "
+                        "reports the prior conflict on mass_cart and names no effect (default 0)")
     v.add_argument("--seed", type=int, default=0)
     v.add_argument("--json", default=None, metavar="FILE")
     v.add_argument("--workers", type=int, default=2)
@@ -89,6 +92,7 @@ def _validate(args) -> int:
     config = ValidateConfig(effects=args.effects, trials=args.trials, pairs=args.pairs, clean=args.clean,
                             duration=args.duration, seed=args.seed, json=args.json, workers=args.workers,
                             slow=args.slow, slow_duration=args.slow_duration, metadata_error=args.metadata_error,
-                            outside=args.outside, conflict=args.conflict, stribeck=args.stribeck)
+                            outside=args.outside, conflict=args.conflict, stribeck=args.stribeck,
+                            mass=args.mass)
     run_validate(config)
     return 0

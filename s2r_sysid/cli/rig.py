@@ -30,6 +30,7 @@ def _run(args) -> int:
         seed=args.seed, overrides=parse_assignments(args.set or (), what="--set"),
         effects=args.effects, engine=args.engine, start_time_ns=args.start_time, raw=args.raw,
         metadata_error=args.metadata_error, force=args.force,
+        metadata_scale=parse_assignments(args.metadata_scale or (), what="--metadata-scale"),
     )
     check_output_file(config_path(out), option="--out")
     result = simulate(config)
@@ -118,6 +119,9 @@ def register(subparsers) -> None:
     r.add_argument("--metadata-error", type=float, default=0.0, metavar="FRACTION",
                    help="the builder's relative error on hand-measured metadata (masses, length, force), "
                         "e.g. 0.03; the truth_* keys stay exact")
+    r.add_argument("--metadata-scale", action="append", metavar="KEY=FACTOR",
+                   help="a hand-measured metadata value the builder got wrong, e.g. mass_cart_kg=1.2 (a scale "
+                        "reading 20%% high); the truth_* keys stay exact")
     r.add_argument("--out", required=True, metavar="FILE.mcap", help="output log")
     r.add_argument("--force", action="store_true", help="replace an existing file at --out")
     r.set_defaults(func=_run)

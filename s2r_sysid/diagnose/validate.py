@@ -50,6 +50,12 @@ confused with the friction it sits on). Where the held-out data cannot tell the 
 ``diagnose`` says so (its alternatives, and the note of ``select.nested_notes``), and the
 table counts the trial as named-or-ambiguous.
 
+A ``mass`` trial (issue 25) is a clean ``bench`` rig whose logs' cart mass is wrong by
+``MASS_ERROR`` (a scale reading 20% high, or low, in turn; ``rig run --metadata-scale``,
+on top of the usual ``metadata_error``): right when ``diagnose`` selects nothing, names no
+effect through a conflict, and reports the prior conflict on ``mass_cart`` (cause: a wrong
+scale reading or a load the notes leave out).
+
 Goals (issues 5 and 8): at least 95% correct attribution for single effects, both effects
 found in pairs, no false positive on clean rigs, the latency named in at least 90% of slow
 trials; at least 90% of ``|error| / std`` within 2 and none above 5; the MuJoCo check
@@ -149,6 +155,9 @@ CONFLICT_TOLERANCE = 0.10
 #: Stribeck trials (issue 25): ``diagnose``'s candidates (``stribeck`` is opt-in), the
 #: injected effects of a trial with the dip and of its plain-Coulomb control.
 STRIBECK_CANDIDATES = "all,stribeck"
+#: Mass trials (issue 25): the relative error of the logs' cart mass, high and low in turn.
+MASS_ERROR = 0.20
+MASS_KEY = "mass_cart_kg"
 STRIBECK_INJECTED = ("cart_coulomb", "stribeck")
 COULOMB_INJECTED = ("cart_coulomb",)
 #: ... and one of the final model's first ``OUTSIDE_TOP`` findings names where it lives.
@@ -182,8 +191,11 @@ class ValidateConfig:
     #: ``--stribeck N``: trials whose dry friction has a Stribeck dip, each with a
     #: plain-Coulomb control (issue 25); default: ``trials``
     stribeck: int | None = None
+    #: ``--mass N``: clean rigs whose logs' cart mass is 20% off (issue 25); default 0
+    mass: int = 0
 
     def __post_init__(self):  # documented ranges, checked before any work
+        check_range("--mass", self.mass, low=0, integer=True)
         check_range("--outside", self.outside, low=0, integer=True)
         if self.stribeck is not None:
             check_range("--stribeck", self.stribeck, low=0, integer=True)
@@ -200,7 +212,7 @@ class ValidateConfig:
 
 @dataclass(frozen=True)
 class Trial:
-    kind: str  # single | pair | clean | slow | outside | independent | conflict | stribeck | coulomb
+    kind: str  # single | pair | clean | slow | outside | independent | conflict | stribeck | coulomb | mass
     injected: tuple[str, ...]
     truth: dict  # injected parameter values
     selected: tuple[str, ...]
@@ -301,6 +313,11 @@ class ValidateResult:
     def coulomb_not_confused(self) -> float | None:
         """Plain-Coulomb controls where ``cart_coulomb`` alone was selected."""
         return self._rate("coulomb")
+
+    @property
+    def mass_accuracy(self) -> float | None:
+        """Mass trials with the conflict on ``mass_cart`` reported and no effect named."""
+        return self._rate("mass")
 
     @property
     def slow_named_or_ambiguous(self) -> float | None:
@@ -424,6 +441,10 @@ class ValidateResult:
         if co:
             lines.append(f"plain-Coulomb controls with cart_coulomb alone selected (stribeck not confused with it): "
                          f"{pct(self.coulomb_not_confused)} of {len(co)}")
+        ms = [t for t in self.trials if t.kind == "mass"]
+        if ms:
+            lines.append(f"rigs whose logs' cart mass is {MASS_ERROR:.0%} off with the prior conflict on mass_cart "
+                         f"reported and no effect named: {pct(self.mass_accuracy)} of {len(ms)} (goal 100%)")
         con = [t for t in self.trials if t.kind == "conflict"]
         if con:
             lines.append(f"tip-mass rigs with pole_inertia named through the prior conflict on pole_length: "
@@ -473,7 +494,7 @@ class ValidateResult:
                 "outside_honest": self.outside_honest, "independent_accuracy": self.independent_accuracy,
                 "conflict_accuracy": self.conflict_accuracy, "stribeck_accuracy": self.stribeck_accuracy,
                 "stribeck_named_or_ambiguous": self.stribeck_named_or_ambiguous,
-                "coulomb_not_confused": self.coulomb_not_confused,
+                "coulomb_not_confused": self.coulomb_not_confused, "mass_accuracy": self.mass_accuracy,
                 "calibration": self.calibration(), "mujoco_fidelity": self.mujoco_fidelity(),
                 "seconds": self.seconds}
 
@@ -489,6 +510,8 @@ def _label(t: Trial) -> str:
         return "conflict:tip_mass"
     if t.kind in ("stribeck", "coulomb"):
         return f"{t.kind}:" + "+".join(t.injected)
+    if t.kind == "mass":
+        return "mass:" + ",".join(f"{k}x{v:g}" for k, v in t.truth.items())
     return "+".join(t.injected)
 
 
@@ -515,7 +538,8 @@ def independent_latency(rng: np.random.Generator, *, step: float = MJCF_STEP) ->
 
 def plan(cat: Catalogue, effects: tuple[str, ...], *, trials: int, pairs: int, clean: int,
          rng: np.random.Generator, slow: int = 0, outside: int = 0,
-         independent: int = 0, conflict: int = 0, stribeck: int = 0) -> list[tuple[str, tuple[str, ...], dict]]:
+         independent: int = 0, conflict: int = 0, stribeck: int = 0,
+         mass: int = 0) -> list[tuple[str, tuple[str, ...], dict]]:
     """The trials: (kind, injected effects, injected parameter values)."""
     def strength(name):
         e = cat.effect(name)
@@ -553,6 +577,8 @@ def plan(cat: Catalogue, effects: tuple[str, ...], *, trials: int, pairs: int, c
     for _ in range(stribeck):
         out.append(("stribeck", STRIBECK_INJECTED, {**strength("cart_coulomb"), **strength("stribeck")}))
         out.append(("coulomb", COULOMB_INJECTED, strength("cart_coulomb")))
+    for i in range(mass):  # values: the metadata scale, not truth parameters
+        out.append(("mass", (), {MASS_KEY: 1.0 + MASS_ERROR if i % 2 == 0 else 1.0 - MASS_ERROR}))
     return out
 
 
@@ -585,13 +611,14 @@ def run_trial(kind, injected, values, *, seed: int, duration: float, experiment:
                                   workers=workers, cat=cat, progress=progress, metadata_error=metadata_error, t0=t0)
     if kind in ("stribeck", "coulomb") and candidates is None:
         candidates = cat.resolve(STRIBECK_CANDIDATES)
+    overrides, scale = (({}, values) if kind == "mass" else (values, {}))
     with tempfile.TemporaryDirectory() as tmp:
         path = Path(tmp) / "trial.mcap"
         effects = ",".join(injected) if injected else "none"
         rig = simulate(RigConfig(out=path, preset=SLOW_PRESET if kind == "slow" else PRESET,
                                  experiment=SLOW_EXPERIMENT if kind == "slow" else experiment,
-                                 duration=duration, seed=seed, overrides=values, effects=effects,
-                                 metadata_error=metadata_error))
+                                 duration=duration, seed=seed, overrides=overrides, effects=effects,
+                                 metadata_error=metadata_error, metadata_scale=scale))
         log = read_log(path)
     d = diagnose_episodes(log.episodes, catalogue=cat, candidates=candidates, workers=workers, seed=seed,
                           progress=progress)
@@ -610,6 +637,9 @@ def run_trial(kind, injected, values, *, seed: int, duration: float, experiment:
         correct = "stribeck" in selected and set(selected) <= set(STRIBECK_INJECTED)
     elif kind == "coulomb":
         correct = tuple(selected) == COULOMB_INJECTED
+    elif kind == "mass":
+        correct = (not selected and not d.explained_by_conflict
+                   and any(t.conflict.name == "mass_cart" for t in d.conflicts))
     else:
         correct = not selected and not d.explained_by_conflict
     final = d.selection.final.mean_values()
@@ -642,7 +672,8 @@ def run_trial(kind, injected, values, *, seed: int, duration: float, experiment:
                 z[p.name] = abs(est.value - t) / est.std if est.std else None
     return Trial(kind, tuple(injected), {k: float(v) for k, v in values.items()}, tuple(selected), bool(correct),
                  recovery, d.baseline_error, d.final_error, true_err, time.perf_counter() - t0, z, ratio,
-                 {e: tuple(v) for e, v in d.selection.alternatives.items()})
+                 {e: tuple(v) for e, v in d.selection.alternatives.items()},
+                 finding=next((c.text() for c in d.conflicts), "") if kind == "mass" else "")
 
 
 def _check_ratio(check) -> dict:
@@ -740,7 +771,8 @@ def run_validate(config: ValidateConfig, *, progress=sys.stderr, stdout=None) ->
     conflict = config.trials if config.conflict is None else config.conflict
     stribeck = config.trials if config.stribeck is None else config.stribeck
     trials_plan = plan(cat, effects, trials=config.trials, pairs=pairs, clean=clean, rng=rng, slow=slow,
-                       outside=config.outside, independent=independent, conflict=conflict, stribeck=stribeck)
+                       outside=config.outside, independent=independent, conflict=conflict, stribeck=stribeck,
+                       mass=config.mass)
     t0 = time.perf_counter()
     trials = []
     for i, (kind, injected, values) in enumerate(trials_plan):
@@ -753,6 +785,8 @@ def run_validate(config: ValidateConfig, *, progress=sys.stderr, stdout=None) ->
             label = "conflict (a tip mass the notes leave out)"
         if kind == "stribeck":
             label = f"stribeck (dry friction with a Stribeck dip; candidates {STRIBECK_CANDIDATES})"
+        if kind == "mass":
+            label = "mass (a clean rig whose logs' cart mass is wrong)"
         if kind == "coulomb":
             label = f"coulomb (plain dry friction, the Stribeck trial's control; candidates {STRIBECK_CANDIDATES})"
         if progress is not None:

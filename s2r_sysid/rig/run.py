@@ -59,6 +59,9 @@ class RigConfig:
     ``metadata_error``: the builder's relative measurement error, so each hand-measured
     ``rig`` value (masses, pole length, force) is off by a factor ``1 + e``,
     ``e ~ N(0, metadata_error)`` (its own seeded stream; the ``truth_*`` keys stay exact).
+    ``metadata_scale``: ``{key: factor}`` for hand-measured keys (``HAND_MEASURED``) the
+    builder got wrong, e.g. ``{"mass_cart_kg": 1.2}`` for a scale reading 20% high
+    (``--metadata-scale``; applied after ``metadata_error``, whose draws it leaves alone).
     """
 
     out: Path
@@ -72,6 +75,7 @@ class RigConfig:
     start_time_ns: int = DEFAULT_START_NS
     raw: bool = False
     metadata_error: float = 0.0
+    metadata_scale: Mapping[str, float] = field(default_factory=dict)
     #: replace an existing file at ``out`` (``--force``); without it, one is refused
     force: bool = False
     #: the truth's effect catalogue (default: the built-in one); plug-in effects in it can be
@@ -81,6 +85,14 @@ class RigConfig:
     def __post_init__(self):
         object.__setattr__(self, "out", Path(self.out))
         object.__setattr__(self, "overrides", dict(self.overrides))
+        object.__setattr__(self, "metadata_scale", dict(self.metadata_scale))
+        for key, factor in self.metadata_scale.items():
+            if key not in HAND_MEASURED:
+                raise S2RError(f"--metadata-scale {key}: not a hand-measured metadata key; known: "
+                               f"{', '.join(HAND_MEASURED)}")
+            f = float(factor)
+            if not math.isfinite(f) or not (0.2 <= f <= 5.0):
+                raise S2RError(f"--metadata-scale {key}={factor!r}: the factor must be in [0.2, 5]")
         if self.preset not in PRESET_NAMES:
             get_preset(self.preset)
         X.check_experiment(self.experiment)
@@ -136,6 +148,9 @@ def rig_metadata(config: RigConfig, preset: RigPreset, truth: Mapping[str, float
             if k in rig:
                 rig[k] = float(rig[k]) * max(0.5, 1.0 + e)
         rig["metadata_error"] = float(config.metadata_error)
+    for k, factor in config.metadata_scale.items():
+        if k in rig:
+            rig[k] = float(rig[k]) * float(factor)
     rig.update({
         "rig": "s2r-sysid virtual rig",
         "preset": preset.name,
