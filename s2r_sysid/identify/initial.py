@@ -178,10 +178,9 @@ def regress(episodes: Sequence[Episode], *, effects: Sequence[str], start: dict,
     if "cart_coulomb" in effects:
         base.append(-np.tanh(d.xd / COULOMB_VELOCITY_SCALE))
         names.append("k_coulomb")
-    if "stribeck" in effects:  # the static excess at the start's Stribeck velocity
-        r = d.xd / start.get("stribeck_velocity", 0.05)
-        base.append(-np.exp(-r * r) * np.tanh(d.xd / COULOMB_VELOCITY_SCALE))
-        names.append("k_static_excess")
+    # stribeck has no column: at any Stribeck velocity its term is nearly the Coulomb tanh
+    # at low speed, and the collinear pair moved the mass ratios' start (on the INI logs to
+    # a point the fit did not converge from); it starts at its off value, 0
     def evaluate(lat, tau, db):
         uf = filtered_command(episodes, d, latency=lat, tau=tau, deadband=db)
         a = np.stack([uf] + base, 1)
@@ -229,8 +228,6 @@ def regress(episodes: Sequence[Episode], *, effects: Sequence[str], start: dict,
         guess["cart_viscous"] = max(0.0, ratios["k_viscous"] * m_total)
     if "k_coulomb" in ratios:
         guess["cart_coulomb"] = max(0.0, ratios["k_coulomb"] * m_total)
-    if "k_static_excess" in ratios:
-        guess["cart_static_excess"] = max(0.0, ratios["k_static_excess"] * m_total)
     for name, v in guess.items():
         if name not in fixed and np.isfinite(v) and v > 0:
             values[name] = float(v)
