@@ -29,7 +29,7 @@ friction. Dry
 friction agrees within 15% (4-7% observed, at any dt): the analytic one is regularised
 with tanh(v / 0.01 m/s), MuJoCo's frictionloss is near-ideal stiction. The Stribeck dip
 (frictionloss at the static level, less a clipped-linear anti-dissipative actuator bias)
-agrees within 15%, alone and on top of a Coulomb level (4-6% observed).
+agrees within 15%, alone (2-12% observed) and on top of a Coulomb level (4-6%).
 """
 
 from __future__ import annotations
@@ -113,7 +113,7 @@ EFFECTS = {
     # the same sensor transform, of each model's own true angle (0.04% at 0.2 ms observed)
     "angle_nonlinearity": ("angle_bow", -0.12, 0.01, 0.05),
     # the static excess alone (no Coulomb level): the slider's frictionloss at it, less the
-    # clipped-linear dip actuator (5-7% observed, like the dry friction)
+    # clipped-linear dip actuator (x 6% / 2%, theta 6% / 12% observed at 0.2 / 2 ms)
     "stribeck": ({"cart_static_excess": 0.4, "stribeck_velocity": 0.08}, None, 0.15, 0.15),
 }
 
