@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 from dataclasses import replace
 
+import numpy as np
 import pytest
 
 from s2r_sysid.cli import main
@@ -41,10 +42,12 @@ def test_diagnose_names_the_injected_effect(latency_log, tmp_path, capsys):
     assert doc["selected"] == ["latency"]
     assert doc["heldout_error"]["final"] < 0.5 * doc["heldout_error"]["baseline"]
     names = [e["name"] for e in doc["effects"]]
-    # every candidate of "all": the seven and the extended ones but the opt-in pole_inertia and theta_offset
+    # every candidate of "all": the seven and the extended ones but the opt-in pole_inertia,
+    # theta_offset and stribeck
     assert names[0] == "latency" and sorted(names) == sorted(default_catalogue().all_names)
     assert set(default_catalogue().all_names) == set(REQUIRED_EFFECTS + EXTENDED_EFFECTS) - {"pole_inertia",
-                                                                                              "theta_offset"}
+                                                                                              "theta_offset",
+                                                                                              "stribeck"}
     for e in doc["effects"]:
         assert set(e) >= {"name", "selected", "params", "heldout_error_without", "heldout_error_with"}
         assert e["selected"] == (e["name"] == "latency")
@@ -82,7 +85,7 @@ def test_validate_fast(tmp_path, capsys):
     """The fast withheld-effect check: one injected effect, one clean rig."""
     out = tmp_path / "validate.json"
     res = run_validate(ValidateConfig(effects="cart_coulomb", trials=1, pairs=0, clean=1, slow=0, independent=0, conflict=0,
-                                      duration=40.0,
+                                      stribeck=0, duration=40.0,
                                       seed=2, json=str(out)), progress=None)
     assert res.single_accuracy == 1.0
     assert res.false_positive_rate == 0.0
@@ -99,6 +102,66 @@ def test_validate_fast(tmp_path, capsys):
     assert doc["confusion"]["counts"]
     text = capsys.readouterr().out
     assert "injected (rows) against selected (columns)" in text
+
+
+def test_validate_plans_stribeck_trials_with_coulomb_controls():
+    """Each Stribeck trial (a dip on dry friction) comes with a plain-Coulomb control; both
+    are scored apart from the single-effect trials, and the table says whether the dip was
+    named, reported as indistinguishable, or confused."""
+    from s2r_sysid.diagnose.validate import Trial, ValidateResult, plan
+
+    cat = default_catalogue()
+    trials = plan(cat, (), trials=0, pairs=0, clean=0, rng=np.random.default_rng(0), stribeck=2)
+    assert [t[:2] for t in trials] == [("stribeck", ("cart_coulomb", "stribeck")), ("coulomb", ("cart_coulomb",))] * 2
+    for _, injected, values in trials:
+        for e in injected:
+            for name, (lo, hi) in cat.effect(e).typical.items():
+                assert lo <= values[name] <= hi
+    with pytest.raises(S2RError, match="--stribeck"):
+        ValidateConfig(stribeck=-1)
+    # mass trials: clean rigs, the logs' cart mass 20% high then low
+    assert plan(cat, (), trials=0, pairs=0, clean=0, rng=np.random.default_rng(0), mass=2) == [
+        ("mass", (), {"mass_cart_kg": 1.2}), ("mass", (), {"mass_cart_kg": 0.8})]
+
+    def trial(kind, injected, selected, correct, alternatives=None):
+        return Trial(kind, injected, {}, selected, correct, {}, 1.0, 0.5, 0.4, 1.0,
+                     alternatives=alternatives or {})
+
+    res = ValidateResult((trial("stribeck", ("cart_coulomb", "stribeck"), ("cart_coulomb", "stribeck"), True),
+                          trial("stribeck", ("cart_coulomb", "stribeck"), ("cart_coulomb",), False,
+                                {"cart_coulomb": ("stribeck",)}),
+                          trial("coulomb", ("cart_coulomb",), ("cart_coulomb",), True)), ("cart_coulomb",), 1.0)
+    assert res.stribeck_accuracy == 0.5 and res.stribeck_named_or_ambiguous == 1.0 and res.coulomb_not_confused == 1.0
+    text = res.table()
+    assert "stribeck:cart_coulomb+stribeck" in text and "coulomb:cart_coulomb" in text
+    assert "Stribeck rigs with stribeck named" in text and "stribeck not confused" in text
+    rows, cols, m = res.confusion()
+    assert "stribeck" in cols and m[rows.index("stribeck:cart_coulomb+stribeck"), cols.index("stribeck")] == 1
+
+
+@pytest.mark.parametrize("improvement, p, said", [(0.08, 0.2, True), (0.02, 0.001, True), (0.08, 0.001, False),
+                                                  (0.02, 0.2, False), (-0.01, 0.001, False)])
+def test_a_refinement_the_data_neither_show_nor_exclude_is_reported(improvement, p, said):
+    """stribeck refines cart_coulomb: added to a final model with cart_coulomb, a gain that
+    passes one of the two tests but not both is reported as not distinguishable (nested);
+    both tests passed would have selected it, neither says nothing."""
+    from s2r_sysid.diagnose.select import CandidateScore, SelectionCriterion, Step, _nested_alternatives
+
+    cat = default_catalogue()
+    assert cat.effect("stribeck").refines == "cart_coulomb"
+    final = ("cart_coulomb",)
+    steps = [Step((), 0.2, {"cart_coulomb": CandidateScore(0.01, 0.95, 1e-20)}, "cart_coulomb", True),
+             Step(final, 0.01, {"stribeck": CandidateScore(0.01 * (1 - improvement), improvement, p),
+                                "cart_viscous": CandidateScore(0.0099, 0.01, 0.3)}, None, False)]
+    lines = []
+    out = _nested_alternatives(final, steps, cat, SelectionCriterion(), {}, lines.append)
+    assert bool(out) == said and len(lines) == int(said)
+    if said:
+        alt = out["cart_coulomb"]["stribeck"]
+        assert alt.nested and alt.p_value == p and "cannot tell cart_coulomb with stribeck" in lines[0]
+    # not a refinement of anything selected: nothing
+    assert _nested_alternatives(("latency",), [replace(steps[1], current=("latency",))], cat, SelectionCriterion(),
+                                {}, lines.append) == {}
 
 
 #: The two slow-rig tests search among the rigs' own effects and those earlier versions

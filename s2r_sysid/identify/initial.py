@@ -178,6 +178,9 @@ def regress(episodes: Sequence[Episode], *, effects: Sequence[str], start: dict,
     if "cart_coulomb" in effects:
         base.append(-np.tanh(d.xd / COULOMB_VELOCITY_SCALE))
         names.append("k_coulomb")
+    # stribeck has no column: at any Stribeck velocity its term is nearly the Coulomb tanh
+    # at low speed, and the collinear pair moved the mass ratios' start (on the INI logs to
+    # a point the fit did not converge from); it starts at its off value, 0
     def evaluate(lat, tau, db):
         uf = filtered_command(episodes, d, latency=lat, tau=tau, deadband=db)
         a = np.stack([uf] + base, 1)
