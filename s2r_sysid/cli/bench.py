@@ -53,10 +53,11 @@ def register(subparsers) -> None:
             p.add_argument("--preset", default="bench",
                            help="bench (default): 5 min of 50 Hz logs of the bench preset (goal < 60 s); slow: "
                                 "6 logs of swings on the slow, noisy preset (300 +- 100 ms frames, an 80 ms dead "
-                                "time; 9 min of logs, goal < 3 min)")
+                                "time; 9 min of logs, goal < 3 min); study: 150 s of swings on the reference study's rig "
+                                "(300-500 ms frames, a frame of latency, a drifting gyro)")
             p.add_argument("--duration", type=float, default=None, metavar="S",
-                           help="seconds of virtual-rig logs in all (default: the preset's, 300 or 540; "
-                                "--quick: 60 or 120)")
+                           help="seconds of virtual-rig logs in all (default: the preset's, 300, 540 or 150; "
+                                "--quick: 60, 120 or 150)")
             p.add_argument("--workers", type=int, default=2, help="worker processes of the fits (default 2)")
         if name == "transfer":
             p.add_argument("--rigs", default="bench,lagged", help="virtual-rig presets (comma-separated)")

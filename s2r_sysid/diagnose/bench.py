@@ -11,6 +11,12 @@ dead time and rig metadata 3% off, as ``SLOW_LOGS`` logs of swing episodes (9 mi
 all, about 120 episodes; ``--duration`` sets the total); goal under 3 minutes on 2 cores,
 naming the latency and the dry friction.
 
+``--preset study``: the reference study's own rig (``rig.presets`` ``study``: 300-500 ms
+frames, one frame of latency, a drifting integrated gyro, ultrasonic x in whole mm with
+spikes) as one log of swings (150 s; ``--duration`` sets it); right when exactly the
+preset's effects (viscous friction, the latency, the gyro drift) are named and the latency
+is within 30 ms. This was a unit test until issue 21 (it took 2 minutes of ``make test``).
+
 Candidate fits run in parallel worker processes.
 """
 
@@ -21,13 +27,15 @@ import time
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
-PRESETS = ("bench", "slow")
+PRESETS = ("bench", "slow", "study")
 #: the slow preset's logs (the issue's case: 6 logs of swings) and the dead time, s
 SLOW_LOGS = 6
 SLOW_LATENCY = 0.08
 #: default seconds of logs per preset (``--quick``: the second value)
-DURATIONS = {"bench": (300.0, 60.0), "slow": (540.0, 120.0)}
-GOALS_S = {"bench": 60.0, "slow": 180.0}
+DURATIONS = {"bench": (300.0, 60.0), "slow": (540.0, 120.0), "study": (150.0, 150.0)}
+GOALS_S = {"bench": 60.0, "slow": 180.0, "study": 180.0}
+#: the study preset's log: the seed the unit test used (issue 21 moved it here)
+STUDY_SEED = 2
 
 
 @dataclass(frozen=True)
@@ -78,7 +86,7 @@ class BenchDiagnoseResult:
 
     def table(self) -> str:
         found = set(self.selected) & set(self.truth_effects)
-        rate = "50 Hz" if self.preset == "bench" else "300 +- 100 ms frame"
+        rate = {"bench": "50 Hz", "slow": "300 +- 100 ms frame", "study": "300-500 ms frame"}[self.preset]
         lines = [
             f"bench diagnose: {self.duration_s:g} s of {rate} virtual-rig logs ({self.preset} preset; "
             f"{self.logs} log(s), {self.episodes} episodes), full catalogue, {self.workers} worker processes",
@@ -118,6 +126,9 @@ def run_bench_diagnose(config: BenchDiagnoseConfig) -> BenchDiagnoseResult:
         if config.preset == "bench":
             runs = [RigConfig(out=Path(tmp) / "bench.mcap", preset="bench", experiment="mixed", duration=duration,
                               seed=config.seed)]
+        elif config.preset == "study":
+            runs = [RigConfig(out=Path(tmp) / "study.mcap", preset="study", experiment="swing", duration=duration,
+                              seed=STUDY_SEED + config.seed)]
         else:
             runs = [RigConfig(out=Path(tmp) / f"slow{k}.mcap", preset="slow", experiment="swing",
                               duration=duration / SLOW_LOGS, seed=config.seed + k, metadata_error=0.03,
