@@ -18,7 +18,7 @@ from s2r_sysid.logio.reader import read_log
 from s2r_sysid.rig.run import RigConfig, simulate
 
 
-def rig(tmp_path_factory, name, *, effects, overrides=None, duration=40.0, seed=7):
+def rig(tmp_path_factory, name, *, effects, overrides=None, duration=20.0, seed=7):
     path = tmp_path_factory.mktemp("diag") / f"{name}.mcap"
     simulate(RigConfig(out=path, preset="bench", experiment="mixed", duration=duration, seed=seed,
                        effects=effects, overrides=overrides or {}))
@@ -85,7 +85,7 @@ def test_validate_fast(tmp_path, capsys):
     """The fast withheld-effect check: one injected effect, one clean rig."""
     out = tmp_path / "validate.json"
     res = run_validate(ValidateConfig(effects="cart_coulomb", trials=1, pairs=0, clean=1, slow=0, independent=0, conflict=0,
-                                      stribeck=0, duration=40.0,
+                                      stribeck=0, duration=20.0,
                                       seed=2, json=str(out)), progress=None)
     assert res.single_accuracy == 1.0
     assert res.false_positive_rate == 0.0
@@ -164,46 +164,11 @@ def test_a_refinement_the_data_neither_show_nor_exclude_is_reported(improvement,
                                 {}, lines.append) == {}
 
 
-#: The two slow-rig tests search among the rigs' own effects and those earlier versions
-#: took for them (a motor lag for the dead time, a deadband and the gyro drift for the
-#: dead time plus dry friction, Coulomb for viscous friction), not the whole catalogue:
-#: the full-catalogue diagnosis of such a rig, and its time, is ``s2r-sysid bench
-#: diagnose --preset slow``.
-STUDY_CANDIDATES = ("cart_viscous", "cart_coulomb", "latency", "motor_lag", "deadband", "gyro_bias")
-SLOW_CANDIDATES = ("cart_coulomb", "latency", "motor_lag", "deadband", "gyro_bias")
-
-
-@pytest.mark.slow
-def test_study_preset_diagnosis_names_its_effects(tmp_path_factory):
-    """The reference study's rig (0.3-0.5 s frames, one frame of latency, drifting
-    integrated gyro, ultrasonic x in mm with spikes): an identification run (swing)
-    is diagnosed blind, and exactly the preset's effects are named."""
-    path = tmp_path_factory.mktemp("study") / "study.mcap"
-    res = simulate(RigConfig(out=path, preset="study", experiment="swing", duration=150.0, seed=2))
-    d = diagnose_episodes(read_log(path).episodes, candidates=STUDY_CANDIDATES, progress=None)
-    assert set(d.selected) == set(res.active_effects) == {"cart_viscous", "latency", "gyro_bias"}
-    assert d.final_error < 0.2 * d.baseline_error
-    lat = next(r for r in d.ranking if r.name == "latency").params["latency"]
-    assert abs(lat - 0.4) < 0.03
-
-
-@pytest.mark.slow
-def test_slow_spiky_rig_diagnosis_names_the_latency(tmp_path_factory):
-    """The reference study's conditions (issue 8): 300 +- 100 ms frames, ultrasonic x with
-    5% spikes, 0.02 rad angle noise, episodes of a few seconds, metadata 3% off, a 75 ms
-    dead time with dry friction and gyro drift. Two minutes of logs. With the held-out
-    error pooled over all nodes, a 5-interval initial-state span and no pair look-ahead,
-    diagnose chose deadband and gyro_bias and missed the latency; without the training-fit
-    tie-break it often named a motor lag of the same size instead."""
-    path = tmp_path_factory.mktemp("slow") / "slow.mcap"
-    res = simulate(RigConfig(out=path, preset="slow", experiment="swing", duration=120.0, seed=3,
-                             metadata_error=0.03))
-    d = diagnose_episodes(read_log(path).episodes, candidates=SLOW_CANDIDATES, progress=None)
-    assert set(res.active_effects) == {"latency", "cart_coulomb", "gyro_bias"}
-    assert "latency" in d.selected and "cart_coulomb" in d.selected, d.selected
-    lat = next(r for r in d.ranking if r.name == "latency").params["latency"]
-    assert abs(lat - res.truth["latency"]) < 0.02
-    assert d.final_error < 0.5 * d.baseline_error
+# The reference study's rigs (issue 8: 0.3-0.5 s frames, a frame of latency, a drifting
+# gyro; the slow, spiky rig with a 75-80 ms dead time and dry friction) are diagnosed by
+# the benchmark, full catalogue, with their answers checked against the injected truth:
+# ``s2r-sysid bench diagnose --preset study`` and ``--preset slow`` (issue 21 moved them
+# there from this file, where they took 5 of make test's 12 minutes).
 
 
 def test_folds_deal_the_long_episodes_apart():

@@ -175,9 +175,9 @@ def test_the_process_pool_gives_the_same_results_as_one_process():
 def test_ray_local_gives_the_same_results_as_the_process_pool():
     pytest.importorskip("ray", reason="Ray is not installed: pip install 's2r-sysid[ray]' (make setup installs it)")
     trials = [_tiny_trial(0), _tiny_trial(1, sensor_noise=(0.01, 0.01))]
-    pool = run_trials(trials, workers=2, stream=None)
+    one = run_trials(trials, workers=1, stream=None)  # the pool gives the same (the test above)
     ray = run_trials(trials, workers=2, ray="local", stream=None)
-    assert [r.comparable() for r in ray] == [r.comparable() for r in pool]
+    assert [r.comparable() for r in ray] == [r.comparable() for r in one]
 
 
 # --- the commands ----------------------------------------------------------------------------------
@@ -201,7 +201,10 @@ def test_every_sweep_runs_quick_from_the_command_line(tmp_path, study):
 
 def test_frontier_quick_keeps_the_corners_and_writes_the_contract(tmp_path, capfd):
     out, js = tmp_path / "f", tmp_path / "frontier-copy.json"
-    assert main(["study", "frontier", "--quick", "--workers", "2", "--out", str(out), "--json", str(js)]) == 0
+    # 200 steps: the policies are not judged here (their figures are the study's), the grid,
+    # the reference's corners and the contract are
+    assert main(["study", "frontier", "--quick", "--timesteps", "200", "--workers", "1", "--out", str(out),
+                 "--json", str(js)]) == 0
     doc = json.loads((out / "frontier.json").read_text())
     assert doc == json.loads(js.read_text())
     assert doc["format"] == "s2r-frontier/1"

@@ -65,7 +65,12 @@ class RigObservationEnv(gym.Env):
     def __init__(self, *, params, effects, estimator: EstimatorConfig, control_period: float = 0.02,
                  levels: int = 2, track_half_length: float | None = None, sensor_noise: tuple[float, float] = (0.0, 0.0),
                  frame_jitter: float = 0.0, episode_s: float = 10.0, sampler=None,
-                 init_range: tuple[float, float] = (-0.05, 0.05)):
+                 init_range: tuple[float, float] = (-0.05, 0.05), catalogue=None):
+        from s2r_sysid.effects import default_catalogue
+
+        # resolved once: every reset rebuilds the inner env, and the plug-in scan
+        # (importlib.metadata) cost more than the MuJoCo build (issue 21: 18 ms a reset)
+        self._catalogue = catalogue or default_catalogue()
         self._base = dict(params=dict(params), effects=tuple(effects), control_period=float(control_period),
                           sensor_noise=tuple(sensor_noise), frame_jitter=float(frame_jitter))
         self.track_half_length = track_half_length
@@ -91,7 +96,7 @@ class RigObservationEnv(gym.Env):
         self._inner = CartPoleMuJoCoEnv(control_period=period, params=params, effects=effects,
                                         action_type="continuous", track_half_length=self.track_half_length,
                                         sensor_noise=(sensor_noise[0], 0.0, sensor_noise[1], 0.0),
-                                        frame_jitter=max(0.0, jitter))
+                                        frame_jitter=max(0.0, jitter), catalogue=self._catalogue)
         self.track_half_length = self._inner.track_half_length
 
     @property
