@@ -58,14 +58,6 @@ def test_diagnose_names_the_injected_effect(latency_log, tmp_path, capsys):
     assert "latency" in capsys.readouterr().out
 
 
-def test_clean_rig_gets_no_effect(tmp_path_factory):
-    path = rig(tmp_path_factory, "clean", effects="none", seed=8)
-    d = diagnose_episodes(read_log(path).episodes, progress=None)
-    assert d.selected == ()
-    assert d.final_error == d.baseline_error
-    assert all(not r.selected for r in d.ranking)
-
-
 def test_too_little_heldout_data(latency_log):
     eps = read_log(latency_log).episodes
     short = replace(eps[0], t_meas=eps[0].t_meas[:40], x=eps[0].x[:40], theta=eps[0].theta[:40], fields={})
@@ -82,7 +74,9 @@ def test_logs_from_different_rigs(latency_log, tmp_path_factory):
 
 
 def test_validate_fast(tmp_path, capsys):
-    """The fast withheld-effect check: one injected effect, one clean rig."""
+    """The fast withheld-effect check: one injected effect, one clean rig. The clean rig
+    is the full-catalogue check that a rig without effects gets none (no false
+    positive), which was a test of its own until issue 21."""
     out = tmp_path / "validate.json"
     res = run_validate(ValidateConfig(effects="cart_coulomb", trials=1, pairs=0, clean=1, slow=0, independent=0, conflict=0,
                                       stribeck=0, duration=20.0,

@@ -50,7 +50,7 @@ def test_candidate_scores_are_named():
     assert (c.heldout_error_with, c.improvement, c.p_value) == (0.2, 0.5, 1e-4)
     assert c._asdict() == {"heldout_error_with": 0.2, "improvement": 0.5, "p_value": 1e-4}
     a = Alternative(0.21, 0.6)
-    assert a._asdict() == {"heldout_error": 0.21, "p_value": 0.6} and not math.isnan(a.p_value)
+    assert a._asdict() == {"heldout_error": 0.21, "p_value": 0.6, "nested": False} and not math.isnan(a.p_value)
 
 
 def test_rmse_of_zero_reads_back_as_zero(tmp_path):

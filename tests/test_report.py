@@ -154,7 +154,7 @@ def test_diagnose_command_report_is_the_builders(where_result, tmp_path, monkeyp
     doc = d.to_json()
     assert doc["steps"][0]["candidates"]["latency"] == {"heldout_error_with": 0.1, "improvement": 0.8,
                                                         "p_value": 1e-5}
-    assert doc["alternatives"] == {"latency": {"motor_lag": {"heldout_error": 0.11, "p_value": 0.3}}}
+    assert doc["alternatives"] == {"latency": {"motor_lag": {"heldout_error": 0.11, "p_value": 0.3, "nested": False}}}
     calls = []
     real = report.diagnosis_report
 
