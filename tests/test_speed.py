@@ -115,6 +115,7 @@ def test_bench_diagnose_presets_are_checked_in_one_line(capsys):
     assert BenchDiagnoseConfig(preset="slow").total_duration == 540.0
     assert BenchDiagnoseConfig(preset="slow", quick=True).total_duration == 120.0
     assert BenchDiagnoseConfig().total_duration == 300.0
+    assert BenchDiagnoseConfig(preset="study").total_duration == 150.0
     assert main(["bench", "diagnose", "--preset", "fast"]) == 2
     err = capsys.readouterr().err.strip()
     assert err.count("\n") == 0 and "--preset 'fast'" in err

@@ -249,7 +249,8 @@ def test_same_seed_same_policy(tmp_path):
     from s2r_sysid.randomize.train import TrainConfig, train
 
     def weights(out, seed):
-        train(TrainConfig(out=out, model="nominal", randomize=True, timesteps=1500, seed=seed, progress=False),
+        train(TrainConfig(out=out, model="nominal", randomize=True, timesteps=1500, seed=seed, progress=False,
+                          eval_episodes=1),
               stream=None)
         from stable_baselines3 import DQN
 
