@@ -79,7 +79,7 @@ def test_validate_fast(tmp_path, capsys):
     positive), which was a test of its own until issue 21."""
     out = tmp_path / "validate.json"
     res = run_validate(ValidateConfig(effects="cart_coulomb", trials=1, pairs=0, clean=1, slow=0, independent=0, conflict=0,
-                                      stribeck=0, duration=20.0,
+                                      stribeck=0, duration=15.0,
                                       seed=2, json=str(out)), progress=None)
     assert res.single_accuracy == 1.0
     assert res.false_positive_rate == 0.0

@@ -181,7 +181,7 @@ def test_rig_run_interrupted_keeps_the_old_log_and_a_partial_one(log, tmp_path, 
 def test_study_stops_its_trials_and_keeps_the_finished_ones(tmp_path, command):
     out = tmp_path / "study"
     # 21 trials of a few seconds: the first finishes long before the last
-    cmd = command("study", "delay", "--seeds", "1", "--timesteps", "1500", "--episodes", "1", "--workers", "2",
+    cmd = command("study", "delay", "--seeds", "1", "--timesteps", "300", "--episodes", "1", "--workers", "2",
                   "--out", out)
     cmd.wait_for(lambda: (out / "trials.jsonl").exists() and (out / "trials.jsonl").read_text().count("\n") >= 1,
                  "a finished trial in trials.jsonl")
