@@ -33,6 +33,12 @@ from typing import Any
 from s2r_sysid import interrupt
 from s2r_sysid.errors import S2RError
 
+
+def default_workers() -> int:
+    """The cores this process may run on (its CPU affinity), at least 1: the default
+    number of worker processes of ``study`` and ``train --seeds``."""
+    return max(1, len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1))
+
 POLL_S = 1.0  # s: how often an idle worker checks that its parent is still there
 
 

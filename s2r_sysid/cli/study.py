@@ -18,7 +18,7 @@ HELP = {
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    from s2r_sysid.study.trials import default_workers
+    from s2r_sysid.processes import default_workers
 
     p = sub.add_parser("study", help="the reference study's sweeps and the frame-period frontier",
                        description="Reproduce the reference study's experiments, each a set of DQN trainings "

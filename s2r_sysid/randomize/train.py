@@ -856,13 +856,12 @@ def train_seeds(config: TrainConfig, *, stream=STDERR) -> dict:
     training, seeds from ``SELECTION_SEED``: none of the runs trained or was gated on them);
     the best (held-out survival, then mean episode length; ties: the lower seed) is copied
     to ``out`` (``CHOSEN_FILES``). Returns the summary with every seed's figures."""
-    import os
     import shutil
 
     from s2r_sysid.jsonio import read_json, write_json
     from s2r_sysid.outputs import check_output_dir
     from s2r_sysid.jsonio import to_jsonable
-    from s2r_sysid.processes import ProcessPool, check_ray_address, run_ray
+    from s2r_sysid.processes import ProcessPool, check_ray_address, default_workers, run_ray
     from s2r_sysid.progress import Progress
 
     stream = sys.stderr if stream == STDERR else stream
@@ -881,8 +880,7 @@ def train_seeds(config: TrainConfig, *, stream=STDERR) -> dict:
     if config.ray is not None:
         check_ray_address(config.ray)  # before anything is written
     _require_sb3()
-    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
-    workers = min(config.seeds, config.workers if config.workers is not None else max(1, cores))
+    workers = min(config.seeds, config.workers if config.workers is not None else default_workers())
     jobs = seed_jobs(config)
     results: dict[int, dict] = {}
     t0 = time.perf_counter()

@@ -32,7 +32,6 @@ from __future__ import annotations
 
 import json
 import math
-import os
 import sys
 import time
 from collections.abc import Mapping, Sequence
@@ -138,10 +137,6 @@ def run_trial(trial: Trial | Mapping) -> TrialResult:
         ev = evaluate_in_env(runner, env, episodes=trial.episodes, duration=trial.episode_s, seed=trial.eval_seed,
                              harness=trial.group)
     return TrialResult(trial.index, ev.survival, [round(e.seconds, 4) for e in ev.ends], curve, steps, seconds)
-
-
-def default_workers() -> int:
-    return max(1, len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1))
 
 
 def check_workers(workers: int) -> int:
