@@ -66,10 +66,17 @@ def _scenarios():
 
 
 @pytest.fixture(scope="module")
-def rigid_runs():
+def rigid_analytic():
+    """The analytic reference of each scenario (shared by the agreement and convergence checks)."""
+    return {name: rollout_analytic(RIGID, x0=x0, controls=u, control_period=PERIOD, effects="none", substep=RK4_H)
+            for name, (x0, u) in _scenarios().items()}
+
+
+@pytest.fixture(scope="module")
+def rigid_runs(rigid_analytic):
     out = {}
     for name, (x0, u) in _scenarios().items():
-        an = rollout_analytic(RIGID, x0=x0, controls=u, control_period=PERIOD, effects="none", substep=RK4_H)
+        an = rigid_analytic[name]
         errs = {}
         for dt in (SHIPPED_DT, FINE_DT):
             mj = rollout_batch(RIGID, x0=x0, controls=u, control_period=PERIOD, effects="none", timestep=dt,
@@ -90,9 +97,9 @@ def test_rigid_models_agree(rigid_runs, name):
         assert shipped[k] / fine[k] > 8.0 or shipped[k] < 1e-10, f"component {k}: ratio {shipped[k] / fine[k]:.2f}"
 
 
-def test_analytic_reference_is_converged():
+def test_analytic_reference_is_converged(rigid_analytic):
     x0, u = _scenarios()["hanging_driven"]
-    a = rollout_analytic(RIGID, x0=x0, controls=u, control_period=PERIOD, effects="none", substep=RK4_H)
+    a = rigid_analytic["hanging_driven"]
     b = rollout_analytic(RIGID, x0=x0, controls=u, control_period=PERIOD, effects="none", substep=RK4_H / 2)
     assert np.abs(a.states - b.states).max() < 1e-8
 
@@ -131,15 +138,24 @@ def _with(base, param, value):
     return base.replace(**(param if isinstance(param, dict) else {param: value}))
 
 
-@pytest.fixture(scope="module", params=[FINE_DT, SHIPPED_DT], ids=["dt1ms", "dt2ms"])
-def effect_runs(request):
+@pytest.fixture(scope="module")
+def effect_sets():
     """Element 0: no effect; element i: effect i alone (the rest at their off values); then
-    the two of ``STRIBECK_ON_COULOMB``."""
+    the two of ``STRIBECK_ON_COULOMB``; with their analytic reference (the same at every
+    MuJoCo timestep, so computed once)."""
     x0, u = _scenarios()["hanging_driven"]
     sets = [RIGID] + [_with(RIGID, p, v) for p, v, _, _ in EFFECTS.values()] + list(STRIBECK_ON_COULOMB)
+    an = rollout_analytic(sets, x0=x0, controls=u, control_period=PERIOD, effects=EVERY, substep=RK4_H)
+    return sets, an
+
+
+@pytest.fixture(scope="module", params=[FINE_DT, SHIPPED_DT], ids=["dt1ms", "dt2ms"])
+def effect_runs(request, effect_sets):
+    """``effect_sets`` in MuJoCo at the fixture's timestep, and their analytic reference."""
+    x0, u = _scenarios()["hanging_driven"]
+    sets, an = effect_sets
     mj = rollout_batch(sets, x0=x0, controls=u, control_period=PERIOD, effects=EVERY, timestep=request.param,
                        track_half_length=TRACK, nthread=2)
-    an = rollout_analytic(sets, x0=x0, controls=u, control_period=PERIOD, effects=EVERY, substep=RK4_H)
     return request.param, mj, an
 
 
@@ -175,19 +191,32 @@ BACK_EMF = {
 }
 
 
-@pytest.mark.parametrize("dt, tol", [(FINE_DT, 0.01), (SHIPPED_DT, 0.05)], ids=["dt1ms", "dt2ms"])
-def test_back_emf_moves_both_models_the_same_way(dt, tol):
-    """Bang-bang commands (|u| = 1) from hanging: the drive is at its speed-dependent
-    limit much of the time. Each set against the same set without back_emf."""
+def _back_emf_scenario():
     t = np.arange(100) * PERIOD
-    x0, u = np.array([0.0, 0.0, np.pi - 0.2, 0.0]), np.sign(np.cos(2 * np.pi * t))
+    return np.array([0.0, 0.0, np.pi - 0.2, 0.0]), np.sign(np.cos(2 * np.pi * t))
+
+
+@pytest.fixture(scope="module")
+def back_emf_sets():
+    """``BACK_EMF``'s sets, each without and with back_emf, and their analytic reference
+    (the same at every MuJoCo timestep, so computed once)."""
+    x0, u = _back_emf_scenario()
     sets = []
     for values in BACK_EMF.values():
         on = RIGID.replace(**values)
         sets += [on.replace(back_emf=0.0), on]
+    an = rollout_analytic(sets, x0=x0, controls=u, control_period=PERIOD, effects=EVERY, substep=RK4_H)
+    return sets, an
+
+
+@pytest.mark.parametrize("dt, tol", [(FINE_DT, 0.01), (SHIPPED_DT, 0.05)], ids=["dt1ms", "dt2ms"])
+def test_back_emf_moves_both_models_the_same_way(back_emf_sets, dt, tol):
+    """Bang-bang commands (|u| = 1) from hanging: the drive is at its speed-dependent
+    limit much of the time. Each set against the same set without back_emf."""
+    x0, u = _back_emf_scenario()
+    sets, an = back_emf_sets
     mj = rollout_batch(sets, x0=x0, controls=u, control_period=PERIOD, effects=EVERY, timestep=dt,
                        track_half_length=TRACK, nthread=2)
-    an = rollout_analytic(sets, x0=x0, controls=u, control_period=PERIOD, effects=EVERY, substep=RK4_H)
     for k, label in enumerate(BACK_EMF):
         off, on = 2 * k, 2 * k + 1
         for ch in ("x", "theta"):
