@@ -30,10 +30,17 @@ def latency_log(tmp_path_factory):
     return rig(tmp_path_factory, "latency", effects="latency", overrides={"latency": 0.05})
 
 
+#: the CLI diagnosis' candidates: the latency and the effects most like it (a motor lag
+#: delays the response too; viscous friction damps it). The whole catalogue is diagnosed
+#: by test_validate_fast's clean rig and by ``validate`` and ``bench diagnose``.
+CLI_CANDIDATES = "latency,motor_lag,cart_viscous"
+
+
 def test_diagnose_names_the_injected_effect(latency_log, tmp_path, capsys):
     out_json = tmp_path / "diagnosis.json"
     report = tmp_path / "report"
-    rc = main(["diagnose", str(latency_log), "--json", str(out_json), "--report", str(report)])
+    rc = main(["diagnose", str(latency_log), "--effects", CLI_CANDIDATES, "--json", str(out_json),
+               "--report", str(report)])
     assert rc == 0
     doc = json.loads(out_json.read_text())
     assert doc["format"] == "s2r-diagnosis/1"
@@ -42,9 +49,10 @@ def test_diagnose_names_the_injected_effect(latency_log, tmp_path, capsys):
     assert doc["selected"] == ["latency"]
     assert doc["heldout_error"]["final"] < 0.5 * doc["heldout_error"]["baseline"]
     names = [e["name"] for e in doc["effects"]]
-    # every candidate of "all": the seven and the extended ones but the opt-in pole_inertia,
+    # every candidate is ranked, the selected one first
+    assert names[0] == "latency" and sorted(names) == sorted(CLI_CANDIDATES.split(","))
+    # the candidates of "all": the seven and the extended ones but the opt-in pole_inertia,
     # theta_offset and stribeck
-    assert names[0] == "latency" and sorted(names) == sorted(default_catalogue().all_names)
     assert set(default_catalogue().all_names) == set(REQUIRED_EFFECTS + EXTENDED_EFFECTS) - {"pole_inertia",
                                                                                               "theta_offset",
                                                                                               "stribeck"}
@@ -73,14 +81,32 @@ def test_logs_from_different_rigs(latency_log, tmp_path_factory):
         diagnose_episodes(eps, progress=None)
 
 
-def test_validate_fast(tmp_path, capsys):
+#: the single trial's candidates: the dry friction and the two effects most like it
+VALIDATE_CANDIDATES = "cart_coulomb,cart_viscous,deadband"
+
+
+def test_validate_fast(tmp_path, capsys, monkeypatch):
     """The fast withheld-effect check: one injected effect, one clean rig. The clean rig
     is the full-catalogue check that a rig without effects gets none (no false
-    positive), which was a test of its own until issue 21."""
+    positive), which was a test of its own until issue 21. The single trial chooses among
+    the dry friction and the two effects most like it (the whole catalogue's attribution:
+    ``validate`` itself, and test_diagnose_names_the_injected_effect's latency rig)."""
+    from s2r_sysid.diagnose import diagnose as diagnose_mod
+
+    asked = []
+    real = diagnose_mod.diagnose_episodes
+
+    def spy(*args, **kw):
+        asked.append(kw.get("candidates"))
+        return real(*args, **kw)
+
+    monkeypatch.setattr(diagnose_mod, "diagnose_episodes", spy)
     out = tmp_path / "validate.json"
     res = run_validate(ValidateConfig(effects="cart_coulomb", trials=1, pairs=0, clean=1, slow=0, independent=0, conflict=0,
-                                      stribeck=0, duration=15.0,
+                                      stribeck=0, duration=15.0, candidates=VALIDATE_CANDIDATES,
                                       seed=2, json=str(out)), progress=None)
+    # the single trial over the candidates, the clean rig over the whole catalogue (None)
+    assert asked == [default_catalogue().resolve(VALIDATE_CANDIDATES), None]
     assert res.single_accuracy == 1.0
     assert res.false_positive_rate == 0.0
     t = res.trials[0]
@@ -93,9 +119,12 @@ def test_validate_fast(tmp_path, capsys):
     assert fid["count"] == 2 and fid["worst_x"] <= 1.5 and fid["worst_theta"] <= 1.5, fid
     assert t.shrink > 0.5 and t.possible_shrink > 0.5
     doc = json.loads(out.read_text())
-    assert doc["confusion"]["counts"]
+    assert doc["confusion"]["counts"] and doc["candidates"] == VALIDATE_CANDIDATES
     text = capsys.readouterr().out
     assert "injected (rows) against selected (columns)" in text
+    assert f"candidates {VALIDATE_CANDIDATES} only; clean rigs over the whole catalogue" in text
+    with pytest.raises(S2RError, match="missing cart_coulomb"):
+        run_validate(ValidateConfig(effects="cart_coulomb", candidates="latency", duration=15.0), progress=None)
 
 
 def test_validate_plans_stribeck_trials_with_coulomb_controls():

@@ -195,6 +195,11 @@ class ValidateConfig:
     stribeck: int | None = None
     #: ``--mass N``: clean rigs whose logs' cart mass is 20% off (issue 25); default 0
     mass: int = 0
+    #: the effects ``diagnose`` may select in the single and pair trials (a catalogue
+    #: selection, as ``--effects``; it must hold every injected effect); default: the whole
+    #: catalogue. Clean, slow and mass rigs are always diagnosed over the whole catalogue:
+    #: a false positive is looked for among every effect.
+    candidates: str | None = None
 
     def __post_init__(self):  # documented ranges, checked before any work
         check_range("--mass", self.mass, low=0, integer=True)
@@ -430,6 +435,9 @@ class ValidateResult:
             return "n/a" if v is None else f"{100 * v:.0f}%"
 
         lines.append(f"single effects correctly attributed: {pct(self.single_accuracy)} (goal >= 95%)")
+        if self.config is not None and self.config.candidates is not None:
+            lines.append(f"  (single and pair trials diagnosed over the candidates {self.config.candidates} only; "
+                         "clean rigs over the whole catalogue)")
         lines.append(f"pairs with both effects found: {pct(self.pair_accuracy)} (goal 100%)")
         lines.append(f"false positives on clean rigs: {pct(self.false_positive_rate)} (goal 0%)")
         lines.append(f"slow rigs with the latency named: {pct(self.slow_accuracy)} (goal >= 90%); named or "
@@ -498,6 +506,7 @@ class ValidateResult:
                 "stribeck_named_or_ambiguous": self.stribeck_named_or_ambiguous,
                 "coulomb_not_confused": self.coulomb_not_confused, "mass_accuracy": self.mass_accuracy,
                 "calibration": self.calibration(), "mujoco_fidelity": self.mujoco_fidelity(),
+                "candidates": self.config.candidates if self.config is not None else None,
                 "seconds": self.seconds}
 
 
@@ -762,6 +771,13 @@ def run_validate(config: ValidateConfig, *, progress=sys.stderr, stdout=None) ->
         raise S2RError(f"--duration {config.duration:g}: must be in [5, 3600] s")
     cat = default_catalogue()
     effects = cat.resolve(config.effects)
+    candidates = None
+    if config.candidates is not None:
+        candidates = tuple(cat.resolve(config.candidates))
+        missing = [e for e in effects if e not in candidates]
+        if missing:
+            raise S2RError(f"candidates {config.candidates!r}: must hold every injected effect (--effects); "
+                           f"missing {', '.join(missing)}")
     rng = np.random.default_rng(config.seed)
     pairs = 3 if config.pairs is None else config.pairs
     clean = config.trials + 1 if config.clean is None else config.clean
@@ -801,7 +817,8 @@ def run_validate(config: ValidateConfig, *, progress=sys.stderr, stdout=None) ->
             try:
                 trials.append(run_trial(kind, injected, values, seed=config.seed * 1000 + i, duration=duration,
                                         experiment=config.experiment, workers=config.workers, cat=cat,
-                                        metadata_error=config.metadata_error))
+                                        metadata_error=config.metadata_error,
+                                        candidates=candidates if kind in ("single", "pair") else None))
             except S2RError as exc:  # a diagnosis that cannot answer is a wrong answer, not the end
                 trials.append(Trial(kind, tuple(injected), {k: float(v) for k, v in values.items()}, (), False, {},
                                     float("nan"), float("nan"), float("nan"), time.perf_counter() - t_trial,
