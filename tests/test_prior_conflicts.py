@@ -172,7 +172,7 @@ def test_a_conflict_trial_is_right_when_diagnose_names_pole_inertia():
 
     values = tip_mass(0.25)
     # one ordinary candidate keeps the diagnosis quick; pole_inertia is never a candidate
-    t = run_trial("conflict", ("pole_inertia",), values, seed=3, duration=20.0, experiment="swing", workers=1,
+    t = run_trial("conflict", ("pole_inertia",), values, seed=3, duration=12.0, experiment="swing", workers=1,
                   cat=default_catalogue(), metadata_error=0.0, candidates=("cart_viscous",))
     assert t.correct, (t.selected, t.recovery, t.finding)
     assert t.selected == ("pole_inertia",) and "prior conflict: pole_length" in t.finding

@@ -100,7 +100,9 @@ def test_rig_metadata_file_errors(tmp_path):
 
 def test_pure_dead_time_with_metadata_off_is_found_as_latency(deadtime):
     _, log, truth = deadtime
-    out = fit_episodes(log.episodes, effects="all", progress=None)
+    # an even, seeded subsample of 60 of the log's 97 windows: the same answer as all of
+    # them (latency 50.93 ms, no motor lag, the same masses and std) at half the CPU
+    out = fit_episodes(log.episodes, effects="all", progress=None, max_windows=60)
     v, res = out.values, out.result
     # held fixed, these metadata gave 47 ms + 3.9 ms of motor lag; as priors, the dead time
     assert abs(v["latency"] - 0.051) < 0.0015, v["latency"]
