@@ -56,10 +56,17 @@ def _log(tmp_path_factory, name, *, effects, overrides, duration=30.0, seed=3, p
     return res, read_log(path).episodes
 
 
-def test_pair_needed_when_neither_alone_is_significant(tmp_path_factory):
+@pytest.fixture(scope="module")
+def dry_episodes(tmp_path_factory):
+    """A bench rig with 0.3 N of dry friction, 30 s of swings (read-only: both tests'
+    selections take copies)."""
+    return _log(tmp_path_factory, "dry", effects="cart_coulomb", overrides={"cart_coulomb": 0.3})[1]
+
+
+def test_pair_needed_when_neither_alone_is_significant(dry_episodes):
     from s2r_sysid.diagnose.select import forward_selection
 
-    _, episodes = _log(tmp_path_factory, "dry", effects="cart_coulomb", overrides={"cart_coulomb": 0.3})
+    episodes = dry_episodes
     cat = builtin_catalogue().with_effect(HALF_A).with_effect(HALF_B)
     out = io.StringIO()
     sel = forward_selection(episodes, catalogue=cat, candidates=("half_a", "half_b"), workers=2, seed=0,
@@ -94,14 +101,14 @@ OVERFLOW = Effect("overflow", EffectKind.DYNAMICS, "a force that overflows",
                   (_par("overflow", "N", -1.0, 1.0, "overflow", 0.1),), cart_force=_overflowing_force)
 
 
-def test_a_candidate_whose_fit_fails_does_not_end_the_diagnosis(tmp_path_factory):
+def test_a_candidate_whose_fit_fails_does_not_end_the_diagnosis(dry_episodes):
     """One candidate's fit giving NaN (a validate trial met it at one window) is scored as
     infinitely bad and said so; the diagnosis goes on and finds the rig's effect."""
     import math
 
     from s2r_sysid.diagnose.select import forward_selection
 
-    _, episodes = _log(tmp_path_factory, "dry_overflow", effects="cart_coulomb", overrides={"cart_coulomb": 0.3})
+    episodes = dry_episodes
     cat = builtin_catalogue().with_effect(OVERFLOW)
     out = io.StringIO()
     sel = forward_selection(episodes, catalogue=cat, candidates=("overflow", "cart_coulomb"), workers=2, seed=0,
