@@ -289,6 +289,23 @@ def _ridge(gram: np.ndarray, rhs: np.ndarray, scale: np.ndarray, lam: float, row
     return th / scale[:, None]
 
 
+def _ridge_many(gram: np.ndarray, rhs: np.ndarray, scale: np.ndarray, lams: Sequence[float],
+                rows: int) -> np.ndarray:
+    """``_ridge`` for several penalties of one design at once: (L, P, 2), the same
+    solutions (one stacked LAPACK solve; per penalty ``_ridge`` if any system is singular)."""
+    g = gram / np.outer(scale, scale)
+    b = rhs / scale[:, None]
+    n = scale.size
+    pen = np.asarray(lams, float)[:, None] * rows * np.ones(n)
+    pen[:, -1] = 0.0
+    a = g[None] + pen[:, :, None] * np.eye(n)[None]
+    try:
+        th = np.linalg.solve(a + 1e-12 * np.trace(g) / n * np.eye(n), np.broadcast_to(b, (len(lams),) + b.shape))
+    except np.linalg.LinAlgError:
+        return np.stack([_ridge(gram, rhs, scale, lam, rows) for lam in lams])
+    return th / scale[None, :, None]
+
+
 def _split(episodes: Sequence[Episode], k: int, seed: int) -> tuple[list[Episode], list[np.ndarray]]:
     """The cross-validation pieces (episodes sorted; cut into pieces when there are fewer
     than ``2 k``) and each fold's piece indices (a seeded permutation)."""
@@ -366,9 +383,14 @@ def fit_arx(episodes: Sequence[Episode], *, n_init: int, horizons: Sequence[floa
         if not isinstance(gram, np.ndarray) or nrow < 2 * gram.shape[0]:
             continue
         coefs = np.zeros((len(cands), gram.shape[0], 2))
-        for c, (na, nb, lam) in enumerate(cands):
-            u = masks[c]
-            coefs[c][u] = _ridge(gram[np.ix_(u, u)], rhs[u], scale[u], lam, nrow)
+        by_order: dict = {}  # (na, nb) -> candidate indices: one design, several penalties
+        for c, (na, nb, _) in enumerate(cands):
+            by_order.setdefault((na, nb), []).append(c)
+        for idx in by_order.values():
+            u = masks[idx[0]]
+            sol = _ridge_many(gram[np.ix_(u, u)], rhs[u], scale[u], [cands[c][2] for c in idx], nrow)
+            for c, th in zip(idx, sol):
+                coefs[c][u] = th
         pred = _simulate(w, coefs, na_max, nb_max, n_init=max(n_init, na_max))
         e2 = np.where(w.mask[None, ..., None], pred - w.y[None], 0.0) ** 2
         t_rel = w.t - w.t[:, :1]
