@@ -30,10 +30,11 @@ def latency_log(tmp_path_factory):
     return rig(tmp_path_factory, "latency", effects="latency", overrides={"latency": 0.05})
 
 
-#: the CLI diagnosis' candidates: the latency and the effects most like it (a motor lag
-#: delays the response too; viscous friction damps it). The whole catalogue is diagnosed
-#: by test_validate_fast's clean rig and by ``validate`` and ``bench diagnose``.
-CLI_CANDIDATES = "latency,motor_lag,cart_viscous"
+#: the CLI diagnosis' candidates: the latency and the effect most like it (a motor lag
+#: delays the response too; the two are the classic confusion). The whole catalogue is
+#: diagnosed by test_validate_fast's clean rig and by ``validate`` and ``bench diagnose``;
+#: the pair look-ahead by tests/test_outside.py and that clean rig.
+CLI_CANDIDATES = "latency,motor_lag"
 
 
 def test_diagnose_names_the_injected_effect(latency_log, tmp_path, capsys):
