@@ -124,8 +124,10 @@ def test_validate_fast(tmp_path, capsys, monkeypatch):
     text = capsys.readouterr().out
     assert "injected (rows) against selected (columns)" in text
     assert f"candidates {VALIDATE_CANDIDATES} only; clean rigs over the whole catalogue" in text
-    with pytest.raises(S2RError, match="missing cart_coulomb"):
-        run_validate(ValidateConfig(effects="cart_coulomb", candidates="latency", duration=15.0), progress=None)
+    # the CLI flag; a candidate list without the injected effect is refused before any work
+    assert main(["validate", "--effects", "cart_coulomb", "--candidates", "latency", "--duration", "15"]) == 2
+    err = [ln for ln in capsys.readouterr().err.splitlines() if ln.startswith("s2r-sysid: error:")]
+    assert len(err) == 1 and "candidates 'latency'" in err[0] and "missing cart_coulomb" in err[0], err
 
 
 def test_validate_plans_stribeck_trials_with_coulomb_controls():

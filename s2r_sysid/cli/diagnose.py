@@ -38,6 +38,10 @@ def register(sub: argparse._SubParsersAction) -> None:
                        "injects the effect at a random realistic strength; diagnose is run blind; the "
                        "confusion table, parameter recovery, false-positive rate and shrink are reported.")
     v.add_argument("--effects", default="all", help="effects to inject: all or a comma-separated list")
+    v.add_argument("--candidates", default=None, metavar="EFFECTS",
+                   help="the effects diagnose may select in the single and pair trials (a comma-separated "
+                        "list holding every injected effect; default: the whole catalogue). Clean, slow and "
+                        "mass rigs are always diagnosed over the whole catalogue")
     v.add_argument("--trials", type=int, default=1, help="trials per effect (default 1)")
     v.add_argument("--pairs", type=int, default=None, help="number of effect pairs (default: as many as effects)")
     v.add_argument("--clean", type=int, default=None, help="clean-rig trials (default: --trials + 1)")
@@ -95,6 +99,7 @@ def _validate(args) -> int:
                             duration=args.duration, seed=args.seed, json=args.json, workers=args.workers,
                             slow=args.slow, slow_duration=args.slow_duration, metadata_error=args.metadata_error,
                             outside=args.outside, conflict=args.conflict, stribeck=args.stribeck,
-                            mass=args.mass, progress=not args.no_progress)
+                            mass=args.mass, candidates=args.candidates,
+                            progress=not args.no_progress)
     run_validate(config)
     return 0
