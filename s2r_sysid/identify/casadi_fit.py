@@ -15,6 +15,7 @@ little for a least-squares fit).
 from __future__ import annotations
 
 import sys
+from collections import OrderedDict
 from dataclasses import dataclass
 
 import numpy as np
@@ -39,6 +40,59 @@ class SolverOutput:
     objective: float
     #: from the solver's status code (``result.solver_status`` / ``scipy_status``)
     status: FitStatus = FitStatus.FAILED
+
+
+class FunctionCache:
+    """The CasADi functions of a window structure, kept between fits.
+
+    ``fit_episodes(..., cache=FunctionCache())`` (and ``solve``/``build_nlp``): fits of
+    the same structure reuse the SX window function and its Jacobian expressions (and the
+    derivative functions CasADi keeps on them) instead of building them again. The key
+    is the structure only, never data: the active effects (names, parameters and the
+    identity of their laws), the catalogue's parameter names, the window's intervals,
+    substeps and warm-up steps, and the command segments per substep. So any fits may
+    share one cache, whatever their logs, starting values, free parameters or loss.
+    At most ``max_entries`` structures are kept (the least recently used is dropped).
+    Without one a fit keeps its functions between its own stages only.
+    """
+
+    def __init__(self, max_entries: int = 8):
+        if isinstance(max_entries, bool) or not isinstance(max_entries, int) or max_entries < 1:
+            raise ValueError(f"FunctionCache: max_entries = {max_entries!r} must be a positive integer")
+        self.max_entries = max_entries
+        self._store: OrderedDict = OrderedDict()
+        #: lookups that found / did not find their structure (for reports and tests)
+        self.hits = 0
+        self.misses = 0
+
+    def __len__(self) -> int:
+        return len(self._store)
+
+    def get(self, key):
+        """The entry of ``key`` (``None`` if absent); counts a hit or a miss."""
+        entry = self._store.get(key)
+        if entry is None:
+            self.misses += 1
+            return None
+        self._store.move_to_end(key)
+        self.hits += 1
+        return entry[1]
+
+    def put(self, key, value, *, keep=()) -> None:
+        """Store ``value`` under ``key``; ``keep``: objects the key names by identity (the
+        effects' laws), held with the entry so their ids stay unique while it lives."""
+        self._store[key] = (tuple(keep), value)
+        self._store.move_to_end(key)
+        while len(self._store) > self.max_entries:
+            self._store.popitem(last=False)
+
+
+def structure_key(problem: FitProblem, k_sub: int, k_warm: int) -> tuple:
+    """What ``build_window_function`` depends on, beyond the data (see ``FunctionCache``)."""
+    w = problem.windows
+    laws = tuple((e.name, e.kind, e.structural, tuple(p.name for p in e.parameters), id(e.cart_force),
+                  id(e.pivot_torque), id(e.command), id(e.measure), id(e.motor_force)) for e in problem.active)
+    return (laws, problem.names, w.n_intervals, w.n_sub, w.warmup_starts().shape[1], k_sub, k_warm)
 
 
 def command_segments(windows: WindowSet, bracket: tuple[float, float]):
@@ -252,36 +306,32 @@ class _Nlp:
     sel_scale: np.ndarray
 
 
-def build_nlp(problem: FitProblem, *, threads: int = 2, cache: dict | None = None) -> _Nlp:
-    """The NLP over ``x = [xi; vec(zeta)]``: objective and Gauss-Newton ``hess_lag``."""
+def build_nlp(problem: FitProblem, *, threads: int = 2, cache: FunctionCache | None = None) -> _Nlp:
+    """The NLP over ``x = [xi; vec(zeta)]``: objective and Gauss-Newton ``hess_lag``;
+    ``cache`` gives (and keeps) the window function and its Jacobian expressions."""
     import casadi as ca
 
     w = problem.windows
     n, npar = w.n, problem.n_free
     data, k_sub, k_warm = _data_matrices(problem)
-    w = problem.windows
-    key = (problem.effects, w.n_intervals, w.n_sub, w.warmup_starts().shape[1], k_sub, k_warm)
-    if cache is not None and key in cache:
-        fwin = cache[key]
-    else:
+    key = structure_key(problem, k_sub, k_warm)
+    hit = cache.get(key) if cache is not None else None
+    if hit is None:
         fwin, _ = build_window_function(problem, k_sub, k_warm)
-        if cache is not None:
-            cache[key] = fwin
-    names = problem.names
-    free_idx = [names.index(f) for f in problem.free]
-
-    # per-window Jacobian and Gauss-Newton blocks, built in SX then mapped; the symbolic
-    # Jacobians are kept with the window function (the stages differ in loss and scales only)
-    if cache is not None and ("jacobian",) + key in cache:
-        z_s, p_s, d_s, r_s, jp_all, jz = cache[("jacobian",) + key]
-    else:
+        # per-window Jacobian expressions, built in SX on the window function (the
+        # Gauss-Newton blocks below are built from them for each problem)
         z_s = ca.SX.sym("z", 4)
-        p_s = ca.SX.sym("pf", len(names))
+        p_s = ca.SX.sym("pf", len(problem.names))
         d_s = [ca.SX.sym(f"d{i}", dm.shape[0]) for i, dm in enumerate(data)]
         r_s = fwin(z_s, p_s, *d_s)
         jp_all, jz = ca.jacobian(r_s, p_s), ca.jacobian(r_s, z_s)
+        hit = (fwin, z_s, p_s, d_s, r_s, jp_all, jz)
         if cache is not None:
-            cache[("jacobian",) + key] = (z_s, p_s, d_s, r_s, jp_all, jz)
+            cache.put(key, hit, keep=problem.active)
+    fwin, z_s, p_s, d_s, r_s, jp_all, jz = hit
+    names = problem.names
+    free_idx = [names.index(f) for f in problem.free]
+
     free_scale = ca.DM([problem.scales[f] for f in problem.free])
     # d r / d xi: chain rule through p = start + scale * xi
     jp = jp_all[:, free_idx] * ca.repmat(free_scale.T, r_s.shape[0], 1)
@@ -333,10 +383,11 @@ def build_nlp(problem: FitProblem, *, threads: int = 2, cache: dict | None = Non
 
 def solve(problem: FitProblem, *, xi0: np.ndarray | None = None, zeta0: np.ndarray | None = None,
           max_iter: int = 100, tol: float = 1e-7, threads: int = 2, progress=sys.stderr,
-          label: str = "fit", warm: bool = False, cache: dict | None = None) -> SolverOutput:
+          label: str = "fit", warm: bool = False, cache: FunctionCache | None = None) -> SolverOutput:
     """Solve ``problem`` with IPOPT from ``(xi0, zeta0)``; ``warm`` starts the barrier
-    small, for a start that is already near the optimum (a later stage); ``cache`` keeps
-    the window function between stages of one fit (same structure, other data)."""
+    small, for a start that is already near the optimum (a later stage); ``cache``
+    (a ``FunctionCache``) keeps the window function between stages of one fit, or between
+    fits of the same structure (other data)."""
     import casadi as ca
 
     n, npar = problem.windows.n, problem.n_free

@@ -25,6 +25,7 @@ import numpy as np
 from s2r_sysid.effects import Catalogue, default_catalogue
 from s2r_sysid.errors import S2RError, check_range
 from s2r_sysid.identify import casadi_fit, mujoco_fit, scipy_fit
+from s2r_sysid.identify.casadi_fit import FunctionCache
 from s2r_sysid.identify.conflicts import prior_conflicts
 from s2r_sysid.identify.identifiability import Identifiability, analyse, delta_std
 from s2r_sysid.identify.initial import SCALE_ANCHORS, regress
@@ -36,8 +37,8 @@ from s2r_sysid.identify.score import window_errors
 from s2r_sysid.identify.windows import WindowSet, check_size, make_windows
 from s2r_sysid.logio.episode import Episode
 
-__all__ = ["METADATA_KEYS", "SOLVERS", "FitConfig", "FitOptions", "FitOutcome", "fit_episodes", "run_fit", "format_table",
-           "read_episodes"]
+__all__ = ["METADATA_KEYS", "SOLVERS", "FitConfig", "FitOptions", "FitOutcome", "FunctionCache", "fit_episodes",
+           "run_fit", "format_table", "read_episodes"]
 
 SOLVERS = ("casadi", "scipy", "mujoco")
 
@@ -102,12 +103,16 @@ class _Setup:
 
 
 def fit_episodes(episodes: Sequence[Episode], *, options: FitOptions | None = None,
-                 heldout: Sequence[Episode] = (), progress=sys.stderr, **option_values) -> FitOutcome:
+                 heldout: Sequence[Episode] = (), progress=sys.stderr, cache: FunctionCache | None = None,
+                 **option_values) -> FitOutcome:
     """Fit the analytic model to ``episodes`` (see module doc and ``FitOptions``).
 
     ``fit_episodes(eps, options=FitOptions(effects=...))``; the options may also be given
     as keywords (``fit_episodes(eps, effects=..., max_iter=...)``), which replace those of
-    ``options``.
+    ``options``. ``cache``: a ``casadi_fit.FunctionCache`` shared by several fits, so
+    fits of the same structure (effects, window length, ...) reuse the CasADi functions
+    instead of building them again (``--solver casadi``; the answer is the same with or
+    without it).
     """
     unknown = sorted(set(option_values) - _OPTION_NAMES)
     if unknown:
@@ -119,7 +124,7 @@ def fit_episodes(episodes: Sequence[Episode], *, options: FitOptions | None = No
     setup = _resolve(episodes, opt)
     windows = _windows(episodes, opt, setup)
     start_vals = _start_values(episodes, opt, setup, windows)
-    stages = _solve(setup, opt, windows, start_vals, progress)
+    stages = _solve(setup, opt, windows, start_vals, progress, cache)
     # uncertainty and identifiability over every unknown (the scale anchor included), from
     # the numpy realisation's Jacobian at the optimum, whichever solver found it
     return _analyse(episodes, heldout, opt, setup, windows, stages, time.perf_counter() - t_start)
@@ -223,7 +228,8 @@ class _Solved:
     out: object  # the last SolverOutput
 
 
-def _solve(setup: _Setup, opt: FitOptions, windows: WindowSet, start_vals: dict, progress) -> _Solved:
+def _solve(setup: _Setup, opt: FitOptions, windows: WindowSet, start_vals: dict, progress,
+           functions: FunctionCache | None = None) -> _Solved:
     """Stages 2 and 3: least squares, then (if the residuals have outliers) soft-L1; the
     latency bracket moves while the latency ends at its edge."""
     cat, eff, free = setup.cat, setup.eff, setup.free
@@ -243,7 +249,12 @@ def _solve(setup: _Setup, opt: FitOptions, windows: WindowSet, start_vals: dict,
     values = cat.params(start_vals).to_dict()
     bracket = bracket_around(values["latency"])
     stages = [None, 3.0] if opt.robust else [None]
-    cache: dict = {}
+    # what a solver keeps between the stages of this fit; CasADi's window functions may
+    # come from (and stay in) the caller's cache
+    if opt.solver == "casadi":
+        cache = functions if functions is not None else casadi_fit.FunctionCache()
+    else:
+        cache = {}
     xi = zeta = None
     iterations = 0
     out = problem = None
