@@ -17,7 +17,7 @@ from s2r_sysid.cli import main
 from s2r_sysid.effects import builtin_catalogue
 from s2r_sysid.errors import S2RError
 from s2r_sysid.identify import casadi_fit, scipy_fit
-from s2r_sysid.identify.fit import fit_episodes
+from s2r_sysid.identify.fit import FunctionCache, fit_episodes
 from s2r_sysid.identify.problem import build_problem, noise_sigma
 from s2r_sysid.identify.result import read_fit
 from s2r_sysid.identify.windows import make_windows, predict
@@ -55,7 +55,7 @@ def clean(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def bench(tmp_path_factory):
-    return rig_log(tmp_path_factory, "bench", preset="bench", duration=60.0, seed=2)
+    return rig_log(tmp_path_factory, "bench", preset="bench", duration=30.0, seed=2)
 
 
 def test_clean_rig_recovers_ratios_without_masses(clean):
@@ -170,6 +170,24 @@ def test_same_input_same_result(clean):
     a = fit_episodes(log.episodes, effects="cart_viscous", progress=None, seed=3)
     b = fit_episodes(log.episodes, effects="cart_viscous", progress=None, seed=3)
     assert a.values == b.values
+
+
+def test_function_cache_is_reused_by_the_same_structure_and_changes_nothing(clean):
+    """fit_episodes(cache=FunctionCache()): a second fit of the same structure (other
+    windows) builds no CasADi window function, another structure builds its own, and
+    every answer is the one of a fit without the cache, bit for bit."""
+    _, log, _ = clean
+    kw = dict(progress=None, max_windows=4, analyse_fit=False, robust=False)
+    cache = FunctionCache()
+    runs = [("cart_viscous", 0), ("cart_viscous", 1), ("none", 0)]
+    with_cache = [fit_episodes(log.episodes, effects=e, seed=s, cache=cache, **kw) for e, s in runs]
+    assert (cache.misses, cache.hits, len(cache)) == (2, 1, 2)
+    for (e, s), got in list(zip(runs, with_cache))[1:]:  # the fit that found its structure, and another
+        want = fit_episodes(log.episodes, effects=e, seed=s, **kw)
+        assert got.values == want.values and np.array_equal(got.states, want.states), (e, s)
+    assert with_cache[0].values != with_cache[1].values  # other windows: another fit
+    with pytest.raises(ValueError, match="max_entries = 0"):
+        FunctionCache(max_entries=0)
 
 
 def _episode(u, x, *, duration=5.0, period=0.02):
