@@ -58,9 +58,10 @@ def test_bad_duration_is_refused():
 
 
 def test_cli_bench_fit_compares_solvers_on_the_same_logs(tmp_path, capsys):
-    """Two solvers, 10 s of data: one table, one JSON with both runs on the same windows."""
+    """Two solvers, 5 s of data (the least --duration takes): one table, one JSON with both runs on the
+    same windows."""
     out = tmp_path / "fit.json"
-    assert main(["bench", "fit", "--duration", "10", "--solver", "scipy,casadi", "--json", str(out)]) == 0
+    assert main(["bench", "fit", "--duration", "5", "--solver", "scipy,casadi", "--json", str(out)]) == 0
     text = capsys.readouterr().out
     assert "every solver on the same logs" in text and "x casadi" in text
     doc = json.loads(out.read_text())

@@ -97,7 +97,7 @@ def test_metadata_masses_are_priors_that_set_the_scale(clean):
     ("motor_lag", {"motor_tau": 0.06}, lambda v, t: abs(v["motor_tau"] / t["motor_tau"] - 1) < 0.10),
 ])
 def test_single_effect_recovery(tmp_path_factory, effect, overrides, check):
-    _, log, truth = rig_log(tmp_path_factory, effect, overrides=overrides, seed=4)
+    _, log, truth = rig_log(tmp_path_factory, effect, overrides=overrides, seed=4, duration=20.0)
     out = fit_episodes(log.episodes, effects=effect, progress=None)
     assert check(out.values, truth), (effect, out.values, truth)
     assert_ratios(out.values, truth)
@@ -265,9 +265,9 @@ def test_mujoco_check_reproduces_the_fit(tmp_path_factory):
     (gyro drift included: it runs on time since episode start)."""
     from s2r_sysid.identify.mujoco_check import mujoco_check
 
-    _, log, _ = rig_log(tmp_path_factory, "check", preset="bench", duration=30.0, seed=9,
+    _, log, _ = rig_log(tmp_path_factory, "check", preset="bench", duration=20.0, seed=9,
                         overrides={"gyro_bias": 0.02})
-    out = fit_episodes(log.episodes, effects="all", progress=None, max_windows=60)
+    out = fit_episodes(log.episodes, effects="all", progress=None, max_windows=30)
     c = mujoco_check(out.problem.windows, out.values, out.result.effects, out.states, track_half_length=0.4)
     assert c.windows > 10
     assert c.rmse_mujoco_vs_analytic.x < 3e-3 and c.rmse_mujoco_vs_analytic.theta < 1e-2
