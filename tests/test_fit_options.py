@@ -45,6 +45,16 @@ def test_options_and_keywords_give_the_same_fit(episodes):
     assert np.isfinite(a.values["cart_viscous"])
 
 
+def test_unanalysed_fit_without_a_known_mass_reports_the_anchor(episodes):
+    """analyse_fit=False with no mass or force known (the scale anchor, mass_pole, is not
+    moved by the solver): the result holds every parameter (was a KeyError)."""
+    out = fit_episodes(episodes, progress=None, use_metadata=False, **{**QUICK, "max_windows": 4})
+    anchor = out.result.param("mass_pole")
+    assert "mass_pole" not in out.problem.free and anchor.value == out.values["mass_pole"]
+    assert (anchor.lower, anchor.upper) == (out.problem.catalogue.parameter("mass_pole").lower,
+                                            out.problem.catalogue.parameter("mass_pole").upper)
+
+
 def test_unknown_keyword_is_a_type_error(episodes):
     with pytest.raises(TypeError, match="max_iters"):
         fit_episodes(episodes, max_iters=3, progress=None)

@@ -369,7 +369,9 @@ def _estimates(cat, problem: FitProblem, values, ident: Identifiability, user_fi
         if d.name in user_fixed:
             out.append(ParamEstimate(d.name, d.unit, v, None, True, True, False, d.lower, d.upper, "fixed (--fix)"))
             continue
-        lo, hi = problem.lower[d.name], problem.upper[d.name]
+        # the catalogue's bounds for a parameter the problem does not move (the scale
+        # anchor, when the fit is not analysed)
+        lo, hi = problem.lower.get(d.name, d.lower), problem.upper.get(d.name, d.upper)
         span = hi - lo
         tol = min(1e-3 * span, 1e-3 * max(d.scale, abs(v)))
         at_bound = bool(span > 0 and (v - lo <= tol or hi - v <= tol))
