@@ -22,9 +22,9 @@ def test_identified_beats_hand_tuned_and_gymnasium_on_heldout_ini():
     cat = default_catalogue()
     # 100 of the training windows (a seeded, even subsample): the same claim at a fraction of
     # the fit's time (the fit on all of them is make example's). Measured on validate:
-    # identified 1.6 mm / 65 mrad, hand-tuned 19.6 / 84.6,
-    # gymnasium 52.3 / 216.0
-    fit = fit_episodes(train, effects="all", max_windows=100, progress=None)
+    # identified 1.6 mm / 65 mrad, hand-tuned 19.6 / 84.6, gymnasium 52.3 / 216.0
+    # (the values are what is scored: the uncertainty analysis is skipped)
+    fit = fit_episodes(train, effects="all", max_windows=100, progress=None, analyse_fit=False)
     windows = make_windows(heldout, window_s=0.3)
     models = {
         "identified": identified_model(fit.result, catalogue=cat),
