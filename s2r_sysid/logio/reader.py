@@ -28,7 +28,6 @@ import math
 import os
 import re
 import struct
-import zlib
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -47,11 +46,6 @@ from s2r_sysid.logio.episode import Episode, split_nonfinite
 MAGIC = b"\x89MCAP0\r\n"
 _HDR = struct.Struct("<BQ")
 _MSG = struct.Struct("<HIQQ")  # channel id, sequence, log_time, publish_time
-# a chunk's fixed head: message start and end times, uncompressed size and CRC, length of
-# the compression name
-_CHUNK_HEAD = struct.Struct("<QQQII")
-_U64 = struct.Struct("<Q")
-_INDEX_MAX = 2**63 - 1
 _KNOWN_OPCODES = frozenset(int(o) for o in Opcode)
 # A plausible record start: a known opcode and a length below 4 GiB (high bytes zero).
 _CANDIDATE = re.compile(rb"(?=[\x01-\x0f][\x00-\xff]{4}\x00\x00\x00\x00)", re.DOTALL)
@@ -154,40 +148,12 @@ def _stream(body: bytes) -> ReadDataStream:
     return ReadDataStream(io.BytesIO(body))
 
 
-def _read_chunk(body: bytes) -> Chunk:
-    """``Chunk.read`` of a chunk record's body, by ``struct`` on the bytes (several times
-    faster than its stream of small reads; a log of small chunks spends most of its
-    reading time there). Same fields, and it fails where ``Chunk.read`` fails: a field cut
-    short, or a compression name that is not UTF-8; like it, a byte string cut short is
-    kept as far as it goes (a length beyond 2^63 - 1 fails)."""
-    if len(body) < _CHUNK_HEAD.size:
-        raise _Bad("chunk header cut short")
-    start, end, size, crc, n_name = _CHUNK_HEAD.unpack_from(body, 0)
-    pos = _CHUNK_HEAD.size
-    name = body[pos:pos + n_name]
-    if n_name and not name:
-        raise _Bad("chunk compression name cut short")
-    pos += len(name)
-    if len(body) - pos < _U64.size:
-        raise _Bad("chunk records length cut short")
-    (n_data,) = _U64.unpack_from(body, pos)
-    if n_data > _INDEX_MAX:  # Chunk.read's stream read overflows
-        raise _Bad("chunk records length out of range")
-    pos += _U64.size
-    records = body[pos:pos + n_data]
-    if n_data and not records:
-        raise _Bad("chunk records cut short")
-    return Chunk(compression=str(name, "utf-8"), data=records, message_end_time=end, message_start_time=start,
-                 uncompressed_crc=crc, uncompressed_size=size)
-
-
-def _inner_records(data: bytes, channels: dict, schemas: dict, out: list) -> None:
-    """Records inside a decompressed chunk: schemas, channels, messages (added to
-    ``channels``, ``schemas`` and ``out`` only if the whole chunk is intact)."""
+def _inner_records(data: bytes, scan: _Scan, out: list) -> None:
+    """Records inside a decompressed chunk: schemas, channels, messages."""
     n = len(data)
     pos = 0
-    found_channels = {}
-    found_schemas = {}
+    channels = {}
+    schemas = {}
     while pos < n:
         if n - pos < 9:
             raise _Bad("chunk records end mid-record")
@@ -202,13 +168,13 @@ def _inner_records(data: bytes, channels: dict, schemas: dict, out: list) -> Non
             out.append((cid, log_time, pub, data[pos + 31:end]))
         elif opcode == Opcode.CHANNEL:
             ch = Channel.read(_stream(data[pos + 9:end]))
-            found_channels[ch.id] = ch
+            channels[ch.id] = ch
         elif opcode == Opcode.SCHEMA:
             sc = Schema.read(_stream(data[pos + 9:end]))
-            found_schemas[sc.id] = sc
+            schemas[sc.id] = sc
         pos = end
-    channels.update(found_channels)
-    schemas.update(found_schemas)
+    scan.channels.update(channels)
+    scan.schemas.update(schemas)
 
 
 def _record(data: bytes, pos: int, scan: _Scan | None) -> tuple[int, int, object]:
@@ -226,27 +192,21 @@ def _record(data: bytes, pos: int, scan: _Scan | None) -> tuple[int, int, object
     body = data[pos + 9:end]
     try:
         if opcode == Opcode.CHUNK:
-            chunk = _read_chunk(body)
+            chunk = Chunk.read(_stream(body))
             if chunk.compression not in ("", "zstd", "lz4"):
                 raise _Bad(f"unknown chunk compression {chunk.compression!r}")
             if chunk.uncompressed_size > 1 << 31:
                 raise _Bad("implausible chunk size")
-            if chunk.compression:
-                stream, size = get_chunk_data_stream(chunk, validate_crc=True)
-                raw = stream.read(size) if size else b""
-            else:  # what get_chunk_data_stream does for an uncompressed chunk
-                raw = chunk.data
-                if chunk.uncompressed_crc != 0 and zlib.crc32(raw) != chunk.uncompressed_crc:
-                    raise _Bad("chunk CRC mismatch")
+            stream, size = get_chunk_data_stream(chunk, validate_crc=True)
+            raw = stream.read(size) if size else b""
             if len(raw) != chunk.uncompressed_size:
                 raise _Bad("chunk size mismatch")
             msgs: list = []
-            channels: dict = {}
-            schemas: dict = {}
-            _inner_records(raw, channels, schemas, msgs)
+            tmp = _Scan(size=0)
+            _inner_records(raw, tmp, msgs)
             if scan is not None:
-                scan.channels.update(channels)
-                scan.schemas.update(schemas)
+                scan.channels.update(tmp.channels)
+                scan.schemas.update(tmp.schemas)
                 scan.messages.extend(msgs)
                 scan.chunks += 1
                 scan.chunk_bytes += end - pos
