@@ -66,7 +66,7 @@ def test_selection_passes_its_options_to_every_fit(monkeypatch):
 
     seen = []
 
-    def fake_fit(train, *, options, progress):
+    def fake_fit(train, *, options, progress, cache=None):
         seen.append(options)
         raise RuntimeError("stop")
 
@@ -78,6 +78,13 @@ def test_selection_passes_its_options_to_every_fit(monkeypatch):
         select._run_task(task)
     assert seen[0].effects == ("latency",) and seen[0].start == {"latency": 0.01}
     assert seen[0].solver == "scipy" and seen[0].max_windows == 7 and seen[0].seed == 9
+    # a model's folds run as one job and share one FunctionCache (same window structure)
+    from s2r_sysid.identify.casadi_fit import FunctionCache
+
+    runs = []
+    monkeypatch.setattr(select, "_run_task", lambda t, *, cache=None: runs.append((t.fold, cache)) or t.fold)
+    assert select._run_job((task, dataclasses.replace(task, fold=1))) == [0, 1]
+    assert isinstance(runs[0][1], FunctionCache) and runs[1][1] is runs[0][1]
 
 
 # --- FitStatus from the solver's status code ------------------------------------------

@@ -346,8 +346,18 @@ def _train_residuals(outcome) -> tuple[np.ndarray, tuple[float, float]]:
     return raw, (float(pr.sigma[0]), float(pr.sigma[1]))
 
 
-def _run_task(task: _Task):
-    """Fit on a fold's training episodes (or take ``start`` as is) and score on its test."""
+def _run_job(tasks: Sequence[_Task]) -> list:
+    """``_run_task`` of one model's folds in turn, sharing one ``FunctionCache``: the folds
+    have the same window structure, so the later ones skip building the CasADi functions."""
+    from s2r_sysid.identify.casadi_fit import FunctionCache
+
+    cache = FunctionCache(max_entries=2)
+    return [_run_task(t, cache=cache) for t in tasks]
+
+
+def _run_task(task: _Task, *, cache=None):
+    """Fit on a fold's training episodes (or take ``start`` as is) and score on its test;
+    ``cache``: a ``casadi_fit.FunctionCache`` shared with other fits (``_run_job``)."""
     import time
 
     from s2r_sysid.identify.fit import fit_episodes
@@ -357,7 +367,7 @@ def _run_task(task: _Task):
     if task.fit:
         options = replace(task.options, effects=tuple(task.effects), start=task.start, catalogue=cat)
         try:
-            outcome = fit_episodes(list(task.train), options=options, progress=None)
+            outcome = fit_episodes(list(task.train), options=options, progress=None, cache=cache)
         except S2RError as exc:
             if task.start is None:  # the base model: there is nothing to compare with
                 raise
@@ -460,15 +470,20 @@ def forward_selection(episodes: Sequence[Episode], *, heldout: Sequence[Episode]
 
     def evaluate_many(jobs):
         """jobs: list of (effects, per-fold start dicts | None, fit flag) -> Evaluations."""
-        tasks = []
+        # one job per model, its folds' fits sharing the CasADi functions (``_run_job``),
+        # when there are enough models to keep every worker busy; else one job per fold
+        per_model = pool is None or len(jobs) >= 2 * workers
+        grouped, owner = [], []
         for j, (effects, starts, fit) in enumerate(jobs):
-            for f, fold in enumerate(fold_list):
-                tasks.append((j, _Task(f, fold.train, fold.test, tuple(effects),
-                                       None if starts is None else starts[f], opts, fit)))
+            tasks = [_Task(f, fold.train, fold.test, tuple(effects), None if starts is None else starts[f], opts, fit)
+                     for f, fold in enumerate(fold_list)]
+            for g in ([tasks] if per_model else [[t] for t in tasks]):
+                grouped.append(tuple(g))
+                owner.append(j)
         if pool is None:
-            results = [(j, _run_task(t)) for j, t in tasks]
+            results = [(owner[i], r) for i, g in enumerate(grouped) for r in _run_job(g)]
         else:
-            results = [(tasks[i][0], r) for i, r in pool.imap_unordered(_run_task, [t for _, t in tasks])]
+            results = [(owner[i], r) for i, rs in pool.imap_unordered(_run_job, grouped) for r in rs]
         out = []
         for j, (effects, _, _) in enumerate(jobs):
             rs = sorted((r for jj, r in results if jj == j), key=lambda r: r.fold)
