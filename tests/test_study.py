@@ -16,7 +16,9 @@ from s2r_sysid.study.trials import Trial, mean_ci, run_trial, run_trials
 
 
 def _tiny_trial(index=0, **train):
-    base = dict(model="gymnasium", timesteps=600, predictor="none", eval_every=0, checkpoint_every=10**6)
+    # 200 steps (one rollout of the tuned preset's 256; DQN learns from step 1000): exploration,
+    # seeding and scoring are what a trial's equality checks see
+    base = dict(model="gymnasium", timesteps=200, predictor="none", eval_every=0, checkpoint_every=10**6)
     return Trial(index, f"tiny {index}", {}, 0, "dqn", dict(base, **train), 2, 1.0, 5)
 
 
@@ -123,7 +125,7 @@ def test_mean_ci_is_the_student_t_interval():
 def test_a_trial_is_a_function_of_its_seed():
     a, b = run_trial(_tiny_trial()), run_trial(_tiny_trial()._asdict())
     assert a.comparable() == b.comparable()
-    assert a.timesteps >= 600 and len(a.balance_s) == 2 and a.curve
+    assert a.timesteps >= 200 and len(a.balance_s) == 2 and a.curve
     c = run_trial(_tiny_trial()._replace(seed=1))
     assert c.curve != a.curve
 
@@ -165,19 +167,29 @@ def test_reuse_takes_identical_trials_and_runs_only_the_new_ones(tmp_path):
         read_progress(bad)
 
 
-def test_the_process_pool_gives_the_same_results_as_one_process():
-    trials = [_tiny_trial(0), _tiny_trial(1, latency=0.04)]
-    one = run_trials(trials, workers=1, stream=None)
-    pool = run_trials(trials, workers=2, stream=None)
-    assert [r.comparable() for r in pool] == [r.comparable() for r in one]
+#: Three trials of three settings: on two pool workers, one worker runs two of them (a
+#: trial must not depend on what its process ran before).
+POOL_TRIALS = (_tiny_trial(0), _tiny_trial(1, latency=0.04), _tiny_trial(2, sensor_noise=(0.01, 0.01)))
 
 
-def test_ray_local_gives_the_same_results_as_the_process_pool():
+@pytest.fixture(scope="module")
+def one_process():
+    """``POOL_TRIALS`` run in this process, one after the other."""
+    return run_trials(POOL_TRIALS, workers=1, stream=None)
+
+
+def test_the_process_pool_gives_the_same_results_as_one_process(one_process):
+    pool = run_trials(POOL_TRIALS, workers=2, stream=None)
+    assert [r.comparable() for r in pool] == [r.comparable() for r in one_process]
+
+
+def test_ray_local_gives_the_same_results_as_the_process_pool(one_process, monkeypatch):
     pytest.importorskip("ray", reason="Ray is not installed: pip install 's2r-sysid[ray]' (make setup installs it)")
-    trials = [_tiny_trial(0), _tiny_trial(1, sensor_noise=(0.01, 0.01))]
-    one = run_trials(trials, workers=1, stream=None)  # the pool gives the same (the test above)
-    ray = run_trials(trials, workers=2, ray="local", stream=None)
-    assert [r.comparable() for r in ray] == [r.comparable() for r in one]
+    # no Python workers started ahead for the driver (Tune's trials get their own): a cheaper start
+    monkeypatch.setenv("RAY_prestart_worker_first_driver", "0")
+    trials = [POOL_TRIALS[0], POOL_TRIALS[2]]
+    ray = run_trials(trials, workers=2, ray="local", stream=None)  # the pool gives the same (the test above)
+    assert [r.comparable() for r in ray] == [one_process[0].comparable(), one_process[2].comparable()]
 
 
 # --- the commands ----------------------------------------------------------------------------------
@@ -185,7 +197,8 @@ def test_ray_local_gives_the_same_results_as_the_process_pool():
 @pytest.mark.parametrize("study", ["hyper", "delay", "noise", "track", "final"])
 def test_every_sweep_runs_quick_from_the_command_line(tmp_path, study):
     out = tmp_path / study
-    assert main(["study", study, "--quick", "--workers", "1", "--out", str(out)]) == 0
+    # 200 steps, not --quick's 1000: the sweep's groups, figures and files are checked, not its policies
+    assert main(["study", study, "--quick", "--timesteps", "200", "--workers", "1", "--out", str(out)]) == 0
     doc = json.loads((out / "study.json").read_text())
     assert doc["format"] == "s2r-study/1" and doc["study"] == study
     n = {"hyper": 6, "delay": 6, "noise": 2, "track": 2, "final": 3}[study]

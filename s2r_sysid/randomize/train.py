@@ -630,8 +630,10 @@ def check_resume(config: TrainConfig, out: Path, checkpoint: Path) -> None:
 STDERR = "stderr"
 
 
-def train(config: TrainConfig, *, stream=STDERR) -> dict:
-    """Train one policy; returns a summary ``{"policy", "seconds", "timesteps", "episodes", ...}``."""
+def train(config: TrainConfig, *, stream=STDERR, plot: bool = True) -> dict:
+    """Train one policy; returns a summary ``{"policy", "seconds", "timesteps", "episodes", ...}``.
+    ``plot=False``: no ``curve.png`` (a study trial, whose folder is thrown away, plots
+    nothing; about 0.35 s a run, 1.3 s in a fresh process that has not imported matplotlib)."""
     import dataclasses
 
     stream = sys.stderr if stream == STDERR else stream
@@ -751,8 +753,9 @@ def train(config: TrainConfig, *, stream=STDERR) -> dict:
     if sampler is not None:
         write_json(out / "randomize.json", sampler.distribution.to_json())
     write_curve(out / "curve.csv", curve)
-    plot_curve(out / "curve.png", curve, title=f"DQN ({config.preset}) on {model_info['name']}"
-               + (" with randomisation" if sampler is not None else "") + f", seed {config.seed}")
+    if plot:
+        plot_curve(out / "curve.png", curve, title=f"DQN ({config.preset}) on {model_info['name']}"
+                   + (" with randomisation" if sampler is not None else "") + f", seed {config.seed}")
     venv.close()
     last = [r[2] for r in curve[-50:]]
     return {"config": config, "control_period_source": period_source, "timesteps_source": steps_source,

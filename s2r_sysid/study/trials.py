@@ -130,7 +130,7 @@ def run_trial(trial: Trial | Mapping) -> TrialResult:
             from s2r_sysid.deploy.runner import load_policy
             from s2r_sysid.randomize.train import read_curve, train
 
-            summary = train(config, stream=None)
+            summary = train(config, stream=None, plot=False)  # the folder is thrown away
             steps, seconds = int(summary["timesteps"]), float(summary["seconds"])
             curve = [[r[0], r[2]] for r in read_curve(config.out / "curve.csv")]
             runner = load_policy(config.out / "policy.zip")
