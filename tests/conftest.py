@@ -112,3 +112,36 @@ def write_foreign_mcap(path: Path, *, chunk_size: int, compression, n: int = 200
             w.add_message(m, log_time=t, publish_time=t, data=json.dumps({"x": 0.001 * k, "theta": 0.5}).encode())
         w.finish()
     return path
+
+
+# --- tstudy: one small trained policy for the whole run (session, shared by xdist workers) ---
+
+#: Steps of the shared policy: enough that seed 0 balances the ideal rig far better than
+#: chance (3000 steps: 15 x chance's median balance time, 2000 steps: 2.7 x; measured).
+TRAINED_POLICY_STEPS = 3000
+
+
+@pytest.fixture(scope="session")
+def trained_policy(tmp_path_factory) -> Path:
+    """The folder of a DQN trained ``TRAINED_POLICY_STEPS`` steps on the nominal model
+    (seed 0, a checkpoint half way): the contract files of ``train``. Trained once per run:
+    under xdist the workers share it (a file lock; the first trains, the others wait).
+    Read it only: copy it to change it."""
+    import os
+
+    pytest.importorskip("stable_baselines3", reason="training needs the train extra (stable-baselines3)")
+    from filelock import FileLock
+
+    from s2r_sysid.randomize.train import TrainConfig, run_train
+
+    if os.environ.get("PYTEST_XDIST_WORKER") is None:
+        root = tmp_path_factory.mktemp("trained_policy")
+    else:  # the run's temporary root, shared by its workers (each has its own basetemp below it)
+        root = tmp_path_factory.getbasetemp().parent / "trained_policy"
+        root.mkdir(exist_ok=True)
+    out = root / "policy"
+    with FileLock(str(root / "train.lock")):
+        if not (out / "train.result.json").is_file():
+            run_train(TrainConfig(out=out, model="nominal", timesteps=TRAINED_POLICY_STEPS, seed=0, progress=False,
+                                  checkpoint_every=TRAINED_POLICY_STEPS // 2, eval_episodes=1), stream=None)
+    return out

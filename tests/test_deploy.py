@@ -244,14 +244,9 @@ def test_frames_that_wait_behind_a_slow_runner_are_skipped_and_counted(device, t
     assert read_log(res.log).messages["/cartpole/measurement"] == c.frames  # skipped frames are still logged
 
 
-def test_a_trained_policy_runs_through_its_runner(device, tmp_path):
-    pytest.importorskip("stable_baselines3", reason="training needs the train extra (stable-baselines3)")
-    from s2r_sysid.randomize.train import TrainConfig, run_train
-
-    run_train(TrainConfig(out=tmp_path / "policy", model="nominal", timesteps=600, seed=0, progress=False),
-              stream=None)
+def test_a_trained_policy_runs_through_its_runner(device, tmp_path, trained_policy):
     dev = device()
-    res = run_deploy(_config(dev.path, tmp_path / "dqn.mcap", policy=str(tmp_path / "policy" / "policy.zip"),
+    res = run_deploy(_config(dev.path, tmp_path / "dqn.mcap", policy=str(trained_policy / "policy.zip"),
                              duration=1.0), stream=None)
     assert res.episodes[0].reason in ("end_of_run", "fall", "track_limit")
     assert res.counts.commands > 0

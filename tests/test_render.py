@@ -207,14 +207,9 @@ def test_backend_choice(monkeypatch):
     assert backend.choose_backend({}) == "egl"  # Mesa's software EGL when OSMesa is missing
 
 
-def test_a_policy_renders_on_a_virtual_rig(tmp_path):
-    pytest.importorskip("stable_baselines3", reason="training needs the train extra (stable-baselines3)")
-    from s2r_sysid.randomize.train import TrainConfig, run_train
-
-    run_train(TrainConfig(out=tmp_path / "policy", model="nominal", timesteps=600, seed=0, progress=False),
-              stream=None)
+def test_a_policy_renders_on_a_virtual_rig(tmp_path, trained_policy):
     out = tmp_path / "policy.gif"
-    assert main(["render", "--policy", str(tmp_path / "policy" / "policy.zip"), "--rig", "bench", "--duration", "1",
+    assert main(["render", "--policy", str(trained_policy / "policy.zip"), "--rig", "bench", "--duration", "1",
                  "--fps", "10", "--size", "64x48", "--overlay", "--out", str(out)]) == 0
     from PIL import Image
 

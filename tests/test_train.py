@@ -4,8 +4,6 @@ from __future__ import annotations
 
 import json
 import math
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -183,31 +181,20 @@ def test_randomised_env_draws_new_physics_each_episode():
 
 # --- training, the sidecar and the runner ----------------------------------------------------------
 
-@pytest.fixture(scope="module")
-def tiny_policy(tmp_path_factory):
-    pytest.importorskip("stable_baselines3", reason="training needs the train extra (stable-baselines3)")
-    from s2r_sysid.randomize.train import TrainConfig, run_train
-
-    out = tmp_path_factory.mktemp("tiny") / "policy"
-    run_train(TrainConfig(out=out, model="nominal", timesteps=4000, seed=0, progress=False,
-                          checkpoint_every=2000), stream=None)
-    return out
-
-
-def test_train_writes_the_contract_files(tiny_policy):
+def test_train_writes_the_contract_files(trained_policy):
     for name in ("policy.zip", "policy.json", "train.config.json", "train.result.json", "curve.csv", "curve.png"):
-        assert (tiny_policy / name).is_file(), name
-    doc = json.loads((tiny_policy / "policy.json").read_text())
+        assert (trained_policy / name).is_file(), name
+    doc = json.loads((trained_policy / "policy.json").read_text())
     assert doc["format"] == "s2r-policy/1"
     assert doc["actions"]["levels"] == [-1.0, 1.0]
     assert doc["control_period"] == 0.02
     assert doc["observation"]["size"] == 7
     assert doc["model"]["name"] == "nominal"
     assert doc["training"]["seed"] == 0 and "torch" in doc["training"]["versions"]
-    assert sorted((tiny_policy / "checkpoints").glob("step-*.zip"))
+    assert sorted((trained_policy / "checkpoints").glob("step-*.zip"))
 
 
-def test_tiny_policy_balances_the_ideal_rig_better_than_chance(tiny_policy):
+def test_tiny_policy_balances_the_ideal_rig_better_than_chance(trained_policy):
     from s2r_sysid.deploy.evaluate import evaluate_on_rig
     from s2r_sysid.deploy.runner import load_policy
 
@@ -223,17 +210,17 @@ def test_tiny_policy_balances_the_ideal_rig_better_than_chance(tiny_policy):
         def act(self, t, x, theta):
             return float(self.rng.choice([-1.0, 1.0]))
 
-    runner = load_policy(tiny_policy / "policy.zip")
+    runner = load_policy(trained_policy / "policy.zip")
     trained = evaluate_on_rig(runner, "ideal", episodes=8, duration=5.0, seed=3)
     chance = evaluate_on_rig(Coin(), "ideal", episodes=8, duration=5.0, seed=3)
     med = lambda ev: float(np.median([e.seconds for e in ev.ends]))  # noqa: E731
     assert med(trained) > 3 * med(chance), (trained.format(), chance.format())
 
 
-def test_runner_api(tiny_policy):
+def test_runner_api(trained_policy):
     from s2r_sysid.deploy import load_policy
 
-    r = load_policy(tiny_policy / "policy.zip")
+    r = load_policy(trained_policy / "policy.zip")
     assert r.control_period == 0.02
     r.reset()
     us = [r.act(0.02 * k, 0.0, 0.01) for k in range(5)]
@@ -249,7 +236,8 @@ def test_same_seed_same_policy(tmp_path):
     from s2r_sysid.randomize.train import TrainConfig, train
 
     def weights(out, seed):
-        train(TrainConfig(out=out, model="nominal", randomize=True, timesteps=1500, seed=seed, progress=False,
+        # 1001 steps: one round of gradient steps (DQN learns from step 1000, every 256 steps)
+        train(TrainConfig(out=out, model="nominal", randomize=True, timesteps=1001, seed=seed, progress=False,
                           eval_episodes=1),
               stream=None)
         from stable_baselines3 import DQN
@@ -282,33 +270,36 @@ def _copy_policy(src: Path, dst: Path, **changes) -> Path:
     ({"format": "s2r-policy/2"}, "cannot read"),
     ({"observation.size": 8}, "observation.size"),
 ])
-def test_sidecar_that_does_not_match_is_refused(tiny_policy, tmp_path, changes, needle):
+def test_sidecar_that_does_not_match_is_refused(trained_policy, tmp_path, changes, needle):
     from s2r_sysid.deploy import load_policy
 
-    p = _copy_policy(tiny_policy, tmp_path / "bad", **changes)
+    p = _copy_policy(trained_policy, tmp_path / "bad", **changes)
     with pytest.raises(S2RError, match=needle) as err:
         load_policy(p)
     assert "\n" not in str(err.value)
 
 
-def test_period_mismatch_is_refused(tiny_policy):
+def test_period_mismatch_is_refused(trained_policy):
     from s2r_sysid.deploy import load_policy
     from s2r_sysid.deploy.evaluate import evaluate_on_rig
 
     with pytest.raises(S2RError, match="control period"):
-        evaluate_on_rig(load_policy(tiny_policy / "policy.zip"), "slow", episodes=1, duration=1.0, seed=0)
+        evaluate_on_rig(load_policy(trained_policy / "policy.zip"), "slow", episodes=1, duration=1.0, seed=0)
 
 
-def test_evaluate_cli_writes_json(tiny_policy, tmp_path):
+def test_evaluate_cli_writes_json(trained_policy, tmp_path, capsys):
+    # in this process (`python -m s2r_sysid` itself is test_params'): the command, its flags and its JSON
+    from s2r_sysid.cli import main
+
     out = tmp_path / "ev.json"
-    r = subprocess.run([sys.executable, "-m", "s2r_sysid", "evaluate", "--policy", str(tiny_policy / "policy.zip"),
-                        "--rig", "ideal", "--episodes", "2", "--duration", "1", "--json", str(out)],
-                       capture_output=True, text=True, timeout=300)
-    assert r.returncode == 0, r.stderr
+    rc = main(["evaluate", "--policy", str(trained_policy / "policy.zip"), "--rig", "ideal", "--episodes", "2",
+               "--duration", "1", "--json", str(out)])
+    captured = capsys.readouterr()
+    assert rc == 0, captured.err
     doc = json.loads(out.read_text())
     assert doc["episodes"] == 2 and 0.0 <= doc["survival_rate"] <= 1.0
     assert set(doc["ends"]) == {"survived", "fall", "track_limit"}
-    assert "survived" in r.stdout
+    assert "survived" in captured.out
 
 
 def test_train_refuses_bad_options_before_work(tmp_path):
@@ -340,14 +331,15 @@ def test_resume_continues_from_the_last_checkpoint(tmp_path):
     from s2r_sysid.randomize.train import TrainConfig, train
 
     out = tmp_path / "run"
-    cfg = TrainConfig(out=out, model="gymnasium", timesteps=1200, seed=1, progress=False, checkpoint_every=600)
+    cfg = TrainConfig(out=out, model="gymnasium", timesteps=500, seed=1, progress=False, checkpoint_every=250,
+                      eval_episodes=1)
     first = train(cfg, stream=None)
-    assert first["timesteps"] >= 1200
+    assert first["timesteps"] >= 500
     with pytest.raises(S2RError, match="exists"):
         train(cfg, stream=None)  # never overwrites a policy
-    more = train(TrainConfig(out=out, model="gymnasium", timesteps=2400, seed=1, progress=False,
-                             checkpoint_every=600, resume=True), stream=None)
-    assert more["timesteps"] >= 2400
+    more = train(TrainConfig(out=out, model="gymnasium", timesteps=1000, seed=1, progress=False,
+                             checkpoint_every=250, eval_episodes=1, resume=True), stream=None)
+    assert more["timesteps"] >= 1000
     assert more["episodes"] > first["episodes"]
 
 
@@ -384,9 +376,10 @@ def test_bench_transfer_quick_runs_the_whole_chain(tmp_path):
     pytest.importorskip("stable_baselines3", reason="training needs the train extra (stable-baselines3)")
     from s2r_sysid.randomize.transfer import BenchTransferConfig, run_bench_transfer
 
-    # smaller than --quick (20 s of log, 1200 steps): the chain and its table are checked, not its figures
+    # smaller than --quick (20 s of log, 600 steps: DQN learns from step 1000, so the policies are
+    # untrained): the chain and its table are checked, not its figures
     cfg = BenchTransferConfig(quick=True, rigs="ideal", policies="identified,identified+randomize-nopredictor",
-                              work=tmp_path / "w", json=tmp_path / "t.json", timesteps=1200, duration=20.0)
+                              work=tmp_path / "w", json=tmp_path / "t.json", timesteps=600, duration=20.0)
     res = run_bench_transfer(cfg, stream=None)
     assert [(r.rig, r.policy) for r in res.rows] == [("ideal", "identified"),
                                                      ("ideal", "identified+randomize-nopredictor")]
