@@ -29,8 +29,10 @@ MAIN = "import sys; from s2r_sysid.cli import main; sys.exit(main())"
 
 @pytest.fixture(scope="module")
 def log(tmp_path_factory) -> Path:
+    # 20 s (the mixed experiment's first block, swing): the fits reach their first solver
+    # iteration sooner than on 40 s; still 1000 frames to render
     d = tmp_path_factory.mktemp("signals")
-    return run_rig(RigConfig(out=d / "bench.mcap", preset="bench", experiment="mixed", duration=40.0, seed=2))
+    return run_rig(RigConfig(out=d / "bench.mcap", preset="bench", experiment="mixed", duration=20.0, seed=2))
 
 
 def _default_sigint() -> None:
@@ -180,8 +182,8 @@ def test_rig_run_interrupted_keeps_the_old_log_and_a_partial_one(log, tmp_path, 
 
 def test_study_stops_its_trials_and_keeps_the_finished_ones(tmp_path, command):
     out = tmp_path / "study"
-    # 21 trials of a few seconds: the first finishes long before the last
-    cmd = command("study", "delay", "--seeds", "1", "--timesteps", "300", "--episodes", "1", "--workers", "2",
+    # 21 trials of about a second: the first finishes long before the last
+    cmd = command("study", "delay", "--seeds", "1", "--timesteps", "100", "--episodes", "1", "--workers", "2",
                   "--out", out)
     cmd.wait_for(lambda: (out / "trials.jsonl").exists() and (out / "trials.jsonl").read_text().count("\n") >= 1,
                  "a finished trial in trials.jsonl")
@@ -195,7 +197,7 @@ def test_study_stops_its_trials_and_keeps_the_finished_ones(tmp_path, command):
 
 def test_render_stops_and_leaves_no_video(log, tmp_path, command):
     out = tmp_path / "video.mp4"
-    cmd = command("render", log, "--size", "320x240", "--out", out)  # 40 s of log: 2000 frames
+    cmd = command("render", log, "--size", "320x240", "--out", out)  # 20 s of log: 1000 frames
     cmd.wait_for_text("render: 250/")
     rc = cmd.interrupt(signal.SIGINT)
     assert rc == 130, cmd.err.decode()
