@@ -239,7 +239,7 @@ def test_same_seed_same_policy(tmp_path):
         # 1001 steps: one round of gradient steps (DQN learns from step 1000, every 256 steps)
         train(TrainConfig(out=out, model="nominal", randomize=True, timesteps=1001, seed=seed, progress=False,
                           eval_episodes=1),
-              stream=None)
+              stream=None, plot=False)
         from stable_baselines3 import DQN
 
         m = DQN.load(str(out / "policy.zip"), device="cpu")
