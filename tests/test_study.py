@@ -197,8 +197,10 @@ def test_ray_local_gives_the_same_results_as_the_process_pool(one_process, monke
 @pytest.mark.parametrize("study", ["hyper", "delay", "noise", "track", "final"])
 def test_every_sweep_runs_quick_from_the_command_line(tmp_path, study):
     out = tmp_path / study
-    # 200 steps, not --quick's 1000: the sweep's groups, figures and files are checked, not its policies
-    assert main(["study", study, "--quick", "--timesteps", "200", "--workers", "1", "--out", str(out)]) == 0
+    # 50 steps of the study preset, not --quick's 1000: the sweep's groups, figures and files are
+    # checked, not its policies
+    assert main(["study", study, "--quick", "--preset", "study", "--timesteps", "50", "--workers", "1",
+                 "--out", str(out)]) == 0
     doc = json.loads((out / "study.json").read_text())
     assert doc["format"] == "s2r-study/1" and doc["study"] == study
     n = {"hyper": 6, "delay": 6, "noise": 2, "track": 2, "final": 3}[study]
@@ -214,10 +216,10 @@ def test_every_sweep_runs_quick_from_the_command_line(tmp_path, study):
 
 def test_frontier_quick_keeps_the_corners_and_writes_the_contract(tmp_path, capfd):
     out, js = tmp_path / "f", tmp_path / "frontier-copy.json"
-    # 200 steps: the policies are not judged here (their figures are the study's), the grid,
-    # the reference's corners and the contract are
-    assert main(["study", "frontier", "--quick", "--timesteps", "200", "--workers", "1", "--out", str(out),
-                 "--json", str(js)]) == 0
+    # 50 steps of the study preset (4 steps a rollout, where tuned's are 256): the policies are not
+    # judged here (their figures are the study's), the grid, the reference's corners and the contract are
+    assert main(["study", "frontier", "--quick", "--preset", "study", "--timesteps", "50", "--workers", "1",
+                 "--out", str(out), "--json", str(js)]) == 0
     doc = json.loads((out / "frontier.json").read_text())
     assert doc == json.loads(js.read_text())
     assert doc["format"] == "s2r-frontier/1"
