@@ -87,11 +87,13 @@ VALIDATE_CANDIDATES = "cart_coulomb,cart_viscous,deadband"
 
 
 def test_validate_fast(tmp_path, capsys, monkeypatch):
-    """The fast withheld-effect check: one injected effect, one clean rig. The clean rig
-    is the full-catalogue check that a rig without effects gets none (no false
-    positive), which was a test of its own until issue 21. The single trial chooses among
-    the dry friction and the two effects most like it (the whole catalogue's attribution:
-    ``validate`` itself, and test_diagnose_names_the_injected_effect's latency rig)."""
+    """The fast withheld-effect check: one injected effect, one clean rig. The clean rig's
+    whole-catalogue diagnosis is ``test_validate_fast_clean_rig`` (the same trial, a test
+    of its own so that the two run in parallel); here it is asked for over the whole
+    catalogue and answers with an error (a wrong answer, not the end of the run). The
+    single trial chooses among the dry friction and the two effects most like it (the
+    whole catalogue's attribution: ``validate`` itself, and
+    test_diagnose_names_the_injected_effect's latency rig)."""
     from s2r_sysid.diagnose import diagnose as diagnose_mod
 
     asked = []
@@ -99,6 +101,8 @@ def test_validate_fast(tmp_path, capsys, monkeypatch):
 
     def spy(*args, **kw):
         asked.append(kw.get("candidates"))
+        if kw.get("candidates") is None:
+            raise S2RError("the clean rig: test_validate_fast_clean_rig")
         return real(*args, **kw)
 
     monkeypatch.setattr(diagnose_mod, "diagnose_episodes", spy)
@@ -108,8 +112,8 @@ def test_validate_fast(tmp_path, capsys, monkeypatch):
                                       seed=2, json=str(out)), progress=None)
     # the single trial over the candidates, the clean rig over the whole catalogue (None)
     assert asked == [default_catalogue().resolve(VALIDATE_CANDIDATES), None]
+    assert res.trials[1].kind == "clean" and "test_validate_fast_clean_rig" in res.trials[1].error
     assert res.single_accuracy == 1.0
-    assert res.false_positive_rate == 0.0
     t = res.trials[0]
     assert abs(t.recovery["cart_coulomb"]) < 0.1
     # the logs' metadata were 3% off, and the fits' std still cover the injected truth
@@ -117,7 +121,7 @@ def test_validate_fast(tmp_path, capsys, monkeypatch):
     assert cal["count"] == 1 and cal["max"] <= 5.0, t.z
     # the whole-log fit's MJCF predicts about as well as the analytic model
     fid = res.mujoco_fidelity()
-    assert fid["count"] == 2 and fid["worst_x"] <= 1.5 and fid["worst_theta"] <= 1.5, fid
+    assert fid["count"] == 1 and fid["worst_x"] <= 1.5 and fid["worst_theta"] <= 1.5, fid
     assert t.shrink > 0.5 and t.possible_shrink > 0.5
     doc = json.loads(out.read_text())
     assert doc["confusion"]["counts"] and doc["candidates"] == VALIDATE_CANDIDATES
@@ -128,6 +132,23 @@ def test_validate_fast(tmp_path, capsys, monkeypatch):
     assert main(["validate", "--effects", "cart_coulomb", "--candidates", "latency", "--duration", "15"]) == 2
     err = [ln for ln in capsys.readouterr().err.splitlines() if ln.startswith("s2r-sysid: error:")]
     assert len(err) == 1 and "candidates 'latency'" in err[0] and "missing cart_coulomb" in err[0], err
+
+
+def test_validate_fast_clean_rig():
+    """test_validate_fast's clean rig (trial 2 of seed 2: trial seed 2001, 15 s, metadata
+    3% off), diagnosed over the whole catalogue: a rig without effects gets none (no false
+    positive; a test of its own until issue 21), and the whole-log fit's MJCF predicts
+    about as well as the analytic model."""
+    from s2r_sysid.diagnose.validate import ValidateResult, run_trial
+
+    cat = default_catalogue()
+    t = run_trial("clean", (), {}, seed=2 * 1000 + 1, duration=15.0, experiment=ValidateConfig.experiment,
+                  workers=2, cat=cat, metadata_error=ValidateConfig.metadata_error, candidates=None)
+    assert not t.error and t.selected == () and t.correct, (t.selected, t.error)
+    res = ValidateResult((t,), (), t.seconds)
+    assert res.false_positive_rate == 0.0
+    fid = res.mujoco_fidelity()
+    assert fid["count"] == 1 and fid["worst_x"] <= 1.5 and fid["worst_theta"] <= 1.5, fid
 
 
 def test_validate_plans_stribeck_trials_with_coulomb_controls():
