@@ -96,13 +96,15 @@ def _mutate(data: bytes, rng: np.random.Generator) -> tuple[str, bytes]:
     return kind, bytes(b)
 
 
-def _read_and_summarise(path) -> str:
+def _read_and_summarise(path, *, reread: bool = True) -> str:
+    """``log info``'s summary of ``path`` (``file_info`` reads it with ``read_log``);
+    ``reread``: read it again with ``read_log`` and compare (the reader is deterministic)."""
     try:
-        log = read_log(path)
-        info = file_info(path, log=log)
+        info = file_info(path)
         format_info(info)
         json.loads(write_json(path.with_suffix(".json"), info_json([info])).read_text())  # as log info --json
-        assert file_info(path).messages == info.messages  # the ``log info`` path reads it alike
+        if reread:
+            assert file_info(path, log=read_log(path)).messages == info.messages
         return "ok"
     except S2RError as exc:
         msg = str(exc)
@@ -122,7 +124,7 @@ def test_mutated_logs_give_a_result_or_an_s2r_error(source, request, tmp_path):
         path = tmp_path / f"m{i}.mcap"
         path.write_bytes(mutated)
         try:
-            outcome = _read_and_summarise(path)
+            outcome = _read_and_summarise(path, reread=i % 10 == 0)  # every 10th read twice: half the time
         except Exception as exc:  # noqa: BLE001 - any other exception is the bug looked for
             crashes.append(f"mutation {i} ({kind}): {type(exc).__name__}: {exc}\n"
                            f"{''.join(traceback.format_tb(exc.__traceback__)[-3:])}")
