@@ -37,7 +37,15 @@ def latency_log(tmp_path_factory):
 CLI_CANDIDATES = "latency,motor_lag"
 
 
-def test_diagnose_names_the_injected_effect(latency_log, tmp_path, capsys):
+def test_diagnose_names_the_injected_effect(latency_log, tmp_path, capsys, monkeypatch):
+    """The CLI diagnosis of a latency rig. Its report's "where" figures are asked for (base
+    and final model) but not drawn: eight PNGs, seconds of matplotlib, that
+    tests/test_report.py draws and checks through the same write_diagnosis_report."""
+    from s2r_sysid.diagnose import plots
+
+    asked = []
+    monkeypatch.setattr(plots, "where_figures", lambda where, out_dir, *, prefix: asked.append((where.label, prefix))
+                        or [])
     out_json = tmp_path / "diagnosis.json"
     report = tmp_path / "report"
     rc = main(["diagnose", str(latency_log), "--effects", CLI_CANDIDATES, "--json", str(out_json),
@@ -64,6 +72,7 @@ def test_diagnose_names_the_injected_effect(latency_log, tmp_path, capsys):
     assert doc["where"]["findings"]
     assert (report / "report.md").is_file() and (report / "report.html").is_file()
     assert (report / "shrink.png").is_file()
+    assert asked == [("base", "where_base"), ("final", "where_final")]
     assert "latency" in capsys.readouterr().out
 
 
