@@ -111,8 +111,9 @@ def test_a_candidate_whose_fit_fails_does_not_end_the_diagnosis(dry_episodes):
     episodes = dry_episodes
     cat = builtin_catalogue().with_effect(OVERFLOW)
     out = io.StringIO()
+    # at most 40 windows a fit (the log has 59): the rig's 0.3 N dry friction is still plain
     sel = forward_selection(episodes, catalogue=cat, candidates=("overflow", "cart_coulomb"), workers=2, seed=0,
-                            progress=out)
+                            progress=out, max_windows=40)
     assert sel.selected == ("cart_coulomb",)
     first = sel.steps[0].candidates["overflow"]
     assert math.isinf(first.heldout_error_with) and first.p_value == 1.0
