@@ -70,7 +70,11 @@ def test_command_and_sensor_side_parameters(tmp_path_factory):
     res = simulate(RigConfig(out=path, preset="bench", experiment="mixed", duration=10.0, seed=3, effects=eff,
                              overrides={"deadband": 0.1, "gyro_bias": 0.015}))
     log = read_log(path)
-    v = fit_episodes(log.episodes, effects=eff, solver="mujoco", progress=None, analyse_fit=False).values
+    # 12 of the log's 19 windows (an even subsample); errors measured: deadband 2e-5, gyro
+    # bias 4e-5 rad/s, latency 0.13 ms, force_max 0.1% (all 19: 5e-4, 4e-5, 0.08 ms, 0.2%),
+    # at 55% of the CPU
+    v = fit_episodes(log.episodes, effects=eff, solver="mujoco", progress=None, analyse_fit=False,
+                     max_windows=12).values
     t = res.truth
     assert abs(v["deadband"] - t["deadband"]) < 0.005, (v["deadband"], t["deadband"])
     assert abs(v["gyro_bias"] - t["gyro_bias"]) < 2e-4, (v["gyro_bias"], t["gyro_bias"])
