@@ -163,8 +163,22 @@ def test_diagnose_command_report_is_the_builders(where_result, tmp_path, monkeyp
         return real(out_dir, doc, **kw)
 
     monkeypatch.setattr(report, "diagnosis_report", spy)
+    # the base model's where figures are drawn; the final model's (the same function on
+    # the same breakdown here) are named but not drawn: four PNGs less
+    real_where, drawn = plots.where_figures, []
+
+    def where_figures(where, out_dir, *, prefix):
+        drawn.append(prefix)
+        if prefix == "where_base":
+            return real_where(where, out_dir, prefix=prefix)
+        return [out_dir / f"{prefix}_{k}.png" for k in ("regimes", "bands", "correlations", "horizon")]
+
+    monkeypatch.setattr(plots, "where_figures", where_figures)
     md, html = write_diagnosis_report(d, tmp_path / "rep")
     assert len(calls) == 1 and calls[0]["format"] == "s2r-diagnosis/1"
+    assert drawn == ["where_base", "where_final"]
+    assert all((tmp_path / "rep" / f"where_base_{k}.png").read_bytes()[:8] == PNG
+               for k in ("regimes", "bands", "correlations", "horizon"))
     m = md.read_text(encoding="utf-8")
     for title in ("Where the gap lies", "Which effect causes it", "How far it shrinks", "What remains unexplained",
                   "Method"):
