@@ -1,7 +1,9 @@
 """A pool of worker processes that Ctrl-C can stop at any moment.
 
 ``ProcessPool(workers, context=...)`` starts ``workers`` processes, each fed one job at a
-time through its own pipe; ``imap_unordered(fn, jobs)`` yields ``(index, result)`` as jobs
+time through its own pipe (with ``context="forkserver"`` and ``preload=(modules)``, the
+fork server imports those modules once and every worker is forked from it: two workers
+that each need torch cost one import of it, not two); ``imap_unordered(fn, jobs)`` yields ``(index, result)`` as jobs
 finish. Stopping is ``kill()``: every worker is killed and joined, nothing else is waited
 for. As a context manager, the pool kills its workers when the block raises (Ctrl-C,
 SIGTERM, an error) and lets them end normally otherwise.
@@ -26,7 +28,7 @@ from __future__ import annotations
 import multiprocessing
 import os
 import traceback
-from collections.abc import Callable, Iterable, Iterator
+from collections.abc import Callable, Iterable, Iterator, Sequence
 from multiprocessing.connection import wait
 from typing import Any
 
@@ -49,7 +51,10 @@ class WorkerTraceback(Exception):
         return "\n" + str(self.args[0])
 
 
-def _serve(conn, parent: int) -> None:
+def _serve(conn, parent: int | None) -> None:
+    # a worker of the fork server is its child: it watches the server, which ends with the
+    # pool's process (then the worker is re-parented and sees a new parent)
+    parent = os.getppid() if parent is None else parent
     interrupt.worker_init()
     while True:
         try:
@@ -74,17 +79,24 @@ def _serve(conn, parent: int) -> None:
 
 
 class ProcessPool:
-    """``workers`` processes of multiprocessing context ``context`` ("spawn", "fork")."""
+    """``workers`` processes of multiprocessing context ``context`` ("spawn", "fork",
+    "forkserver"); ``preload``: modules the fork server imports before it forks the workers
+    ("forkserver" only; a server already running keeps what it has imported)."""
 
-    def __init__(self, workers: int, *, context: str = "spawn"):
+    def __init__(self, workers: int, *, context: str = "spawn", preload: Sequence[str] = ()):
         if int(workers) < 1:
             raise ValueError(f"workers: {workers!r}; expected at least 1")
+        if preload and context != "forkserver":
+            raise ValueError(f"preload: {tuple(preload)!r} needs context 'forkserver', not {context!r}")
         ctx = multiprocessing.get_context(context)
+        if preload:
+            ctx.set_forkserver_preload(list(preload))
+        watch = None if context == "forkserver" else os.getpid()
         self._workers: list[tuple[Any, Any]] = []  # (process, parent end of its pipe)
         try:
             for _ in range(int(workers)):
                 here, there = ctx.Pipe()
-                proc = ctx.Process(target=_serve, args=(there, os.getpid()), daemon=True)
+                proc = ctx.Process(target=_serve, args=(there, watch), daemon=True)
                 proc.start()
                 there.close()
                 self._workers.append((proc, here))

@@ -908,8 +908,10 @@ def train_seeds(config: TrainConfig, *, stream=STDERR) -> dict:
             for job in jobs:
                 finished(_train_seed(job))
         else:
-            # spawn, not fork: training imports torch, which must not inherit a forked parent's threads
-            with ProcessPool(workers, context="spawn") as pool:
+            # a fork server, not fork: training imports torch, which must not inherit a forked
+            # parent's threads; the server (no threads) imports it once for all the workers
+            with ProcessPool(workers, context="forkserver",
+                             preload=("torch", "stable_baselines3", "s2r_sysid.randomize.train")) as pool:
                 for _, r in pool.imap_unordered(_train_seed, jobs):
                     finished(r)
     per_seed = [results[s] for s in seeds]

@@ -224,11 +224,17 @@ def run_trials(trials: Sequence[Trial], *, workers: int, ray: str | None = None,
     return [done[t.index] for t in trials]
 
 
+#: What a trial imports (the fork server of the pool imports it once for all its workers).
+TRIAL_MODULES = ("torch", "stable_baselines3", "s2r_sysid.randomize.train", "s2r_sysid.deploy.evaluate",
+                 "s2r_sysid.deploy.runner", "s2r_sysid.control", "s2r_sysid.study.trials")
+
+
 def _run_pool(trials, *, workers: int, finished) -> None:
     from s2r_sysid.processes import ProcessPool
 
-    # spawn, not fork: a trial imports torch, which must not inherit a forked parent's threads
-    with ProcessPool(min(workers, len(trials)), context="spawn") as pool:
+    # a fork server, not fork: a trial imports torch, which must not inherit a forked parent's
+    # threads; the server (no threads) imports it once for all the workers, spawn would in each
+    with ProcessPool(min(workers, len(trials)), context="forkserver", preload=TRIAL_MODULES) as pool:
         for _, result in pool.imap_unordered(run_trial, [t._asdict() for t in trials]):
             finished(result)
 
