@@ -125,9 +125,10 @@ def test_study_rig_sensors(study_mixed):
 
 
 def test_same_seed_same_bytes(tmp_path):
-    a = rig(tmp_path, "a", preset="study", experiment="mixed", duration=30.0, seed=7)
-    b = rig(tmp_path, "b", preset="study", experiment="mixed", duration=30.0, seed=7)
-    c = rig(tmp_path, "c", preset="study", experiment="mixed", duration=30.0, seed=8)
+    # 22 s: the mixed experiment's 20-s swing block and the start of its balance block (episode draws)
+    a = rig(tmp_path, "a", preset="study", experiment="mixed", duration=22.0, seed=7)
+    b = rig(tmp_path, "b", preset="study", experiment="mixed", duration=22.0, seed=7)
+    c = rig(tmp_path, "c", preset="study", experiment="mixed", duration=22.0, seed=8)
     assert a.read_bytes() == b.read_bytes()
     assert a.read_bytes() != c.read_bytes()
 
