@@ -197,7 +197,8 @@ def test_study_stops_its_trials_and_keeps_the_finished_ones(tmp_path, command):
 
 def test_render_stops_and_leaves_no_video(log, tmp_path, command):
     out = tmp_path / "video.mp4"
-    cmd = command("render", log, "--size", "320x240", "--out", out)  # 20 s of log: 1000 frames
+    # 20 s of log: 1000 frames; small frames: stopped at 250 sooner (96x64: 10 ms a frame, 320x240: 17)
+    cmd = command("render", log, "--size", "96x64", "--out", out)
     cmd.wait_for_text("render: 250/")
     rc = cmd.interrupt(signal.SIGINT)
     assert rc == 130, cmd.err.decode()
