@@ -224,5 +224,5 @@ def test_bench_render_quick(tmp_path, capsys):
 
     doc = json.loads(out.read_text())
     assert [(f["width"], f["overlay"]) for f in doc["figures"]] == [(320, False), (320, True)]
-    assert all(f["frames"] == 101 and f["frames_per_s"] > 0 and f["realtime_ratio"] > 0 for f in doc["figures"])
+    assert all(f["frames"] == 51 and f["frames_per_s"] > 0 and f["realtime_ratio"] > 0 for f in doc["figures"])
     assert "x real time" in capsys.readouterr().out

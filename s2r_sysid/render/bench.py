@@ -24,7 +24,7 @@ SIZES = ((320, 240), (640, 480))
 @dataclass(frozen=True)
 class BenchRenderConfig:
     json: Path | None = None
-    quick: bool = False  # a 2 s clip at 320x240 only
+    quick: bool = False  # a 1 s clip at 320x240 only (a check that the bench runs, not a figure)
     seed: int = 0
 
 
@@ -88,7 +88,7 @@ def run_bench_render(config: BenchRenderConfig) -> BenchRenderResult:
     if config.json is not None:
         check_output_file(config.json, option="--json")
     choose_backend()
-    clip_s = 2.0 if config.quick else CLIP_S
+    clip_s = 1.0 if config.quick else CLIP_S
     sizes = SIZES[:1] if config.quick else SIZES
     preset = get_preset("bench")
     model = nominal_model()
