@@ -183,13 +183,21 @@ def test_the_process_pool_gives_the_same_results_as_one_process(one_process):
     assert [r.comparable() for r in pool] == [r.comparable() for r in one_process]
 
 
-def test_ray_local_gives_the_same_results_as_the_process_pool(one_process, monkeypatch):
+#: Two reference trials whose results differ (a swapped or lost result shows): no torch in
+#: Ray's trial processes, whose start-up is most of the test. A DQN trial in another process
+#: is the pool test's (the trial code is the same under Ray).
+RAY_TRIALS = (Trial(0, "ref quiet", {}, 0, "reference", _tiny_trial(0).train, 3, 3.0, 5),
+              Trial(1, "ref noisy", {}, 0, "reference", _tiny_trial(1).train, 3, 3.0, 5, (0.05, 0.3)))
+
+
+def test_ray_local_gives_the_same_results_as_one_process(monkeypatch):
     pytest.importorskip("ray", reason="Ray is not installed: pip install 's2r-sysid[ray]' (make setup installs it)")
     # no Python workers started ahead for the driver (Tune's trials get their own): a cheaper start
     monkeypatch.setenv("RAY_prestart_worker_first_driver", "0")
-    trials = [POOL_TRIALS[0], POOL_TRIALS[2]]
-    ray = run_trials(trials, workers=2, ray="local", stream=None)  # the pool gives the same (the test above)
-    assert [r.comparable() for r in ray] == [one_process[0].comparable(), one_process[2].comparable()]
+    here = run_trials(RAY_TRIALS, workers=1, stream=None)
+    assert here[0].comparable()[1:] != here[1].comparable()[1:]  # the noisy rig is not balanced as well
+    ray = run_trials(RAY_TRIALS, workers=2, ray="local", stream=None)
+    assert [r.comparable() for r in ray] == [r.comparable() for r in here]
 
 
 # --- the commands ----------------------------------------------------------------------------------
