@@ -145,3 +145,20 @@ def trained_policy(tmp_path_factory) -> Path:
             run_train(TrainConfig(out=out, model="nominal", timesteps=TRAINED_POLICY_STEPS, seed=0, progress=False,
                                   checkpoint_every=TRAINED_POLICY_STEPS // 2, eval_episodes=1), stream=None)
     return out
+
+
+# --- the order of the run: the heaviest files first ----------------------------------------
+
+#: Test files by CPU, heaviest first (measured with a per-test CPU plugin on a free 2-core
+#: machine). ``make test``'s xdist workers take the run in order and steal from each
+#: other's tail, so the long tests go first and the last to finish are short ones. A file
+#: not listed keeps its place after these; the order never changes what a test checks.
+HEAVY_FIRST = ("test_diagnose.py", "test_study.py", "test_signals.py", "test_identify.py", "test_ini.py",
+               "test_bench_fit.py", "test_loop.py", "test_render.py", "test_train.py", "test_mujoco_solver.py",
+               "test_outside.py", "test_prior_conflicts.py", "test_priors.py")
+
+
+def pytest_collection_modifyitems(items):
+    rank = {name: i for i, name in enumerate(HEAVY_FIRST)}
+    # a stable sort: each file's tests stay together and in their order (module fixtures once)
+    items.sort(key=lambda item: rank.get(item.path.name, len(rank)))
