@@ -240,7 +240,10 @@ def test_faults_end_with_the_motor_off(built, tmp_path, kind):
         assert len(rec.resets) == 1 and tf <= rec.resets[0] < tf + 2 * STEP
         assert np.all(u[t > rec.resets[0]] == 0.0)  # the reset stops the PWM at once (the step it is in)
         assert not [f for tl, f in rec.frames if tl > rec.resets[0] + 0.01]  # the rebooted firmware is stopped
-        assert reasons == ["serial_loss"]
+        # the host ends the episode as the line lost: its timeout (serial_loss) or, when the
+        # rebooted firmware's HELLO banner comes first, device_reset (docs/deploy.md); which one
+        # comes first depends on the harness's timing
+        assert len(reasons) == 1 and reasons[0] in ("serial_loss", "device_reset"), reasons
 
 
 @pytest.mark.slow
