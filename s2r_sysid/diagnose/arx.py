@@ -277,32 +277,31 @@ def _simulate(windows: WindowSet, coefs: np.ndarray, na: int, nb: int, *, n_init
 def _ridge(gram: np.ndarray, rhs: np.ndarray, scale: np.ndarray, lam: float, rows: int) -> np.ndarray:
     """Ridge solution (P, 2) of scaled normal equations; the last column (constant) is
     not penalised."""
-    g = gram / np.outer(scale, scale)
-    b = rhs / scale[:, None]
-    pen = np.full(scale.size, lam * rows)
-    pen[-1] = 0.0
-    a = g + np.diag(pen)
-    try:
-        th = np.linalg.solve(a + 1e-12 * np.trace(g) / scale.size * np.eye(scale.size), b)
-    except np.linalg.LinAlgError:
-        th = np.linalg.lstsq(a, b, rcond=None)[0]
-    return th / scale[:, None]
+    return _ridge_many(gram, rhs, scale, [lam], rows)[0]
 
 
 def _ridge_many(gram: np.ndarray, rhs: np.ndarray, scale: np.ndarray, lams: Sequence[float],
                 rows: int) -> np.ndarray:
-    """``_ridge`` for several penalties of one design at once: (L, P, 2), the same
-    solutions (one stacked LAPACK solve; per penalty ``_ridge`` if any system is singular)."""
+    """``_ridge`` for several penalties of one design at once: (L, P, 2), one stacked
+    LAPACK solve (a singular system is solved by least squares, penalty by penalty)."""
     g = gram / np.outer(scale, scale)
     b = rhs / scale[:, None]
     n = scale.size
     pen = np.asarray(lams, float)[:, None] * rows * np.ones(n)
     pen[:, -1] = 0.0
     a = g[None] + pen[:, :, None] * np.eye(n)[None]
+    reg = 1e-12 * np.trace(g) / n * np.eye(n)
+
+    def one(ai):
+        try:
+            return np.linalg.solve(ai + reg, b)
+        except np.linalg.LinAlgError:
+            return np.linalg.lstsq(ai, b, rcond=None)[0]
+
     try:
-        th = np.linalg.solve(a + 1e-12 * np.trace(g) / n * np.eye(n), np.broadcast_to(b, (len(lams),) + b.shape))
+        th = np.linalg.solve(a + reg, np.broadcast_to(b, (len(lams),) + b.shape))
     except np.linalg.LinAlgError:
-        return np.stack([_ridge(gram, rhs, scale, lam, rows) for lam in lams])
+        th = np.stack([one(ai) for ai in a])
     return th / scale[None, :, None]
 
 
