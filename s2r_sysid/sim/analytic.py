@@ -19,6 +19,7 @@ simulators carry the motor force ``F`` N as a fifth state.
 from __future__ import annotations
 
 from collections.abc import Sequence
+from typing import NamedTuple
 
 from s2r_sysid.effects.base import Effect
 
@@ -68,15 +69,50 @@ def motor_output(ops, state, force, p, effects: Sequence[Effect]):
     return force
 
 
-def accelerations(ops, state, force, p, effects: Sequence[Effect] = (), gravity: float = GRAVITY):
-    """``(x_ddot m/s^2, theta_ddot rad/s^2)`` for motor force ``force`` N."""
-    _, _, theta, theta_dot = state
-    f_cart, tau = generalized_forces(ops, state, p, effects)
-    force = motor_output(ops, state, force, p, effects)
+class Terms(NamedTuple):
+    """What ``accelerations`` needs of a parameter set and its effects, apart from the
+    state: the effects' hooks by kind (catalogue order) and the pole's mass geometry.
+    ``terms(p, effects)`` builds it once for many steps (``integrate``, ``rk4_step``);
+    the arithmetic is then the same as without it, operation for operation."""
+
+    cart: tuple  # effects with a cart_force hook
+    pivot: tuple  # effects with a pivot_torque hook
+    motor: tuple  # effects with a motor_force hook
+    masspole: object
+    total_mass: object
+    length: object  # com distance l, m
+    inertia_ratio: object  # J_pivot / (m l^2)
+    polemass_length: object
+
+
+def terms(p, effects: Sequence[Effect] = ()) -> Terms:
+    """The ``Terms`` of parameter values ``p`` (floats, arrays or CasADi symbols)."""
     masspole = p["mass_pole"]
-    total_mass = masspole + p["mass_cart"]
     length, inertia_ratio = pole_geometry(p, effects)
-    polemass_length = masspole * length
+    return Terms(tuple(e for e in effects if e.cart_force is not None),
+                 tuple(e for e in effects if e.pivot_torque is not None),
+                 tuple(e for e in effects if e.motor_force is not None),
+                 masspole, masspole + p["mass_cart"], length, inertia_ratio, masspole * length)
+
+
+def accelerations(ops, state, force, p, effects: Sequence[Effect] = (), gravity: float = GRAVITY, *,
+                  prepared: Terms | None = None):
+    """``(x_ddot m/s^2, theta_ddot rad/s^2)`` for motor force ``force`` N (``prepared``:
+    ``terms(p, effects)``, when the caller has it)."""
+    tm = terms(p, effects) if prepared is None else prepared
+    _, _, theta, theta_dot = state
+    f_cart = tau = None
+    for e in tm.cart:
+        term = e.cart_force(ops, state, p)
+        f_cart = term if f_cart is None else f_cart + term
+    for e in tm.pivot:
+        term = e.pivot_torque(ops, state, p)
+        tau = term if tau is None else tau + term
+    for e in tm.motor:
+        force = e.motor_force(ops, force, state, p)
+    total_mass = tm.total_mass
+    length = tm.length
+    polemass_length = tm.polemass_length
     sintheta = ops.sin(theta)
     costheta = ops.cos(theta)
     if f_cart is not None:
@@ -85,28 +121,35 @@ def accelerations(ops, state, force, p, effects: Sequence[Effect] = (), gravity:
     num = gravity * sintheta - costheta * temp
     if tau is not None:
         num = num + tau / polemass_length
-    thetaacc = num / (length * (inertia_ratio - masspole * costheta**2 / total_mass))
+    thetaacc = num / (length * (tm.inertia_ratio - tm.masspole * costheta**2 / total_mass))
     xacc = temp - polemass_length * thetaacc * costheta / total_mass
     return xacc, thetaacc
 
 
-def derivative(ops, state, force, p, effects: Sequence[Effect] = (), gravity: float = GRAVITY):
+def derivative(ops, state, force, p, effects: Sequence[Effect] = (), gravity: float = GRAVITY, *,
+               prepared: Terms | None = None):
     """Time derivative of ``(x, x_dot, theta, theta_dot)``."""
-    xacc, thetaacc = accelerations(ops, state, force, p, effects, gravity)
+    xacc, thetaacc = accelerations(ops, state, force, p, effects, gravity, prepared=prepared)
     return (state[1], xacc, state[3], thetaacc)
 
 
-def rk4_step(ops, state, force, h, p, effects: Sequence[Effect] = (), gravity: float = GRAVITY):
-    """One classical Runge-Kutta step of ``h`` s with constant motor force ``force`` N."""
-    def add(s, k, a):
-        return tuple(si + a * ki for si, ki in zip(s, k))
-
-    k1 = derivative(ops, state, force, p, effects, gravity)
-    k2 = derivative(ops, add(state, k1, h / 2), force, p, effects, gravity)
-    k3 = derivative(ops, add(state, k2, h / 2), force, p, effects, gravity)
-    k4 = derivative(ops, add(state, k3, h), force, p, effects, gravity)
+def rk4_step(ops, state, force, h, p, effects: Sequence[Effect] = (), gravity: float = GRAVITY, *,
+             prepared: Terms | None = None):
+    """One classical Runge-Kutta step of ``h`` s with constant motor force ``force`` N
+    (``prepared``: ``terms(p, effects)``, built here when not given)."""
+    tm = terms(p, effects) if prepared is None else prepared
+    x, xd, th, thd = state
+    h2 = h / 2
+    k1 = derivative(ops, state, force, p, effects, gravity, prepared=tm)
+    k2 = derivative(ops, (x + h2 * k1[0], xd + h2 * k1[1], th + h2 * k1[2], thd + h2 * k1[3]),
+                    force, p, effects, gravity, prepared=tm)
+    k3 = derivative(ops, (x + h2 * k2[0], xd + h2 * k2[1], th + h2 * k2[2], thd + h2 * k2[3]),
+                    force, p, effects, gravity, prepared=tm)
+    k4 = derivative(ops, (x + h * k3[0], xd + h * k3[1], th + h * k3[2], thd + h * k3[3]),
+                    force, p, effects, gravity, prepared=tm)
+    h6 = h / 6.0
     return tuple(
-        s + (h / 6.0) * (a + 2.0 * b + 2.0 * c + d)
+        s + h6 * (a + 2.0 * b + 2.0 * c + d)
         for s, a, b, c, d in zip(state, k1, k2, k3, k4)
     )
 
@@ -164,6 +207,7 @@ def integrate(ops, p, effects: Sequence[Effect], state0, *, n_intervals: int, n_
     Returns the list of ``n_intervals + 1`` node states (tuples of 4).
     """
     lag = has_motor_state(effects)
+    prepared = terms(p, effects)
     state = tuple(state0)
     force = force0
     nodes = [state]
@@ -175,7 +219,7 @@ def integrate(ops, p, effects: Sequence[Effect], state0, *, n_intervals: int, n_
                 applied, force = motor_step(ops, force, target, hi, p["motor_tau"])
             else:
                 applied = target
-            state = rk4_step(ops, state, applied, hi, p, effects, gravity)
+            state = rk4_step(ops, state, applied, hi, p, effects, gravity, prepared=prepared)
         if disturb is not None:
             state = disturb(i, state)
         nodes.append(state)
