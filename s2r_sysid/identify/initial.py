@@ -32,6 +32,9 @@ from s2r_sysid.sim.ops import NUMPY
 #: Parameters whose values fix the otherwise unobservable mass/force scale, in order of
 #: preference when several are known.
 SCALE_ANCHORS = ("mass_cart", "mass_pole", "force_max")
+#: At most this many delayed-command samples (8 bytes each) are kept for reuse by one
+#: ``regress`` grid search.
+DELAYED_CACHE_SAMPLES = 10_000_000
 
 
 @dataclass(frozen=True)
@@ -102,10 +105,10 @@ def gyro_drift_rate(episodes: Sequence[Episode]) -> float:
     return num / den if den > 0 else 0.0
 
 
-def filtered_command(episodes: Sequence[Episode], d: Derivatives, *, latency: float, tau: float,
-                     deadband: float, fine: float = 0.005) -> np.ndarray:
-    """The command the motor force follows (deadband, delay, first-order lag), sampled on
-    the derivative grid."""
+def delayed_command(episodes: Sequence[Episode], d: Derivatives, *, latency: float, deadband: float,
+                    fine: float = 0.005) -> list[tuple[np.ndarray, np.ndarray]]:
+    """Per episode with derivatives: the fine time grid ``tf`` and the command after the
+    deadband and the dead time on it (the mean over each ``fine`` s cell), before the lag."""
     out = []
     for e, ep in enumerate(episodes):
         tg = d.t[e]
@@ -114,7 +117,15 @@ def filtered_command(episodes: Sequence[Episode], d: Derivatives, *, latency: fl
         sig = ep.commands
         u = np.asarray(deadband_map(NUMPY, sig.u, deadband), float) if deadband > 0 else sig.u
         tf = np.arange(tg[0] - 1.0, tg[-1] + fine, fine)
-        uf = CommandSignal(sig.t, u).mean_delayed(tf, tf + fine, latency)
+        out.append((tf, CommandSignal(sig.t, u).mean_delayed(tf, tf + fine, latency)))
+    return out
+
+
+def lagged_command(d: Derivatives, delayed: list[tuple[np.ndarray, np.ndarray]], *, tau: float,
+                   fine: float = 0.005) -> np.ndarray:
+    """``delayed_command`` through a first-order lag of ``tau`` s, on the derivative grid."""
+    out = []
+    for tg, (tf, uf) in zip((t for t in d.t if t.size), delayed):
         if tau > 0:
             a = np.exp(-fine / tau)
             uf = lfilter([1 - a], [1, -a], uf, zi=[a * uf[0]])[0]
@@ -181,8 +192,17 @@ def regress(episodes: Sequence[Episode], *, effects: Sequence[str], start: dict,
     # stribeck has no column: at any Stribeck velocity its term is nearly the Coulomb tanh
     # at low speed, and the collinear pair moved the mass ratios' start (on the INI logs to
     # a point the fit did not converge from); it starts at its off value, 0
+    # (latency, deadband) -> delayed_command: the lag's grid and the second latency pass
+    # reuse them (up to DELAYED_CACHE_SAMPLES samples in all: long logs recompute)
+    delayed: dict = {}
+
     def evaluate(lat, tau, db):
-        uf = filtered_command(episodes, d, latency=lat, tau=tau, deadband=db)
+        got = delayed.get((lat, db))
+        if got is None:
+            got = delayed_command(episodes, d, latency=lat, deadband=db)
+            if sum(uf.size for cmd in delayed.values() for _, uf in cmd) < DELAYED_CACHE_SAMPLES:
+                delayed[(lat, db)] = got
+        uf = lagged_command(d, got, tau=tau)
         a = np.stack([uf] + base, 1)
         k, *_ = np.linalg.lstsq(a, d.xdd, rcond=None)
         return float(np.sqrt(np.mean((a @ k - d.xdd) ** 2))), k
