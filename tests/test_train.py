@@ -110,6 +110,65 @@ def test_predictor_moves_the_state_the_way_the_commands_push():
     assert list(a[4:]) == [1.0, 1.0, 1.0]
 
 
+def test_scalar_rk4_is_rk4_step_bit_for_bit():
+    """The predictor's stepper (``analytic.scalar_rk4``) gives ``rk4_step``'s floats
+    exactly, with every kind of effect hook (cart force, pivot torque, motor force, the
+    pole's geometry) and without any."""
+    from s2r_sysid.sim import analytic
+    from s2r_sysid.sim.ops import SCALAR
+
+    cat = default_catalogue()
+    rng = np.random.default_rng(5)
+    for names in ((), ("cart_viscous",), ("pivot_damping",), ("back_emf",), ("pole_inertia",),
+                  ("cart_viscous", "cart_coulomb", "stribeck", "pivot_damping", "back_emf", "pole_inertia")):
+        p = dict(cat.params({**BENCH, "pole_com_ratio": 0.9, "pole_gyration_ratio": 1.3, "pivot_damping": 0.004,
+                             "back_emf": 2.0, "cart_static_excess": 0.3}).with_effects(names))
+        eff = cat.active(names)
+        step = analytic.scalar_rk4(p, eff)
+        for _ in range(100):
+            s = tuple(float(v) for v in rng.normal(0.0, [0.2, 1.0, 2.0, 5.0]))
+            f, h = float(rng.uniform(-6, 6)), float(rng.choice([0.005, 0.004, 1e-3 / 3]))
+            assert step(s, f, h) == analytic.rk4_step(SCALAR, s, f, h, p, eff), names
+
+
+class _GenericPredictor(Estimator):
+    """The predictor as first written: ``analytic.motor_step`` and ``rk4_step`` each substep."""
+
+    def _predict_state(self, t, s):
+        from s2r_sysid.sim import analytic
+
+        pieces, _ = self._pieces(t, t + self._horizon, consume=False)
+        p, force = self._p, self._force
+        for d, u in pieces:
+            n = max(1, int(math.ceil(d / self.config.substep - 1e-9)))
+            h = d / n
+            for _ in range(n):
+                applied = p["force_max"] * u
+                if self._lag:
+                    applied, force = analytic.motor_step(self._ops, force, applied, h, p["motor_tau"])
+                s = analytic.rk4_step(self._ops, s, applied, h, p, self._dyn)
+        return tuple(float(v) for v in s)
+
+
+@pytest.mark.parametrize("effects", [BENCH_EFFECTS, ("cart_viscous", "latency", "deadband"), ("motor_lag",)])
+def test_the_predictor_is_bit_for_bit_the_generic_rk4(effects):
+    """The estimator's fast predictor gives the generic ``rk4_step`` loop's state exactly,
+    over jittered frames and random commands (with and without the motor lag)."""
+    cfg = EstimatorConfig(params={**BENCH, "deadband": 0.05}, effects=effects)
+    fast, ref = Estimator(cfg), _GenericPredictor(cfg)
+    rng = np.random.default_rng(2)
+    t = 0.0
+    for k in range(60):
+        t += 0.02 + float(rng.uniform(-0.003, 0.003))
+        x, th = float(rng.normal(0, 0.1)), float(rng.normal(0, 0.2))
+        a, b = fast.observe(t, x, th), ref.observe(t, x, th)
+        assert fast.state.tolist() == ref.state.tolist() and a.tolist() == b.tolist()
+        u = float(rng.choice([-1.0, -0.3, 0.0, 1.0]))
+        fast.record(u)
+        ref.record(u)
+    assert abs(fast.state[1] - x) > 0  # it predicted something
+
+
 def test_estimator_unwraps_theta_and_removes_identified_drift():
     cfg = EstimatorConfig(params={**BENCH, "gyro_bias": 0.1}, effects=("gyro_bias",), predictor="none")
     e = Estimator(cfg)

@@ -357,6 +357,9 @@ class Estimator:
             self._cmd = tuple(e for e in active if e.command is not None)
             self._lag = "motor_lag" in config.effects and self._p["motor_tau"] > 0
             self._latency = self._p["latency"] if "latency" in config.effects else 0.0
+            from s2r_sysid.sim.analytic import scalar_rk4
+
+            self._rk4 = scalar_rk4(self._p, self._dyn)
         else:
             self._p = dict(config.params)
             self._dyn = self._cmd = ()
@@ -535,10 +538,10 @@ class Estimator:
         return m
 
     def _predict_state(self, t: float, s):
-        from s2r_sysid.sim import analytic
-
-        ops, p, eff = self._ops, self._p, self._dyn
+        # analytic.rk4_step and motor_step on floats, bit for bit (scalar_rk4; the motor
+        # lag's factors computed once per piece, whose substeps are all of one length)
         pieces, _ = self._pieces(t, t + self._horizon, consume=False)
+        p, step = self._p, self._rk4
         fmax = p["force_max"]
         tau = p["motor_tau"] if self._lag else 0.0
         force = self._force
@@ -547,10 +550,13 @@ class Estimator:
             n = max(1, int(math.ceil(d / h_max - 1e-9)))
             h = d / n
             target = fmax * u
-            for _ in range(n):
-                if self._lag:
-                    applied, force = analytic.motor_step(ops, force, target, h, tau)
-                else:
-                    applied = target
-                s = analytic.rk4_step(ops, s, applied, h, p, eff)
+            if self._lag:  # analytic.motor_step's exact first-order lag over h
+                decay = math.exp(-h / tau)
+                mean_frac = -math.expm1(-h / tau) * (tau / h)
+                for _ in range(n):
+                    applied, force = target + (force - target) * mean_frac, target + (force - target) * decay
+                    s = step(s, applied, h)
+            else:
+                for _ in range(n):
+                    s = step(s, target, h)
         return tuple(float(v) for v in s)

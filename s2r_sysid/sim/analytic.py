@@ -111,6 +111,70 @@ def rk4_step(ops, state, force, h, p, effects: Sequence[Effect] = (), gravity: f
     )
 
 
+def scalar_rk4(p, effects: Sequence[Effect] = (), gravity: float = GRAVITY):
+    """``rk4_step(SCALAR, state, force, h, p, effects, gravity)`` for one fixed ``p`` and
+    ``effects``, as a function ``step(state, force, h) -> state`` on Python floats: what does
+    not change between calls (the effects' hooks, the masses, the pole's geometry) is
+    looked up once, and the stages are written out. The arithmetic is ``accelerations``'
+    and ``rk4_step``'s, operation for operation in the same order, so the result is bit for
+    bit theirs (``tests/test_env.py`` checks it); about 4x faster (the estimator's predictor
+    runs it every frame of training). ``p`` is read now: build a new one when it changes."""
+    from s2r_sysid.sim.ops import SCALAR as ops
+
+    cart = tuple(e.cart_force for e in effects if e.cart_force is not None)
+    pivot = tuple(e.pivot_torque for e in effects if e.pivot_torque is not None)
+    motor = tuple(e.motor_force for e in effects if e.motor_force is not None)
+    masspole = p["mass_pole"]
+    total_mass = masspole + p["mass_cart"]
+    length, inertia_ratio = pole_geometry(p, effects)
+    polemass_length = masspole * length
+    sin, cos = ops.sin, ops.cos
+    hooks = bool(cart or pivot or motor)
+
+    def acc(s, force):
+        # accelerations(): the same operations in the same order
+        theta_dot = s[3]
+        sintheta = sin(s[2])
+        costheta = cos(s[2])
+        if hooks:
+            f_cart = tau = None
+            for f in cart:
+                term = f(ops, s, p)
+                f_cart = term if f_cart is None else f_cart + term
+            for f in pivot:
+                term = f(ops, s, p)
+                tau = term if tau is None else tau + term
+            for f in motor:
+                force = f(ops, force, s, p)
+            if f_cart is not None:
+                force = force + f_cart
+        temp = (force + polemass_length * theta_dot**2 * sintheta) / total_mass
+        num = gravity * sintheta - costheta * temp
+        if hooks and tau is not None:
+            num = num + tau / polemass_length
+        thetaacc = num / (length * (inertia_ratio - masspole * costheta**2 / total_mass))
+        return temp - polemass_length * thetaacc * costheta / total_mass, thetaacc
+
+    def step(state, force, h):
+        x, v, th, w = state
+        h2 = h / 2
+        a1, b1 = acc(state, force)
+        s2 = (x + h2 * v, v + h2 * a1, th + h2 * w, w + h2 * b1)
+        a2, b2 = acc(s2, force)
+        v2, w2 = s2[1], s2[3]
+        s3 = (x + h2 * v2, v + h2 * a2, th + h2 * w2, w + h2 * b2)
+        a3, b3 = acc(s3, force)
+        v3, w3 = s3[1], s3[3]
+        s4 = (x + h * v3, v + h * a3, th + h * w3, w + h * b3)
+        a4, b4 = acc(s4, force)
+        v4, w4 = s4[1], s4[3]
+        h6 = h / 6.0
+        return (x + h6 * (v + 2.0 * v2 + 2.0 * v3 + v4), v + h6 * (a1 + 2.0 * a2 + 2.0 * a3 + a4),
+                th + h6 * (w + 2.0 * w2 + 2.0 * w3 + w4), w + h6 * (b1 + 2.0 * b2 + 2.0 * b3 + b4))
+
+    return step
+
+
 def euler_step(ops, state, force, h, p, effects: Sequence[Effect] = (), gravity: float = GRAVITY):
     """Explicit Euler, as Gymnasium's ``kinematics_integrator="euler"``."""
     x, x_dot, theta, theta_dot = state
