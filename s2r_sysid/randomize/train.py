@@ -52,6 +52,11 @@ MODELS = ("identified", "nominal", "gymnasium")
 TRAIN_FILES = ("policy.zip", "policy.json", "train.config.json", "train.result.json", "randomize.json", "curve.csv",
                "curve.png")
 GYMNASIUM_TRACK_HALF_LENGTH = 2.4
+#: What a process that trains imports: a fork server imports them once for all the workers it
+#: forks (``processes.ProcessPool(preload=...)``). ``torch._dynamo``: torch imports it at the
+#: first optimiser a process builds (about 3 s of CPU, as much as ``torch`` itself), so
+#: without it every worker paid for it again.
+TRAINING_MODULES = ("torch", "torch._dynamo", "stable_baselines3", "s2r_sysid.randomize.train")
 
 
 @dataclass(frozen=True)
@@ -911,7 +916,7 @@ def train_seeds(config: TrainConfig, *, stream=STDERR) -> dict:
             # a fork server, not fork: training imports torch, which must not inherit a forked
             # parent's threads; the server (no threads) imports it once for all the workers
             with ProcessPool(workers, context="forkserver",
-                             preload=("torch", "stable_baselines3", "s2r_sysid.randomize.train")) as pool:
+                             preload=TRAINING_MODULES) as pool:
                 for _, r in pool.imap_unordered(_train_seed, jobs):
                     finished(r)
     per_seed = [results[s] for s in seeds]

@@ -40,6 +40,7 @@ from typing import NamedTuple
 
 from s2r_sysid.errors import S2RError
 from s2r_sysid.processes import RAY_CONNECT_TIMEOUT_S, check_ray_address  # noqa: F401  (re-exported: study --ray)
+from s2r_sysid.randomize.train import TRAINING_MODULES
 
 TRIAL_KINDS = ("dqn", "reference")
 
@@ -225,8 +226,8 @@ def run_trials(trials: Sequence[Trial], *, workers: int, ray: str | None = None,
 
 
 #: What a trial imports (the fork server of the pool imports it once for all its workers).
-TRIAL_MODULES = ("torch", "stable_baselines3", "s2r_sysid.randomize.train", "s2r_sysid.deploy.evaluate",
-                 "s2r_sysid.deploy.runner", "s2r_sysid.control", "s2r_sysid.study.trials")
+TRIAL_MODULES = TRAINING_MODULES + ("s2r_sysid.deploy.evaluate", "s2r_sysid.deploy.runner", "s2r_sysid.control",
+                                    "s2r_sysid.study.trials")
 
 
 def _run_pool(trials, *, workers: int, finished) -> None:
