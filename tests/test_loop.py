@@ -14,7 +14,9 @@ from s2r_sysid.loop.run import FORMAT, STEPS, LoopConfig, feasibility, run_loop
 
 
 def _tiny(out, **kw):
-    base = dict(rig="ideal", iterations=1, episodes=1, episode_s=0.5, record_s=2.0, timesteps=300,
+    # the served rig at twice real time (its 2 s of recording are 1 s of the host's; every time
+    # in the loop is the device's: test_deploy checks a sped-up device's recording)
+    base = dict(rig="ideal", iterations=1, episodes=1, episode_s=0.5, record_s=2.0, timesteps=300, speed=2.0,
                 diagnose="off", reset_s=0.0, reference_episodes=2, reference_s=3.0, target=0.5)
     base.update(kw)
     return LoopConfig(str(out), **base)
@@ -111,6 +113,14 @@ def _one_line_error(capsys, argv, match):
 def test_bad_numbers_one_line(tmp_path, capsys, flag, value, match):
     _one_line_error(capsys, ["loop", "--rig", "ideal", "--out", str(tmp_path / "o"), flag, value], match)
     assert not (tmp_path / "o").exists()
+
+
+def test_speed_is_the_served_rigs_only():
+    with pytest.raises(S2RError, match="--speed 2.0 .* needs --rig"):
+        LoopConfig("o", port="/dev/ttyACM0", speed=2.0)
+    with pytest.raises(S2RError, match="--speed"):
+        LoopConfig("o", rig="ideal", speed=0.0)
+    assert LoopConfig("o", rig="ideal", speed=4.0).speed == 4.0
 
 
 def test_port_not_a_device_one_line(tmp_path, capsys):

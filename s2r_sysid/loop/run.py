@@ -92,6 +92,10 @@ class LoopConfig:
     force: bool = False
     #: ``--set`` on a served rig: truth parameters of the preset (``rig serve --set``)
     overrides: Mapping[str, float] = field(default_factory=dict)
+    #: a served rig's simulated s per wall s (``rig serve --speed``; ``--rig`` only: a real
+    #: device runs in real time). Every time of the loop is the device's: recordings,
+    #: episodes and logs are the same length at any speed, only sooner
+    speed: float = 1.0
 
     def __post_init__(self):
         object.__setattr__(self, "overrides", dict(self.overrides))
@@ -105,6 +109,13 @@ class LoopConfig:
             resolve_truth(get_preset(self.rig), overrides=self.overrides)  # unknown names, bounds: one line
         elif self.overrides:
             raise S2RError("--set changes the virtual rig; it needs --rig PRESET, not --port")
+        if self.rig is not None:
+            from s2r_sysid.rig.serve import ServeConfig
+
+            ServeConfig(self.rig, speed=self.speed)  # its range and real-time checks: one line
+        elif self.speed != 1.0:
+            raise S2RError(f"--speed {self.speed!r} runs the virtual rig faster; it needs --rig PRESET, not --port "
+                           "(a real device runs in real time)")
         t = self.target
         if isinstance(t, bool) or not isinstance(t, (int, float)) or not (math.isfinite(t) and 0 < t <= 1):
             raise S2RError(f"--target {t!r}: must be a survival fraction in (0, 1]")
@@ -470,7 +481,7 @@ class Device:
         from s2r_sysid.rig.serve import ServeConfig, serve_in_thread
 
         handle = serve_in_thread(ServeConfig(self.config.rig, seed=self.config.seed + self.sessions,
-                                             overrides=self.config.overrides))
+                                             overrides=self.config.overrides, speed=self.config.speed))
         self.sessions += 1
         try:
             yield handle.path
