@@ -193,9 +193,7 @@ class TrainConfig:
                 raise S2RError("--estimator-noise X,THETA needs --estimator kalman")
             object.__setattr__(self, "estimator_noise", tuple(float(v) for v in noise))
         if self.effects is not None:
-            from s2r_sysid.effects import default_catalogue
-
-            object.__setattr__(self, "effects", default_catalogue().resolve(self.effects, what="--effects"))
+            object.__setattr__(self, "effects", _names_catalogue(self.effects).resolve(self.effects, what="--effects"))
         object.__setattr__(self, "hyperparameters", MappingProxyType(check_hyperparameters(self.hyperparameters)))
         from s2r_sysid.randomize.envs import action_levels
 
@@ -221,27 +219,40 @@ def check_hyperparameters(overrides: Mapping) -> dict[str, float]:
     return out
 
 
+def _names_catalogue(spec):
+    """The catalogue that resolves the effect names ``spec``: the built-in one when ``spec``
+    is a list of built-in names (the same names in the same order as the default
+    catalogue's, which appends the plug-ins after them), without the default catalogue's
+    entry-point scan (about 13 ms: every ``dataclasses.replace`` of a config resolves its
+    effects again); else the default catalogue, plug-ins included."""
+    from s2r_sysid.effects import builtin_catalogue, default_catalogue
+
+    builtin = builtin_catalogue()
+    if not isinstance(spec, str) and all(isinstance(n, str) and n in builtin.names for n in spec):
+        return builtin
+    return default_catalogue()
+
+
 def resolve_model(config: TrainConfig) -> dict:
     """``{"name", "source", "params", "effects", "track_half_length", "fit"}`` of the config
     (with its ``effects``, ``latency`` and ``track_half_length`` overrides applied)."""
     from s2r_sysid.effects import default_catalogue
 
-    model = _base_model(config)
+    cat = default_catalogue()
+    model = _base_model(config, cat)
     params = dict(model["params"])
     effects = list(model["effects"] if config.effects is None else config.effects)
     if config.latency is not None:
         params["latency"] = float(config.latency)
         effects = [e for e in effects if e != "latency"] + (["latency"] if config.latency > 0 else [])
-    effects = [n for n in default_catalogue().names if n in effects]
+    effects = [n for n in cat.names if n in effects]
     track = config.track_half_length if config.track_half_length is not None else model["track_half_length"]
     return dict(model, params=params, effects=effects, track_half_length=track)
 
 
-def _base_model(config: TrainConfig) -> dict:
+def _base_model(config: TrainConfig, cat) -> dict:
     from s2r_sysid.identify.model import GYMNASIUM_VALUES, nominal_model
-    from s2r_sysid.effects import default_catalogue
 
-    cat = default_catalogue()
     if config.model == "identified":
         from s2r_sysid.identify.result import FitStatus, read_fit
 
