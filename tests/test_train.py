@@ -435,10 +435,11 @@ def test_bench_transfer_quick_runs_the_whole_chain(tmp_path):
     pytest.importorskip("stable_baselines3", reason="training needs the train extra (stable-baselines3)")
     from s2r_sysid.randomize.transfer import BenchTransferConfig, run_bench_transfer
 
-    # smaller than --quick (20 s of log, 200 steps, one rollout: DQN learns from step 1000, so the
-    # policies are untrained): the chain and its table are checked, not its figures
+    # smaller than --quick (10 s of log, which the all-effects fit still fits (converged); 200
+    # steps, one rollout: DQN learns from step 1000, so the policies are untrained): the chain and
+    # its table are checked, not its figures
     cfg = BenchTransferConfig(quick=True, rigs="ideal", policies="identified,identified+randomize-nopredictor",
-                              work=tmp_path / "w", json=tmp_path / "t.json", timesteps=200, duration=20.0)
+                              work=tmp_path / "w", json=tmp_path / "t.json", timesteps=200, duration=10.0)
     res = run_bench_transfer(cfg, stream=None)
     assert [(r.rig, r.policy) for r in res.rows] == [("ideal", "identified"),
                                                      ("ideal", "identified+randomize-nopredictor")]
