@@ -92,7 +92,8 @@ def test_lqr_balances_the_virtual_rig_through_the_pty(device, truth_fit, tmp_pat
 
 
 def test_noise_and_dropped_frames_are_counted_never_fatal(device, truth_fit, tmp_path):
-    dev = device(noise=0.1, drop=0.1, seed=3)
+    # at twice real time: the faults are drawn per line and per frame, not per wall second
+    dev = device(noise=0.1, drop=0.1, seed=3, speed=2.0)
     res = run_deploy(_config(dev.path, tmp_path / "noisy.mcap", policy=f"lqr:{truth_fit}"), stream=None)
     assert [e.reason for e in res.episodes] == ["end_of_run"]
     assert res.counts.bad_lines > 5 and res.counts.dropped > 5
