@@ -79,7 +79,7 @@ class RigObservationEnv(gym.Env):
         if not (math.isfinite(episode_s) and episode_s > 0):
             raise S2RError(f"episode_s = {episode_s!r} s must be positive")
         self.episode_s = float(episode_s)
-        self.estimator = Estimator(estimator)
+        self.estimator = Estimator(estimator, catalogue=self._catalogue)
         self.action_space = spaces.Discrete(len(self.levels))
         big = np.full(estimator.size, np.inf, dtype=np.float32)
         self.observation_space = spaces.Box(-big, big, dtype=np.float32)
