@@ -157,20 +157,19 @@ def rk4_step(ops, state, force, h, p, effects: Sequence[Effect] = (), gravity: f
 def scalar_rk4(p, effects: Sequence[Effect] = (), gravity: float = GRAVITY):
     """``rk4_step(SCALAR, state, force, h, p, effects, gravity)`` for one fixed ``p`` and
     ``effects``, as a function ``step(state, force, h) -> state`` on Python floats: what does
-    not change between calls (the effects' hooks, the masses, the pole's geometry) is
-    looked up once, and the stages are written out. The arithmetic is ``accelerations``'
+    not change between calls (``terms``: the effects' hooks, the masses, the pole's
+    geometry) is looked up once, and the stages are written out. The arithmetic is ``accelerations``'
     and ``rk4_step``'s, operation for operation in the same order, so the result is bit for
     bit theirs (``tests/test_env.py`` checks it); about 4x faster (the estimator's predictor
     runs it every frame of training). ``p`` is read now: build a new one when it changes."""
     from s2r_sysid.sim.ops import SCALAR as ops
 
-    cart = tuple(e.cart_force for e in effects if e.cart_force is not None)
-    pivot = tuple(e.pivot_torque for e in effects if e.pivot_torque is not None)
-    motor = tuple(e.motor_force for e in effects if e.motor_force is not None)
-    masspole = p["mass_pole"]
-    total_mass = masspole + p["mass_cart"]
-    length, inertia_ratio = pole_geometry(p, effects)
-    polemass_length = masspole * length
+    tm = terms(p, effects)
+    cart = tuple(e.cart_force for e in tm.cart)
+    pivot = tuple(e.pivot_torque for e in tm.pivot)
+    motor = tuple(e.motor_force for e in tm.motor)
+    masspole, total_mass, length = tm.masspole, tm.total_mass, tm.length
+    inertia_ratio, polemass_length = tm.inertia_ratio, tm.polemass_length
     sin, cos = ops.sin, ops.cos
     hooks = bool(cart or pivot or motor)
 
