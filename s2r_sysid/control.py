@@ -71,9 +71,10 @@ def _number(name: str, value, *, low: float, high: float | None, unit: str = "")
 def linearise(params: Mapping[str, float], effects: Sequence) -> tuple[np.ndarray, np.ndarray]:
     """Continuous ``(A, B)`` of the analytic model at upright rest; input: force N."""
     p = dict(params)
-    dyn = tuple(e for e in effects if e.cart_force is not None or e.pivot_torque is not None)
-    # dry friction has no useful linearisation at rest: leave it out
-    dyn = tuple(e for e in dyn if e.name != "cart_coulomb")
+    # dry friction (cart_coulomb, and the Stribeck excess on its tanh) has no useful
+    # linearisation at rest: leave it out; every other effect stays, the pole's geometry
+    # (pole_inertia) included (rk4_step passes over the non-dynamic kinds)
+    dyn = tuple(e for e in effects if e.name not in ("cart_coulomb", "stribeck"))
 
     def f(s, force):
         return np.array(analytic.derivative(NUMPY, tuple(s), force, p, dyn), dtype=float)

@@ -336,3 +336,30 @@ def test_metadata_scale_makes_one_hand_measured_value_wrong(tmp_path):
     for bad, what in (({"mass_cart": 1.2}, "not a hand-measured"), ({"mass_pole_kg": 9.0}, r"\[0.2, 5\]")):
         with pytest.raises(S2RError, match=what):
             RigConfig(out=tmp_path / "a.mcap", metadata_scale=bad)
+
+
+@pytest.mark.parametrize("effect,overrides", [("back_emf", {"back_emf": 1.5}),
+                                              ("pole_inertia", {"pole_com_ratio": 1.25, "pole_gyration_ratio": 0.4})])
+def test_the_analytic_engine_realises_the_motor_and_pole_effects(effect, overrides):
+    """The analytic engine and the MuJoCo engine (whose MJCF realises both effects) agree on
+    a back-EMF rig and a tip-mass pole, and each differs from the rig without the effect: the
+    analytic engine once passed only the friction hooks to its RK4 step."""
+    cat = builtin_catalogue()
+    on = cat.params(overrides).with_effects([effect])
+    off = cat.params({}).with_effects([])
+
+    def run(cls, params, active):
+        eng = cls(params, active, track_half_length=5.0)
+        eng.reset(0.0, math.pi - 0.6)
+        eng.send(0.8)
+        states = []
+        for _ in range(500):  # 1 s
+            eng.step()
+            states.append(eng.state())
+        return np.array(states)
+
+    an, mj = run(AnalyticEngine, on, (effect,)), run(MujocoEngine, on, (effect,))
+    rigid = run(AnalyticEngine, off, ())
+    gap = np.abs(an - mj)[:, [0, 2]].max(axis=0)
+    moved = np.abs(an - rigid)[:, [0, 2]].max(axis=0)
+    assert np.all(moved > 20 * gap), (effect, gap, moved)

@@ -121,3 +121,22 @@ def test_reset_forgets_the_episode(values):
     first = [ctl.act(0.1 * k, 0.01 * k, 0.02) for k in range(5)]
     ctl.reset()
     assert [ctl.act(0.1 * k, 0.01 * k, 0.02) for k in range(5)] == first
+
+
+def test_the_linearisation_keeps_the_pole_geometry_and_leaves_out_dry_friction():
+    """``control.linearise`` (the LQR, the Kalman filter and the virtual rig's balancing
+    gain): a tip-mass pole (``pole_inertia``) is another plant at upright rest; dry friction,
+    the Stribeck excess included, has no linearisation there and is left out (its tanh, 10 mm/s
+    wide, would be read as a huge viscous term)."""
+    from s2r_sysid.control import linearise
+    from s2r_sysid.effects import builtin_catalogue
+
+    cat = builtin_catalogue()
+    tip = dict(cat.params({"pole_com_ratio": 1.4, "pole_gyration_ratio": 0.2}).with_effects(["pole_inertia"]))
+    a_tip, b_tip = linearise(tip, cat.active(["pole_inertia"]))
+    a_rod, b_rod = linearise(tip, ())
+    assert abs(a_tip[3, 2] / a_rod[3, 2] - 1) > 0.005 and abs(b_tip[3, 0] / b_rod[3, 0] - 1) > 0.005
+    dry = dict(cat.params({"cart_static_excess": 0.3}).with_effects(["cart_coulomb", "stribeck"]))
+    a_dry, _ = linearise(dry, cat.active(["cart_coulomb", "stribeck"]))
+    a_none, _ = linearise(dry, ())
+    assert np.array_equal(a_dry, a_none)

@@ -110,6 +110,24 @@ def test_predictor_moves_the_state_the_way_the_commands_push():
     assert list(a[4:]) == [1.0, 1.0, 1.0]
 
 
+@pytest.mark.parametrize("effect,extra", [("back_emf", {"back_emf": 2.0}),
+                                          ("pole_inertia", {"pole_com_ratio": 1.3, "pole_gyration_ratio": 0.3})])
+def test_the_predictor_models_the_motor_and_the_pole_effects(effect, extra):
+    """The predictor integrates with every dynamic effect of the model: a back-EMF motor or
+    a tip-mass pole predicts another state than the same model without it (once it passed
+    only the friction hooks to its RK4 step, and predicted both as the rigid model)."""
+    def run(effects):
+        e = Estimator(EstimatorConfig(params={**BENCH, "latency": 0.05, **extra}, effects=effects))
+        out = None
+        for k in range(8):
+            out = e.observe(0.02 * k, 0.01 * k, 0.2)
+            e.record(1.0)
+        return out
+
+    with_it, without = run(("latency", effect)), run(("latency",))
+    assert abs(with_it[1] - without[1]) > 1e-4 or abs(with_it[3] - without[3]) > 1e-4, (with_it, without)
+
+
 def test_scalar_rk4_is_rk4_step_bit_for_bit():
     """The predictor's stepper (``analytic.scalar_rk4``) gives ``rk4_step``'s floats
     exactly, with every kind of effect hook (cart force, pivot torque, motor force, the

@@ -353,7 +353,9 @@ class Estimator:
             self._expm = expm
         if config.predictor == "model" or self._kalman is not None:
             self._p, active = _model(config, catalogue)
-            self._dyn = tuple(e for e in active if e.cart_force is not None or e.pivot_torque is not None)
+            # every active effect: the motor's back-EMF envelope and the pole's geometry
+            # (pole_inertia) are dynamics too (rk4_step passes over the other kinds)
+            self._dyn = tuple(active)
             self._cmd = tuple(e for e in active if e.command is not None)
             self._lag = "motor_lag" in config.effects and self._p["motor_tau"] > 0
             self._latency = self._p["latency"] if "latency" in config.effects else 0.0

@@ -119,7 +119,9 @@ class AnalyticEngine:
             raise S2RError(f"analytic engine step dt = {dt!r} s must be in (0, 0.005]")
         cat = catalogue or builtin_catalogue()
         self.effects = cat.active(active)
-        self.dyn_effects = tuple(e for e in self.effects if e.cart_force or e.pivot_torque)
+        # every active effect: rk4_step reads the force and motor hooks and the pole's
+        # geometry (pole_inertia) of the list, and passes over the other kinds
+        self.dyn_effects = self.effects
         self.params = dict(params)
         self.dt = float(dt)
         self.latency = float(params["latency"])
