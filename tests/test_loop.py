@@ -123,6 +123,13 @@ def test_speed_is_the_served_rigs_only():
     assert LoopConfig("o", rig="ideal", speed=4.0).speed == 4.0
 
 
+def test_loop_speed_flag_is_refused_with_a_port_in_one_line(tmp_path, capsys):
+    assert main(["loop", "--port", "/dev/ttyACM9", "--speed", "2", "--out", str(tmp_path / "o")]) == 2
+    err = [ln for ln in capsys.readouterr().err.splitlines() if ln.strip()]
+    assert len(err) == 1 and "--speed 2.0" in err[0] and "needs --rig" in err[0], err
+    assert not (tmp_path / "o").exists()
+
+
 def test_port_not_a_device_one_line(tmp_path, capsys):
     f = tmp_path / "notes.txt"
     f.write_text("x")

@@ -22,6 +22,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     where.add_argument("--port", metavar="DEV", help="the rig's serial device (or a pyserial URL)")
     where.add_argument("--rig", choices=PRESET_NAMES, metavar="PRESET",
                        help="serve this virtual rig on a pty and run the loop through it (the real serial path)")
+    p.add_argument("--speed", type=float, default=1.0, metavar="X",
+                   help="--rig only: the served rig's simulated seconds per wall second (rig serve --speed; "
+                        "default: %(default)s)")
     p.add_argument("--set", action="append", default=[], metavar="P=V", help="override a --rig truth parameter")
     p.add_argument("--out", required=True, metavar="DIR", help="the loop's folder (new, or with --resume)")
     p.add_argument("--target", type=float, default=0.95,
@@ -64,7 +67,7 @@ def _run(args) -> int:
                         diagnose=args.diagnose, timesteps=args.timesteps, record_s=args.record_s,
                         episode_s=args.episode_s, reset_s=args.reset, seed=args.seed,
                         timeout=args.timeout, period=args.period, force=args.force,
-                        track_half_length=args.track_half_length,
+                        track_half_length=args.track_half_length, speed=args.speed,
                         overrides=parse_assignments(args.set, what="--set"))
     result = run_loop(config)
     print(result.summary())
