@@ -241,3 +241,23 @@ def test_folds_deal_the_long_episodes_apart():
     longs = [sum(ep.duration > 10 for ep in f.train) for f in folds]
     assert longs == [1, 1]
     assert min(f.test.n for f in folds) >= 30
+
+
+def test_selection_fits_skip_only_the_metrics_they_never_read():
+    """The selection's fits skip the train RMSE (``metrics=False``: a seventh of a
+    diagnosis' CPU, read by nothing); values and uncertainties are those of the full fit."""
+    import math
+
+    from s2r_sysid.diagnose.select import selection_fit_options
+    from s2r_sysid.identify.fit import fit_episodes
+    from tests.conftest import simulate_episode
+
+    assert selection_fit_options().metrics is False
+    opts = replace(selection_fit_options(max_windows=6), effects=("cart_viscous",), robust=False,
+                   max_iter=10)
+    eps = [simulate_episode(seed=3, index=0, duration=4.0)]
+    lean = fit_episodes(eps, options=opts, progress=None)
+    full = fit_episodes(eps, options=replace(opts, metrics=True), progress=None)
+    assert lean.values == full.values
+    assert [(p.name, p.std) for p in lean.result.params] == [(p.name, p.std) for p in full.result.params]
+    assert math.isnan(lean.result.train_rmse.x) and math.isfinite(full.result.train_rmse.x)

@@ -322,9 +322,9 @@ def _analyse(episodes, heldout, opt: FitOptions, setup: _Setup, windows: WindowS
     active = cat.active(eff)
     # metrics use the scoring protocol of compare/diagnose (initial state estimated from
     # each window's first frames, then open loop), so train and held-out compare
-    train_rmse = Rmse(*window_errors(windows, values, active).rmse())
+    train_rmse = Rmse(*window_errors(windows, values, active).rmse()) if opt.metrics else Rmse(math.nan, math.nan)
     heldout_rmse = None
-    if heldout:
+    if heldout and opt.metrics:
         hw = make_windows(heldout, window_s=opt.window_s, n_sub=windows.n_sub)
         heldout_rmse = Rmse(*window_errors(hw, values, active).rmse())
     params = _estimates(cat, problem, values, ident, setup.user_fixed, setup.priors, eff)
@@ -336,9 +336,9 @@ def _analyse(episodes, heldout, opt: FitOptions, setup: _Setup, windows: WindowS
         notes.append(f"solver stopped without converging: {solved.out.message}")
     # a small, separate rule: an absurd error, or parameters at bounds with an error beyond the data's range
     y = np.where(windows.mask[..., None], windows.y, np.nan)
-    implausible = implausible_fit(params, train_rmse, x_range=float(np.nanmax(y[..., 0]) - np.nanmin(y[..., 0])),
-                                  theta_range=float(np.nanmax(y[..., 1]) - np.nanmin(y[..., 1])),
-                                  track_length=2.0 * half if half else None)
+    implausible = None if not opt.metrics else implausible_fit(
+        params, train_rmse, x_range=float(np.nanmax(y[..., 0]) - np.nanmin(y[..., 0])),
+        theta_range=float(np.nanmax(y[..., 1]) - np.nanmin(y[..., 1])), track_length=2.0 * half if half else None)
     if implausible:
         status = FitStatus.FAILED
         notes.append(f"FAILED: {implausible}")

@@ -23,7 +23,10 @@ class FitOptions:
     ignores the metadata altogether; ``start``: starting values instead of the
     regression's; ``max_windows``: an even, seeded subsample of the windows;
     ``robust=False`` skips the soft-L1 stage; ``analyse_fit=False`` skips uncertainties,
-    identifiability and metrics.
+    identifiability and metrics; ``metrics=False`` skips only the metrics (the open-loop
+    train and held-out RMSE, NaN in the result, and the implausible-fit check built on
+    them) and keeps the uncertainties: ``diagnose`` scores its fits on its own held-out
+    windows and never reads them.
     """
 
     effects: Sequence[str] | str = "all"
@@ -42,3 +45,4 @@ class FitOptions:
     priors: Mapping[str, Prior | tuple[float, float]] | None = None
     rig_metadata: Mapping[str, object] | None = None
     std_method: str = "cluster"
+    metrics: bool = True
