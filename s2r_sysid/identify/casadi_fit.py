@@ -17,6 +17,7 @@ from __future__ import annotations
 import sys
 from collections import OrderedDict
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 
@@ -300,10 +301,20 @@ class _Nlp:
     x: object
     obj: object
     hess: object
-    fjac: object
+    #: ``(inputs, outputs)`` of ``fjac``, built only when asked for (the solver never is)
+    fjac_expr: tuple
     data: list
     start: np.ndarray
     sel_scale: np.ndarray
+
+    @cached_property
+    def fjac(self):
+        """SX ``(zeta, pfull, data...) -> (r, d r / d xi, d r / d zeta)`` of one window
+        (``jacobian_blocks``); built on first use: creating it cost a third of the
+        Function building of every IPOPT solve, which never calls it."""
+        import casadi as ca
+
+        return ca.Function("window_jacobian", *self.fjac_expr)
 
 
 def build_nlp(problem: FitProblem, *, threads: int = 2, cache: FunctionCache | None = None) -> _Nlp:
@@ -350,7 +361,7 @@ def build_nlp(problem: FitProblem, *, threads: int = 2, cache: FunctionCache | N
         ps += [hw[i, npar + cz] for i in range(npar)]
         ps += [hw[npar + i, npar + cz] for i in range(cz + 1)]
     fblocks = ca.Function("blocks", [z_s, p_s] + d_s, [ca.vertcat(*pp), ca.vertcat(*ps)])
-    fjac = ca.Function("window_jacobian", [z_s, p_s] + d_s, [r_s, jp, jz])
+    fjac_expr = ([z_s, p_s] + d_s, [r_s, jp, jz])
 
     xi = ca.MX.sym("xi", npar)
     zeta = ca.MX.sym("zeta", 4, n)
@@ -378,7 +389,7 @@ def build_nlp(problem: FitProblem, *, threads: int = 2, cache: FunctionCache | N
     hess = ca.Function("hess_lag", [x, ca.MX.sym("p", 0, 1), lam_f, ca.MX.sym("lam_g", 0, 1)],
                        [lam_f * ca.MX(_hessian_sparsity(npar, n), nz)],
                        ["x", "p", "lam_f", "lam_g"], ["triu_hess_gamma_x_x"])
-    return _Nlp(x, obj, hess, fjac, data, start, sel_scale)
+    return _Nlp(x, obj, hess, fjac_expr, data, start, sel_scale)
 
 
 def solve(problem: FitProblem, *, xi0: np.ndarray | None = None, zeta0: np.ndarray | None = None,
