@@ -88,6 +88,7 @@ def conflict_trials(selection, episodes: Sequence[Episode], *, catalogue: Catalo
     """The final model's prior conflicts and their held-out trials (see module doc).
     ``selection``: the ``diagnose.select.Selection``; ``fit_options``: the selection's."""
     from s2r_sysid.diagnose.select import _paired_p, _run_task, _Task, window_mean_nrmse
+    from s2r_sysid.identify.casadi_fit import FunctionCache
     from s2r_sysid.identify.fit import fit_episodes
 
     from s2r_sysid.identify.windows import frame_statistics
@@ -98,9 +99,12 @@ def conflict_trials(selection, episodes: Sequence[Episode], *, catalogue: Catalo
     period = frame_statistics(list(episodes))[0]
     # as forward_selection: windows of at least three frames
     opts = replace(fit_options, catalogue=cat, fixed=fixed, window_s=max(fit_options.window_s, 3 * period))
+    # the fits below share their CasADi functions where their window structure is the
+    # same (the trial's folds, and its fit on all episodes; the answer is the same)
+    cache = FunctionCache(max_entries=2)
     try:
         whole = fit_episodes(list(episodes), options=replace(opts, effects=tuple(final.effects),
-                                                             start=final.mean_values()), progress=None)
+                                                             start=final.mean_values()), progress=None, cache=cache)
     except S2RError as exc:
         if progress is not None:
             progress.write(f"diagnose: prior conflicts not checked: the fit on all training episodes failed ({exc})\n")
@@ -119,7 +123,7 @@ def conflict_trials(selection, episodes: Sequence[Episode], *, catalogue: Catalo
         held = {**fixed, c.name: c.prior}
         topts = replace(opts, fixed=held)
         starts = [{**v, c.name: c.prior} for v in final.values]
-        results = [_run_task(_Task(f, fold.train, fold.test, effects, starts[f], topts))
+        results = [_run_task(_Task(f, fold.train, fold.test, effects, starts[f], topts), cache=cache)
                    for f, fold in enumerate(selection.folds)]
         sq = np.concatenate([r.sq for r in results])
         cnt = np.concatenate([r.count for r in results])
@@ -130,7 +134,7 @@ def conflict_trials(selection, episodes: Sequence[Episode], *, catalogue: Catalo
         try:
             again = fit_episodes(list(episodes), options=replace(topts, effects=effects,
                                                                  start={**whole.values, c.name: c.prior}),
-                                 progress=None).result
+                                 progress=None, cache=cache).result
         except S2RError:
             again = None
         left = again is None or bool(again.conflicts)
