@@ -450,6 +450,8 @@ def forward_selection(episodes: Sequence[Episode], *, heldout: Sequence[Episode]
     opts = replace(opts, window_s=max(opts.window_s, 3 * period), catalogue=cat, fixed=dict(opts.fixed or {}))
     fold_list = make_folds(episodes, heldout, k=folds, horizon=horizon)
     all_test = [f.test for f in fold_list]
+    for w in all_test:  # computed once, kept with the windows, sent with them to every scoring
+        w.initial_guess()
     y = np.concatenate([np.where(w.mask[..., None], w.y, np.nan).reshape(-1, 2) for w in all_test])
     scale = np.nanstd(y, axis=0)
     scale = np.where(scale > 0, scale, 1.0)

@@ -312,7 +312,7 @@ def _analyse(episodes, heldout, opt: FitOptions, setup: _Setup, windows: WindowS
         return FitOutcome(result, problem, xi, states, ident, values)
     prior_ms = {n: (pr.mean, pr.std) for n, pr in setup.priors.items()}
     full = build_problem(cat, windows, effects=eff, start=cat.params(values), free=setup.free_all,
-                         guess=windows.initial_guess(), sigma=solved.sigma, latency_bracket=solved.bracket,
+                         guess=problem.guess, sigma=solved.sigma, latency_bracket=solved.bracket,
                          loss_scale=problem.loss_scale, priors=prior_ms)
     xi_full = full.xi_of(values)
     zeta_full = full.zeta_of(states, values)

@@ -146,7 +146,18 @@ class WindowSet:
 
     def initial_guess(self, *, half_width: int = 3) -> np.ndarray:
         """(N, 4) initial states from a local quadratic fit of the measurements around each
-        window start (x m, x_dot m/s, theta rad, theta_dot rad/s)."""
+        window start (x m, x_dot m/s, theta rad, theta_dot rad/s). The default's result is
+        kept with the set (a copy is returned): ``diagnose`` scores every model on the same
+        held-out windows (a few dozen ms per call for a fold)."""
+        if half_width == 3:
+            kept = self.__dict__.get("_guess_kept")
+            if kept is None:
+                kept = self._initial_guess(half_width)
+                object.__setattr__(self, "_guess_kept", kept)
+            return kept.copy()
+        return self._initial_guess(half_width)
+
+    def _initial_guess(self, half_width: int) -> np.ndarray:
         out = np.zeros((self.n, 4))
         for e, ep in enumerate(self.episodes):
             sel = np.flatnonzero(self.episode == e)
