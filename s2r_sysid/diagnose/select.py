@@ -342,8 +342,10 @@ def _train_residuals(outcome) -> tuple[np.ndarray, tuple[float, float]]:
     from s2r_sysid.identify import scipy_fit
 
     pr = outcome.problem
-    with np.errstate(all="ignore"):
-        r = scipy_fit.residuals(pr, outcome.xi, pr.zeta_of(outcome.states, outcome.values))
+    r = outcome.residuals  # the fit's analysis computed them (the same numbers)
+    if r is None:
+        with np.errstate(all="ignore"):
+            r = scipy_fit.residuals(pr, outcome.xi, pr.zeta_of(outcome.states, outcome.values))
     raw = r.reshape(pr.windows.n, -1, 2) * pr.sigma
     return raw, (float(pr.sigma[0]), float(pr.sigma[1]))
 

@@ -53,6 +53,10 @@ class FitOutcome:
     states: np.ndarray  # (N, 4) true initial states of the training windows
     identifiability: Identifiability
     values: dict = field(default_factory=dict)
+    #: (N, R) weighted residuals of ``problem`` at ``xi`` and ``states``, as
+    #: ``scipy_fit.residuals`` gives them (the analysis' Jacobian computed them); None
+    #: without the analysis
+    residuals: np.ndarray | None = None
 
 
 # --- input checks -------------------------------------------------------------------
@@ -350,7 +354,7 @@ def _analyse(episodes, heldout, opt: FitOptions, setup: _Setup, windows: WindowS
         notes=tuple(notes), heldout_logs=tuple(sorted({ep.source for ep in heldout})), window_s=opt.window_s,
         track_half_length=half, std_method=ident.std_method, conflicts=conflicts, noise=_noise(solved.sigma),
     )
-    return FitOutcome(result, problem, xi, states, ident, values)
+    return FitOutcome(result, problem, xi, states, ident, values, resid)
 
 
 def _noise(sigma) -> tuple[float, float]:
