@@ -330,7 +330,7 @@ def selection_fit_options(*, solver: str = "casadi", window_s: float = 0.5, max_
                           catalogue: Catalogue | None = None) -> FitOptions:
     """The selection's fit options: one thread per fit (the folds run in parallel),
     at most 60 iterations and ``max_windows`` windows per fit, no train metrics (every
-    fit is scored on its fold's held-out windows; the train RMSE was a seventh of a
+    fit is scored on its fold's held-out windows; the train RMSE was 7-8% of a
     diagnosis' CPU and read by nothing)."""
     return FitOptions(solver=solver, window_s=window_s, max_windows=max_windows, fixed=dict(fixed or {}),
                       seed=seed, catalogue=catalogue, threads=1, max_iter=60, metrics=False)
