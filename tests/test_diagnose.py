@@ -244,7 +244,7 @@ def test_folds_deal_the_long_episodes_apart():
 
 
 def test_selection_fits_skip_only_the_metrics_they_never_read():
-    """The selection's fits skip the train RMSE (``metrics=False``: a seventh of a
+    """The selection's fits skip the train RMSE (``metrics=False``: 7-8% of a
     diagnosis' CPU, read by nothing); values and uncertainties are those of the full fit."""
     import math
 
