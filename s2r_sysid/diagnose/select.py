@@ -329,9 +329,11 @@ def selection_fit_options(*, solver: str = "casadi", window_s: float = 0.5, max_
                           fixed: Mapping[str, float] | None = None, seed: int = 0,
                           catalogue: Catalogue | None = None) -> FitOptions:
     """The selection's fit options: one thread per fit (the folds run in parallel),
-    at most 60 iterations and ``max_windows`` windows per fit."""
+    at most 60 iterations and ``max_windows`` windows per fit, no train metrics (every
+    fit is scored on its fold's held-out windows; the train RMSE was 7-8% of a
+    diagnosis' CPU and read by nothing)."""
     return FitOptions(solver=solver, window_s=window_s, max_windows=max_windows, fixed=dict(fixed or {}),
-                      seed=seed, catalogue=catalogue, threads=1, max_iter=60)
+                      seed=seed, catalogue=catalogue, threads=1, max_iter=60, metrics=False)
 
 
 def _train_residuals(outcome) -> tuple[np.ndarray, tuple[float, float]]:
@@ -340,8 +342,10 @@ def _train_residuals(outcome) -> tuple[np.ndarray, tuple[float, float]]:
     from s2r_sysid.identify import scipy_fit
 
     pr = outcome.problem
-    with np.errstate(all="ignore"):
-        r = scipy_fit.residuals(pr, outcome.xi, pr.zeta_of(outcome.states, outcome.values))
+    r = outcome.residuals  # the fit's analysis computed them (the same numbers)
+    if r is None:
+        with np.errstate(all="ignore"):
+            r = scipy_fit.residuals(pr, outcome.xi, pr.zeta_of(outcome.states, outcome.values))
     raw = r.reshape(pr.windows.n, -1, 2) * pr.sigma
     return raw, (float(pr.sigma[0]), float(pr.sigma[1]))
 
@@ -448,6 +452,8 @@ def forward_selection(episodes: Sequence[Episode], *, heldout: Sequence[Episode]
     opts = replace(opts, window_s=max(opts.window_s, 3 * period), catalogue=cat, fixed=dict(opts.fixed or {}))
     fold_list = make_folds(episodes, heldout, k=folds, horizon=horizon)
     all_test = [f.test for f in fold_list]
+    for w in all_test:  # computed once, kept with the windows, sent with them to every scoring
+        w.initial_guess()
     y = np.concatenate([np.where(w.mask[..., None], w.y, np.nan).reshape(-1, 2) for w in all_test])
     scale = np.nanstd(y, axis=0)
     scale = np.where(scale > 0, scale, 1.0)

@@ -53,6 +53,10 @@ class FitOutcome:
     states: np.ndarray  # (N, 4) true initial states of the training windows
     identifiability: Identifiability
     values: dict = field(default_factory=dict)
+    #: (N, R) weighted residuals of ``problem`` at ``xi`` and ``states``, as
+    #: ``scipy_fit.residuals`` gives them (the analysis' Jacobian computed them); None
+    #: without the analysis
+    residuals: np.ndarray | None = None
 
 
 # --- input checks -------------------------------------------------------------------
@@ -312,7 +316,7 @@ def _analyse(episodes, heldout, opt: FitOptions, setup: _Setup, windows: WindowS
         return FitOutcome(result, problem, xi, states, ident, values)
     prior_ms = {n: (pr.mean, pr.std) for n, pr in setup.priors.items()}
     full = build_problem(cat, windows, effects=eff, start=cat.params(values), free=setup.free_all,
-                         guess=windows.initial_guess(), sigma=solved.sigma, latency_bracket=solved.bracket,
+                         guess=problem.guess, sigma=solved.sigma, latency_bracket=solved.bracket,
                          loss_scale=problem.loss_scale, priors=prior_ms)
     xi_full = full.xi_of(values)
     zeta_full = full.zeta_of(states, values)
@@ -322,9 +326,9 @@ def _analyse(episodes, heldout, opt: FitOptions, setup: _Setup, windows: WindowS
     active = cat.active(eff)
     # metrics use the scoring protocol of compare/diagnose (initial state estimated from
     # each window's first frames, then open loop), so train and held-out compare
-    train_rmse = Rmse(*window_errors(windows, values, active).rmse())
+    train_rmse = Rmse(*window_errors(windows, values, active).rmse()) if opt.metrics else Rmse(math.nan, math.nan)
     heldout_rmse = None
-    if heldout:
+    if heldout and opt.metrics:
         hw = make_windows(heldout, window_s=opt.window_s, n_sub=windows.n_sub)
         heldout_rmse = Rmse(*window_errors(hw, values, active).rmse())
     params = _estimates(cat, problem, values, ident, setup.user_fixed, setup.priors, eff)
@@ -336,9 +340,9 @@ def _analyse(episodes, heldout, opt: FitOptions, setup: _Setup, windows: WindowS
         notes.append(f"solver stopped without converging: {solved.out.message}")
     # a small, separate rule: an absurd error, or parameters at bounds with an error beyond the data's range
     y = np.where(windows.mask[..., None], windows.y, np.nan)
-    implausible = implausible_fit(params, train_rmse, x_range=float(np.nanmax(y[..., 0]) - np.nanmin(y[..., 0])),
-                                  theta_range=float(np.nanmax(y[..., 1]) - np.nanmin(y[..., 1])),
-                                  track_length=2.0 * half if half else None)
+    implausible = None if not opt.metrics else implausible_fit(
+        params, train_rmse, x_range=float(np.nanmax(y[..., 0]) - np.nanmin(y[..., 0])),
+        theta_range=float(np.nanmax(y[..., 1]) - np.nanmin(y[..., 1])), track_length=2.0 * half if half else None)
     if implausible:
         status = FitStatus.FAILED
         notes.append(f"FAILED: {implausible}")
@@ -350,7 +354,7 @@ def _analyse(episodes, heldout, opt: FitOptions, setup: _Setup, windows: WindowS
         notes=tuple(notes), heldout_logs=tuple(sorted({ep.source for ep in heldout})), window_s=opt.window_s,
         track_half_length=half, std_method=ident.std_method, conflicts=conflicts, noise=_noise(solved.sigma),
     )
-    return FitOutcome(result, problem, xi, states, ident, values)
+    return FitOutcome(result, problem, xi, states, ident, values, resid)
 
 
 def _noise(sigma) -> tuple[float, float]:
