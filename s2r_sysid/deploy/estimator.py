@@ -80,6 +80,7 @@ from types import MappingProxyType
 import numpy as np
 
 from s2r_sysid.errors import S2RError
+from s2r_sysid.sim.analytic import motor_factors, scalar_rk4
 
 PREDICTORS = ("model", "none")
 METHODS = ("difference", "kalman")
@@ -359,7 +360,6 @@ class Estimator:
             self._cmd = tuple(e for e in active if e.command is not None)
             self._lag = "motor_lag" in config.effects and self._p["motor_tau"] > 0
             self._latency = self._p["latency"] if "latency" in config.effects else 0.0
-            from s2r_sysid.sim.analytic import scalar_rk4
 
             self._rk4 = scalar_rk4(self._p, self._dyn)
         else:
@@ -553,8 +553,7 @@ class Estimator:
             h = d / n
             target = fmax * u
             if self._lag:  # analytic.motor_step's exact first-order lag over h
-                decay = math.exp(-h / tau)
-                mean_frac = -math.expm1(-h / tau) * (tau / h)
+                mean_frac, decay = motor_factors(self._ops, h, tau)
                 for _ in range(n):
                     applied, force = target + (force - target) * mean_frac, target + (force - target) * decay
                     s = step(s, applied, h)

@@ -195,13 +195,15 @@ def regress(episodes: Sequence[Episode], *, effects: Sequence[str], start: dict,
     # (latency, deadband) -> delayed_command: the lag's grid and the second latency pass
     # reuse them (up to DELAYED_CACHE_SAMPLES samples in all: long logs recompute)
     delayed: dict = {}
+    kept = [0]  # samples in ``delayed``
 
     def evaluate(lat, tau, db):
         got = delayed.get((lat, db))
         if got is None:
             got = delayed_command(episodes, d, latency=lat, deadband=db)
-            if sum(uf.size for cmd in delayed.values() for _, uf in cmd) < DELAYED_CACHE_SAMPLES:
+            if kept[0] < DELAYED_CACHE_SAMPLES:
                 delayed[(lat, db)] = got
+                kept[0] += sum(uf.size for _, uf in got)
         uf = lagged_command(d, got, tau=tau)
         a = np.stack([uf] + base, 1)
         k, *_ = np.linalg.lstsq(a, d.xdd, rcond=None)

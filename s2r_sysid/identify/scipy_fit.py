@@ -4,7 +4,7 @@ Same unknowns, residuals and soft-L1 loss as the CasADi fit, but the model is th
 one (``s2r_sysid.identify.windows.predict``), vectorised over windows, and the Jacobian is
 finite differences grouped by its sparsity (every window's residuals depend on the
 parameters and on that window's own state only), so one Jacobian costs ``P + 4`` model
-evaluations, simulated as one batch (``forward_jacobian``: scipy's own ``2-point`` steps,
+evaluations, simulated as one batch (``forward_steps``: scipy's own ``2-point`` steps;
 one pass of the integrator instead of ``P + 4``). Latency needs no bracket: the mean
 delayed command is continuous in it.
 """

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass, field
+from functools import cached_property
 
 import numpy as np
 
@@ -149,13 +150,11 @@ class WindowSet:
         window start (x m, x_dot m/s, theta rad, theta_dot rad/s). The default's result is
         kept with the set (a copy is returned): ``diagnose`` scores every model on the same
         held-out windows (a few dozen ms per call for a fold)."""
-        if half_width == 3:
-            kept = self.__dict__.get("_guess_kept")
-            if kept is None:
-                kept = self._initial_guess(half_width)
-                object.__setattr__(self, "_guess_kept", kept)
-            return kept.copy()
-        return self._initial_guess(half_width)
+        return self._default_guess.copy() if half_width == 3 else self._initial_guess(half_width)
+
+    @cached_property
+    def _default_guess(self) -> np.ndarray:
+        return self._initial_guess(3)
 
     def _initial_guess(self, half_width: int) -> np.ndarray:
         out = np.zeros((self.n, 4))

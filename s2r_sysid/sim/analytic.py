@@ -245,9 +245,15 @@ def motor_step(ops, force, target, h, tau):
 
     Returns ``(mean force over the step, force at its end)``; stable for any ``tau > 0``.
     """
-    decay = ops.exp(-h / tau)
-    mean_frac = -ops.expm1(-h / tau) * (tau / h)
+    mean_frac, decay = motor_factors(ops, h, tau)
     return target + (force - target) * mean_frac, target + (force - target) * decay
+
+
+def motor_factors(ops, h, tau):
+    """``(mean_frac, decay)`` of ``motor_step`` over ``h`` s: the share of the force's gap
+    to its target left on average over the step, and at its end (the same for every step
+    of one length: a caller stepping many may compute them once)."""
+    return -ops.expm1(-h / tau) * (tau / h), ops.exp(-h / tau)
 
 
 def has_motor_state(effects: Sequence[Effect]) -> bool:
