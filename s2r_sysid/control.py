@@ -173,7 +173,12 @@ def augmented_model(phi: np.ndarray, gamma0: np.ndarray, gamma1: np.ndarray, d: 
 class ReferenceController:
     """LQR plus steady-state Kalman filter on the true model with its dead time (see the
     module docstring). Runner API: ``reset()``, ``control_period``, ``act(t, x, theta) -> u``
-    with ``u`` in [-1, 1]."""
+    with ``u`` in [-1, 1].
+
+    With ``gyro_bias`` in ``effects`` the model's integrated-gyro drift is removed from each
+    ``theta`` first, as a trained policy's ``Estimator`` does: ``theta - gyro_bias * t``, ``t``
+    from the angle's zero (the episode start in simulation, the device's ``ZERO`` on a rig;
+    ``theta_measured = theta + gyro_bias * t``)."""
 
     def __init__(self, *, params: Mapping[str, float], effects: Sequence[str], control_period: float,
                  latency: float | None = None, noise_x: float = 1e-3, noise_theta: float = 2e-3,
@@ -241,6 +246,8 @@ class ReferenceController:
 
         self._period = period
         self.latency = lat
+        #: the drift rate removed from theta, rad/s (0 without the ``gyro_bias`` effect)
+        self.gyro_bias = float(p.get("gyro_bias", 0.0)) if "gyro_bias" in names else 0.0
         self.delay_frames, self.delay_fraction = d, f
         self.phi, self.gamma0, self.gamma1 = phi, g0, g1
         self.a_aug, self.b_aug = az, bz
@@ -262,8 +269,9 @@ class ReferenceController:
         self._started = False
 
     def act(self, t: float, x: float, theta: float) -> float:
-        """The command ``u`` in [-1, 1] for this frame's measured ``x`` m and ``theta`` rad."""
-        y = np.array([float(x), float(theta)])
+        """The command ``u`` in [-1, 1] for this frame's measured ``x`` m and ``theta`` rad at
+        ``t`` s from the angle's zero."""
+        y = np.array([float(x), float(theta) - self.gyro_bias * float(t)])
         if not self._started:
             self._s = np.zeros(self._n)
             self._s[0], self._s[2] = y

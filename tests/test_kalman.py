@@ -73,9 +73,9 @@ def _closed_loop(effects, *, noise=(1e-3, 0.02), period=0.02, frames=250, seed=0
     env = CartPoleMuJoCoEnv(control_period=period, params=true_params or BENCH, effects=effects,
                             action_type="continuous", sensor_noise=(noise[0], 0.0, noise[1], 0.0),
                             frame_jitter=jitter)
-    ctrl = ReferenceController(params=BENCH, effects=[e for e in effects if e != "gyro_bias"],
-                               control_period=period, noise_x=noise[0], noise_theta=noise[1])
-    bias = (true_params or BENCH)["gyro_bias"] if "gyro_bias" in effects else 0.0  # the controller knows it
+    # designed on BENCH, knowing the true drift rate (the controller removes it from theta)
+    ctrl = ReferenceController(params={**BENCH, "gyro_bias": (true_params or BENCH).get("gyro_bias", 0.0)},
+                               effects=effects, control_period=period, noise_x=noise[0], noise_theta=noise[1])
     obs, info = env.reset(seed=seed)
     err = {m: [] for m in ests}
     for i in range(frames):
@@ -84,7 +84,7 @@ def _closed_loop(effects, *, noise=(1e-3, 0.02), period=0.02, frames=250, seed=0
             o = e.observe(t, float(obs[0]), float(obs[2]))
             if i >= 25:  # past the first half second
                 err[m].append(np.asarray(o[:4], float) - np.asarray(info["state"][:4], float))
-        u = ctrl.act(t, float(obs[0]), float(obs[2]) - bias * t)
+        u = ctrl.act(t, float(obs[0]), float(obs[2]))
         for e in ests.values():
             e.record(u)
         obs, _, term, _, info = env.step(np.array([u], dtype=np.float32))

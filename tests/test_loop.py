@@ -95,6 +95,21 @@ def test_infeasible_rig_names_what_it_would_need():
     assert again["feasible"] is True
 
 
+def test_a_gyro_drift_in_the_fit_does_not_make_the_rig_infeasible():
+    """An integrated-gyro drift the fit identified (0.015 rad/s, a MEMS gyro's) is removed by
+    the reference as by a policy's estimator: the rig stays feasible (before, the reference
+    took the drifting angle as the pole's and ran the cart off the track: 0%, and the verdict
+    asked for "a different rig")."""
+    from s2r_sysid.randomize.train import TrainConfig, resolve_model
+
+    model = resolve_model(TrainConfig(out=tmp_path_unused(), model="nominal", effects=("cart_viscous", "pivot_damping",
+                                                                                       "motor_lag", "gyro_bias")))
+    model["track_half_length"] = 0.3
+    model["params"]["gyro_bias"] = -0.015  # a drift removed with the wrong sign doubles: it fails too
+    v = feasibility(model, period=0.02, latency=0.0, noise=(6e-4, 5e-3), episodes=2, duration=3.0, seed=0)
+    assert v["feasible"] is True and v["reference_survival"] == 1.0, v["verdict"]
+
+
 def tmp_path_unused():
     from pathlib import Path
 

@@ -204,29 +204,8 @@ def lqr_policy(params_path, *, control_period: float):
 
     fit = read_fit(params_path)
     spec = identified_model(fit)
-    ctrl = ReferenceController(params=dict(spec.values), effects=spec.effects, control_period=control_period)
-    bias = float(spec.values.get("gyro_bias", 0.0)) if "gyro_bias" in spec.effects else 0.0
-    return DriftCorrected(ctrl, gyro_bias=bias) if bias else ctrl
-
-
-class DriftCorrected:
-    """A runner whose ``theta`` has an identified gyro drift removed first, as the
-    ``Estimator`` of a trained policy does: ``theta - gyro_bias * t``, ``t`` from the
-    angle's zero (``theta_measured = theta + gyro_bias * t``). Same runner API."""
-
-    def __init__(self, runner, *, gyro_bias: float):
-        self.runner = runner
-        self.gyro_bias = float(gyro_bias)
-
-    @property
-    def control_period(self) -> float:
-        return self.runner.control_period
-
-    def reset(self) -> None:
-        self.runner.reset()
-
-    def act(self, t: float, x: float, theta: float) -> float:
-        return self.runner.act(t, x, float(theta) - self.gyro_bias * float(t))
+    # with gyro_bias in the fit, the controller removes the identified drift from theta
+    return ReferenceController(params=dict(spec.values), effects=spec.effects, control_period=control_period)
 
 
 def greedy_policy(model):
