@@ -4,6 +4,13 @@ STAMP := $(VENV)/.installed
 
 .PHONY: example test check-wheel setup clean
 
+# Bytecode is cached for the checkout's package and its tests: PYTHONDONTWRITEBYTECODE, if the
+# environment sets it, is not passed on. make test starts many Python processes (pytest
+# workers, CLI subprocesses, process pools); without the cache each compiles s2r_sysid again
+# and each worker re-rewrites the test modules (measured on the subprocess-heavy test files:
+# 57.6 s of CPU without, 32.3 s with).
+unexport PYTHONDONTWRITEBYTECODE
+
 $(STAMP): pyproject.toml constraints.txt scripts/setup.sh scripts/system-packages.sh
 	VENV=$(VENV) bash scripts/setup.sh
 	touch $(STAMP)
