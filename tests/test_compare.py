@@ -195,3 +195,38 @@ def test_theta_on_the_circle_does_not_count_whole_turns(clean_episodes):
     best = res.model("gymnasium_rig")
     assert best.rmse_theta_circle == pytest.approx(best.rmse_theta, rel=1e-12)
     assert res.to_json()["models"]["gymnasium"]["rmse_theta_circle"] == list(res.model("gymnasium").rmse_theta_circle)
+
+
+def test_stretch_sets_the_initial_state_fit_and_the_open_loop_rmse(clean_episodes, tmp_path, capsys):
+    """``--stretch``: 0.12 s at 50 Hz is 6 intervals; the open-loop RMSE counts only the
+    nodes after them (errors put on the stretch alone leave it at 0); bad values get one
+    line naming the flag, before any work; the resolved config carries it."""
+    import numpy as np
+
+    from s2r_sysid.diagnose.compare import score_errors
+    from s2r_sysid.identify.score import WindowErrors
+
+    res = compare_models(clean_episodes, (gymnasium_model(),), horizons=(0.12, 0.42), stretch_s=0.12)
+    assert res.n_init == 6 and res.to_json()["n_init"] == 6
+    g = res.model("gymnasium")
+    assert len(g.rmse_open_x) == 2 and g.rmse_open_x[1] > g.rmse_x[1]  # a wrong model: errors grow after it
+    assert math.isnan(g.rmse_open_x[0])  # no open-loop node by 0.12 s
+    w = res.windows
+    e = np.where(np.repeat(w.mask[..., None], 2, axis=-1), 0.0, np.nan)
+    e[:, 1:7] = 1.0  # error on the stretch's nodes only
+    s = score_errors(w, WindowErrors(e, w.t - w.t[:, :1], np.zeros((w.n, 4))), (0.42,),
+                     period=res.frame_period_s, n_init=6)
+    assert s["rmse_open"][0, 0] == 0.0 and s["rmse"][0, 0] > 0.4
+    with pytest.raises(S2RError, match=r"--stretch 0.5: must be in \(0, 0.42\) s"):
+        CompareConfig(logs=("a.mcap",), horizons=(0.12, 0.42), stretch_s=0.5)
+    with pytest.raises(S2RError, match="--stretch 0.5"):
+        compare_models(clean_episodes, (gymnasium_model(),), horizons=(0.42,), stretch_s=0.5)
+    log = str(_write_log(tmp_path / "log0.mcap", clean_episodes[0]))
+    assert main(["compare", log, "--horizons", "0.42", "--stretch", "0"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "--stretch 0.0: must be in (0, 0.42) s" in err and "\n" not in err
+    assert "open-loop nodes only (after the 6-frame initial stretch)" in res.format_table()
+    assert set(res.to_json()["models"]["gymnasium"]["rmse_open_loop"]) == {"x", "theta"}
+    from s2r_sysid.jsonio import to_jsonable
+
+    assert to_jsonable(CompareConfig(logs=("a.mcap",), stretch_s=0.12))["stretch_s"] == 0.12  # the resolved config

@@ -1,5 +1,5 @@
 """``s2r-sysid compare LOGS... [--params identified.json] [--model NAME=FILE] [--model arx] [--model ensemble
-[--members K] [--seed N]] [--train LOGS...] [--json FILE] [--plots DIR]``"""
+[--members K] [--seed N]] [--train LOGS...] [--stretch S] [--json FILE] [--plots DIR]``"""
 
 from __future__ import annotations
 
@@ -16,6 +16,7 @@ def _horizons(text: str) -> tuple[float, ...]:
 
 def register(sub: argparse._SubParsersAction) -> None:
     from s2r_sysid.diagnose.compare import DEFAULT_HORIZONS
+    from s2r_sysid.identify.score import INIT_SPAN_S
 
     p = sub.add_parser("compare", help="score gymnasium, gymnasium_rig, nominal and identified models on real logs",
                        description="Simulate every model open loop under the logged commands from each window's "
@@ -43,6 +44,10 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="horizons, s (the longest is the window length)")
     p.add_argument("--stride", type=float, default=0.5, metavar="S",
                    help="one window every S seconds (0: back to back)")
+    p.add_argument("--stretch", type=float, default=INIT_SPAN_S, metavar="S",
+                   help="initial-state stretch: each window's initial state is fitted to its first S seconds "
+                        "of measurements (at least 2 intervals), then every model runs open loop "
+                        f"(default {INIT_SPAN_S:g})")
     p.add_argument("--force", action="store_true",
                    help="go on when a log fails a data check (millimetres, degrees, |u| > 1, time in ms, a "
                         "flipped theta sign), with a warning")
@@ -78,6 +83,7 @@ def _run(args) -> int:
         plots=args.plots,
         horizons=_horizons(args.horizons),
         stride_s=None if args.stride == 0 else float(args.stride),
+        stretch_s=args.stretch,
         force=args.force,
         arx=arx,
         ensemble=ensemble,

@@ -3,14 +3,17 @@
 Protocol (the scoring protocol of ``s2r_sysid.identify.score``): the logs are cut into
 windows as long as the longest horizon (``identify.windows.make_windows``, one every
 ``stride_s`` s); for each model, each window's initial state is fitted to its first
-``n_init`` intervals (``estimate_states``; ``n_init`` spans about ``INIT_SPAN_S`` s and at
-least 2 intervals, since frames can be 0.3-0.5 s apart); the model then runs open loop
+``n_init`` intervals (``estimate_states``; ``n_init`` spans about ``--stretch`` s, by
+default ``INIT_SPAN_S``, and at least 2 intervals, since frames can be 0.3-0.5 s apart); the model then runs open loop
 under the logged commands, and its errors are scored at every measurement node.
 
 Metrics, for each horizon ``h`` (nodes at most ``h`` s into their window, pooled over
 windows; ``h`` is matched to the node times within half a frame):
 
 * RMSE of x (m) and theta (rad);
+* RMSE of x and theta over the open-loop nodes alone (``rmse_open_loop``): the nodes
+  after the initial-state stretch (``--stretch``), up to the horizon; the RMSE above
+  counts the stretch's nodes too, where every model is fitted to the measurements;
 * RMSE of theta on the circle (rad): each error wrapped to [-pi, pi), so a pole
   predicted a whole turn ahead counts where it is. It parts from the plain theta RMSE
   only once a prediction has swung over the top the wrong way, which past about 1 s of
@@ -51,7 +54,7 @@ import numpy as np
 from s2r_sysid.identify.model import identified_model, ModelSpec, standard_models
 from s2r_sysid.errors import S2RError, check_range
 from s2r_sysid.jsonio import finite
-from s2r_sysid.identify.score import WindowErrors, init_intervals, window_errors
+from s2r_sysid.identify.score import INIT_SPAN_S, WindowErrors, init_intervals, window_errors
 from s2r_sysid.identify.windows import (ProblemSizeError, WindowSet, check_size, frame_statistics,
                                         make_windows)
 from s2r_sysid.logio.episode import Episode
@@ -172,6 +175,10 @@ class ModelScore:
     diverged_windows: int = 0
     #: RMSE of theta wrapped to [-pi, pi) per horizon, rad (module doc)
     rmse_theta_circle: tuple[float, ...] = ()
+    #: RMSE of the open-loop nodes alone (after the initial-state stretch) per horizon,
+    #: m and rad (module doc)
+    rmse_open_x: tuple[float, ...] = ()
+    rmse_open_theta: tuple[float, ...] = ()
     spec: ModelSpec | None = field(default=None, repr=False, compare=False)
     errors: WindowErrors | None = field(default=None, repr=False, compare=False)
     #: the fitted black-box model (``diagnose.arx.ArxModel``) of the ``arx`` row
@@ -202,6 +209,7 @@ class ModelScore:
             "rmse_x": list(self.rmse_x),
             "rmse_theta": list(self.rmse_theta),
             "rmse_theta_circle": list(self.rmse_theta_circle),
+            "rmse_open_loop": {"x": list(self.rmse_open_x), "theta": list(self.rmse_open_theta)},
             "fit_percent": {"x": list(self.fit_x), "theta": list(self.fit_theta)},
             "nrmse": {"x": list(self.nrmse_x), "theta": list(self.nrmse_theta)},
             "kstep": {"k": list(range(1, len(self.kstep_t) + 1)), "t_s": list(self.kstep_t),
@@ -307,6 +315,9 @@ class CompareResult:
         block("RMSE theta (mrad)", lambda m: m.rmse_theta, 1000.0, "{:.1f}")
         block("RMSE theta on the circle (mrad; errors wrapped to a half turn: whole turns not counted)",
               lambda m: m.rmse_theta_circle, 1000.0, "{:.1f}")
+        block(f"RMSE x (mm), open-loop nodes only (after the {self.n_init}-frame initial stretch)",
+              lambda m: m.rmse_open_x, 1000.0, "{:.2f}")
+        block("RMSE theta (mrad), open-loop nodes only", lambda m: m.rmse_open_theta, 1000.0, "{:.1f}")
         block("fit % x (MATLAB compare: 100 (1 - NRMSE))", lambda m: m.fit_x, 1.0, "{:.1f}")
         block("fit % theta", lambda m: m.fit_theta, 1.0, "{:.1f}")
         ranked = []
@@ -336,10 +347,12 @@ def _subsample(windows: WindowSet, max_windows: int | None) -> WindowSet:
 
 
 def score_errors(windows: WindowSet, errors: WindowErrors, horizons: Sequence[float], *,
-                 period: float) -> dict[str, np.ndarray]:
+                 period: float, n_init: int = 0) -> dict[str, np.ndarray]:
     """RMSE, NRMSE, theta RMSE on the circle (per horizon) and k-step RMSE of one
-    model's errors."""
-    rm, nr, circ = [], [], []
+    model's errors; ``rmse_open``: the RMSE of the open-loop nodes alone (after node
+    ``n_init``, the end of the initial-state stretch) up to each horizon."""
+    rm, nr, circ, opn = [], [], [], []
+    after = np.arange(windows.mask.shape[1])[None, :] > n_init
     wrapped = np.remainder(errors.error[..., 1:2] + np.pi, 2.0 * np.pi) - np.pi
     longest = max(horizons)
     for h in horizons:
@@ -349,8 +362,10 @@ def score_errors(windows: WindowSet, errors: WindowErrors, horizons: Sequence[fl
             rm.append(np.full(2, np.nan))
             nr.append(np.full(2, np.nan))
             circ.append(np.nan)
+            opn.append(np.full(2, np.nan))
             continue
         rm.append(channel_rmse(errors.error, sel))
+        opn.append(channel_rmse(errors.error, sel & after))
         circ.append(channel_rmse(wrapped, sel)[0])
         nr.append(channel_nrmse(windows, errors.error, sel))
     e2 = np.where(windows.mask[..., None], errors.error, 0.0) ** 2
@@ -359,17 +374,19 @@ def score_errors(windows: WindowSet, errors: WindowErrors, horizons: Sequence[fl
         ks = np.sqrt(e2.sum(axis=0)[1:] / cnt[:, None])
     kt = np.median(errors.t_rel[:, 1:], axis=0)
     return {"rmse": np.array(rm), "nrmse": np.array(nr), "rmse_theta_circle": np.array(circ), "kstep": ks,
-            "kstep_t": kt}
+            "kstep_t": kt, "rmse_open": np.array(opn)}
 
 
 def compare_models(episodes: Sequence[Episode], models: Sequence[ModelSpec], *,
                    horizons: Sequence[float] = DEFAULT_HORIZONS, stride_s: float | None = 0.5,
-                   n_init: int | None = None, reference_horizon: float = REFERENCE_HORIZON,
+                   n_init: int | None = None, stretch_s: float = INIT_SPAN_S,
+                   reference_horizon: float = REFERENCE_HORIZON,
                    max_windows: int | None = 2000, min_windows: int = MIN_WINDOWS,
                    arx_train: Sequence[Episode] = (), arx_options=None,
                    ensemble_train: Sequence[Episode] = (), ensemble_options=None) -> CompareResult:
     """Score every model on the same windows (see module doc). ``stride_s``: one window
-    every so many s (None: back to back); ``max_windows``: evenly spaced subset beyond it;
+    every so many s (None: back to back); ``stretch_s``: the initial-state stretch, s
+    (``init_intervals``; ``n_init``, in intervals, overrides it); ``max_windows``: evenly spaced subset beyond it;
     ``arx_train``: training episodes of the black-box ``arx`` row (``diagnose.arx``; none:
     no ARX), never the scored ``episodes``; ``arx_options``: its ``ArxOptions``;
     ``ensemble_train``, ``ensemble_options``: the same for the ``identified_ensemble`` row
@@ -401,6 +418,9 @@ def compare_models(episodes: Sequence[Episode], models: Sequence[ModelSpec], *,
         raise S2RError(f"--horizons {', '.join(f'{h:g}' for h in horizons)}: horizons must be in (0, 10] s")
     if stride_s is not None and not (stride_s > 0 and math.isfinite(stride_s)):
         raise S2RError(f"--stride {stride_s!r}: must be a positive number of s")
+    if n_init is None and not (stretch_s > 0 and stretch_s < hs[-1]):
+        raise S2RError(f"--stretch {stretch_s!r}: must be in (0, {hs[-1]:g}) s, shorter than the window "
+                       "(the longest horizon)")
     check_same_rig(episodes)
     sources = tuple(sorted({ep.source for ep in episodes}))
     if not any(ep.u.size for ep in episodes):
@@ -414,7 +434,7 @@ def compare_models(episodes: Sequence[Episode], models: Sequence[ModelSpec], *,
     if longest < window_s:
         raise S2RError(f"too little data: the longest episode lasts {longest:.2f} s, shorter than the longest "
                        f"horizon {window_s:g} s; give longer logs or shorter --horizons")
-    n_i = int(n_init) if n_init is not None else init_intervals(period)
+    n_i = int(n_init) if n_init is not None else init_intervals(period, span_s=stretch_s)
     if n_i < 1:
         raise S2RError(f"n_init = {n_init!r}: at least 1 interval is needed")
     try:
@@ -438,7 +458,7 @@ def compare_models(episodes: Sequence[Episode], models: Sequence[ModelSpec], *,
         errs, n_div = _clean_errors(errs, windows)
         if n_div:
             notes.append(f"model {name} diverged in {n_div} window(s) (errors clipped at {DIVERGED:g})")
-        s = score_errors(windows, errs, hs, period=period)
+        s = score_errors(windows, errs, hs, period=period, n_init=n_i)
         scores.append(ModelScore(
             name=name, note=note, effects=tuple(effects), horizons_s=hs,
             rmse_x=tuple(float(v) for v in s["rmse"][:, 0]), rmse_theta=tuple(float(v) for v in s["rmse"][:, 1]),
@@ -448,6 +468,8 @@ def compare_models(episodes: Sequence[Episode], models: Sequence[ModelSpec], *,
             kstep_rmse_x=tuple(float(v) for v in s["kstep"][:, 0]),
             kstep_rmse_theta=tuple(float(v) for v in s["kstep"][:, 1]),
             rmse_theta_circle=tuple(float(v) for v in s["rmse_theta_circle"]),
+            rmse_open_x=tuple(float(v) for v in s["rmse_open"][:, 0]),
+            rmse_open_theta=tuple(float(v) for v in s["rmse_open"][:, 1]),
             diverged_windows=n_div, spec=spec, errors=errs, black_box=black_box, ensemble=ensemble,
         ))
 
@@ -573,6 +595,9 @@ class CompareConfig:
     horizons: tuple[float, ...] = DEFAULT_HORIZONS
     stride_s: float | None = 0.5
     n_init: int | None = None
+    #: ``--stretch``: the initial-state stretch, s (about so many s of intervals, at least
+    #: 2; ``n_init`` overrides it)
+    stretch_s: float = INIT_SPAN_S
     max_windows: int | None = 2000
     #: ``--force``: go on when a log fails a data check (``logio.checks``)
     force: bool = False
@@ -603,6 +628,9 @@ class CompareConfig:
     def __post_init__(self):  # documented ranges, checked before any work
         for h in self.horizons:
             check_range("--horizons", h, low=0.0, high=10.0, low_open=True, unit="s")
+        if self.horizons:
+            check_range("--stretch", self.stretch_s, low=0.0, high=max(self.horizons), low_open=True,
+                        high_open=True, unit="s (shorter than the longest horizon)")
         for flag, on in (("arx", self.arx), ("ensemble", self.ensemble)):
             if on and not self.train:
                 raise S2RError(f"--model {flag}: it is fitted on training logs: give them with --train LOGS...")
@@ -667,7 +695,7 @@ def run_compare(config: CompareConfig, *, stdout=None) -> CompareResult:
         if not train:
             raise S2RError(f"--train {config.train[0]}: the training logs hold no episode with measurements")
     result = compare_models(episodes, models, horizons=config.horizons, stride_s=config.stride_s,
-                            n_init=config.n_init, max_windows=config.max_windows,
+                            n_init=config.n_init, stretch_s=config.stretch_s, max_windows=config.max_windows,
                             arx_train=train if config.arx else (), arx_options=config.arx_options(),
                             ensemble_train=train if config.ensemble else (),
                             ensemble_options=config.ensemble_options())
