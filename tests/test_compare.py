@@ -197,10 +197,10 @@ def test_theta_on_the_circle_does_not_count_whole_turns(clean_episodes):
     assert res.to_json()["models"]["gymnasium"]["rmse_theta_circle"] == list(res.model("gymnasium").rmse_theta_circle)
 
 
-def test_stretch_sets_the_initial_state_fit_and_the_open_loop_rmse(clean_episodes, tmp_path, capsys):
+def test_stretch_sets_the_initial_state_fit_and_the_open_loop_rmse(clean_episodes):
     """``--stretch``: 0.12 s at 50 Hz is 6 intervals; the open-loop RMSE counts only the
     nodes after them (errors put on the stretch alone leave it at 0); bad values get one
-    line naming the flag, before any work; the resolved config carries it."""
+    line naming the flag (the CLI's: ``test_cli_inputs``); the resolved config carries it."""
     import numpy as np
 
     from s2r_sysid.diagnose.compare import score_errors
@@ -221,10 +221,6 @@ def test_stretch_sets_the_initial_state_fit_and_the_open_loop_rmse(clean_episode
         CompareConfig(logs=("a.mcap",), horizons=(0.12, 0.42), stretch_s=0.5)
     with pytest.raises(S2RError, match="--stretch 0.5"):
         compare_models(clean_episodes, (gymnasium_model(),), horizons=(0.42,), stretch_s=0.5)
-    log = str(_write_log(tmp_path / "log0.mcap", clean_episodes[0]))
-    assert main(["compare", log, "--horizons", "0.42", "--stretch", "0"]) == 2
-    err = capsys.readouterr().err.strip()
-    assert "--stretch 0.0: must be in (0, 0.42) s" in err and "\n" not in err
     assert "open-loop nodes only (after the 6-frame initial stretch)" in res.format_table()
     assert set(res.to_json()["models"]["gymnasium"]["rmse_open_loop"]) == {"x", "theta"}
     from s2r_sysid.jsonio import to_jsonable

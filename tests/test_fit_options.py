@@ -128,3 +128,19 @@ def test_status_is_the_solvers_not_its_message(episodes, monkeypatch):
     monkeypatch.setattr(casadi_fit, "solve", failing)
     out = fit_episodes(episodes, progress=None, **{**QUICK, "analyse_fit": True})
     assert out.result.status is FitStatus.FAILED
+
+
+def test_x_weight_divides_the_x_residual_scale(episodes):
+    """``x_weight``: the solver's x scale is the noise level divided by it (theta's
+    unchanged), the reported noise levels are not, and the fit moves; out of range: one
+    line naming the option."""
+    from s2r_sysid.errors import S2RError
+
+    quick = {**QUICK, "max_windows": 6, "max_iter": 15}
+    a = fit_episodes(episodes, progress=None, **quick)
+    b = fit_episodes(episodes, progress=None, x_weight=4.0, **quick)
+    assert b.problem.sigma[0] == pytest.approx(a.problem.sigma[0] / 4.0, rel=1e-12)
+    assert b.problem.sigma[1] == a.problem.sigma[1] and b.result.noise == a.result.noise
+    assert b.values["cart_viscous"] != a.values["cart_viscous"]
+    with pytest.raises(S2RError, match=r"--x-weight 0: must be in \[0.01, 100\]"):
+        fit_episodes(episodes, progress=None, x_weight=0, **quick)

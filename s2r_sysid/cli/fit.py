@@ -1,6 +1,6 @@
 """``s2r-sysid fit LOGS... [--effects all|none|NAME,...] [--fix NAME=VALUE ...]
 [--prior NAME=VALUE+-STD|NAME=VALUE+-PCT% ...] [--rig-metadata FILE] [--std-method cluster|white]
-[--solver casadi|scipy] [--heldout LOGS...] [--out DIR] [--seed N]``"""
+[--solver casadi|scipy] [--heldout LOGS...] [--x-weight W] [--out DIR] [--seed N]``"""
 
 from __future__ import annotations
 
@@ -35,6 +35,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--out", default=None, metavar="DIR", help="output folder (default runs/fit-<timestamp>/)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--window", type=float, default=0.5, metavar="S", help="window length, s (0.2-1)")
+    p.add_argument("--x-weight", type=float, default=1.0, metavar="W",
+                   help="weight of the cart position's residuals against the pole angle's, each first divided "
+                        "by its noise level (0.01-100; default 1)")
     p.add_argument("--max-iter", type=int, default=100, help="solver iterations per stage")
     p.add_argument("--force", action="store_true",
                    help="go on when a log fails a data check (millimetres, degrees, |u| > 1, time in ms, a "
@@ -67,6 +70,7 @@ def _run(args) -> int:
         rig_metadata=args.rig_metadata,
         std_method=args.std_method,
         force=args.force,
+        x_weight=args.x_weight,
     )
     from s2r_sysid.identify.result import FitStatus
 

@@ -41,6 +41,8 @@ __all__ = ["METADATA_KEYS", "SOLVERS", "FitConfig", "FitOptions", "FitOutcome", 
            "run_fit", "format_table", "read_episodes"]
 
 SOLVERS = ("casadi", "scipy", "mujoco")
+#: ``--x-weight``'s range
+X_WEIGHT_RANGE = (0.01, 100.0)
 
 
 @dataclass(frozen=True)
@@ -124,6 +126,7 @@ def fit_episodes(episodes: Sequence[Episode], *, options: FitOptions | None = No
     opt = replace(options or FitOptions(), **option_values)
     if opt.solver not in SOLVERS:
         raise S2RError(f"--solver {opt.solver!r}: expected one of {', '.join(SOLVERS)}")
+    check_range("--x-weight", opt.x_weight, low=X_WEIGHT_RANGE[0], high=X_WEIGHT_RANGE[1])
     t_start = time.perf_counter()
     setup = _resolve(episodes, opt)
     windows = _windows(episodes, opt, setup)
@@ -265,7 +268,8 @@ def _solve(setup: _Setup, opt: FitOptions, windows: WindowSet, start_vals: dict,
     for stage, loss in enumerate(stages):
         for _attempt in range(4):
             problem = build_problem(cat, windows, effects=eff, start=cat.params(values), free=free, guess=guess,
-                                    sigma=sigma, latency_bracket=bracket, loss_scale=loss, priors=prior_ms)
+                                    sigma=_weighted(sigma, opt), latency_bracket=bracket, loss_scale=loss,
+                                    priors=prior_ms)
             xi0 = problem.xi_of(values)
             label = f"stage {stage + 1}/{len(stages)} ({'least squares' if loss is None else 'soft-L1'})"
             out = solve(problem, xi0=xi0, zeta0=zeta, max_iter=opt.max_iter, threads=opt.threads,
@@ -285,7 +289,7 @@ def _solve(setup: _Setup, opt: FitOptions, windows: WindowSet, start_vals: dict,
         if loss is None and opt.robust:
             # the residuals of the model the solver fitted (the MJCF for --solver mujoco)
             resid_fn = mujoco_fit.residuals if opt.solver == "mujoco" else scipy_fit.residuals
-            r = resid_fn(problem, xi, zeta).reshape(windows.n, -1, 2) * sigma
+            r = resid_fn(problem, xi, zeta).reshape(windows.n, -1, 2) * _weighted(sigma, opt)
             m = np.repeat(windows.mask[..., None], 2, axis=-1)
             sigma = np.array([max(1.4826 * np.median(np.abs(r[..., c][m[..., c]])), 1e-5) for c in range(2)])
             # the robust stage matters only when the residuals have outliers: Gaussian
@@ -316,7 +320,7 @@ def _analyse(episodes, heldout, opt: FitOptions, setup: _Setup, windows: WindowS
         return FitOutcome(result, problem, xi, states, ident, values)
     prior_ms = {n: (pr.mean, pr.std) for n, pr in setup.priors.items()}
     full = build_problem(cat, windows, effects=eff, start=cat.params(values), free=setup.free_all,
-                         guess=problem.guess, sigma=solved.sigma, latency_bracket=solved.bracket,
+                         guess=problem.guess, sigma=_weighted(solved.sigma, opt), latency_bracket=solved.bracket,
                          loss_scale=problem.loss_scale, priors=prior_ms)
     xi_full = full.xi_of(values)
     zeta_full = full.zeta_of(states, values)
@@ -355,6 +359,12 @@ def _analyse(episodes, heldout, opt: FitOptions, setup: _Setup, windows: WindowS
         track_half_length=half, std_method=ident.std_method, conflicts=conflicts, noise=_noise(solved.sigma),
     )
     return FitOutcome(result, problem, xi, states, ident, values, resid)
+
+
+def _weighted(sigma, opt: FitOptions) -> np.ndarray:
+    """The residual scales the solver divides by: the noise levels, x's divided by
+    ``opt.x_weight`` (``--x-weight``: x's residuals count so many times theta's)."""
+    return np.asarray(sigma, float) / np.array([float(opt.x_weight), 1.0])
 
 
 def _noise(sigma) -> tuple[float, float]:
@@ -442,9 +452,12 @@ class FitConfig:
     std_method: str = "cluster"
     #: ``--force``: go on when a log fails a data check (``logio.checks``)
     force: bool = False
+    #: ``--x-weight``: x's residuals count so many times theta's (``FitOptions.x_weight``)
+    x_weight: float = 1.0
 
     def __post_init__(self):  # documented ranges, checked before any work
         check_range("--window", self.window_s, low=0.2, high=1.0, unit="s")
+        check_range("--x-weight", self.x_weight, low=X_WEIGHT_RANGE[0], high=X_WEIGHT_RANGE[1])
         check_range("--max-iter", self.max_iter, low=1, integer=True)
         both = sorted({n for n, _ in self.fix} & {n for n, *_ in self.priors})
         if both:
@@ -490,7 +503,8 @@ def run_fit(config: FitConfig, *, progress=sys.stderr, stdout=None) -> FitResult
     priors = {n: Prior(m, sd, "--prior") for n, m, sd in config.priors}
     options = FitOptions(effects=config.effects, fixed=dict(config.fix), solver=config.solver,
                          window_s=config.window_s, max_iter=config.max_iter, threads=config.threads,
-                         seed=config.seed, priors=priors, rig_metadata=rig_meta, std_method=config.std_method)
+                         seed=config.seed, priors=priors, rig_metadata=rig_meta, std_method=config.std_method,
+                         x_weight=config.x_weight)
     outcome = fit_episodes(episodes, options=options, heldout=heldout, progress=progress)
     result = outcome.result
     cat = default_catalogue()

@@ -26,7 +26,8 @@ class FitOptions:
     identifiability and metrics; ``metrics=False`` skips only the metrics (the open-loop
     train and held-out RMSE, NaN in the result, and the implausible-fit check built on
     them) and keeps the uncertainties: ``diagnose`` scores its fits on its own held-out
-    windows and never reads them.
+    windows and never reads them; ``x_weight``: the weight of x's residuals against
+    theta's (both first divided by their noise level).
     """
 
     effects: Sequence[str] | str = "all"
@@ -46,3 +47,6 @@ class FitOptions:
     rig_metadata: Mapping[str, object] | None = None
     std_method: str = "cluster"
     metrics: bool = True
+    #: ``--x-weight``: x's residuals count so many times theta's, each channel's first
+    #: scaled by its noise level (1: the noise levels alone weigh them)
+    x_weight: float = 1.0
