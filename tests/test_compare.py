@@ -226,3 +226,22 @@ def test_stretch_sets_the_initial_state_fit_and_the_open_loop_rmse(clean_episode
     from s2r_sysid.jsonio import to_jsonable
 
     assert to_jsonable(CompareConfig(logs=("a.mcap",), stretch_s=0.12))["stretch_s"] == 0.12  # the resolved config
+
+
+def test_max_gap_keeps_dropped_frames_out_of_the_windows(clean_episodes):
+    """``--max-gap 1.5``: no scored window spans a dropped frame; by default (2.5) one
+    dropped frame is spanned."""
+    import dataclasses
+
+    import numpy as np
+
+    ep = clean_episodes[0]
+    keep = np.ones(ep.t_meas.size, bool)
+    keep[50::60] = False  # a dropped frame every 1.2 s
+    gappy = dataclasses.replace(ep, t_meas=ep.t_meas[keep], x=ep.x[keep], theta=ep.theta[keep], fields={})
+    longest = lambda r: float(np.max(np.diff(r.windows.t, axis=1)))  # noqa: E731
+    default = compare_models([gappy], (gymnasium_model(),), horizons=(0.42,), stride_s=None)
+    strict = compare_models([gappy], (gymnasium_model(),), horizons=(0.42,), stride_s=None, gap_factor=1.5)
+    assert longest(default) > 0.035 and longest(strict) < 0.025
+    assert strict.to_json()["max_gap_frames"] == 1.5 and "no window spanning an interval over 1.5" in \
+        strict.format_table()

@@ -1,5 +1,5 @@
 """``s2r-sysid compare LOGS... [--params identified.json] [--model NAME=FILE] [--model arx] [--model ensemble
-[--members K] [--seed N]] [--train LOGS...] [--stretch S] [--json FILE] [--plots DIR]``"""
+[--members K] [--seed N]] [--train LOGS...] [--stretch S] [--max-gap F] [--json FILE] [--plots DIR]``"""
 
 from __future__ import annotations
 
@@ -17,6 +17,7 @@ def _horizons(text: str) -> tuple[float, ...]:
 def register(sub: argparse._SubParsersAction) -> None:
     from s2r_sysid.diagnose.compare import DEFAULT_HORIZONS
     from s2r_sysid.identify.score import INIT_SPAN_S
+    from s2r_sysid.identify.windows import GAP_FACTOR
 
     p = sub.add_parser("compare", help="score gymnasium, gymnasium_rig, nominal and identified models on real logs",
                        description="Simulate every model open loop under the logged commands from each window's "
@@ -48,6 +49,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="initial-state stretch: each window's initial state is fitted to its first S seconds "
                         "of measurements (at least 2 intervals), then every model runs open loop "
                         f"(default {INIT_SPAN_S:g})")
+    p.add_argument("--max-gap", type=float, default=GAP_FACTOR, metavar="F",
+                   help="no window spans an interval between measurements longer than F median frame periods "
+                        f"(default {GAP_FACTOR:g}: one dropped frame is spanned; 1.5: none)")
     p.add_argument("--force", action="store_true",
                    help="go on when a log fails a data check (millimetres, degrees, |u| > 1, time in ms, a "
                         "flipped theta sign), with a warning")
@@ -84,6 +88,7 @@ def _run(args) -> int:
         horizons=_horizons(args.horizons),
         stride_s=None if args.stride == 0 else float(args.stride),
         stretch_s=args.stretch,
+        gap_factor=args.max_gap,
         force=args.force,
         arx=arx,
         ensemble=ensemble,

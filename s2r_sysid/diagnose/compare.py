@@ -55,8 +55,8 @@ from s2r_sysid.identify.model import identified_model, ModelSpec, standard_model
 from s2r_sysid.errors import S2RError, check_range
 from s2r_sysid.jsonio import finite
 from s2r_sysid.identify.score import INIT_SPAN_S, WindowErrors, init_intervals, window_errors
-from s2r_sysid.identify.windows import (ProblemSizeError, WindowSet, check_size, frame_statistics,
-                                        make_windows)
+from s2r_sysid.identify.windows import (GAP_FACTOR, GAP_FACTOR_RANGE, ProblemSizeError, WindowSet, check_size,
+                                        frame_statistics, make_windows)
 from s2r_sysid.logio.episode import Episode
 
 FORMAT = "s2r-compare/1"
@@ -252,6 +252,8 @@ class CompareResult:
     notes: tuple[str, ...] = ()
     windows: WindowSet | None = field(default=None, repr=False, compare=False)
     plots: tuple[str, ...] = ()
+    #: no window spans an interval longer than so many median frame periods
+    gap_factor: float = GAP_FACTOR
 
     def model(self, name: str) -> ModelScore:
         for m in self.models:
@@ -285,6 +287,7 @@ class CompareResult:
             "window_s": self.window_s,
             "stride_s": self.stride_s,
             "n_init": self.n_init,
+            "max_gap_frames": self.gap_factor,
             "init_span_s": self.n_init * self.frame_period_s,
             "frame_period_s": self.frame_period_s,
             "horizons_s": list(self.horizons_s),
@@ -301,7 +304,9 @@ class CompareResult:
         lines = [f"compare: {len(self.logs)} log(s), {self.n_windows} windows of {self.window_s:g} s"
                  + (f" every {self.stride_s:g} s" if self.stride_s else " back to back")
                  + f", initial state from the first {self.n_init} frames ({self.n_init * self.frame_period_s:.2f} s),"
-                 f" frames {self.frame_period_s * 1000:.0f} ms"]
+                 f" frames {self.frame_period_s * 1000:.0f} ms"
+                 + (f", no window spanning an interval over {self.gap_factor:g} frames"
+                    if self.gap_factor != GAP_FACTOR else "")]
 
         def block(title, get, scale, fmt):
             lines.append(title)
@@ -379,14 +384,15 @@ def score_errors(windows: WindowSet, errors: WindowErrors, horizons: Sequence[fl
 
 def compare_models(episodes: Sequence[Episode], models: Sequence[ModelSpec], *,
                    horizons: Sequence[float] = DEFAULT_HORIZONS, stride_s: float | None = 0.5,
-                   n_init: int | None = None, stretch_s: float = INIT_SPAN_S,
+                   n_init: int | None = None, stretch_s: float = INIT_SPAN_S, gap_factor: float = GAP_FACTOR,
                    reference_horizon: float = REFERENCE_HORIZON,
                    max_windows: int | None = 2000, min_windows: int = MIN_WINDOWS,
                    arx_train: Sequence[Episode] = (), arx_options=None,
                    ensemble_train: Sequence[Episode] = (), ensemble_options=None) -> CompareResult:
     """Score every model on the same windows (see module doc). ``stride_s``: one window
     every so many s (None: back to back); ``stretch_s``: the initial-state stretch, s
-    (``init_intervals``; ``n_init``, in intervals, overrides it); ``max_windows``: evenly spaced subset beyond it;
+    (``init_intervals``; ``n_init``, in intervals, overrides it); ``gap_factor``: no window
+    spans an interval longer than so many median frame periods; ``max_windows``: evenly spaced subset beyond it;
     ``arx_train``: training episodes of the black-box ``arx`` row (``diagnose.arx``; none:
     no ARX), never the scored ``episodes``; ``arx_options``: its ``ArxOptions``;
     ``ensemble_train``, ``ensemble_options``: the same for the ``identified_ensemble`` row
@@ -438,7 +444,7 @@ def compare_models(episodes: Sequence[Episode], models: Sequence[ModelSpec], *,
     if n_i < 1:
         raise S2RError(f"n_init = {n_init!r}: at least 1 interval is needed")
     try:
-        windows = make_windows(episodes, window_s=window_s, stride_s=stride_s)
+        windows = make_windows(episodes, window_s=window_s, stride_s=stride_s, gap_factor=gap_factor)
     except ProblemSizeError:
         raise
     except S2RError as exc:
@@ -478,7 +484,7 @@ def compare_models(episodes: Sequence[Episode], models: Sequence[ModelSpec], *,
 
         try:
             train = make_windows(ensemble_train, window_s=window_s, stride_s=stride_s,
-                                 n_intervals=windows.n_intervals, n_sub=windows.n_sub)
+                                 n_intervals=windows.n_intervals, n_sub=windows.n_sub, gap_factor=gap_factor)
         except S2RError as exc:
             raise S2RError(f"--train: too little data for the ensemble's calibration: {exc}") from None
         train = _subsample(train, max_windows)
@@ -506,7 +512,8 @@ def compare_models(episodes: Sequence[Episode], models: Sequence[ModelSpec], *,
     ref = [h for h in hs if h <= reference_horizon + 1e-9 and h not in empty]
     ref_h = ref[-1] if ref else hs[-1]
     return CompareResult(models=tuple(scores), logs=sources, horizons_s=hs, window_s=window_s,
-                         stride_s=stride_s, n_init=n_i, frame_period_s=period, reference_horizon_s=ref_h,
+                         stride_s=stride_s, n_init=n_i, frame_period_s=period, gap_factor=gap_factor,
+                         reference_horizon_s=ref_h,
                          n_windows=windows.n, notes=tuple(notes), windows=windows)
 
 
@@ -598,6 +605,8 @@ class CompareConfig:
     #: ``--stretch``: the initial-state stretch, s (about so many s of intervals, at least
     #: 2; ``n_init`` overrides it)
     stretch_s: float = INIT_SPAN_S
+    #: ``--max-gap``: no window spans an interval longer than so many median frame periods
+    gap_factor: float = GAP_FACTOR
     max_windows: int | None = 2000
     #: ``--force``: go on when a log fails a data check (``logio.checks``)
     force: bool = False
@@ -631,6 +640,8 @@ class CompareConfig:
         if self.horizons:
             check_range("--stretch", self.stretch_s, low=0.0, high=max(self.horizons), low_open=True,
                         high_open=True, unit="s (shorter than the longest horizon)")
+        check_range("--max-gap", self.gap_factor, low=GAP_FACTOR_RANGE[0], high=GAP_FACTOR_RANGE[1],
+                    unit="frame periods")
         for flag, on in (("arx", self.arx), ("ensemble", self.ensemble)):
             if on and not self.train:
                 raise S2RError(f"--model {flag}: it is fitted on training logs: give them with --train LOGS...")
@@ -695,7 +706,8 @@ def run_compare(config: CompareConfig, *, stdout=None) -> CompareResult:
         if not train:
             raise S2RError(f"--train {config.train[0]}: the training logs hold no episode with measurements")
     result = compare_models(episodes, models, horizons=config.horizons, stride_s=config.stride_s,
-                            n_init=config.n_init, stretch_s=config.stretch_s, max_windows=config.max_windows,
+                            n_init=config.n_init, stretch_s=config.stretch_s, gap_factor=config.gap_factor,
+                            max_windows=config.max_windows,
                             arx_train=train if config.arx else (), arx_options=config.arx_options(),
                             ensemble_train=train if config.ensemble else (),
                             ensemble_options=config.ensemble_options())

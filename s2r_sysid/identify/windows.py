@@ -189,8 +189,15 @@ def frame_statistics(episodes: Sequence[Episode]) -> tuple[float, float]:
     return float(np.median(d)), float(np.percentile(d, 95))
 
 
+#: Longest interval a window may span, in median frame periods (``make_windows``): one
+#: dropped frame is spanned, two are not.
+GAP_FACTOR = 2.5
+#: ``--max-gap``'s range
+GAP_FACTOR_RANGE = (1.2, 10.0)
+
+
 def make_windows(episodes: Sequence[Episode], *, window_s: float = 0.5, stride_s: float | None = None,
-                 h_max: float = 0.01, gap_factor: float = 2.5, n_intervals: int | None = None,
+                 h_max: float = 0.01, gap_factor: float = GAP_FACTOR, n_intervals: int | None = None,
                  n_sub: int | None = None) -> WindowSet:
     """Cut episodes into windows of about ``window_s`` s (``n_intervals`` overrides).
 
