@@ -245,3 +245,5 @@ def test_max_gap_keeps_dropped_frames_out_of_the_windows(clean_episodes):
     assert longest(default) > 0.035 and longest(strict) < 0.025
     assert strict.to_json()["max_gap_frames"] == 1.5 and "no window spanning an interval over 1.5" in \
         strict.format_table()
+    with pytest.raises(S2RError, match=r"--max-gap 1.0: must be in \[1.2, 10\] frame periods"):
+        compare_models([gappy], (gymnasium_model(),), horizons=(0.42,), gap_factor=1.0)

@@ -4,8 +4,9 @@ Protocol (the scoring protocol of ``s2r_sysid.identify.score``): the logs are cu
 windows as long as the longest horizon (``identify.windows.make_windows``, one every
 ``stride_s`` s); for each model, each window's initial state is fitted to its first
 ``n_init`` intervals (``estimate_states``; ``n_init`` spans about ``--stretch`` s, by
-default ``INIT_SPAN_S``, and at least 2 intervals, since frames can be 0.3-0.5 s apart); the model then runs open loop
-under the logged commands, and its errors are scored at every measurement node.
+default ``INIT_SPAN_S``, and at least 2 intervals, since frames can be 0.3-0.5 s apart);
+the model then runs open loop under the logged commands, and its errors are scored at
+every measurement node (windows never span an interval over ``--max-gap`` frames).
 
 Metrics, for each horizon ``h`` (nodes at most ``h`` s into their window, pooled over
 windows; ``h`` is matched to the node times within half a frame):
@@ -392,7 +393,8 @@ def compare_models(episodes: Sequence[Episode], models: Sequence[ModelSpec], *,
     """Score every model on the same windows (see module doc). ``stride_s``: one window
     every so many s (None: back to back); ``stretch_s``: the initial-state stretch, s
     (``init_intervals``; ``n_init``, in intervals, overrides it); ``gap_factor``: no window
-    spans an interval longer than so many median frame periods; ``max_windows``: evenly spaced subset beyond it;
+    spans an interval longer than so many median frame periods; ``max_windows``: evenly
+    spaced subset beyond it;
     ``arx_train``: training episodes of the black-box ``arx`` row (``diagnose.arx``; none:
     no ARX), never the scored ``episodes``; ``arx_options``: its ``ArxOptions``;
     ``ensemble_train``, ``ensemble_options``: the same for the ``identified_ensemble`` row
@@ -424,6 +426,7 @@ def compare_models(episodes: Sequence[Episode], models: Sequence[ModelSpec], *,
         raise S2RError(f"--horizons {', '.join(f'{h:g}' for h in horizons)}: horizons must be in (0, 10] s")
     if stride_s is not None and not (stride_s > 0 and math.isfinite(stride_s)):
         raise S2RError(f"--stride {stride_s!r}: must be a positive number of s")
+    check_range("--max-gap", gap_factor, low=GAP_FACTOR_RANGE[0], high=GAP_FACTOR_RANGE[1], unit="frame periods")
     if n_init is None and not (stretch_s > 0 and stretch_s < hs[-1]):
         raise S2RError(f"--stretch {stretch_s!r}: must be in (0, {hs[-1]:g}) s, shorter than the window "
                        "(the longest horizon)")
