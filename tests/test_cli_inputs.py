@@ -213,6 +213,7 @@ def test_empty_effects_is_refused(logs, capsys, command):
     (["compare", "A", "--stretch", "0"], "--stretch 0.0", "(0, 2) s"),
     (["fit", "A", "--x-weight", "0"], "--x-weight 0.0", "[0.01, 100]"),
     (["compare", "A", "--max-gap", "1"], "--max-gap 1.0", "[1.2, 10] frame periods"),
+    (["compare", "A", "--stretch-tilt", "-1"], "--stretch-tilt -1.0", "[0, 10]"),
 ], ids=lambda v: "_".join(a.removeprefix("--") for a in v if a != "A") if isinstance(v, list) else "")
 def test_options_outside_their_ranges_are_refused_before_any_work(logs, capsys, argv, option, allowed):
     argv = [str(logs["a"]) if a == "A" else a for a in argv]

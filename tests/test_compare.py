@@ -228,6 +228,24 @@ def test_stretch_sets_the_initial_state_fit_and_the_open_loop_rmse(clean_episode
     assert to_jsonable(CompareConfig(logs=("a.mcap",), stretch_s=0.12))["stretch_s"] == 0.12  # the resolved config
 
 
+def test_stretch_tilt_leans_the_initial_state_fit_on_the_stretch_end(clean_episodes):
+    """``--stretch-tilt P``: stretch node k of 0..n weighs ((k+1)/(n+1))^P in the
+    initial-state fit; a wrong model's forecast then changes, the known model's stays exact."""
+    import numpy as np
+
+    from s2r_sysid.identify.score import stretch_weights
+
+    assert np.array_equal(stretch_weights(6, 0.0), np.ones(7))
+    assert stretch_weights(6, 3.0)[-1] == 1.0 and stretch_weights(6, 3.0)[0] == pytest.approx(7.0**-3)
+    kw = dict(horizons=(0.12, 0.42), stretch_s=0.12)
+    models = (gymnasium_model(), gymnasium_rig_model(clean_episodes))
+    flat = compare_models(clean_episodes, models, **kw)
+    tilted = compare_models(clean_episodes, models, stretch_tilt=3.0, **kw)
+    assert tilted.model("gymnasium").rmse_open_x[1] != flat.model("gymnasium").rmse_open_x[1]
+    assert tilted.model("gymnasium_rig").rmse_open_x[1] < 1e-4
+    assert tilted.to_json()["stretch_tilt"] == 3.0 and "tilted 3 toward the stretch's end" in tilted.format_table()
+
+
 def test_max_gap_keeps_dropped_frames_out_of_the_windows(clean_episodes):
     """``--max-gap 1.5``: no scored window spans a dropped frame; by default (2.5) one
     dropped frame is spanned."""

@@ -1,5 +1,5 @@
 """``s2r-sysid compare LOGS... [--params identified.json] [--model NAME=FILE] [--model arx] [--model ensemble
-[--members K] [--seed N]] [--train LOGS...] [--stretch S] [--max-gap F] [--json FILE] [--plots DIR]``"""
+[--members K] [--seed N]] [--train LOGS...] [--stretch S] [--stretch-tilt P] [--max-gap F] [--json FILE] [--plots DIR]``"""
 
 from __future__ import annotations
 
@@ -49,6 +49,10 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="initial-state stretch: each window's initial state is fitted to its first S seconds "
                         "of measurements (at least 2 intervals), then every model runs open loop "
                         f"(default {INIT_SPAN_S:g})")
+    p.add_argument("--stretch-tilt", type=float, default=0.0, metavar="P",
+                   help="the physical models' initial-state fit weighs stretch node k of 0..n by "
+                        "((k+1)/(n+1))^P, leaning on the stretch's end where the open loop starts (0-10; "
+                        "default 0: every node alike)")
     p.add_argument("--max-gap", type=float, default=GAP_FACTOR, metavar="F",
                    help="no window spans an interval between measurements longer than F median frame periods "
                         f"(default {GAP_FACTOR:g}: one dropped frame is spanned; 1.5: none)")
@@ -89,6 +93,7 @@ def _run(args) -> int:
         stride_s=None if args.stride == 0 else float(args.stride),
         stretch_s=args.stretch,
         gap_factor=args.max_gap,
+        stretch_tilt=args.stretch_tilt,
         force=args.force,
         arx=arx,
         ensemble=ensemble,

@@ -71,6 +71,8 @@ MIN_WINDOWS = 3
 #: different rigs (keys ``truth_*`` of the virtual rig count too).
 RIG_IDENTITY_KEYS = ("rig", "preset", "mass_cart_kg", "mass_pole_kg", "pole_length_m", "force_max_n",
                      "track_half_length_m")
+#: ``--stretch-tilt``'s upper end
+TILT_MAX = 10.0
 #: Errors beyond this (m or rad) count as a diverged simulation and are clipped.
 DIVERGED = 1e3
 
@@ -255,6 +257,8 @@ class CompareResult:
     plots: tuple[str, ...] = ()
     #: no window spans an interval longer than so many median frame periods
     gap_factor: float = GAP_FACTOR
+    #: the initial-state fit's lean on the stretch's end (``estimate_states``' ``tilt``)
+    stretch_tilt: float = 0.0
 
     def model(self, name: str) -> ModelScore:
         for m in self.models:
@@ -289,6 +293,7 @@ class CompareResult:
             "stride_s": self.stride_s,
             "n_init": self.n_init,
             "max_gap_frames": self.gap_factor,
+            "stretch_tilt": self.stretch_tilt,
             "init_span_s": self.n_init * self.frame_period_s,
             "frame_period_s": self.frame_period_s,
             "horizons_s": list(self.horizons_s),
@@ -307,7 +312,9 @@ class CompareResult:
                  + f", initial state from the first {self.n_init} frames ({self.n_init * self.frame_period_s:.2f} s),"
                  f" frames {self.frame_period_s * 1000:.0f} ms"
                  + (f", no window spanning an interval over {self.gap_factor:g} frames"
-                    if self.gap_factor != GAP_FACTOR else "")]
+                    if self.gap_factor != GAP_FACTOR else "")
+                 + (f", the initial-state fit tilted {self.stretch_tilt:g} toward the stretch's end"
+                    if self.stretch_tilt else "")]
 
         def block(title, get, scale, fmt):
             lines.append(title)
@@ -385,14 +392,17 @@ def score_errors(windows: WindowSet, errors: WindowErrors, horizons: Sequence[fl
 
 def compare_models(episodes: Sequence[Episode], models: Sequence[ModelSpec], *,
                    horizons: Sequence[float] = DEFAULT_HORIZONS, stride_s: float | None = 0.5,
-                   n_init: int | None = None, stretch_s: float = INIT_SPAN_S, gap_factor: float = GAP_FACTOR,
+                   n_init: int | None = None, stretch_s: float = INIT_SPAN_S, stretch_tilt: float = 0.0,
+                   gap_factor: float = GAP_FACTOR,
                    reference_horizon: float = REFERENCE_HORIZON,
                    max_windows: int | None = 2000, min_windows: int = MIN_WINDOWS,
                    arx_train: Sequence[Episode] = (), arx_options=None,
                    ensemble_train: Sequence[Episode] = (), ensemble_options=None) -> CompareResult:
     """Score every model on the same windows (see module doc). ``stride_s``: one window
     every so many s (None: back to back); ``stretch_s``: the initial-state stretch, s
-    (``init_intervals``; ``n_init``, in intervals, overrides it); ``gap_factor``: no window
+    (``init_intervals``; ``n_init``, in intervals, overrides it); ``stretch_tilt``: the
+    physical models' initial-state fit leans on the stretch's end (``estimate_states``'
+    ``tilt``; 0: every node alike); ``gap_factor``: no window
     spans an interval longer than so many median frame periods; ``max_windows``: evenly
     spaced subset beyond it;
     ``arx_train``: training episodes of the black-box ``arx`` row (``diagnose.arx``; none:
@@ -427,6 +437,7 @@ def compare_models(episodes: Sequence[Episode], models: Sequence[ModelSpec], *,
     if stride_s is not None and not (stride_s > 0 and math.isfinite(stride_s)):
         raise S2RError(f"--stride {stride_s!r}: must be a positive number of s")
     check_range("--max-gap", gap_factor, low=GAP_FACTOR_RANGE[0], high=GAP_FACTOR_RANGE[1], unit="frame periods")
+    check_range("--stretch-tilt", stretch_tilt, low=0.0, high=TILT_MAX)
     if n_init is None and not (stretch_s > 0 and stretch_s < hs[-1]):
         raise S2RError(f"--stretch {stretch_s!r}: must be in (0, {hs[-1]:g}) s, shorter than the window "
                        "(the longest horizon)")
@@ -493,13 +504,14 @@ def compare_models(episodes: Sequence[Episode], models: Sequence[ModelSpec], *,
         train = _subsample(train, max_windows)
         check_size(train, what="the ensemble's calibration")
         ens = fit_ensemble(train, spec.values, spec.active, gravity=spec.gravity, n_init=n_i,
-                           options=ensemble_options)
+                           options=ensemble_options, tilt=stretch_tilt)
         errs, crps = ens.window_errors(windows, point=point)
         add(ens.name, ens.note, spec.effects, errs, ensemble=ens.to_json(crps))
 
     for spec in models:
         with np.errstate(all="ignore"):
-            errs = window_errors(windows, spec.values, spec.active, n_init=n_i, gravity=spec.gravity)
+            errs = window_errors(windows, spec.values, spec.active, n_init=n_i, gravity=spec.gravity,
+                                 tilt=stretch_tilt)
         add(spec.name, spec.note, spec.effects, errs, spec=spec)
         if ensemble_train and spec.name == "identified":
             add_ensemble(spec, errs)
@@ -516,6 +528,7 @@ def compare_models(episodes: Sequence[Episode], models: Sequence[ModelSpec], *,
     ref_h = ref[-1] if ref else hs[-1]
     return CompareResult(models=tuple(scores), logs=sources, horizons_s=hs, window_s=window_s,
                          stride_s=stride_s, n_init=n_i, frame_period_s=period, gap_factor=gap_factor,
+                         stretch_tilt=float(stretch_tilt),
                          reference_horizon_s=ref_h,
                          n_windows=windows.n, notes=tuple(notes), windows=windows)
 
@@ -610,6 +623,9 @@ class CompareConfig:
     stretch_s: float = INIT_SPAN_S
     #: ``--max-gap``: no window spans an interval longer than so many median frame periods
     gap_factor: float = GAP_FACTOR
+    #: ``--stretch-tilt``: the initial-state fit weighs stretch node ``k`` of ``0..n`` by
+    #: ``((k + 1) / (n + 1)) ** tilt`` (``identify.score.stretch_weights``)
+    stretch_tilt: float = 0.0
     max_windows: int | None = 2000
     #: ``--force``: go on when a log fails a data check (``logio.checks``)
     force: bool = False
@@ -645,6 +661,7 @@ class CompareConfig:
                         high_open=True, unit="s (shorter than the longest horizon)")
         check_range("--max-gap", self.gap_factor, low=GAP_FACTOR_RANGE[0], high=GAP_FACTOR_RANGE[1],
                     unit="frame periods")
+        check_range("--stretch-tilt", self.stretch_tilt, low=0.0, high=TILT_MAX)
         for flag, on in (("arx", self.arx), ("ensemble", self.ensemble)):
             if on and not self.train:
                 raise S2RError(f"--model {flag}: it is fitted on training logs: give them with --train LOGS...")
@@ -709,7 +726,8 @@ def run_compare(config: CompareConfig, *, stdout=None) -> CompareResult:
         if not train:
             raise S2RError(f"--train {config.train[0]}: the training logs hold no episode with measurements")
     result = compare_models(episodes, models, horizons=config.horizons, stride_s=config.stride_s,
-                            n_init=config.n_init, stretch_s=config.stretch_s, gap_factor=config.gap_factor,
+                            n_init=config.n_init, stretch_s=config.stretch_s, stretch_tilt=config.stretch_tilt,
+                            gap_factor=config.gap_factor,
                             max_windows=config.max_windows,
                             arx_train=train if config.arx else (), arx_options=config.arx_options(),
                             ensemble_train=train if config.ensemble else (),

@@ -140,9 +140,10 @@ class Calibration:
 
 def calibrate(windows: WindowSet, p: Mapping[str, float], effects: Sequence[Effect], *,
               options: EnsembleOptions = EnsembleOptions(), n_init: int | None = None,
-              gravity: float) -> Calibration:
-    """The process-noise intensities by CRPS on the training ``windows`` (module doc)."""
-    states0 = estimate_states(windows, p, effects, n_init=n_init, gravity=gravity)
+              gravity: float, tilt: float = 0.0) -> Calibration:
+    """The process-noise intensities by CRPS on the training ``windows`` (module doc;
+    ``tilt``: the initial-state fit's, ``identify.score.estimate_states``)."""
+    states0 = estimate_states(windows, p, effects, n_init=n_init, gravity=gravity, tilt=tilt)
     rng = np.random.default_rng(options.seed)
     xi = rng.standard_normal((options.calibration_members, windows.n, windows.n_intervals, 2))
     seen: dict[tuple[float, float], tuple[float, float]] = {}
@@ -185,13 +186,14 @@ class EnsembleForecast:
                 f"the mean of {self.options.members} runs (seed {self.options.seed})")
 
     def window_errors(self, windows: WindowSet, *, n_init: int | None = None,
-                      point: WindowErrors | None = None) -> tuple[WindowErrors, dict]:
+                      point: WindowErrors | None = None, tilt: float = 0.0) -> tuple[WindowErrors, dict]:
         """The ensemble mean's errors on ``windows``, and its CRPS there next to the point
         forecast's (``{"point": {...}, "ensemble": {...}}``, m and rad). ``point``: the
         point forecast's ``identify.score.window_errors`` on ``windows`` when the caller
         has them (its initial states are the ensemble's)."""
         if point is None:
-            point = window_errors(windows, self.values, self.effects, n_init=n_init, gravity=self.gravity)
+            point = window_errors(windows, self.values, self.effects, n_init=n_init, gravity=self.gravity,
+                                  tilt=tilt)
         rng = np.random.default_rng(self.options.seed + 1)
         xi = rng.standard_normal((self.options.members, windows.n, windows.n_intervals, 2))
         runs = _runs(windows, self.values, self.effects, point.states0, self.noise, xi, gravity=self.gravity)
@@ -213,8 +215,9 @@ class EnsembleForecast:
 
 
 def fit_ensemble(train: WindowSet, values: Mapping[str, float], effects: Sequence[Effect], *, gravity: float,
-                 n_init: int | None = None, options: EnsembleOptions | None = None) -> EnsembleForecast:
+                 n_init: int | None = None, options: EnsembleOptions | None = None,
+                 tilt: float = 0.0) -> EnsembleForecast:
     """Calibrate the process noise of the identified model on the training windows."""
     options = options if options is not None else EnsembleOptions()
-    cal = calibrate(train, values, effects, options=options, n_init=n_init, gravity=gravity)
+    cal = calibrate(train, values, effects, options=options, n_init=n_init, gravity=gravity, tilt=tilt)
     return EnsembleForecast(dict(values), tuple(effects), float(gravity), cal, options)

@@ -36,11 +36,19 @@ def windows_init_intervals(windows: WindowSet) -> int:
     return init_intervals(float(np.median(np.diff(windows.t, axis=1))))
 
 
+def stretch_weights(n_init: int, tilt: float = 0.0) -> np.ndarray:
+    """(n_init+1,) weights of the stretch's nodes in the initial-state fit: node ``k`` of
+    ``0..n_init`` counts ``((k + 1) / (n_init + 1)) ** tilt`` (``tilt`` 0: all alike; above
+    0 the fit leans on the stretch's end, where the open loop starts)."""
+    return ((np.arange(n_init + 1) + 1.0) / (n_init + 1.0)) ** float(tilt)
+
+
 def estimate_states(windows: WindowSet, p: Mapping[str, float], effects: Sequence[Effect], *,
                     n_init: int | None = None, iterations: int = 6, gravity: float = GRAVITY,
-                    sigma=(1e-3, 1e-2)) -> np.ndarray:
+                    sigma=(1e-3, 1e-2), tilt: float = 0.0) -> np.ndarray:
     """(N, 4) true initial states fitted to the first ``n_init`` intervals of each window
-    (default: about 0.1 s, at least 2 intervals: ``windows_init_intervals``)."""
+    (default: about 0.1 s, at least 2 intervals: ``windows_init_intervals``), each node
+    weighted by ``stretch_weights(n_init, tilt)``."""
     if n_init is None:
         n_init = windows_init_intervals(windows)
     head = windows.head(n_init)
@@ -48,6 +56,8 @@ def estimate_states(windows: WindowSet, p: Mapping[str, float], effects: Sequenc
     z = np.zeros((windows.n, 4))
     sig = np.asarray(sigma, float)
     w = head.mask[..., None] / sig
+    if tilt:
+        w = w * stretch_weights(head.mask.shape[1] - 1, tilt)[None, :, None]
 
     def resid(*zs):
         # one batch for several state sets (the Jacobian's columns): the same arithmetic
@@ -103,11 +113,11 @@ class WindowErrors:
 
 def window_errors(windows: WindowSet, p: Mapping[str, float], effects: Sequence[Effect], *,
                   states0: np.ndarray | None = None, n_init: int | None = None,
-                  gravity: float = GRAVITY) -> WindowErrors:
-    """Open-loop errors from estimated (or given) initial states (``n_init``: see
+                  gravity: float = GRAVITY, tilt: float = 0.0) -> WindowErrors:
+    """Open-loop errors from estimated (or given) initial states (``n_init``, ``tilt``: see
     ``estimate_states``; at 300 ms frames a fixed 5 intervals would be the whole window)."""
     if states0 is None:
-        states0 = estimate_states(windows, p, effects, n_init=n_init, gravity=gravity)
+        states0 = estimate_states(windows, p, effects, n_init=n_init, gravity=gravity, tilt=tilt)
     pred = predict(windows, p, effects, states0, gravity=gravity)
     err = np.where(windows.mask[..., None], pred - windows.y, np.nan)
     return WindowErrors(err, windows.t - windows.t[:, :1], states0)
