@@ -195,3 +195,73 @@ def test_theta_on_the_circle_does_not_count_whole_turns(clean_episodes):
     best = res.model("gymnasium_rig")
     assert best.rmse_theta_circle == pytest.approx(best.rmse_theta, rel=1e-12)
     assert res.to_json()["models"]["gymnasium"]["rmse_theta_circle"] == list(res.model("gymnasium").rmse_theta_circle)
+
+
+def test_stretch_sets_the_initial_state_fit_and_the_open_loop_rmse(clean_episodes):
+    """``--stretch``: 0.12 s at 50 Hz is 6 intervals; the open-loop RMSE counts only the
+    nodes after them (errors put on the stretch alone leave it at 0); bad values get one
+    line naming the flag (the CLI's: ``test_cli_inputs``); the resolved config carries it."""
+    import numpy as np
+
+    from s2r_sysid.diagnose.compare import score_errors
+    from s2r_sysid.identify.score import WindowErrors
+
+    res = compare_models(clean_episodes, (gymnasium_model(),), horizons=(0.12, 0.42), stretch_s=0.12)
+    assert res.n_init == 6 and res.to_json()["n_init"] == 6
+    g = res.model("gymnasium")
+    assert len(g.rmse_open_x) == 2 and g.rmse_open_x[1] > g.rmse_x[1]  # a wrong model: errors grow after it
+    assert math.isnan(g.rmse_open_x[0])  # no open-loop node by 0.12 s
+    w = res.windows
+    e = np.where(np.repeat(w.mask[..., None], 2, axis=-1), 0.0, np.nan)
+    e[:, 1:7] = 1.0  # error on the stretch's nodes only
+    s = score_errors(w, WindowErrors(e, w.t - w.t[:, :1], np.zeros((w.n, 4))), (0.42,),
+                     period=res.frame_period_s, n_init=6)
+    assert s["rmse_open"][0, 0] == 0.0 and s["rmse"][0, 0] > 0.4
+    with pytest.raises(S2RError, match=r"--stretch 0.5: must be in \(0, 0.42\) s"):
+        CompareConfig(logs=("a.mcap",), horizons=(0.12, 0.42), stretch_s=0.5)
+    with pytest.raises(S2RError, match="--stretch 0.5"):
+        compare_models(clean_episodes, (gymnasium_model(),), horizons=(0.42,), stretch_s=0.5)
+    assert "open-loop nodes only (after the 6-frame initial stretch)" in res.format_table()
+    assert set(res.to_json()["models"]["gymnasium"]["rmse_open_loop"]) == {"x", "theta"}
+    from s2r_sysid.jsonio import to_jsonable
+
+    assert to_jsonable(CompareConfig(logs=("a.mcap",), stretch_s=0.12))["stretch_s"] == 0.12  # the resolved config
+
+
+def test_stretch_tilt_leans_the_initial_state_fit_on_the_stretch_end(clean_episodes):
+    """``--stretch-tilt P``: stretch node k of 0..n weighs ((k+1)/(n+1))^P in the
+    initial-state fit; a wrong model's forecast then changes, the known model's stays exact."""
+    import numpy as np
+
+    from s2r_sysid.identify.score import stretch_weights
+
+    assert np.array_equal(stretch_weights(6, 0.0), np.ones(7))
+    assert stretch_weights(6, 3.0)[-1] == 1.0 and stretch_weights(6, 3.0)[0] == pytest.approx(7.0**-3)
+    kw = dict(horizons=(0.12, 0.42), stretch_s=0.12)
+    models = (gymnasium_model(), gymnasium_rig_model(clean_episodes))
+    flat = compare_models(clean_episodes, models, **kw)
+    tilted = compare_models(clean_episodes, models, stretch_tilt=3.0, **kw)
+    assert tilted.model("gymnasium").rmse_open_x[1] != flat.model("gymnasium").rmse_open_x[1]
+    assert tilted.model("gymnasium_rig").rmse_open_x[1] < 1e-4
+    assert tilted.to_json()["stretch_tilt"] == 3.0 and "tilted 3 toward the stretch's end" in tilted.format_table()
+
+
+def test_max_gap_keeps_dropped_frames_out_of_the_windows(clean_episodes):
+    """``--max-gap 1.5``: no scored window spans a dropped frame; by default (2.5) one
+    dropped frame is spanned."""
+    import dataclasses
+
+    import numpy as np
+
+    ep = clean_episodes[0]
+    keep = np.ones(ep.t_meas.size, bool)
+    keep[50::60] = False  # a dropped frame every 1.2 s
+    gappy = dataclasses.replace(ep, t_meas=ep.t_meas[keep], x=ep.x[keep], theta=ep.theta[keep], fields={})
+    longest = lambda r: float(np.max(np.diff(r.windows.t, axis=1)))  # noqa: E731
+    default = compare_models([gappy], (gymnasium_model(),), horizons=(0.42,), stride_s=None)
+    strict = compare_models([gappy], (gymnasium_model(),), horizons=(0.42,), stride_s=None, gap_factor=1.5)
+    assert longest(default) > 0.035 and longest(strict) < 0.025
+    assert strict.to_json()["max_gap_frames"] == 1.5 and "no window spanning an interval over 1.5" in \
+        strict.format_table()
+    with pytest.raises(S2RError, match=r"--max-gap 1.0: must be in \[1.2, 10\] frame periods"):
+        compare_models([gappy], (gymnasium_model(),), horizons=(0.42,), gap_factor=1.0)
