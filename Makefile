@@ -21,9 +21,10 @@ setup: $(STAMP)
 example: $(STAMP)
 	bash scripts/example.sh
 
-# The test suite, one pytest worker per core (pytest-xdist; tests are spread as they finish).
+# The test suite, one pytest worker per core (pytest-xdist; tests are spread as they finish),
+# ending with its 10 slowest tests (the suite's time is watched: make test stays under 5 min).
 test: $(STAMP)
-	$(VENV)/bin/python -m pytest -n auto --dist worksteal
+	$(VENV)/bin/python -m pytest -n auto --dist worksteal --durations=10
 
 # The installed package: build the wheel, install it into a fresh venv, run fit, compare and
 # bench sim --quick from a folder outside the checkout (CI runs it after the tests).
