@@ -4,7 +4,9 @@ feasibility verdict, and the one-line errors for bad input."""
 from __future__ import annotations
 
 import json
+import math
 import os
+from pathlib import Path
 
 import pytest
 
@@ -16,8 +18,9 @@ from s2r_sysid.loop.run import FORMAT, STEPS, LoopConfig, feasibility, run_loop
 def _tiny(out, **kw):
     # the served rig at twice real time (its 2 s of recording are 1 s of the host's; every time
     # in the loop is the device's: test_deploy checks a sped-up device's recording)
+    # no video here: test_the_overlay_video_of_the_last_deployment renders one from a short log
     base = dict(rig="ideal", iterations=1, episodes=1, episode_s=0.5, record_s=2.0, timesteps=300, speed=2.0,
-                diagnose="off", reset_s=0.0, reference_episodes=2, reference_s=3.0, target=0.5)
+                diagnose="off", reset_s=0.0, reference_episodes=2, reference_s=3.0, target=0.5, video=False)
     base.update(kw)
     return LoopConfig(str(out), **base)
 
@@ -51,6 +54,7 @@ def test_tiny_loop_on_served_ideal_rig(tmp_path):
     assert doc["rig_motor_u_at_end"] == 0.0
     report = (out / "report.html").read_text()
     assert f"Iteration 1: {want}" in report and "iter1/train/train-seed0/curve.png" in report
+    assert doc["video"] == {"path": None, "note": "--no-video"} and "<video" not in report
 
     # the folder now holds a loop: refused without --resume; --resume of a finished loop does nothing
     with pytest.raises(S2RError, match="holds another loop"):
@@ -255,3 +259,132 @@ def test_a_noisy_sensor_is_named_when_a_quiet_one_would_do():
     assert v["feasible"] is False and v["reference_survival_quiet"] >= 0.9
     assert "a quieter sensor: theta noise <= 2 mrad" in v["verdict"]
     assert v["need_frame_period_s"] is None and v["need_latency_s"] is None
+
+
+# --- the overlay video of the last deployment ----------------------------------------------------
+
+REPO = Path(__file__).resolve().parents[1]
+#: a 5.25 s INI recording (one episode, commands) and a fit of those rigs: a deployment stand-in
+SHORT_LOG = REPO / "logs" / "ini" / "test" / "Experiment-2500.mcap"
+SHORT_FIT = REPO / "docs" / "results" / "ini" / "identified.json"
+
+
+def _finished_loop(out, *, reason="fall", seconds=5.2):
+    """A loop folder whose only iteration deployed (``SHORT_LOG``) and reached its target,
+    interrupted before the video: ``--resume`` has only the video left to make."""
+    import shutil
+
+    from s2r_sysid.jsonio import write_json
+    from s2r_sysid.loop.run import _new_state
+
+    (out / "iter1" / "deploy").mkdir(parents=True)
+    (out / "iter1" / "fit").mkdir()
+    log = shutil.copyfile(SHORT_LOG, out / "iter1" / "deploy" / "deploy.mcap")
+    fit = shutil.copyfile(SHORT_FIT, out / "iter1" / "fit" / "identified.json")
+    state = _new_state(_tiny(out))
+    state["status"] = "interrupted"
+    state["iterations"] = [{"index": 1, "done": list(STEPS), "decision": "target_reached",
+                            "fit": {"identified": str(fit), "effects": []},
+                            "deploy": {"log": str(log), "status": "ok", "survival": 0.5,
+                                       "episodes": [{"reason": "end_of_run", "seconds": 5.2, "frames": 260},
+                                                    {"reason": reason, "seconds": seconds, "frames": 100}][::-1]}}]
+    write_json(out / "loop.json", state)
+    return log
+
+
+def test_the_overlay_video_of_the_last_deployment(tmp_path):
+    """The loop's end renders the last deployment (the episode that fell: its last --video-s
+    seconds) with the iteration's fit overlaid, beside deploy.mcap, and report.html shows it."""
+    _osmesa_or_skip()
+    out = tmp_path / "loop"
+    log = _finished_loop(out, reason="fall", seconds=5.2)
+    res = run_loop(_tiny(out, resume=True, video=True, video_s=0.4), stream=None)
+    assert res.state["status"] == "done" and res.decision == "target_reached"
+    v = json.loads((out / "loop.json").read_text())["video"]
+    assert v["path"] == str(out / "iter1" / "deploy" / "overlay.mp4") and os.path.getsize(v["path"]) > 1000
+    assert (v["log"], v["episode"], v["reason"]) == (str(log), 0, "fall")  # the fallen one, not the held one
+    assert v["start_s"] == pytest.approx(4.8) and v["frames"] == 21 and "error" not in v
+    assert (out / "iter1" / "deploy" / "overlay.mp4.config.json").is_file()
+    assert '<video controls width="640" src="iter1/deploy/overlay.mp4">' in (out / "report.html").read_text()
+
+
+def test_a_video_that_cannot_be_made_is_noted_and_the_loop_ends_as_it_would(tmp_path, monkeypatch):
+    from s2r_sysid.render import replay
+
+    def no_gl(config, **kw):
+        raise S2RError("no offscreen OpenGL library found: install libosmesa6")
+
+    monkeypatch.setattr(replay, "run_render", no_gl)
+    out = tmp_path / "loop"
+    _finished_loop(out)
+    res = run_loop(_tiny(out, resume=True, video=True), stream=None)
+    assert res.state["status"] == "done" and res.decision == "target_reached"
+    v = json.loads((out / "loop.json").read_text())["video"]
+    assert v["path"] is None and v["error"] == "no offscreen OpenGL library found: install libosmesa6"
+    report = (out / "report.html").read_text()
+    assert "no overlay video of the last deployment" in report and "install libosmesa6" in report
+    assert not (out / "iter1" / "deploy" / "overlay.mp4").exists()
+
+
+def _osmesa_or_skip():
+    import ctypes.util
+
+    if ctypes.util.find_library("OSMesa") is None and ctypes.util.find_library("EGL") is None:
+        if os.environ.get("S2R_REQUIRE_OSMESA"):
+            pytest.fail("libOSMesa is not installed, and S2R_REQUIRE_OSMESA is set (make setup installs libosmesa6)")
+        pytest.skip("neither libOSMesa nor libEGL is installed (make setup installs libosmesa6 as root)")
+
+
+# --- --ray: the trainings of step 4 as Ray trials ------------------------------------------------
+
+def test_ray_needs_seeds_and_a_bad_address_is_one_line_before_work(tmp_path, capsys):
+    with pytest.raises(S2RError, match="--ray local: Ray runs the trainings of --seeds N; give --seeds 2"):
+        LoopConfig("o", rig="ideal", ray="local")
+    assert LoopConfig("o", rig="ideal", ray="local", seeds=2).ray == "local"
+    _one_line_error(capsys, ["loop", "--rig", "ideal", "--seeds", "2", "--ray", "nowhere", "--out",
+                             str(tmp_path / "o")], "--ray 'nowhere': expected local, auto or HOST:PORT")
+    # nothing listens on port 1 here: refused at once, in one line (as study --ray)
+    _one_line_error(capsys, ["loop", "--rig", "ideal", "--seeds", "2", "--ray", "127.0.0.1:1", "--out",
+                             str(tmp_path / "o")], "--ray 127.0.0.1:1: cannot connect to 127.0.0.1 port 1")
+    assert not (tmp_path / "o").exists()
+
+
+def test_ray_runs_each_seeds_training_as_a_job_of_json(tmp_path, monkeypatch):
+    """With --ray the seeds' trainings go to processes.run_ray as JSON jobs of
+    ``train_run_json`` (run here through Ray's own trial function, ``processes._ray_job``,
+    without a Ray instance: study's test starts one); without it run_ray is not called."""
+    from s2r_sysid import processes
+    from s2r_sysid.loop import run as L
+
+    trained = []
+
+    def fake_train(job, *, stream=None):
+        trained.append(job)
+        return {"seed": job["seed"], "policy": str(Path(job["out"]) / "policy.zip"), "timesteps": job["timesteps"],
+                "seconds": 1.0, "episodes": 3, "mean_length_last_50": float("nan") if job["seed"] == 0 else 20.0,
+                "score_frames": {0: 5.0, 1: 40.0, 2: 30.0}.get(job["seed"], 1.0), "curve": "c.png"}
+
+    calls = []
+
+    def fake_ray(fn, jobs, *, address, workers, finished, describe=repr, name=""):
+        calls.append((fn, address, workers, describe(jobs[0])))
+        for i, job in reversed(list(enumerate(json.loads(json.dumps(jobs))))):  # out of order, as Ray's
+            finished(json.loads(processes._ray_job({"fn": fn, "item": {"index": i, "job": job}})["result"]))
+
+    monkeypatch.setattr(L, "train_run", fake_train)
+    monkeypatch.setattr(processes, "run_ray", fake_ray)
+    monkeypatch.setattr(processes, "default_workers", lambda: 2)  # a 2-core machine: 2 of the 3 seeds at once
+    monkeypatch.chdir(tmp_path)
+    config = _tiny("loop", seeds=3, ray="local")
+    got = L.step_train(config, "loop/iter1/fit/identified.json", Path("loop/iter1/train"), seed0=0, stream=None)
+    assert calls == [("s2r_sysid.loop.run:train_run_json", "local", 2, "training seed 0")]
+    assert [j["seed"] for j in trained] == [2, 1, 0]
+    assert {j["params"] for j in trained} == {str(tmp_path / "loop/iter1/fit/identified.json")}  # for the workers
+    assert trained[0]["out"] == str(tmp_path / "loop/iter1/train/train-seed2")
+    assert [r["seed"] for r in got["runs"]] == [0, 1, 2] and math.isnan(got["runs"][0]["mean_length_last_50"])
+    assert got["chosen_seed"] == 1 and got["ray"] == "local"
+
+    trained.clear()
+    got = L.step_train(_tiny("loop", seeds=2), "fit.json", Path("train"), seed0=100, stream=None)
+    assert len(calls) == 1 and [j["seed"] for j in trained] == [100, 101] and "ray" not in got
+    assert trained[0] == {"out": "train/train-seed100", "params": "fit.json", "timesteps": 300, "seed": 100}

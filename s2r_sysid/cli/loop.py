@@ -1,5 +1,6 @@
 """``s2r-sysid loop (--port DEV | --rig PRESET [--set P=V]) --out DIR [--target 0.95]
-[--iterations 4] [--episodes 10] [--budget MINUTES] [--seeds N] [--resume]``: record, fit
+[--iterations 4] [--episodes 10] [--budget MINUTES] [--seeds N] [--ray ADDRESS] [--no-video]
+[--resume]``: record, fit
 and diagnose, check feasibility, train and deploy until the policy holds the rig."""
 
 from __future__ import annotations
@@ -16,7 +17,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                        "deployments), diagnose and fit all data so far, check with the reference LQR + Kalman in "
                        "simulation that the identified rig can be balanced at all (else stop and say what it would "
                        "need), train --randomize around the fit, deploy it; stop when the rig survival reaches "
-                       "--target. Writes DIR/loop.json (s2r-loop/1) after every step and DIR/iter<k>/... "
+                       "--target. Writes DIR/loop.json (s2r-loop/1) after every step and DIR/iter<k>/..., and when it "
+                       "ends DIR/report.html with the overlay video of the last deployment. "
                        "Ctrl-C stops the motor safely and leaves a state --resume continues.")
     where = p.add_mutually_exclusive_group(required=True)
     where.add_argument("--port", metavar="DEV", help="the rig's serial device (or a pyserial URL)")
@@ -39,6 +41,10 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="stop before a step once this much wall time has gone (default: none)")
     p.add_argument("--seeds", type=int, default=1, help="training seeds per iteration; the best is deployed "
                    "(default: %(default)s)")
+    p.add_argument("--ray", default=None, metavar="ADDRESS",
+                   help="run the --seeds N trainings as Ray Tune trials: 'local' (an in-process Ray instance) or "
+                        "HOST:PORT of a Ray cluster whose workers have s2r-sysid and see DIR (needs --seeds 2 or "
+                        "more; default: none, one after the other here)")
     p.add_argument("--timesteps", type=int, default=100_000, help="training steps per seed (default: %(default)s)")
     p.add_argument("--diagnose", choices=DIAGNOSE_MODES, default="full",
                    help="full forward selection, quick (a few candidates, fewer windows) or off (fit every effect; "
@@ -48,12 +54,20 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--reset", type=float, default=3.0, metavar="S",
                    help="pause between episodes (default: %(default)s)")
     p.add_argument("--timeout", type=float, default=1.0, metavar="S", help="(default: %(default)s)")
-    p.add_argument("--track-half-length", type=float, default=None, metavar="M", help="the measured track half length")
+    p.add_argument("--track-half-length", type=float, default=None, metavar="M",
+                   help="the measured track half length (default: --rig's own, else none)")
     p.add_argument("--period", type=float, default=None, metavar="S",
                    help="frame period the recordings ask for (default: --rig's own, else 0.02)")
     p.add_argument("--seed", type=int, default=0, help="(default: %(default)s)")
     p.add_argument("--force", action="store_true",
                    help="go on when a recorded log fails a data check (units, theta's sign), with a warning")
+    p.add_argument("--video", action=argparse.BooleanOptionalAction, default=True,
+                   help="when the loop ends, render the last deployment with its fit's prediction overlaid "
+                        "(render --overlay) into iter<k>/deploy/overlay.mp4 and show it in report.html; a machine "
+                        "that cannot render gets a note, not an error (default: %(default)s)")
+    p.add_argument("--video-s", type=float, default=10.0, metavar="S",
+                   help="seconds of that video: the end of the first episode that fell, else of the first "
+                        "(default: %(default)s)")
     p.add_argument("--resume", action="store_true", help="continue the loop in --out")
     p.set_defaults(func=_run)
 
@@ -67,7 +81,8 @@ def _run(args) -> int:
                         diagnose=args.diagnose, timesteps=args.timesteps, record_s=args.record_s,
                         episode_s=args.episode_s, reset_s=args.reset, seed=args.seed,
                         timeout=args.timeout, period=args.period, force=args.force,
-                        track_half_length=args.track_half_length, speed=args.speed,
+                        track_half_length=args.track_half_length, speed=args.speed, ray=args.ray,
+                        video=args.video, video_s=args.video_s,
                         overrides=parse_assignments(args.set, what="--set"))
     result = run_loop(config)
     print(result.summary())

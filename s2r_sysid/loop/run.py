@@ -15,10 +15,15 @@ Each iteration ``k`` (files under ``DIR/iter<k>/``):
    stops and says what the rig would need: the longest frame period the reference holds
    at this latency, and the longest latency it holds at this frame period.
 4. ``train --randomize`` around the fit (``--seeds N`` seeds, ``train-seed<s>/``; the best
-   by its training evaluation is deployed), then ``deploy`` for ``--episodes`` episodes
+   by its training evaluation is deployed; with ``--ray ADDRESS|local`` the seeds run as Ray
+   Tune trials, ``processes.run_ray``), then ``deploy`` for ``--episodes`` episodes
    (``deploy.mcap``).
 5. The decision: ``target_reached`` when the rig survival is >= ``--target``, else go on
    (``continue``), or stop: ``infeasible``, ``iterations`` (none left), ``budget``.
+
+When the loop ends, the last deployment is rendered with its iteration's fit overlaid
+(``render --overlay``'s ``run_render``) into ``iter<k>/deploy/overlay.mp4``, shown in
+``DIR/report.html``; a machine that cannot render gets a note in ``loop.json``, not a failure.
 
 ``DIR/loop.json`` (``s2r-loop/1``, see docs/loop.md) is rewritten after every step, so an
 interrupted loop resumes (``--resume``) from the first step it had not finished; a step's
@@ -96,6 +101,14 @@ class LoopConfig:
     #: device runs in real time). Every time of the loop is the device's: recordings,
     #: episodes and logs are the same length at any speed, only sooner
     speed: float = 1.0
+    #: ``--ray ADDRESS|local``: the ``--seeds N`` trainings of step 4 as Ray Tune trials
+    #: (``processes.run_ray``, as ``train --seeds N --ray``); ``None``: one after the other here
+    ray: str | None = None
+    #: ``--video`` / ``--no-video``: render the last deployment with its iteration's fit
+    #: (``render --overlay``) into ``iter<k>/deploy/overlay.mp4`` when the loop ends
+    video: bool = True
+    #: at most this many seconds of that video: the end of the episode shown
+    video_s: float = 10.0
 
     def __post_init__(self):
         object.__setattr__(self, "overrides", dict(self.overrides))
@@ -135,6 +148,12 @@ class LoopConfig:
         if self.period is not None:
             check_range("--period", self.period, low=0.005, high=1.0, unit="s")
         check_range("--seed", self.seed, low=0, high=2**31 - 1, integer=True)
+        if self.ray is not None:
+            if not isinstance(self.ray, str) or not self.ray.strip():
+                raise S2RError(f"--ray {self.ray!r}: expected local, auto or HOST:PORT of a Ray cluster")
+            if self.seeds < 2:
+                raise S2RError(f"--ray {self.ray}: Ray runs the trainings of --seeds N; give --seeds 2 or more")
+        check_range("--video-s", self.video_s, low=0.0, high=600.0, low_open=True, unit="s")
 
 
 def check_port(port: str) -> None:
@@ -425,25 +444,66 @@ def feasibility(model: Mapping, *, period: float, latency: float, noise: tuple[f
     return out
 
 
-def step_train(config: LoopConfig, identified: str, d: Path, *, seed0: int, stream) -> dict:
+def train_job(config: LoopConfig, identified: str, d: Path, *, seed: int) -> dict:
+    """One training of step 4 as JSON values (``train_run``'s job; a Ray trial's too)."""
+    return {"out": str(d / f"train-seed{seed}"), "params": str(identified), "timesteps": config.timesteps,
+            "seed": seed}
+
+
+def train_run(job: Mapping, *, stream=None) -> dict:
+    """``train --randomize --params`` the fit for one seed of step 4 (``train_job``), and its
+    figures (JSON values: it also runs as a Ray trial, ``train_run_json``)."""
     from s2r_sysid.jsonio import read_json
     from s2r_sysid.randomize.train import TrainConfig, run_train
 
-    runs = []
-    for s in range(config.seeds):
-        out = d / f"train-seed{seed0 + s}"
-        tc = TrainConfig(out=out, params=Path(identified), randomize=True, timesteps=config.timesteps,
-                         seed=seed0 + s, progress=False, checkpoint_every=max(config.timesteps, 1),
-                         eval_every=min(10_000, config.timesteps), eval_episodes=5 if config.timesteps < 10_000 else 10)
-        summary = run_train(tc, stream=stream)
-        sel = read_json(out / "policy.json", what="policy").get("training", {}).get("selected") or {}
-        runs.append({"seed": seed0 + s, "policy": summary["policy"], "timesteps": summary["timesteps"],
-                     "seconds": summary["seconds"], "episodes": summary["episodes"],
-                     "mean_length_last_50": summary["mean_length_last_50"],
-                     "score_frames": sel.get("score_frames"), "curve": str(out / "curve.png")})
+    out, steps, seed = Path(job["out"]), int(job["timesteps"]), int(job["seed"])
+    tc = TrainConfig(out=out, params=Path(job["params"]), randomize=True, timesteps=steps, seed=seed, progress=False,
+                     checkpoint_every=max(steps, 1), eval_every=min(10_000, steps),
+                     eval_episodes=5 if steps < 10_000 else 10)
+    summary = run_train(tc, stream=stream)
+    sel = read_json(out / "policy.json", what="policy").get("training", {}).get("selected") or {}
+    return {"seed": seed, "policy": summary["policy"], "timesteps": summary["timesteps"],
+            "seconds": summary["seconds"], "episodes": summary["episodes"],
+            "mean_length_last_50": summary["mean_length_last_50"],
+            "score_frames": sel.get("score_frames"), "curve": str(out / "curve.png")}
+
+
+def train_run_json(job: Mapping) -> dict:
+    """``train_run`` as a Ray job (``processes.run_ray``): quiet, JSON values in and out
+    (Python's ``json`` carries a NaN ``mean_length_last_50`` through)."""
+    return train_run(job, stream=None)
+
+
+def step_train(config: LoopConfig, identified: str, d: Path, *, seed0: int, stream) -> dict:
+    """The ``--seeds N`` trainings, one after the other here, or with ``--ray`` as Ray Tune
+    trials of one CPU each (``processes.run_ray``; the paths absolute, for the workers); the
+    one with the best training evaluation is deployed."""
+    seeds = [seed0 + s for s in range(config.seeds)]
+    if config.ray is None:
+        runs = [train_run(train_job(config, identified, d, seed=s), stream=stream) for s in seeds]
+    else:
+        from s2r_sysid.processes import default_workers, run_ray
+
+        d.mkdir(parents=True, exist_ok=True)
+        jobs = [train_job(config, str(Path(identified).resolve()), d.resolve(), seed=s) for s in seeds]
+        got: dict[int, dict] = {}
+
+        def finished(run: dict) -> None:
+            got[run["seed"]] = run
+            if stream is not None:
+                print(f"loop: training seed {run['seed']} (Ray {config.ray}): {run['timesteps']} steps in "
+                      f"{run['seconds']:.0f} s", file=stream, flush=True)
+
+        run_ray("s2r_sysid.loop.run:train_run_json", jobs, address=config.ray,
+                workers=min(config.seeds, default_workers()), finished=finished, name="s2r-loop-train",
+                describe=lambda job: f"training seed {job['seed']}")
+        runs = [got[s] for s in seeds]
     best = max(runs, key=lambda r: (r["score_frames"] if r["score_frames"] is not None else -1.0,
                                     r["mean_length_last_50"] if math.isfinite(r["mean_length_last_50"]) else -1.0))
-    return {"runs": runs, "policy": best["policy"], "chosen_seed": best["seed"]}
+    out = {"runs": runs, "policy": best["policy"], "chosen_seed": best["seed"]}
+    if config.ray is not None:
+        out["ray"] = config.ray
+    return out
 
 
 def step_deploy(config: LoopConfig, device: Device, policy: str, d: Path, *, stream) -> dict:
@@ -457,6 +517,64 @@ def step_deploy(config: LoopConfig, device: Device, policy: str, d: Path, *, str
     held = sum(1 for e in res.episodes if e.reason == "end_of_run")
     out["survival"] = held / config.episodes
     return out
+
+
+#: The overlay video of the last deployment: its name beside ``deploy.mcap``, picture size, px, and rate.
+VIDEO_NAME = "overlay.mp4"
+VIDEO_SIZE = (640, 480)
+VIDEO_FPS = 50.0
+
+
+def _last_deployment(state: dict) -> dict | None:
+    """The last iteration whose deployment wrote a log with episodes (and whose fit exists)."""
+    for it in reversed(state["iterations"]):
+        dep = it.get("deploy") or {}
+        if dep.get("log") and dep.get("episodes") and (it.get("fit") or {}).get("identified"):
+            return it
+    return None
+
+
+def video_of_last_deployment(config: LoopConfig, state: dict, *, stream) -> dict:
+    """``render --overlay`` of the last deployment with its iteration's fit (the model the
+    policy was trained on) into ``iter<k>/deploy/overlay.mp4``: the first episode that fell
+    (else the first), its last ``video_s`` seconds. Never fails the loop: when the video
+    cannot be made (no OSMesa or EGL, a render error) ``path`` is null and ``error`` says why."""
+    if not config.video:
+        return {"path": None, "note": "--no-video"}
+    it = _last_deployment(state)
+    if it is None:
+        return {"path": None, "note": "no deployment to show"}
+    dep = it["deploy"]
+    log, fit = Path(dep["log"]), Path(it["fit"]["identified"])
+    episode = next((k for k, e in enumerate(dep["episodes"]) if e["reason"] != "end_of_run"), 0)
+    start = max(0.0, float(dep["episodes"][episode]["seconds"]) - config.video_s)
+    path = log.with_name(VIDEO_NAME)
+    doc = {"path": None, "log": str(log), "identified": str(fit), "iteration": it["index"], "episode": episode,
+           "reason": dep["episodes"][episode]["reason"], "start_s": round(start, 3)}
+    try:
+        import io
+
+        from s2r_sysid.outputs import sidecar
+        from s2r_sysid.render.replay import RenderConfig, run_render
+
+        for p in (path, sidecar(path)):  # an interrupted attempt's files, kept under another name
+            _set_aside(p)
+        rc = RenderConfig(out=str(path), log=str(log), episode=episode, params=str(fit), overlay=True,
+                          fps=VIDEO_FPS, size=VIDEO_SIZE, start=start, duration=config.video_s, seed=config.seed)
+        res = run_render(rc, stdout=io.StringIO(), progress=stream)
+    except Exception as exc:  # noqa: BLE001 - the video is the report's; the loop's outcome stands
+        why = str(exc) if isinstance(exc, S2RError) else f"{type(exc).__name__}: {exc}"
+        doc["error"] = " ".join(why.split())[:500]
+        if stream is not None:
+            print(f"s2r-sysid: warning: loop: no overlay video of {log}: {doc['error']}", file=stream, flush=True)
+        return doc
+    doc.update(path=str(res.path), frames=res.frames, duration_s=round(res.frames / VIDEO_FPS, 3),
+               seconds=round(res.seconds, 3), backend=res.backend,
+               anchor_s=rc.anchor)
+    if stream is not None:
+        print(f"loop: wrote {res.path} ({doc['duration_s']:g} s of episode {episode}, the fit's prediction "
+              f"overlaid)", file=stream, flush=True)
+    return doc
 
 
 # --- the loop ---------------------------------------------------------------------------
@@ -516,8 +634,9 @@ class LoopResult:
 
 
 def write_report(out: Path, state: dict) -> Path:
-    """``DIR/report.html``: per iteration the data, the diagnosis (its own report linked), the
-    fit, the feasibility verdict, the training curves and the rig survival, and the decision."""
+    """``DIR/report.html``: the overlay video of the last deployment (or why there is none),
+    then per iteration the data, the diagnosis (its own report linked), the fit, the
+    feasibility verdict, the training curves and the rig survival, and the decision."""
     import html
 
     def link(path, text=None):
@@ -530,6 +649,16 @@ def write_report(out: Path, state: dict) -> Path:
         parts.append(f"<p><b>{e(state['verdict'])}</b></p>")
     if state.get("error"):
         parts.append(f"<p>error: {e(state['error'])}</p>")
+    video = state.get("video")
+    if video and video.get("path"):
+        parts.append(f"<h2>The last deployment (iteration {video['iteration']}, episode {video['episode']}: "
+                     f"{e(video['reason'])})</h2>"
+                     f'<video controls width="640" src="{e(os.path.relpath(video["path"], out))}"></video>'
+                     f"<p>{link(video['path'])}: {video['duration_s']:g} s from {video['start_s']:g} s of "
+                     f"{link(video['log'])}, with the open-loop prediction of {link(video['identified'])} "
+                     f"(translucent, put back on the measurement every {video['anchor_s']:g} s)</p>")
+    elif video and video.get("error"):
+        parts.append(f"<p>no overlay video of the last deployment ({link(video['log'])}): {e(video['error'])}</p>")
     for it in state["iterations"]:
         parts.append(f"<h2>Iteration {it['index']}: {e(str(it.get('decision') or 'unfinished'))}</h2><ul>")
         parts.append("<li>data: " + ", ".join(link(p, Path(p).name) for p in it.get("data", [])) + "</li>")
@@ -577,6 +706,10 @@ def run_loop(config: LoopConfig, *, stream=sys.stderr) -> LoopResult:
 
     if config.port is not None:
         check_port(config.port)
+    if config.ray is not None:
+        from s2r_sysid.processes import check_ray_address
+
+        check_ray_address(config.ray)  # one line within RAY_CONNECT_TIMEOUT_S, before any work
     out, state = _open_state(config)
     out.mkdir(parents=True, exist_ok=True)
     write_config(out / "loop.config.json", config, command="loop")
@@ -597,6 +730,8 @@ def run_loop(config: LoopConfig, *, stream=sys.stderr) -> LoopResult:
     try:
         state["status"] = "running"
         _iterate(config, out, state, device, t0, stream=stream)
+        if "video" not in state:
+            state["video"] = video_of_last_deployment(config, state, stream=stream)
         state["status"] = "done"
     except KeyboardInterrupt as exc:
         state["status"] = "interrupted"
