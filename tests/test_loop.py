@@ -298,13 +298,18 @@ def test_the_overlay_video_of_the_last_deployment(tmp_path):
     _osmesa_or_skip()
     out = tmp_path / "loop"
     log = _finished_loop(out, reason="fall", seconds=5.2)
-    res = run_loop(_tiny(out, resume=True, video=True, video_s=0.4), stream=None)
+    res = run_loop(_tiny(out, resume=True, video=True, video_s=0.2), stream=None)
     assert res.state["status"] == "done" and res.decision == "target_reached"
     v = json.loads((out / "loop.json").read_text())["video"]
     assert v["path"] == str(out / "iter1" / "deploy" / "overlay.mp4") and os.path.getsize(v["path"]) > 1000
     assert (v["log"], v["episode"], v["reason"]) == (str(log), 0, "fall")  # the fallen one, not the held one
-    assert v["start_s"] == pytest.approx(4.8) and v["frames"] == 21 and "error" not in v
-    assert (out / "iter1" / "deploy" / "overlay.mp4.config.json").is_file()
+    assert v["start_s"] == pytest.approx(5.0) and v["frames"] == 11 and "error" not in v
+    import imageio.v3 as iio
+
+    assert sum(1 for _ in iio.imiter(v["path"])) == 11
+    rc = json.loads((out / "iter1" / "deploy" / "overlay.mp4.config.json").read_text())["config"]
+    assert (rc["overlay"], rc["params"], rc["log"], rc["start"]) == (True, str(out / "iter1" / "fit" / "identified.json"),
+                                                                   str(log), pytest.approx(5.0))
     assert '<video controls width="640" src="iter1/deploy/overlay.mp4">' in (out / "report.html").read_text()
 
 
