@@ -213,7 +213,9 @@ def run_ray(fn: str, jobs: list, *, address: str, workers: int, finished, descri
     """Run ``fn(job)`` for each of ``jobs`` (JSON values) as Ray Tune trials of one CPU each, on
     an in-process Ray instance of ``workers`` CPUs (``address="local"``) or the cluster at
     ``address`` (checked first: ``check_ray_address``); ``fn`` is ``"module:function"``,
-    importable where the trials run, returning JSON values. ``finished(result)`` is called
+    importable where the trials run, returning JSON values. On a local instance the jobs run
+    in the driver's working directory (relative paths hold; Tune's change to a trial folder is
+    switched off); a cluster's workers need absolute paths they can see. ``finished(result)`` is called
     once per job as its result arrives. Ray Tune's SIGINT handler is switched off, so
     Ctrl-C interrupts as in any command; a job that ends without a result raises
     ``S2RError`` naming it (``describe(job)``)."""
@@ -228,6 +230,9 @@ def run_ray(fn: str, jobs: list, *, address: str, workers: int, finished, descri
         os.environ.setdefault("RAY_gcs_server_port_wait_time_s", str(max(1, int(RAY_CONNECT_TIMEOUT_S / 3))))
     # Tune's SIGINT handler would swallow Ctrl-C and end the trials as failures (exit 2)
     os.environ["TUNE_DISABLE_SIGINT_HANDLER"] = "1"
+    # Tune runs each trial in its own trial folder: the jobs' relative paths (train --ray --out
+    # runs/x, a study's dr files) would be read and written there, not where the driver runs
+    os.environ["RAY_CHDIR_TO_TRIAL_DIR"] = "0"
     try:
         import ray
         from ray import tune

@@ -185,18 +185,29 @@ def test_the_process_pool_gives_the_same_results_as_one_process(one_process):
 
 #: Two reference trials whose results differ (a swapped or lost result shows): no torch in
 #: Ray's trial processes, whose start-up is most of the test. A DQN trial in another process
-#: is the pool test's (the trial code is the same under Ray).
+#: is the pool test's (the trial code is the same under Ray). The noisy one reads its model
+#: from a relative path (``fit.json``, in the test's working directory).
 RAY_TRIALS = (Trial(0, "ref quiet", {}, 0, "reference", _tiny_trial(0).train, 3, 3.0, 5),
-              Trial(1, "ref noisy", {}, 0, "reference", _tiny_trial(1).train, 3, 3.0, 5, (0.05, 0.3)))
+              Trial(1, "ref noisy", {}, 0, "reference", {"params": "fit.json", "eval_every": 0}, 3, 3.0, 5,
+                    (0.05, 0.3)))
 
 
-def test_ray_local_gives_the_same_results_as_one_process(monkeypatch):
+def test_ray_local_gives_the_same_results_as_one_process(monkeypatch, tmp_path):
+    """... and finds the trials' input files by the paths the driver was given: relative ones
+    too (Ray Tune would run each trial in its own trial folder: ``processes.run_ray`` keeps the
+    driver's working directory, else ``train --ray --out runs/x`` wrote its seeds there)."""
+    import shutil
+    from pathlib import Path
+
     pytest.importorskip("ray", reason="Ray is not installed: pip install 's2r-sysid[ray]' (make setup installs it)")
     # no Python workers started ahead for the driver (Tune's trials get their own): a cheaper start
     monkeypatch.setenv("RAY_prestart_worker_first_driver", "0")
-    here = run_trials(RAY_TRIALS, workers=1, stream=None)
+    monkeypatch.chdir(tmp_path)
+    shutil.copyfile(Path(__file__).resolve().parents[1] / "docs" / "results" / "ini" / "identified.json", "fit.json")
+    trials = RAY_TRIALS
+    here = run_trials(trials, workers=1, stream=None)
     assert here[0].comparable()[1:] != here[1].comparable()[1:]  # the noisy rig is not balanced as well
-    ray = run_trials(RAY_TRIALS, workers=2, ray="local", stream=None)
+    ray = run_trials(trials, workers=2, ray="local", stream=None)
     assert [r.comparable() for r in ray] == [r.comparable() for r in here]
 
 
