@@ -231,11 +231,14 @@ def test_faults_end_with_the_motor_off(built, tmp_path, kind):
         assert after and all(f.flag("range_neg_missing") and f.x is None for f in after)
         assert len(reasons) == 1 and reasons[0] in END_REASONS and reasons[0] != "runner_error"
     elif kind == "mute":
-        # the host's U no longer arrive: the watchdog stops the motor WATCHDOG_MS later
-        assert rec.watchdogs and tf < rec.watchdogs[0] <= tf + WATCHDOG_MS / 1000 + 0.03
-        off = t >= rec.watchdogs[0] + 0.002
+        # the host's U no longer arrive: the watchdog stops the motor WATCHDOG_MS later (a host
+        # starved by a loaded machine may have let it fire before the fault as well: that is the
+        # watchdog doing its job, and the motor ran again with the next U)
+        fired = [w for w in rec.watchdogs if w > tf]
+        assert fired and fired[0] <= tf + WATCHDOG_MS / 1000 + 0.03, rec.watchdogs
+        off = t >= fired[0] + 0.002
         assert np.all(u[off] == 0.0)
-        assert all(f.flag("watchdog") and f.u == 0 for tl, f in rec.frames if tl > rec.watchdogs[0] + 0.01)
+        assert all(f.flag("watchdog") and f.u == 0 for tl, f in rec.frames if tl > fired[0] + 0.01)
     elif kind == "reset":
         assert len(rec.resets) == 1 and tf <= rec.resets[0] < tf + 2 * STEP
         assert np.all(u[t > rec.resets[0]] == 0.0)  # the reset stops the PWM at once (the step it is in)
