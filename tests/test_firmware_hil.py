@@ -289,5 +289,35 @@ def test_fault_names_are_checked():
         Fault.parse("reset")
 
 
+def test_the_pace_gives_up_lost_time_instead_of_bursting():
+    """After the emulation stalls (simavr starved of CPU), it goes on at `speed` x the wall
+    clock, not faster to catch up: the device clock's rate, which the host measures once
+    before its episodes, must not jump above `speed` (it did: 1.44 measured with simavr at 0.66
+    of real time)."""
+    from s2r_sysid.rig.firmware import PACE_SLACK_S, Pacer
+
+    wall = [0.0]
+    pacer = Pacer(1.0, now=lambda: wall[0])
+    t = 0.0
+    for _ in range(100):  # in step with the wall clock: wait out each 2 ms step
+        t += STEP
+        wall[0] += 0.0005
+        assert pacer.wait(t) == pytest.approx(t - wall[0])
+        wall[0] = t
+    wall[0] += 1.0  # a 1 s stall
+    t += STEP
+    assert pacer.wait(t) == 0.0
+    t_stalled, wall_stalled = t, wall[0]
+    for _ in range(200):  # then a fast emulation (0.1 ms per step) is held to real time
+        t += STEP
+        wall[0] += 0.0001
+        wall[0] += pacer.wait(t)
+    rate = (t - t_stalled) / (wall[0] - wall_stalled)
+    assert rate <= 1.0 + PACE_SLACK_S / (wall[0] - wall_stalled) + 1e-9
+    assert rate == pytest.approx(1.0, abs=0.06)
+    half = Pacer(0.5, now=lambda: wall[0])  # --speed 0.5: 2 wall s per emulated s
+    assert half.wait(0.1) == pytest.approx(0.2)
+
+
 if __name__ == "__main__":  # pragma: no cover
     sys.exit(pytest.main([__file__, "-q"]))

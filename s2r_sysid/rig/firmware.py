@@ -31,7 +31,8 @@ white noise, through the DLPF the firmware selects (44 Hz, a first-order lag her
 accelerometer reads the specific force at the pivot in the pole's frame.
 
 **Time.** The emulated cycle count is the only clock of the harness and the plant. The
-driver paces emulated time to at most ``speed`` times the wall clock; when simavr is
+driver paces emulated time to at most ``speed`` times the wall clock (``Pacer``: time the
+emulation lost is given up, never caught up in a faster burst); when simavr is
 slower than that (it is, on a loaded 2-core machine: ~0.4-0.5 of real time) the plant
 stays in emulated time and the host's clock simply follows the frames (the protocol's
 times are the device's). ``FirmwareStats.ratio`` is emulated s per wall s.
@@ -78,6 +79,8 @@ NUDGE = 0.25
 #: The firmware's MPU6050 low-pass (CONFIG 3: 44 Hz), modelled as a first-order lag.
 DLPF_HZ = 44.0
 GRAVITY = 9.81
+#: How far (wall s) the emulation may fall behind its pace before the pace gives up the lost time.
+PACE_SLACK_S = 0.02
 FAULTS = ("imu_nack", "imu_stall", "echo_neg", "echo_pos", "spikes", "reset", "mute")
 _FLAG = {"reset": 1, "imu_nack": 2, "imu_stall": 4, "echo_neg": 8, "echo_pos": 16}
 _QUIT = 32
@@ -213,6 +216,28 @@ class HilRecord:
         s = np.array(self.steps, dtype=float).reshape(-1, 8)
         e = np.array(self.echoes, dtype=float).reshape(-1, 3)
         return s, e
+
+
+class Pacer:
+    """Emulated time at most ``speed`` x the wall clock, over any stretch of more than
+    ``slack`` wall s: ``wait(t_emul)`` is the wall s to wait before going on from emulated
+    time ``t_emul``. When the emulation falls more than ``slack`` behind (simavr slower than
+    ``speed``, the machine busy), the lost time is given up, not caught up: a burst faster
+    than ``speed`` would change the device clock's rate under the host, which measures it
+    once (``deploy.runtime.device_rate``), and a real device never runs fast."""
+
+    def __init__(self, speed: float, *, slack: float = PACE_SLACK_S, now=time.monotonic):
+        self.speed = float(speed)
+        self.slack = float(slack)
+        self._now = now
+        self._t0_wall = now()  # the wall instant emulated time 0 is paced to
+
+    def wait(self, t_emul: float) -> float:
+        ahead = t_emul / self.speed - (self._now() - self._t0_wall)
+        if ahead < -self.slack:
+            self._t0_wall += -self.slack - ahead
+            return 0.0
+        return max(ahead, 0.0)
 
 
 def _run_make(args: list[str], what: str) -> None:
@@ -381,6 +406,7 @@ class FirmwareRig:
         t_first_start: float | None = None
         reset_done: set[int] = set()
         wall0 = time.monotonic()
+        pacer = Pacer(self.config.speed)
         ended = "stop"
         steps = 0
         reads = 0
@@ -454,8 +480,8 @@ class FirmwareRig:
                 rec.steps.append((t_emul, u, x, xd, th, thd, 1.0 if self._held else 0.0, gyro[0]))
                 if out:
                     out = self._flush(fd, out)
-                # pace: emulated time at most `speed` x the wall clock
-                ahead = t_emul / float(self.config.speed) - (time.monotonic() - wall0)
+                # pace: emulated time at most `speed` x the wall clock, the lost time given up
+                ahead = pacer.wait(t_emul)
                 if ahead > 0:
                     select.select([fd], [], [], ahead)
         except _Hangup:
@@ -559,5 +585,5 @@ def serve_firmware_in_thread(config: FirmwareConfig) -> FirmwareHandle:
     return FirmwareHandle(config)
 
 
-__all__ = ["FAULTS", "Fault", "FirmwareConfig", "FirmwareHandle", "FirmwareRig", "FirmwareStats", "HilRecord",
-           "build_firmware", "build_harness", "serve_firmware_in_thread"]
+__all__ = ["FAULTS", "PACE_SLACK_S", "Fault", "FirmwareConfig", "FirmwareHandle", "FirmwareRig", "FirmwareStats",
+           "HilRecord", "Pacer", "build_firmware", "build_harness", "serve_firmware_in_thread"]
