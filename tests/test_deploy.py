@@ -187,6 +187,41 @@ def test_a_recording_of_a_sped_up_device_is_on_the_device_clock(device, tmp_path
     assert _motor_stopped(dev)
 
 
+def test_clock_device_logs_a_real_time_device_on_its_own_clock(device, tmp_path):
+    # --clock device: the rate probe finds the served ideal rig in real time, yet the log follows
+    # its clock (exact 20 ms frames, not the host's arrival jitter), as for the firmware in
+    # simavr, whose speed varies under load after the probe
+    dev = device(preset="ideal")
+    res = run_record(_config(dev.path, tmp_path / "dev.mcap", experiment="chirp", duration=0.6, zero="upright",
+                             clock="device"), stream=None)
+    log = read_log(res.log)
+    assert float(log.metadata["clock"]["device_s_per_host_s"]) == pytest.approx(1.0, abs=0.2)
+    d = np.diff(log.episodes[0].t_meas)
+    assert np.allclose(d, 0.02, atol=2e-6), d
+    assert _motor_stopped(dev)
+
+
+def test_an_episode_on_the_host_clock_that_drifts_is_warned_about(capsys):
+    import io
+
+    from s2r_sysid.deploy.runtime import DRIFT_CHECK_S, DeviceRate, LogClock, _check_drift
+    from s2r_sysid.errors import S2RError
+
+    out = io.StringIO()
+    s = int(1e9)
+    assert _check_drift(((0, 0.0), (2 * s, 1.7)), stream=out) == pytest.approx(0.85)
+    assert "ran 0.85 times the host's" in out.getvalue() and "--clock device" in out.getvalue()
+    quiet = io.StringIO()
+    assert _check_drift(((0, 0.0), (2 * s, 2.0)), stream=quiet) == pytest.approx(1.0)
+    assert _check_drift(((0, 0.0), (int(DRIFT_CHECK_S * s) - 1, 0.1)), stream=quiet) is None
+    assert _check_drift(None, stream=quiet) is None and quiet.getvalue() == ""
+    real = DeviceRate(1.0, 0.97, 1.03)
+    assert not LogClock(real).device
+    assert LogClock(real, device=True).device and LogClock(None, device=True).rate == 1.0
+    with pytest.raises(S2RError, match="--clock 'wall'"):
+        _config("/dev/null", "x.mcap", experiment="chirp", clock="wall")
+
+
 def test_an_existing_log_is_kept(device, truth_fit, tmp_path):
     dev = device()
     log = tmp_path / "old.mcap"

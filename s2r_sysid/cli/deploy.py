@@ -36,6 +36,10 @@ def add_runtime_options(p: argparse.ArgumentParser) -> None:
                    help="the device's deadband compensation, of full command (default: %(default)s)")
     p.add_argument("--reset", type=float, default=3.0, metavar="S",
                    help="pause between episodes (default: %(default)s)")
+    p.add_argument("--clock", choices=("auto", "device"), default="auto",
+                   help="the log's times: auto (the device's clock when a probe before the first episode shows it "
+                   "off real time, else the host's) or device (always the device's: for a simulated or emulated "
+                   "device whose speed varies, e.g. rig serve --firmware) (default: %(default)s)")
     p.add_argument("--force", action="store_true", help="replace an existing log")
 
 
@@ -46,7 +50,7 @@ def config_from(args, **extra):
                          duration=args.duration, track_limit=args.track_limit, timeout=args.timeout,
                          ack_timeout=args.ack_timeout, track_half_length=args.track_half_length,
                          watchdog_ms=args.watchdog, deadband=args.deadband, reset_s=args.reset, force=args.force,
-                         period=args.period, **extra)
+                         period=args.period, clock=args.clock, **extra)
 
 
 def register(sub: argparse._SubParsersAction) -> None:

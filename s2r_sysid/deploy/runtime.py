@@ -27,8 +27,11 @@ to be off it): the log is on the host's clock, a frame at its line's arrival wit
 ``t_us`` as ``publish_time``. A device that is not (``rig serve --speed 2``, the firmware
 under simavr): the log follows the device clock, on which the physics ran (``LogClock``):
 frames at their ``t_us``, each host instant after a frame at the frame's time plus the host
-time since its line arrived times the rate; the ``clock`` metadata record says so. The
-runner's ``t`` is the device clock either way; ``latency_s`` is host (wall) time.
+time since its line arrived times the rate; the ``clock`` metadata record says so.
+``--clock device`` (``RuntimeConfig.clock``) follows the device clock whatever the probe
+says: for a device whose speed varies, which can pass the probe and then run off real time
+(an episode on the host's clock whose frames show that is warned about). The runner's ``t``
+is the device clock either way; ``latency_s`` is host (wall) time.
 
 **Bad lines** (garbage, partial, checksum failures) and dropped frames (gaps in ``seq``)
 are counted and logged, never fatal.
@@ -123,6 +126,9 @@ class RuntimeConfig:
     #: frame period, s (``record``, and ``lqr:`` policies; a trained policy has its own)
     period: float | None = None
     seed: int = 0
+    #: the log's clock: ``auto`` (the device's when the rate probe shows it off real time, else the
+    #: host's) or ``device`` (always the device's: a simulated or emulated device whose speed varies)
+    clock: str = "auto"
 
     def __post_init__(self):
         if (self.policy is None) == (self.experiment is None):
@@ -145,6 +151,8 @@ class RuntimeConfig:
         check_range("ack_attempts", self.ack_attempts, low=1, high=100, integer=True)
         if self.track_half_length is not None:
             check_range("--track-half-length", self.track_half_length, low=0.0, high=10.0, low_open=True, unit="m")
+        if self.clock not in LOG_CLOCKS:
+            raise S2RError(f"--clock {self.clock!r}: expected one of {', '.join(LOG_CLOCKS)}")
         if self.zero is not None and self.zero not in ZERO_ANGLES:
             raise S2RError(f"--zero {self.zero!r}: expected one of {', '.join(ZERO_ANGLES)}")
         check_range("--watchdog", self.watchdog_ms, low=50, high=10000, integer=True, unit="ms")
@@ -284,6 +292,10 @@ class _Clock:
 REALTIME_TOLERANCE = P.REALTIME_TOLERANCE
 #: host s between the two ``ZERO`` requests that measure the device clock's rate
 RATE_PROBE_S = 0.1
+#: ``--clock``: what the log's times follow (``LogClock``)
+LOG_CLOCKS = ("auto", "device")
+#: an episode on the host's clock is checked against the device's over at least this many host s
+DRIFT_CHECK_S = 1.0
 
 
 class DeviceRate(NamedTuple):
@@ -309,11 +321,15 @@ class LogClock:
     4``, the firmware under simavr at 0.1-0.5 of real time): the log follows the device clock,
     on which the physics ran: a frame is stamped with its own ``t_us`` (on the log's epoch),
     a host instant after it with the frame's stamp plus the host time since its line arrived
-    times the rate; each stamp of the clock is later than the one before."""
+    times the rate; each stamp of the clock is later than the one before. ``device``: follow
+    the device clock whatever the rate (``--clock device``; rate 1 when it was not measured).
+    The probe is one instant: an emulation whose speed varies (the firmware under simavr,
+    near real time while the host is idle, slower under the episodes' load) can pass it and
+    then run off real time; ``_episode`` warns when it does."""
 
-    def __init__(self, rate: DeviceRate | None = None):
-        self.device = rate is not None and not rate.real_time
-        self.rate = rate.rate if self.device else 1.0
+    def __init__(self, rate: DeviceRate | None = None, *, device: bool = False):
+        self.device = device or (rate is not None and not rate.real_time)
+        self.rate = rate.rate if self.device and rate is not None else 1.0
         self._ref: tuple[int, int] | None = None  # (host ns, log ns)
         self._last = -1
 
@@ -582,12 +598,12 @@ def run_episodes(config: RuntimeConfig, controller_factory, *, control_period: f
         link.request("DEADBAND", int(round(config.deadband * P.U_SCALE)))
         link.request("PERIOD", period_ms)
         rate = device_rate(link)
-        link.clock = LogClock(rate)
+        link.clock = LogClock(rate, device=config.clock == "device")
         if link.clock.device:
-            writer.metadata("clock", {"device_s_per_host_s": f"{rate.rate:.4g}",
+            writer.metadata("clock", {"device_s_per_host_s": f"{link.clock.rate:.4g}",
                                       "log_time": "the device clock (frames at their t_us)"})
             if stream is not None:
-                print(f"deploy: the device's clock runs {rate.rate:.3g} times the host's: the log follows the "
+                print(f"deploy: the device's clock runs {link.clock.rate:.3g} times the host's: the log follows the "
                       "device clock", file=stream, flush=True)
         if stream is not None:
             print(f"deploy: {hello.device} {hello.firmware} ({hello.mode}) on {config.port}, {period_ms} ms frames",
@@ -708,6 +724,7 @@ def _episode(link: Link, writer, controller, tally: _Tally, *, config: RuntimeCo
     last_usable = time.monotonic()
     last_seq = None
     offset_ns = None
+    span = None  # host-clock log: ((host ns, device s) of the first frame, of the last)
     t = 0.0
     frames = 0
     sent = 0
@@ -747,6 +764,7 @@ def _episode(link: Link, writer, controller, tally: _Tally, *, config: RuntimeCo
                     # the device clock on the host's epoch: the smallest delay seen so far, so that
                     # no frame is stamped as sampled after it was received
                     t_log = t_ns
+                    span = ((t_ns, t), (t_ns, t)) if span is None else (span[0], (t_ns, t))
                     off = t_ns - int(round(t * 1e9))
                     offset_ns = off if offset_ns is None else min(offset_ns, off)
                     published = offset_ns + int(round(t * 1e9))
@@ -817,10 +835,29 @@ def _episode(link: Link, writer, controller, tally: _Tally, *, config: RuntimeCo
     finally:
         _stop_motor(link, writer=writer, tally=tally)
         writer.end_episode(log_clock(), reason)
+        _check_drift(span, stream=stream)
 
 
-__all__ = ["END_REASONS", "EXIT_CODES", "RATE_PROBE_S", "REALTIME_TOLERANCE", "RECORD_ZERO", "ZERO_ANGLES", "Counts",
-           "DeviceRate", "EpisodeResult", "Link", "LineLostError", "LogClock", "RawConverter", "RuntimeConfig",
+def _check_drift(span, *, stream) -> float | None:
+    """An episode logged on the host's clock: the device clock's rate over its frames (device s
+    per host s between its first and last frame's arrival), and a warning when it is off real
+    time by more than ``REALTIME_TOLERANCE`` over ``DRIFT_CHECK_S`` or more (None: too short)."""
+    if span is None:
+        return None
+    (h0, d0), (h1, d1) = span
+    host_s = (h1 - h0) * 1e-9
+    if host_s < DRIFT_CHECK_S:
+        return None
+    rate = (d1 - d0) / host_s
+    if abs(rate - 1.0) > REALTIME_TOLERANCE and stream is not None:
+        print(f"deploy: warning: the device clock ran {rate:.3g} times the host's in this episode, but the log is "
+              "on the host's clock (the rate probe found the device in real time): its times are not the "
+              "physics'; for a simulated or emulated device use --clock device", file=stream, flush=True)
+    return rate
+
+
+__all__ = ["DRIFT_CHECK_S", "END_REASONS", "EXIT_CODES", "LOG_CLOCKS", "RATE_PROBE_S", "REALTIME_TOLERANCE",
+           "RECORD_ZERO", "ZERO_ANGLES", "Counts", "DeviceRate", "EpisodeResult", "Link", "LineLostError", "LogClock", "RawConverter", "RuntimeConfig",
            "RuntimeResult", "check_hello", "device_rate", "open_link", "run_deploy", "run_episodes", "run_record"]
 
 
