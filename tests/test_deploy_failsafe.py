@@ -484,21 +484,24 @@ def test_the_estimator_removes_drift_from_the_angles_zero_not_the_first_frame():
     assert o[2] == pytest.approx(0.0, abs=1e-6)
 
 
-def test_the_lqr_runner_removes_the_fitted_drift(truth_fit, tmp_path):
-    from s2r_sysid.deploy.runner import load_policy
+def test_the_lqr_runner_estimates_the_drift_from_the_fitted_bias(truth_fit, tmp_path):
+    from s2r_sysid.deploy.runner import DriftEstimating, load_policy
     from s2r_sysid.identify.result import read_fit
     from tests.conftest import fit_result
 
     fit = read_fit(truth_fit)
-    values = {**dict(fit.values), "gyro_bias": 0.05}
     path = tmp_path / "drift.json"
-    dataclasses.replace(fit_result(values, tuple(fit.effects) + ("gyro_bias",)),
+    dataclasses.replace(fit_result({**dict(fit.values), "gyro_bias": 0.05}, tuple(fit.effects) + ("gyro_bias",)),
                         track_half_length=fit.track_half_length).write(path)
-    clean, drifting = load_policy(f"lqr:{truth_fit}"), load_policy(f"lqr:{path}")
-    rng = np.random.default_rng(0)
-    for k in range(50):
-        t, x, th = 0.02 * (k + 1), float(rng.normal(0, 0.01)), float(rng.normal(0, 0.02))
-        assert drifting.act(t, x, th + 0.05 * t) == pytest.approx(clean.act(t, x, th), abs=1e-12)
+    runner = load_policy(f"lqr:{path}")
+    assert isinstance(runner, DriftEstimating) and not isinstance(load_policy(f"lqr:{truth_fit}"), DriftEstimating)
+    runner.act(0.02, 0.0, 0.05 * 0.02)
+    est = runner.estimator
+    i = est._kalman.states.index("drift_rate")
+    assert est.mean[i] == pytest.approx(0.05, rel=1e-6)  # its prior: the fitted bias
+    assert est.mean[i - 1] == pytest.approx(0.05 * 0.02, rel=1e-3)  # the drift since the angle's zero
+    runner.reset()
+    assert runner.estimator.mean is None
 
 
 def test_deploy_holds_a_drifting_rig_with_the_fitted_bias(truth_fit, tmp_path, monkeypatch):
@@ -528,3 +531,32 @@ def test_deploy_holds_a_drifting_rig_with_the_fitted_bias(truth_fit, tmp_path, m
     ep = read_log(res.log).episodes[0]
     assert np.max(np.abs(ep.x)) < 0.15
     assert ep.theta[-1] > 0.2  # the logged (measured) angle drifted: 0.1 rad/s for 2.5 s
+
+
+def test_deploy_holds_a_drifting_rig_whose_fitted_bias_is_off(truth_fit, tmp_path, monkeypatch):
+    """The bench rig drifting at 0.1 rad/s, ``lqr:`` of a fit that says 0.06: the LQR's
+    Kalman filter estimates the drift (subtracting the fitted 0.06 open loop, the cart ran into
+    the track limit; through the firmware in simavr a fit's bias 0.0015 rad/s off did so in
+    10 of 10 episodes of 10 s)."""
+    import s2r_sysid.rig.serve as S
+    from s2r_sysid.identify.result import read_fit
+    from s2r_sysid.rig.presets import get_preset
+    from tests.conftest import fit_result
+
+    bench = get_preset("bench")
+    drifting = dataclasses.replace(bench, truth=MappingProxyType({**bench.truth, "gyro_bias": 0.1}),
+                                   effects=tuple(bench.effects) + ("gyro_bias",))
+    monkeypatch.setattr(S, "get_preset", lambda name: drifting)
+    fit = read_fit(truth_fit)
+    path = tmp_path / "fit.json"
+    dataclasses.replace(fit_result({**dict(fit.values), "gyro_bias": 0.06}, tuple(fit.effects) + ("gyro_bias",)),
+                        track_half_length=fit.track_half_length).write(path)
+    h = S.serve_in_thread(S.ServeConfig(preset="bench"))
+    try:
+        res = run_deploy(RuntimeConfig(port=h.path, log=str(tmp_path / "d.mcap"), policy=f"lqr:{path}",
+                                       duration=2.5, reset_s=0.0), stream=None)
+    finally:
+        h.stop()
+        h.join(HANG)
+    assert [e.reason for e in res.episodes] == ["end_of_run"]
+    assert np.max(np.abs(read_log(res.log).episodes[0].x)) < 0.2

@@ -205,8 +205,54 @@ def lqr_policy(params_path, *, control_period: float):
     fit = read_fit(params_path)
     spec = identified_model(fit)
     ctrl = ReferenceController(params=dict(spec.values), effects=spec.effects, control_period=control_period)
-    bias = float(spec.values.get("gyro_bias", 0.0)) if "gyro_bias" in spec.effects else 0.0
-    return DriftCorrected(ctrl, gyro_bias=bias) if bias else ctrl
+    if "gyro_bias" not in spec.effects:
+        return ctrl
+    return DriftEstimating(ctrl, Estimator(EstimatorConfig(params=dict(spec.values), effects=spec.effects,
+                                                           history=0, predictor="none", method="kalman",
+                                                           noise=fit.noise)))
+
+
+class DriftEstimating:
+    """The LQR of a ``ReferenceController`` on the state of the ``Estimator``'s Kalman filter,
+    which has the gyro drift in its state (``drift``, ``drift_rate``, starting from the
+    fitted ``gyro_bias`` with its prior, see ``deploy.estimator``), as a trained policy's
+    ``kalman`` estimator does: the drift is estimated, not subtracted open loop. A fitted
+    bias is uncertain (a 30 s swing through the firmware in simavr fit -0.0005 +- 0.0006
+    rad/s for a true 0.001) and a cart balancing on a wrong angle runs away: ``lqr:`` of that
+    fit, the fitted bias subtracted, reached the track limit in 10 of 10 episodes within
+    8.2 s. Same runner API; ``u = clip(-K (s, u_{k-1} .. u_{k-m}))`` with ``s`` the filter's
+    physical state (x, x_dot, theta, theta_dot and, with ``motor_lag``, the motor force)."""
+
+    def __init__(self, ctrl, estimator: Estimator):
+        self.ctrl = ctrl
+        self.estimator = estimator
+        self._n = int(ctrl._n)
+        self._m = int(ctrl._m)
+        states = estimator._kalman.states
+        if len(states) < self._n + 2 or states[-2:] != ("drift", "drift_rate"):
+            raise S2RError(f"the LQR's estimator has states {states!r}: expected the controller's {self._n} "
+                           "and the drift")
+        self.reset()
+
+    @property
+    def control_period(self) -> float:
+        return self.ctrl.control_period
+
+    def reset(self) -> None:
+        self.estimator.reset()
+        self._hist = np.zeros(self._m)  # u_{k-1} .. u_{k-m}
+
+    def act(self, t: float, x: float, theta: float) -> float:
+        self.estimator.observe(t, x, theta)
+        z = np.concatenate([self.estimator.mean[:self._n], self._hist])
+        u = float(-self.ctrl.gain @ z)
+        u = 1.0 if u > 1.0 else -1.0 if u < -1.0 else u
+        if not math.isfinite(u):
+            u = 0.0
+        self.estimator.record(u)
+        if self._m:
+            self._hist = np.concatenate([[u], self._hist[:-1]])
+        return u
 
 
 class DriftCorrected:
