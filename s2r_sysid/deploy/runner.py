@@ -7,7 +7,8 @@
 * ``control_period`` is the frame period (s) the policy was trained for;
 * ``act(t, x, theta) -> u``: ``t`` the frame time (s, increasing within an episode,
   measured from the angle's zero: the episode start in simulation, the device's ``ZERO``
-  on the rig; an identified gyro drift ``gyro_bias * t`` is removed from ``theta``),
+  on the rig; an identified gyro drift ``gyro_bias * t`` is removed from ``theta``, or, by
+  ``lqr:``, estimated from it),
   ``x`` m and ``theta`` rad the measured values in the log contract's units and signs;
   returns the command ``u`` in [-1, 1] to send now.
 
@@ -226,10 +227,10 @@ class DriftEstimating:
     def __init__(self, ctrl, estimator: Estimator):
         self.ctrl = ctrl
         self.estimator = estimator
-        self._n = int(ctrl._n)
-        self._m = int(ctrl._m)
+        self._n = int(ctrl.phi.shape[0])  # the physical states; the gain's others are the buffered commands
+        self._m = int(ctrl.gain.size) - self._n
         states = estimator._kalman.states
-        if len(states) < self._n + 2 or states[-2:] != ("drift", "drift_rate"):
+        if len(states) != self._n + 2 or states[-2:] != ("drift", "drift_rate"):
             raise S2RError(f"the LQR's estimator has states {states!r}: expected the controller's {self._n} "
                            "and the drift")
         self.reset()
@@ -253,26 +254,6 @@ class DriftEstimating:
         if self._m:
             self._hist = np.concatenate([[u], self._hist[:-1]])
         return u
-
-
-class DriftCorrected:
-    """A runner whose ``theta`` has an identified gyro drift removed first, as the
-    ``Estimator`` of a trained policy does: ``theta - gyro_bias * t``, ``t`` from the
-    angle's zero (``theta_measured = theta + gyro_bias * t``). Same runner API."""
-
-    def __init__(self, runner, *, gyro_bias: float):
-        self.runner = runner
-        self.gyro_bias = float(gyro_bias)
-
-    @property
-    def control_period(self) -> float:
-        return self.runner.control_period
-
-    def reset(self) -> None:
-        self.runner.reset()
-
-    def act(self, t: float, x: float, theta: float) -> float:
-        return self.runner.act(t, x, float(theta) - self.gyro_bias * float(t))
 
 
 def greedy_policy(model):
