@@ -79,8 +79,9 @@ NUDGE = 0.25
 #: The firmware's MPU6050 low-pass (CONFIG 3: 44 Hz), modelled as a first-order lag.
 DLPF_HZ = 44.0
 GRAVITY = 9.81
-#: How far (wall s) the emulation may fall behind its pace before the pace gives up the lost time.
-PACE_SLACK_S = 0.02
+#: How far (wall s) the emulation may fall behind its pace before the pace gives up the lost time
+#: (two plant steps: a catch-up burst is then at most 4 % over the host's 0.1 s rate probe).
+PACE_SLACK_S = 0.004
 FAULTS = ("imu_nack", "imu_stall", "echo_neg", "echo_pos", "spikes", "reset", "mute")
 _FLAG = {"reset": 1, "imu_nack": 2, "imu_stall": 4, "echo_neg": 8, "echo_pos": 16}
 _QUIT = 32
