@@ -504,9 +504,9 @@ def test_the_lqr_runner_estimates_the_drift_from_the_fitted_bias(truth_fit, tmp_
     assert runner.estimator.mean is None
 
 
-def test_deploy_holds_a_drifting_rig_with_the_fitted_bias(truth_fit, tmp_path, monkeypatch):
-    """The bench rig with a 0.1 rad/s gyro drift: ``lqr:`` of a fit that has it stays up
-    (without removing it the cart ran into the track limit after about 1.2 s)."""
+def _deploy_lqr_on_a_drifting_bench(truth_fit, tmp_path, monkeypatch, *, fitted_bias: float):
+    """One 2.5 s ``lqr:`` episode on the served bench rig drifting at 0.1 rad/s, from the
+    truth fit with ``gyro_bias`` = ``fitted_bias``: the ``RuntimeResult``."""
     import s2r_sysid.rig.serve as S
     from s2r_sysid.identify.result import read_fit
     from s2r_sysid.rig.presets import get_preset
@@ -518,15 +518,21 @@ def test_deploy_holds_a_drifting_rig_with_the_fitted_bias(truth_fit, tmp_path, m
     monkeypatch.setattr(S, "get_preset", lambda name: drifting)
     fit = read_fit(truth_fit)
     path = tmp_path / "fit.json"
-    dataclasses.replace(fit_result({**dict(fit.values), "gyro_bias": 0.1}, tuple(fit.effects) + ("gyro_bias",)),
+    dataclasses.replace(fit_result({**dict(fit.values), "gyro_bias": fitted_bias}, tuple(fit.effects) + ("gyro_bias",)),
                         track_half_length=fit.track_half_length).write(path)
     h = S.serve_in_thread(S.ServeConfig(preset="bench"))
     try:
-        res = run_deploy(RuntimeConfig(port=h.path, log=str(tmp_path / "d.mcap"), policy=f"lqr:{path}",
-                                       duration=2.5, reset_s=0.0), stream=None)
+        return run_deploy(RuntimeConfig(port=h.path, log=str(tmp_path / "d.mcap"), policy=f"lqr:{path}",
+                                        duration=2.5, reset_s=0.0), stream=None)
     finally:
         h.stop()
         h.join(HANG)
+
+
+def test_deploy_holds_a_drifting_rig_with_the_fitted_bias(truth_fit, tmp_path, monkeypatch):
+    """The bench rig with a 0.1 rad/s gyro drift: ``lqr:`` of a fit that has it stays up
+    (without removing it the cart ran into the track limit after about 1.2 s)."""
+    res = _deploy_lqr_on_a_drifting_bench(truth_fit, tmp_path, monkeypatch, fitted_bias=0.1)
     assert [e.reason for e in res.episodes] == ["end_of_run"]
     ep = read_log(res.log).episodes[0]
     assert np.max(np.abs(ep.x)) < 0.15
@@ -538,25 +544,6 @@ def test_deploy_holds_a_drifting_rig_whose_fitted_bias_is_off(truth_fit, tmp_pat
     Kalman filter estimates the drift (subtracting the fitted 0.06 open loop, the cart ran into
     the track limit; through the firmware in simavr a fit's bias 0.0015 rad/s off did so in
     10 of 10 episodes of 10 s)."""
-    import s2r_sysid.rig.serve as S
-    from s2r_sysid.identify.result import read_fit
-    from s2r_sysid.rig.presets import get_preset
-    from tests.conftest import fit_result
-
-    bench = get_preset("bench")
-    drifting = dataclasses.replace(bench, truth=MappingProxyType({**bench.truth, "gyro_bias": 0.1}),
-                                   effects=tuple(bench.effects) + ("gyro_bias",))
-    monkeypatch.setattr(S, "get_preset", lambda name: drifting)
-    fit = read_fit(truth_fit)
-    path = tmp_path / "fit.json"
-    dataclasses.replace(fit_result({**dict(fit.values), "gyro_bias": 0.06}, tuple(fit.effects) + ("gyro_bias",)),
-                        track_half_length=fit.track_half_length).write(path)
-    h = S.serve_in_thread(S.ServeConfig(preset="bench"))
-    try:
-        res = run_deploy(RuntimeConfig(port=h.path, log=str(tmp_path / "d.mcap"), policy=f"lqr:{path}",
-                                       duration=2.5, reset_s=0.0), stream=None)
-    finally:
-        h.stop()
-        h.join(HANG)
+    res = _deploy_lqr_on_a_drifting_bench(truth_fit, tmp_path, monkeypatch, fitted_bias=0.06)
     assert [e.reason for e in res.episodes] == ["end_of_run"]
     assert np.max(np.abs(read_log(res.log).episodes[0].x)) < 0.2
