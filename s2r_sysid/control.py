@@ -268,6 +268,13 @@ class ReferenceController:
         self._hist = np.zeros(self._hist_len)  # _hist[j] = u_{k-1-j}
         self._started = False
 
+    def command(self, z: np.ndarray) -> float:
+        """The LQR's command ``clip(-K z, -1, 1)`` (0 if not finite) for the augmented state
+        ``z`` = (physical state, ``u_{k-1}`` .. ``u_{k-m}``)."""
+        u = float(-self.gain @ z)
+        u = 1.0 if u > 1.0 else -1.0 if u < -1.0 else u
+        return u if math.isfinite(u) else 0.0
+
     def act(self, t: float, x: float, theta: float) -> float:
         """The command ``u`` in [-1, 1] for this frame's measured ``x`` m and ``theta`` rad at
         ``t`` s from the angle's zero."""
@@ -278,11 +285,7 @@ class ReferenceController:
             self._started = True
         else:
             self._s = self._s + self.kalman_gain @ (y - self._c @ self._s)
-        z = np.concatenate([self._s, self._hist[:self._m]])
-        u = float(-self.gain @ z)
-        u = 1.0 if u > 1.0 else -1.0 if u < -1.0 else u
-        if not math.isfinite(u):
-            u = 0.0
+        u = self.command(np.concatenate([self._s, self._hist[:self._m]]))
         # predict the next frame with the exact commands: u_{k-d} and u_{k-d-1}
         d = self.delay_frames
         hist = np.concatenate([[u], self._hist])  # hist[j] = u_{k-j}

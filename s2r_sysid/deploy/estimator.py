@@ -374,6 +374,11 @@ class Estimator:
 
     # --- episode stream ------------------------------------------------------------------
 
+    @property
+    def filter_states(self) -> tuple[str, ...]:
+        """The names of the Kalman filter's states (``mean``'s entries); () without one."""
+        return tuple(self._kalman.states) if self._kalman is not None else ()
+
     def reset(self) -> None:
         """Forget the past: a new episode."""
         #: the previous frame: (t, x, theta as measured, theta unwrapped, theta drift-corrected)

@@ -229,7 +229,7 @@ class DriftEstimating:
         self.estimator = estimator
         self._n = int(ctrl.phi.shape[0])  # the physical states; the gain's others are the buffered commands
         self._m = int(ctrl.gain.size) - self._n
-        states = estimator._kalman.states
+        states = estimator.filter_states
         if len(states) != self._n + 2 or states[-2:] != ("drift", "drift_rate"):
             raise S2RError(f"the LQR's estimator has states {states!r}: expected the controller's {self._n} "
                            "and the drift")
@@ -245,11 +245,7 @@ class DriftEstimating:
 
     def act(self, t: float, x: float, theta: float) -> float:
         self.estimator.observe(t, x, theta)
-        z = np.concatenate([self.estimator.mean[:self._n], self._hist])
-        u = float(-self.ctrl.gain @ z)
-        u = 1.0 if u > 1.0 else -1.0 if u < -1.0 else u
-        if not math.isfinite(u):
-            u = 0.0
+        u = self.ctrl.command(np.concatenate([self.estimator.mean[:self._n], self._hist]))
         self.estimator.record(u)
         if self._m:
             self._hist = np.concatenate([[u], self._hist[:-1]])
