@@ -352,6 +352,17 @@ def _pct(v: float) -> str:
 # --- the comparison -----------------------------------------------------------------------
 
 
+def check_window_options(*, stretch_s: float | None, longest_horizon: float, gap_factor: float,
+                         stretch_tilt: float) -> None:
+    """One-line errors for ``--stretch`` (in (0, the longest horizon); ``None``: not checked),
+    ``--max-gap`` and ``--stretch-tilt``: ``CompareConfig``'s checks and ``compare_models``'."""
+    if stretch_s is not None:
+        check_range("--stretch", stretch_s, low=0.0, high=longest_horizon, low_open=True, high_open=True,
+                    unit="s (shorter than the longest horizon)")
+    check_range("--max-gap", gap_factor, low=GAP_FACTOR_RANGE[0], high=GAP_FACTOR_RANGE[1], unit="frame periods")
+    check_range("--stretch-tilt", stretch_tilt, low=0.0, high=TILT_MAX)
+
+
 def _subsample(windows: WindowSet, max_windows: int | None) -> WindowSet:
     if max_windows is None or windows.n <= max_windows:
         return windows
@@ -436,11 +447,8 @@ def compare_models(episodes: Sequence[Episode], models: Sequence[ModelSpec], *,
         raise S2RError(f"--horizons {', '.join(f'{h:g}' for h in horizons)}: horizons must be in (0, 10] s")
     if stride_s is not None and not (stride_s > 0 and math.isfinite(stride_s)):
         raise S2RError(f"--stride {stride_s!r}: must be a positive number of s")
-    check_range("--max-gap", gap_factor, low=GAP_FACTOR_RANGE[0], high=GAP_FACTOR_RANGE[1], unit="frame periods")
-    check_range("--stretch-tilt", stretch_tilt, low=0.0, high=TILT_MAX)
-    if n_init is None and not (stretch_s > 0 and stretch_s < hs[-1]):
-        raise S2RError(f"--stretch {stretch_s!r}: must be in (0, {hs[-1]:g}) s, shorter than the window "
-                       "(the longest horizon)")
+    check_window_options(stretch_s=None if n_init is not None else stretch_s, longest_horizon=hs[-1],
+                         gap_factor=gap_factor, stretch_tilt=stretch_tilt)
     check_same_rig(episodes)
     sources = tuple(sorted({ep.source for ep in episodes}))
     if not any(ep.u.size for ep in episodes):
@@ -656,12 +664,9 @@ class CompareConfig:
     def __post_init__(self):  # documented ranges, checked before any work
         for h in self.horizons:
             check_range("--horizons", h, low=0.0, high=10.0, low_open=True, unit="s")
-        if self.horizons:
-            check_range("--stretch", self.stretch_s, low=0.0, high=max(self.horizons), low_open=True,
-                        high_open=True, unit="s (shorter than the longest horizon)")
-        check_range("--max-gap", self.gap_factor, low=GAP_FACTOR_RANGE[0], high=GAP_FACTOR_RANGE[1],
-                    unit="frame periods")
-        check_range("--stretch-tilt", self.stretch_tilt, low=0.0, high=TILT_MAX)
+        check_window_options(stretch_s=self.stretch_s if self.horizons else None,
+                             longest_horizon=max(self.horizons, default=0.0), gap_factor=self.gap_factor,
+                             stretch_tilt=self.stretch_tilt)
         for flag, on in (("arx", self.arx), ("ensemble", self.ensemble)):
             if on and not self.train:
                 raise S2RError(f"--model {flag}: it is fitted on training logs: give them with --train LOGS...")
