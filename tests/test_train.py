@@ -306,9 +306,17 @@ def test_runner_api(trained_policy):
     assert [r.act(0.02 * k, 0.0, 0.01) for k in range(5)] == us
 
 
-def test_same_seed_same_policy(tmp_path):
+def test_same_seed_same_policy(tmp_path, monkeypatch):
     pytest.importorskip("stable_baselines3", reason="training needs the train extra (stable-baselines3)")
+    import tempfile
+
     import torch
+
+    # SB3's default logger leaves an empty SB3-<date> folder in the temporary directory per training
+    scratch = tmp_path / "tmpdir"
+    scratch.mkdir()
+    monkeypatch.setattr(tempfile, "tempdir", str(scratch))
+    monkeypatch.delenv("SB3_LOGDIR", raising=False)
 
     from s2r_sysid.randomize.train import TrainConfig, train
 
@@ -325,6 +333,7 @@ def test_same_seed_same_policy(tmp_path):
     a, b, c = weights(tmp_path / "a", 5), weights(tmp_path / "b", 5), weights(tmp_path / "c", 6)
     assert torch.equal(a, b)
     assert not torch.equal(a, c)
+    assert [p.name for p in scratch.iterdir() if p.name.startswith("SB3-")] == []
 
 
 def _copy_policy(src: Path, dst: Path, **changes) -> Path:

@@ -667,6 +667,7 @@ def train(config: TrainConfig, *, stream=STDERR, plot: bool = True) -> dict:
     from stable_baselines3 import DQN
     from stable_baselines3.common.monitor import Monitor
     from stable_baselines3.common.vec_env import DummyVecEnv
+    from stable_baselines3.common.logger import Logger
 
     from s2r_sysid.deploy.runner import PolicySpec, check_model_matches
     from s2r_sysid.jsonio import write_config, write_json
@@ -714,6 +715,9 @@ def train(config: TrainConfig, *, stream=STDERR, plot: bool = True) -> dict:
         model = DQN("MlpPolicy", venv, seed=config.seed, device="cpu", verbose=0,
                     policy_kwargs={"net_arch": list(net)}, **hp)
         start = 0
+    # SB3's default logger makes an empty /tmp/SB3-<date> folder on every learn(); training logs
+    # nothing through it (the progress bar and curve.csv are ours), so it gets a logger of no outputs.
+    model.set_logger(Logger(folder=None, output_formats=[]))
     check_model_matches(PolicySpec(est, tuple(venv.envs[0].unwrapped.levels), config.control_period),
                         model.observation_space.shape, model.action_space.n, where="train")
     scorer = (greedy_scorer(lambda: make_env(config, model_info, sampler=sampler), episodes=config.eval_episodes,
