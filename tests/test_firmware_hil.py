@@ -98,6 +98,8 @@ def test_frames_agree_with_the_plant(built, tmp_path):
     steps, echoes = rec.arrays()
     t, u, x, _xd, th, thd, held, gyro = steps.T
     assert len(rec.starts) == 1 and len(rec.frames) >= 70
+    # one boot: the runtime's HELLO gets a HELLO reply, which is not a banner
+    assert len(rec.boots) == 1 and stats.boots == 1, rec.boots
     t0 = rec.starts[0]
     # the motor: the PWM the harness read follows the host's commands (|u| <= 0.35, both signs)
     moving = (t > t0 + 0.1) & (held == 0)
@@ -241,12 +243,14 @@ def test_faults_end_with_the_motor_off(built, tmp_path, kind):
         assert all(f.flag("watchdog") and f.u == 0 for tl, f in rec.frames if tl > fired[0] + 0.01)
     elif kind == "reset":
         assert len(rec.resets) == 1 and tf <= rec.resets[0] < tf + 2 * STEP
+        assert len(rec.boots) == 2 and rec.boots[0] < t0 and rec.boots[1] > rec.resets[0], rec.boots  # power-on, reset
         assert np.all(u[t > rec.resets[0]] == 0.0)  # the reset stops the PWM at once (the step it is in)
         assert not [f for tl, f in rec.frames if tl > rec.resets[0] + 0.01]  # the rebooted firmware is stopped
-        # the host ends the episode as the line lost: its timeout (serial_loss) or, when the
-        # rebooted firmware's HELLO banner comes first, device_reset (docs/deploy.md); which one
-        # comes first depends on the harness's timing
-        assert len(reasons) == 1 and reasons[0] in ("serial_loss", "device_reset"), reasons
+        # the rebooted firmware's banner reaches the host whole (its empty line first ends the
+        # line the reset cut short: before, the host read "F,1...HELLO,1,..." as one bad line
+        # and waited for its timeout, serial_loss), so the host ends the episode as
+        # device_reset (docs/deploy.md), within a few ms of the reset
+        assert reasons == ["device_reset"], reasons
 
 
 @pytest.mark.slow

@@ -738,6 +738,10 @@ void setup_device() {
     g.period_ms = S2R_SIM_PERIOD_MS;
     selftest_begin(now);
 #endif
+    // A reset can cut a line short in the middle of its bytes: the host would read what was
+    // sent before it and the banner as one bad line. An empty line first ends it (receivers
+    // ignore empty lines), so the banner is read whole and the host sees the reboot.
+    tx_byte('\n');
     send_hello();
 #if S2R_SELFTEST_AT_BOOT && !S2R_SIM_SCRIPT
     start(clock_us());  // no host in CI: stream at once

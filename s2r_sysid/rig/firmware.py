@@ -196,7 +196,8 @@ class HilRecord:
     """The harness's own record (emulated s). ``steps``: rows of (t, u_pwm, x, x_dot,
     theta, theta_dot, held, gyro): the state at the end of the step, and the hinge gyro
     (rad/s) served during it; ``echoes``: rows of (t_rise, sensor 0 neg / 1 pos, range m);
-    ``starts``: emulated times of ``EVENT STARTED``; ``boots``: of ``HELLO`` banners."""
+    ``starts``: emulated times of ``EVENT STARTED``; ``boots``: of ``HELLO`` banners (the
+    first ``HELLO`` after power-on and after each reset; a reply to the host's is not one)."""
 
     steps: list = field(default_factory=list)
     echoes: list = field(default_factory=list)
@@ -406,6 +407,7 @@ class FirmwareRig:
         t_emul = 0.0
         t_first_start: float | None = None
         reset_done: set[int] = set()
+        banner_due = True  # the AVR (re)started and its HELLO banner has not come yet
         wall0 = time.monotonic()
         pacer = Pacer(self.config.speed)
         ended = "stop"
@@ -434,6 +436,7 @@ class FirmwareRig:
                             reset_done.add(i)
                             flags |= _FLAG["reset"]
                             rec.resets.append(t_emul)
+                            banner_due = True
                     muted = any(f.kind == "mute" and f.active(t_ep) for f in self.config.faults)
                 else:
                     muted = False
@@ -469,8 +472,11 @@ class FirmwareRig:
                             if not self._held:
                                 self._hold()
                         elif isinstance(msg, Hello):
-                            counts["boots"] += 1
-                            rec.boots.append(t_line)
+                            if banner_due:  # the first after power-on or a reset: the boot's banner
+                                banner_due = False
+                                counts["boots"] += 1
+                                rec.boots.append(t_line)
+                            # else the reply to a host's HELLO
                         elif isinstance(msg, Frame):
                             counts["frames"] += 1
                             rec.frames.append((t_line, msg))
