@@ -36,6 +36,31 @@ from s2r_sysid import interrupt
 from s2r_sysid.errors import S2RError
 
 
+#: Environment variables that size a BLAS's thread pool: a user who sets one has chosen.
+BLAS_THREAD_VARIABLES = ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")
+
+
+def limit_blas_threads() -> bool:
+    """One BLAS thread for this process and the processes it starts, unless the user sized
+    the pool (``BLAS_THREAD_VARIABLES``): then nothing changes and the result is False.
+
+    Why: this package's linear algebra is on small matrices (the estimator's 4-12 states,
+    a fit's normal equations), where a multi-threaded BLAS only costs. NumPy and SciPy
+    each load an OpenBLAS with a thread per core; on a busy 2-core machine one
+    ``scipy.linalg.expm`` of a 9x9 matrix took 2-12 ms with them against 0.16 ms with
+    one thread, so the Kalman LQR's ``act`` took 24 ms a frame at 20 ms frames (0.7 ms
+    with one), and ``deploy`` skipped frames and let a drifting rig fall. The running
+    process is limited through ``threadpoolctl`` (the libraries are loaded already), and
+    ``OPENBLAS_NUM_THREADS=1`` is set for the processes it starts (workers, Ray)."""
+    if any(v in os.environ for v in BLAS_THREAD_VARIABLES):
+        return False
+    from threadpoolctl import threadpool_limits
+
+    os.environ["OPENBLAS_NUM_THREADS"] = "1"
+    threadpool_limits(limits=1, user_api="blas")
+    return True
+
+
 def default_workers() -> int:
     """The cores this process may run on (its CPU affinity), at least 1: the default
     number of worker processes of ``study`` and ``train --seeds``."""

@@ -158,6 +158,14 @@ HEAVY_FIRST = ("test_diagnose.py", "test_study.py", "test_signals.py", "test_ide
                "test_outside.py", "test_prior_conflicts.py", "test_priors.py")
 
 
+def pytest_configure(config):
+    """The suite's processes use BLAS as the command line does: one thread (unless the
+    user sized the pool), see ``processes.limit_blas_threads``."""
+    from s2r_sysid.processes import limit_blas_threads
+
+    limit_blas_threads()
+
+
 def pytest_collection_modifyitems(items):
     rank = {name: i for i, name in enumerate(HEAVY_FIRST)}
     # a stable sort: each file's tests stay together and in their order (module fixtures once)

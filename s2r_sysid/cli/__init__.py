@@ -93,6 +93,9 @@ def _subcommand_parser(parser: argparse.ArgumentParser, args) -> argparse.Argume
 
 
 def main(argv: list[str] | None = None) -> int:
+    from s2r_sysid.processes import limit_blas_threads
+
+    limit_blas_threads()  # before NumPy loads its BLAS, where it can: see its docstring
     gl = mujoco_gl_error()
     if gl is not None:
         print(f"s2r-sysid: error: {gl}", file=sys.stderr)

@@ -159,7 +159,14 @@ def load_policy(path, *, control_period: float | None = None):
 
     ``"lqr:identified.json"``: instead, a discrete LQR with a steady-state Kalman filter
     designed on that identified model (``control.ReferenceController``), at
-    ``control_period`` s (default 0.02): a model-based baseline with the same runner API."""
+    ``control_period`` s (default 0.02): a model-based baseline with the same runner API.
+
+    It limits the process to one BLAS thread (``processes.limit_blas_threads``, unless the
+    user sized the pool): ``act`` runs each frame on small matrices, where a multi-threaded
+    BLAS made the Kalman LQR's ``act`` 30x slower on a busy machine."""
+    from s2r_sysid.processes import limit_blas_threads
+
+    limit_blas_threads()
     if str(path).startswith(LQR_PREFIX):
         return lqr_policy(str(path)[len(LQR_PREFIX):], control_period=control_period or LQR_DEFAULT_PERIOD)
     from s2r_sysid.outputs import check_input_file, check_name_length
