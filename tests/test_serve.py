@@ -332,6 +332,11 @@ def test_noise_corrupts_lines_and_the_rest_stays_valid(device):
     link.quiet()
     c = h.device._counts
     r = link.reader
+    # a device starved of CPU (a loaded machine) may still be sending what it owes after a
+    # quiet gap: read until every line it sent has arrived (a burst arrives as a line of its own)
+    t0 = time.monotonic()
+    while r.messages + r.dropped < c["lines_sent"] + c["bursts"] and time.monotonic() - t0 < HANG:
+        link.quiet()
     assert r.dropped == c["lines_corrupted"] + c["bursts"]  # every corrupted line fails, every other parses
     assert r.messages == c["lines_sent"] - c["lines_corrupted"]
     assert 0.2 <= r.dropped / r.lines <= 0.45
