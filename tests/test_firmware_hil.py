@@ -203,6 +203,38 @@ def _sine():
     return act
 
 
+@pytest.mark.slow
+def test_the_lqr_balances_the_bench_rig_through_the_firmware(built, tmp_path):
+    """A 5 s closed-loop episode through the firmware (issue 26's CI episode): ``lqr:`` of
+    the bench preset's truth with the harness's gyro bias, fed by the firmware's own
+    integrated gyro and echo ranges, balances; the cart stays well inside the track and the
+    PWM ends at 0 in the harness's record."""
+    import dataclasses
+
+    from s2r_sysid.deploy import load_policy
+    from s2r_sysid.rig.presets import get_preset, resolve_truth
+    from tests.conftest import fit_result
+
+    bias = 0.01
+    truth, active = resolve_truth(get_preset("bench"))
+    fit = tmp_path / "identified.json"
+    dataclasses.replace(fit_result({**dict(truth), "gyro_bias": bias}, tuple(active) + ("gyro_bias",)),
+                        track_half_length=0.4).write(fit)
+    runner = load_policy(f"lqr:{fit}")
+
+    def controller():
+        runner.reset()
+        return runner.act
+
+    result, rec, _stats = _episode(built, tmp_path, duration=5.0, controller=controller, gyro_bias=bias, balance=True)
+    assert [e.reason for e in result.episodes] == ["end_of_run"], result.episodes
+    steps, _ = rec.arrays()
+    t, u, x, th = steps[:, 0], steps[:, 1], steps[:, 2], steps[:, 4]
+    on = t > rec.starts[0]
+    assert np.abs(x[on]).max() < 0.2 and np.abs(th[on]).max() < 0.1  # the plant's truth
+    assert np.abs(u[on]).max() > 0.05 and u[-1] == 0.0  # it was driven, and stopped
+
+
 WATCHDOG_MS = 100
 FAULT_AT = 0.3  # emulated s after START
 
