@@ -51,11 +51,11 @@ def test_samples_never_leave_the_parameter_bounds():
 
 def test_spread_is_widened_std_with_a_floor_and_off_effects_stay_off():
     d = read_distribution()
-    s = _sampler({"mass_cart": 0.001, "force_max": 0.5})
+    s = _sampler({"mass_cart": 0.001, "force_max": 0.2})
     by = {sp.name: sp for sp in s.spreads}
     assert by["mass_cart"].kind == "normal"
     assert by["mass_cart"].std == pytest.approx(d.min_rel_spread * 0.8)  # the floor wins over 3 x 0.001
-    assert by["force_max"].std == pytest.approx(d.widen * 0.5)
+    assert by["force_max"].std == pytest.approx(d.widen * 0.2)  # within max_rel_spread: widened
     assert by["latency"].kind == "uniform"  # no std given: the stated range
     assert by["pivot_damping"].kind == "fixed" and by["pivot_damping"].mean == 0.0  # its effect is off
     assert by["gyro_bias"].kind == "fixed"
@@ -68,6 +68,46 @@ def test_same_seed_same_samples_different_seed_different():
     c = s.sample(np.random.default_rng(8))
     assert a == b
     assert c.params != a[0].params
+
+
+def test_a_fit_of_ratios_is_randomised_through_its_ratios():
+    # a fit without a known mass or force (identified.json of the firmware recording):
+    # masses, force and frictions not identifiable, their ratios known to a few percent
+    unknown = ("mass_cart", "mass_pole", "force_max", "cart_viscous", "cart_coulomb")
+    ratios = {"force_max/mass_total": (6.52, 0.1), "mass_pole/mass_total": (0.13, 0.005),
+              "cart_viscous/mass_total": (1.63, 0.05), "cart_coulomb/mass_total": (0.27, 0.01)}
+    s = _sampler({k: 0.01 * v for k, v in BENCH.items()}, identifiable={k: False for k in unknown}, ratios=ratios)
+    d = read_distribution()
+    rng = np.random.default_rng(1)
+    for _ in range(300):
+        p = s.sample(rng).params
+        total = p["mass_cart"] + p["mass_pole"]
+        assert p["mass_pole"] == BENCH["mass_pole"]  # the scale the fit pinned
+        for name, (value, std) in ratios.items():
+            num = p["mass_pole"] if name.startswith("mass_pole") else p[name.split("/")[0]]
+            half = d.clip_sigma * d.spread(value, std)
+            assert value - half - 1e-9 <= num / total <= value + half + 1e-9, (name, num / total)
+    assert s.to_json()["ratios"]["force_max/mass_total"]["parameter"] == "force_max"
+    # without the ratios, each was uniform within 50% on its own: force/mass over a factor of ~6
+    old = _sampler({}, identifiable={k: False for k in unknown})
+    f = [q["force_max"] / (q["mass_cart"] + q["mass_pole"]) for q in (old.sample(rng).params for _ in range(300))]
+    assert max(f) / min(f) > 3
+
+
+def test_widening_an_ill_determined_parameter_stops_at_max_rel_spread():
+    d = Distribution(widen=3.0, min_rel_spread=0.01, max_rel_spread=0.2)
+    assert d.spread(10.0, 0.1) == pytest.approx(0.3)  # well determined: widened
+    assert d.spread(10.0, 1.0) == pytest.approx(2.0)  # 3 x 1 capped at 20% of the value
+    assert d.spread(0.19, 0.2) == pytest.approx(0.2)  # std above 20%: the fit's own std, not 3 x it
+    assert d.spread(10.0, 0.0) == pytest.approx(0.1)  # the floor
+    assert Distribution(widen=3.0).spread(0.19, 0.2) == pytest.approx(0.6)  # no cap: as before
+    assert Distribution.from_json(d.to_json()) == dataclasses_replace_source(d)
+
+
+def dataclasses_replace_source(d):
+    import dataclasses
+
+    return dataclasses.replace(d, source="distribution")
 
 
 @pytest.mark.parametrize("doc, needle", [

@@ -6,9 +6,11 @@ the policy. Its fields:
 
 ``parameters``
     ``widen`` (factor on the fit's std), ``min_rel_spread`` (floor of the std as a
-    fraction of the value), ``unidentified_rel_range`` (a parameter the fit marks not
-    identifiable, or without a std, is sampled uniformly within this fraction of its
-    value), ``clip_sigma`` (a normal draw is truncated at this many std) and ``overrides``:
+    fraction of the value), ``max_rel_spread`` (widening stops at this fraction of the
+    value, or at the fit's own std where that is larger; absent: no cap),
+    ``unidentified_rel_range`` (a parameter the fit marks not identifiable, or without a
+    std, is sampled uniformly within this fraction of its value; one whose ratio the fit
+    gives is drawn through it, ``RATIO_PARAMETERS``), ``clip_sigma`` (a normal draw is truncated at this many std) and ``overrides``:
     ``{name: {"low": L, "high": H}}`` absolute uniform ranges that win over the above.
 ``control_period``
     ``rel_spread``: the frame period of an episode is uniform within this fraction of the
@@ -71,6 +73,9 @@ class Distribution:
 
     widen: float = 2.0
     min_rel_spread: float = 0.05
+    #: ``parameters.max_rel_spread``: widening never takes a std beyond this fraction of the
+    #: value, or beyond the fit's own std where that is larger (``None``: no cap).
+    max_rel_spread: float | None = None
     unidentified_rel_range: float = 0.5
     clip_sigma: float = 3.0
     overrides: Mapping[str, tuple[float, float]] = field(default_factory=dict)
@@ -119,6 +124,8 @@ class Distribution:
             widen=_num(f"{where}: parameters.widen", par.get("widen", d.widen), lo=0.0, hi=100.0),
             min_rel_spread=_num(f"{where}: parameters.min_rel_spread",
                                 par.get("min_rel_spread", d.min_rel_spread), lo=0.0, hi=1.0),
+            max_rel_spread=None if par.get("max_rel_spread") is None else _num(
+                f"{where}: parameters.max_rel_spread", par.get("max_rel_spread"), lo=0.0, hi=10.0),
             unidentified_rel_range=_num(f"{where}: parameters.unidentified_rel_range",
                                         par.get("unidentified_rel_range", d.unidentified_rel_range),
                                         lo=0.0, hi=1.0),
@@ -141,6 +148,7 @@ class Distribution:
         return {
             "format": FORMAT,
             "parameters": {"widen": self.widen, "min_rel_spread": self.min_rel_spread,
+                           **({} if self.max_rel_spread is None else {"max_rel_spread": self.max_rel_spread}),
                            "unidentified_rel_range": self.unidentified_rel_range,
                            "clip_sigma": self.clip_sigma,
                            "overrides": {k: {"low": a, "high": b} for k, (a, b) in self.overrides.items()}},
@@ -165,6 +173,17 @@ class Distribution:
                                    noise_theta=(min(1.0, lo * nt), min(1.0, hi * nt)))
 
 
+    def spread(self, value: float, std: float) -> float:
+        """The std a parameter (or ratio) of fitted ``value`` +- ``std`` is drawn with:
+        ``widen * std``, at most ``max_rel_spread * |value|`` unless ``std`` itself is larger
+        (an ill-determined parameter is drawn with the std the fit gives it, not a multiple),
+        at least ``min_rel_spread * |value|``."""
+        s = self.widen * float(std)
+        if self.max_rel_spread is not None:
+            s = min(s, max(self.max_rel_spread * abs(value), float(std)))
+        return max(s, self.min_rel_spread * abs(value))
+
+
 def read_distribution(path=None) -> Distribution:
     """The distribution in ``path`` (default: the shipped file), with one-line errors."""
     p = Path(path) if path is not None else default_distribution_path()
@@ -177,6 +196,36 @@ class ParamSpread(NamedTuple):
 
     name: str
     kind: str
+    mean: float
+    std: float
+    low: float
+    high: float
+
+
+#: A fit without a known mass or force determines only ratios (``identified.json`` ``ratios``,
+#: ``identify.fit.RATIO_DEFS``): the dynamics in the normalised command are the same for any
+#: common scale of the masses, the force and the friction coefficients. A parameter the fit
+#: marks not identifiable whose ratio it gives (with a std) is drawn through that ratio:
+#: ``{ratio name: (parameter, denominator)}``, the denominator ``mass_total`` (cart + pole) or
+#: ``mass_pole``; ``mass_pole/mass_total`` sets ``mass_cart`` with ``mass_pole`` held at its
+#: value (the scale the fit pinned). Drawing each of these parameters on its own, uniform
+#: within ``unidentified_rel_range``, spread the ratios the fit had to 3% over a factor of 6.
+RATIO_PARAMETERS: Mapping[str, tuple[str, str]] = MappingProxyType({
+    "mass_pole/mass_total": ("mass_cart", "mass_pole"),
+    "force_max/mass_total": ("force_max", "mass_total"),
+    "cart_viscous/mass_total": ("cart_viscous", "mass_total"),
+    "cart_coulomb/mass_total": ("cart_coulomb", "mass_total"),
+    "pivot_damping/mass_pole": ("pivot_damping", "mass_pole"),
+})
+
+
+class RatioSpread(NamedTuple):
+    """A ratio drawn in place of its ``parameter`` (``RATIO_PARAMETERS``): normal (mean, std)
+    truncated at ``low``/``high``; the parameter is the ratio times ``denominator``."""
+
+    name: str
+    parameter: str
+    denominator: str
     mean: float
     std: float
     low: float
@@ -203,6 +252,9 @@ class Sampler:
     control_period: float
     distribution: Distribution
     effects: tuple[str, ...] = ()
+    #: Ratios drawn in place of their parameters (``RATIO_PARAMETERS``), ``mass_pole/mass_total``
+    #: first; their parameters' ``spreads`` are ``fixed`` (overwritten by the ratio's draw).
+    ratios: tuple[RatioSpread, ...] = ()
 
     def sample(self, rng: np.random.Generator) -> EpisodeDraw:
         values = {}
@@ -214,6 +266,15 @@ class Sampler:
             else:
                 v = float(np.clip(rng.normal(s.mean, s.std), s.low, s.high))
             values[s.name] = v
+        bounds = {s.name: (s.low, s.high) for s in self.spreads}
+        for r in self.ratios:
+            ratio = float(np.clip(rng.normal(r.mean, r.std), r.low, r.high))
+            if r.name == "mass_pole/mass_total":  # mass_cart from the pole's share of the total
+                v = values["mass_pole"] * (1.0 - ratio) / ratio
+            else:
+                v = ratio * (values["mass_cart"] + values["mass_pole"] if r.denominator == "mass_total"
+                             else values[r.denominator])
+            values[r.parameter] = float(np.clip(v, *bounds[r.parameter]))
         d = self.distribution
         period = self.control_period * float(rng.uniform(1 - d.period_rel_spread, 1 + d.period_rel_spread))
         return EpisodeDraw(values, period, d.jitter_s, float(rng.uniform(*d.noise_x)),
@@ -223,16 +284,23 @@ class Sampler:
         return {"control_period": self.control_period, "effects": list(self.effects),
                 "distribution": self.distribution.to_json(),
                 "parameters": {s.name: {"kind": s.kind, "mean": s.mean, "std": s.std,
-                                        "low": s.low, "high": s.high} for s in self.spreads}}
+                                        "low": s.low, "high": s.high} for s in self.spreads},
+                "ratios": {r.name: {"parameter": r.parameter, "kind": "normal", "mean": r.mean, "std": r.std,
+                                    "low": r.low, "high": r.high} for r in self.ratios}}
 
 
 def make_sampler(values: Mapping[str, float], stds: Mapping[str, float | None], *, effects, control_period: float,
                  distribution: Distribution, catalogue=None,
-                 identifiable: Mapping[str, bool] | None = None, fixed: tuple[str, ...] = ()) -> Sampler:
+                 identifiable: Mapping[str, bool] | None = None, fixed: tuple[str, ...] = (),
+                 ratios: Mapping[str, tuple[float, float | None]] | None = None) -> Sampler:
     """A sampler around ``values`` (the model a policy is trained for).
 
     ``stds`` are the fit's standard deviations (``None``: not determined); parameters of
     effects that are off stay off (fixed at their off value); ``fixed`` names stay exact.
+    ``ratios``: the fit's ``{name: (value, std)}`` (``identified.json`` ``ratios``); a
+    parameter not identifiable (``identifiable`` false, or no std) whose ratio is there with
+    a std is drawn through it (``RATIO_PARAMETERS``), its std widened and floored as a
+    parameter's, and ``mass_pole`` is then held at its value.
     """
     from s2r_sysid.effects import default_catalogue
 
@@ -242,6 +310,21 @@ def make_sampler(values: Mapping[str, float], stds: Mapping[str, float | None], 
         cat.parameter(name)  # a one-line error for an unknown name
     active = set(effects)
     ident = dict(identifiable or {})
+
+    def unknown(name):
+        sd = stds.get(name)
+        return sd is None or not math.isfinite(sd) or not ident.get(name, True)
+
+    by_ratio = {}  # parameter -> (ratio name, value, std)
+    for rname, (rv, rsd) in dict(ratios or {}).items():
+        target = RATIO_PARAMETERS.get(rname)
+        if (target is None or rsd is None or not (math.isfinite(rv) and math.isfinite(rsd) and rv > 0)
+                or target[0] in fixed or target[0] in d.overrides or not unknown(target[0])):
+            continue
+        by_ratio[target[0]] = (rname, float(rv), float(rsd))
+    if "mass_cart" in by_ratio:  # the scale: mass_pole held where the fit pinned it
+        fixed = tuple(fixed) + ("mass_pole",)
+    ratio_spreads = []
     spreads = []
     for par in cat.parameters:
         v = float(values.get(par.name, par.nominal if (par.effect is None or par.effect in active) else par.off_value))
@@ -257,18 +340,28 @@ def make_sampler(values: Mapping[str, float], stds: Mapping[str, float | None], 
                                f"parameter's bounds [{lo:g}, {hi:g}]")
             spreads.append(ParamSpread(par.name, "uniform", v, 0.0, a, b))
             continue
-        if par.name in fixed:
-            spreads.append(ParamSpread(par.name, "fixed", v, 0.0, v, v))
+        if par.name in fixed or par.name in by_ratio:
+            spreads.append(ParamSpread(par.name, "fixed", v, 0.0, lo, hi) if par.name in by_ratio
+                           else ParamSpread(par.name, "fixed", v, 0.0, v, v))
+            if par.name in by_ratio:
+                rname, rv, rsd = by_ratio[par.name]
+                s = d.spread(rv, rsd)
+                ratio_spreads.append(RatioSpread(rname, par.name, RATIO_PARAMETERS[rname][1], rv, s,
+                                                 max(1e-6 * rv, rv - d.clip_sigma * s), rv + d.clip_sigma * s))
             continue
         std = stds.get(par.name)
         if std is None or not math.isfinite(std) or not ident.get(par.name, True):
             r = d.unidentified_rel_range * abs(v)
             spreads.append(ParamSpread(par.name, "uniform", v, 0.0, max(lo, v - r), min(hi, v + r)))
             continue
-        s = max(d.widen * float(std), d.min_rel_spread * abs(v))
+        s = d.spread(v, float(std))
         spreads.append(ParamSpread(par.name, "normal", v, s, max(lo, v - d.clip_sigma * s),
                                    min(hi, v + d.clip_sigma * s)))
-    return Sampler(tuple(spreads), float(control_period), d, tuple(n for n in cat.names if n in active))
+    # mass_cart first (the others scale with the total it gives); the pole's share stays below 1
+    ratio_spreads = sorted((r._replace(high=min(r.high, 1.0 - 1e-6)) if r.name == "mass_pole/mass_total" else r
+                            for r in ratio_spreads), key=lambda r: r.name != "mass_pole/mass_total")
+    return Sampler(tuple(spreads), float(control_period), d, tuple(n for n in cat.names if n in active),
+                   tuple(ratio_spreads))
 
 
 def sampler_from_fit(fit, *, control_period: float, distribution: Distribution, catalogue=None,
@@ -281,4 +374,5 @@ def sampler_from_fit(fit, *, control_period: float, distribution: Distribution, 
                         control_period=control_period, distribution=distribution.with_fit_noise(fit.noise),
                         catalogue=catalogue,
                         identifiable={p.name: p.identifiable for p in fit.params},
-                        fixed=tuple(p.name for p in fit.params if p.fixed))
+                        fixed=tuple(p.name for p in fit.params if p.fixed),
+                        ratios={r.name: (r.value, r.std) for r in fit.ratios})
