@@ -393,3 +393,20 @@ def test_ray_runs_each_seeds_training_as_a_job_of_json(tmp_path, monkeypatch):
     got = L.step_train(_tiny("loop", seeds=2), "fit.json", Path("train"), seed0=100, stream=None)
     assert len(calls) == 1 and [j["seed"] for j in trained] == [100, 101] and "ray" not in got
     assert trained[0] == {"out": "train/train-seed100", "params": "fit.json", "timesteps": 300, "seed": 100}
+
+
+def test_an_experiment_cut_short_by_the_track_is_recorded_again(tmp_path, monkeypatch):
+    """On the served study rig (400 ms frames) a step experiment runs into the track within
+    seconds: the loop records it again for the seconds left (``record-step-2.mcap``, ...)
+    instead of fitting five frames."""
+    from s2r_sysid.loop import run as R
+
+    monkeypatch.setattr(R, "RECORD_EXPERIMENTS", ("step",))
+    config = LoopConfig(str(tmp_path), rig="study", record_s=6.0, speed=4.0, reset_s=0.0)
+    rec = R.step_record(config, R.Device(config, stream=None), tmp_path / "record", stream=None)
+    names = [os.path.basename(r["log"]) for r in rec["logs"]]
+    assert names[0] == "record-step.mcap" and len(names) >= 2 and names[1] == "record-step-2.mcap"
+    assert all((tmp_path / "record" / n).is_file() for n in names) and len(names) <= R.RECORD_MAX_LOGS
+    seconds = [sum(e["seconds"] for e in r["episodes"]) for r in rec["logs"]]
+    assert rec["logs"][0]["status"] == "safety_stop" and seconds[0] < 6.0
+    assert sum(seconds) >= 6.0 - R.RECORD_MIN_S or rec["logs"][-1]["status"] != "safety_stop"

@@ -51,6 +51,10 @@ from s2r_sysid.errors import S2RError, check_range
 
 FORMAT = "s2r-loop/1"
 RECORD_EXPERIMENTS = ("swing", "step", "chirp")
+#: An experiment cut short by a safety stop is recorded again for the seconds left, in at
+#: most this many logs, while at least ``RECORD_MIN_S`` s are left.
+RECORD_MAX_LOGS = 10
+RECORD_MIN_S = 1.0
 DIAGNOSE_MODES = ("full", "quick", "off")
 #: The candidates of ``--diagnose quick``: the effects that most often decide balancing.
 QUICK_CANDIDATES = ("latency", "motor_lag", "cart_viscous", "pivot_damping")
@@ -254,18 +258,30 @@ def _runtime_summary(result) -> dict:
 
 
 def step_record(config: LoopConfig, device: Device, d: Path, *, stream) -> dict:
-    """``record``'s experiments, one log each."""
+    """``record``'s experiments, ``record_s`` s of each: ``record-<experiment>.mcap``, and
+    when a safety stop (the track's end) cuts an experiment short, again into
+    ``record-<experiment>-<n>.mcap`` for the seconds left, up to ``RECORD_MAX_LOGS`` logs (a
+    slow rig's excitation runs into the track within seconds: at 400 ms frames one swing
+    is 5-8 frames, too few to fit)."""
     from s2r_sysid.deploy.runtime import run_record
 
     d.mkdir(parents=True, exist_ok=True)
     logs = []
     for k, exp in enumerate(RECORD_EXPERIMENTS):
-        with device.session() as port:
-            rc = _runtime(config, port, d / f"record-{exp}.mcap", experiment=exp, episodes=1, duration=config.record_s,
-                          period=record_period(config),
-                          zero="upright" if config.rig is not None else None, seed=config.seed + k)
-            res = run_record(rc, stream=stream)
-        logs.append(_runtime_summary(res))
+        got = 0.0
+        for n in range(RECORD_MAX_LOGS):
+            if n and config.port is not None and config.reset_s > 0:
+                time.sleep(config.reset_s)  # a real rig settles (a served one starts afresh)
+            name = f"record-{exp}.mcap" if n == 0 else f"record-{exp}-{n + 1}.mcap"
+            with device.session() as port:
+                rc = _runtime(config, port, d / name, experiment=exp, episodes=1, duration=config.record_s - got,
+                              period=record_period(config), zero="upright" if config.rig is not None else None,
+                              seed=config.seed + k + len(RECORD_EXPERIMENTS) * n)
+                res = run_record(rc, stream=stream)
+            logs.append(_runtime_summary(res))
+            got += sum(e.seconds for e in res.episodes)
+            if res.status != "safety_stop" or config.record_s - got < RECORD_MIN_S:
+                break
     return {"logs": logs}
 
 
@@ -345,7 +361,7 @@ def measurement_noise(logs: list[str]) -> tuple[float, float]:
     return sigma(dx), sigma(dth)
 
 
-def _reference_survival(model: dict, *, period: float, latency: float, noise: tuple[float, float],
+def reference_survival(model: dict, *, period: float, latency: float, noise: tuple[float, float],
                         episodes: int, duration: float, seed: int) -> float:
     from s2r_sysid.deploy.evaluate import evaluate_in_env, model_env
     from s2r_sysid.control import ReferenceController
@@ -381,7 +397,7 @@ def feasibility(model: Mapping, *, period: float, latency: float, noise: tuple[f
     the longest frame period it holds at this latency and the longest latency it holds at
     this frame period (searched on a coarse grid below the rig's)."""
     kw = dict(episodes=episodes, duration=duration, seed=seed)
-    surv = _reference_survival(model, period=period, latency=latency, noise=noise, **kw)
+    surv = reference_survival(model, period=period, latency=latency, noise=noise, **kw)
     out = {"frame_period_s": period, "latency_s": latency, "noise_x_m": noise[0], "noise_theta_rad": noise[1],
            "reference_survival": surv, "episodes": episodes, "episode_s": duration,
            "threshold": FEASIBLE_SURVIVAL, "feasible": surv >= FEASIBLE_SURVIVAL}
@@ -393,7 +409,7 @@ def feasibility(model: Mapping, *, period: float, latency: float, noise: tuple[f
     # the timing, with a quiet sensor: the noise estimate includes the motion at slow frames
     out_noise = tuple(noise)
     quiet = (min(noise[0], QUIET_NOISE[0]), min(noise[1], QUIET_NOISE[1]))
-    quiet_surv = surv if quiet == tuple(noise) else _reference_survival(model, period=period, latency=latency,
+    quiet_surv = surv if quiet == tuple(noise) else reference_survival(model, period=period, latency=latency,
                                                                         noise=quiet, **kw)
     out.update(quiet_noise=list(quiet), reference_survival_quiet=quiet_surv)
     noise = quiet
@@ -401,21 +417,21 @@ def feasibility(model: Mapping, *, period: float, latency: float, noise: tuple[f
     need_period = None
     shorter = sorted({round(period * f, 4) for f in (0.8, 0.6, 0.4, 0.25, 0.15, 0.1, 0.05)}, reverse=True)
     for p in shorter if grid else ():
-        if p >= 0.005 and _reference_survival(model, period=p, latency=latency, noise=noise, **kw) >= FEASIBLE_SURVIVAL:
+        if p >= 0.005 and reference_survival(model, period=p, latency=latency, noise=noise, **kw) >= FEASIBLE_SURVIVAL:
             need_period = p
             break
     frames = latency / period  # the latency in frames, kept when the frames get shorter
     need_period_scaled = None
     if latency > 0 and grid:
         for p in shorter:
-            if p >= 0.005 and _reference_survival(model, period=p, latency=frames * p, noise=noise,
+            if p >= 0.005 and reference_survival(model, period=p, latency=frames * p, noise=noise,
                                                   **kw) >= FEASIBLE_SURVIVAL:
                 need_period_scaled = p
                 break
     need_latency = None
     for frac in (0.75, 0.5, 0.25, 0.0) if grid else ():
         lat = latency * frac
-        if lat < latency and _reference_survival(model, period=period, latency=lat, noise=noise,
+        if lat < latency and reference_survival(model, period=period, latency=lat, noise=noise,
                                                  **kw) >= FEASIBLE_SURVIVAL:
             need_latency = lat
             break
@@ -429,7 +445,8 @@ def feasibility(model: Mapping, *, period: float, latency: float, noise: tuple[f
     if need_period is not None:
         parts.append(f"frames <= {need_period * 1e3:g} ms at this latency ({latency * 1e3:.0f} ms)")
     if need_period_scaled is not None:
-        parts.append(f"frames <= {need_period_scaled * 1e3:g} ms with the latency at {frames:.2g} frame(s)")
+        parts.append(f"frames <= {need_period_scaled * 1e3:g} ms with the latency at {frames:.2g} frame(s) "
+                     f"({frames * need_period_scaled * 1e3:.0f} ms)")
     if need_latency is not None:
         parts.append(f"latency <= {need_latency * 1e3:.0f} ms at {period * 1e3:g} ms frames")
     if not parts:
@@ -820,6 +837,11 @@ def _run_step(config: LoopConfig, state: dict, it: dict, step: str, d: Path, dev
     elif step == "fit":
         _set_aside(d / "fit")
         effects = it["diagnose"]["selected"] if it["diagnose"]["mode"] != "off" else None
+        if effects is not None and "latency" not in effects:
+            # the feasibility check and the training need the dead time: fitted whatever the
+            # diagnosis said (at 400 ms frames a frame of latency was not significant, p=0.06,
+            # and the verdict came at "0 ms latency"); a rig without one fits about 0
+            effects = [*effects, "latency"]
         it["fit"] = step_fit(config, it["data"], effects, d / "fit", stream=stream)
     elif step == "feasibility":
         it["feasibility"] = step_feasibility(config, it["fit"]["identified"], it["data"])
