@@ -1,9 +1,9 @@
-"""``s2r-sysid bench sim|fit|diagnose|transfer|render|deploy [--json FILE]``: speed benchmarks.
+"""``s2r-sysid bench sim|fit|diagnose|transfer|render|deploy|loop [--json FILE]``: benchmarks.
 
 ``sim`` runs ``s2r_sysid.sim.bench.run_bench_sim``. ``fit`` and ``diagnose`` dispatch to
 ``s2r_sysid.identify.bench.run_bench_fit``, ``s2r_sysid.diagnose.bench.run_bench_diagnose``,
-``s2r_sysid.randomize.transfer.run_bench_transfer``, ``s2r_sysid.render.bench.run_bench_render`` and
-``s2r_sysid.deploy.bench.run_bench_deploy``
+``s2r_sysid.randomize.transfer.run_bench_transfer``, ``s2r_sysid.render.bench.run_bench_render``,
+``s2r_sysid.deploy.bench.run_bench_deploy`` and ``s2r_sysid.loop.bench.run_bench_loop``
 (imported when asked for). Their config is the module's ``BenchFitConfig`` /
 ``BenchDiagnoseConfig``, built from the options it has fields for (``json``, ``quick``,
 ``seed``; ``fit`` also ``--solver casadi|scipy|mujoco|A,B|all`` and ``--duration S``; ``diagnose``
@@ -27,6 +27,7 @@ LATER_BENCHES = {
     "transfer": ("s2r_sysid.randomize.transfer", "run_bench_transfer", "BenchTransferConfig"),
     "render": ("s2r_sysid.render.bench", "run_bench_render", "BenchRenderConfig"),
     "deploy": ("s2r_sysid.deploy.bench", "run_bench_deploy", "BenchDeployConfig"),
+    "loop": ("s2r_sysid.loop.bench", "run_bench_loop", "BenchLoopConfig"),
 }
 
 
@@ -70,6 +71,29 @@ def register(subparsers) -> None:
                            help="keep logs, fits and policies here (default: a temporary folder)")
             p.add_argument("--no-progress", action="store_true",
                            help="no progress bar (none either when the output is not a terminal)")
+        if name == "loop":
+            p.add_argument("--rigs", default=None, metavar="RIG[,RIG...]",
+                           help="served virtual rigs: presets, or lagged2x (lagged with its dead time doubled, "
+                                "--set latency=0.06) (default: lagged,noisy,lagged2x,study, those this version serves)")
+            p.add_argument("--seeds", type=int, default=3, help="loop seeds per rig: --seed, --seed + 1, ... "
+                           "(default 3)")
+            p.add_argument("--iterations", type=int, default=3, help="loop iterations at most (default 3)")
+            p.add_argument("--timesteps", type=int, default=100_000, help="training steps per iteration")
+            p.add_argument("--episodes", type=int, default=10, help="deployment episodes per iteration (default 10)")
+            p.add_argument("--episode-s", type=float, default=30.0, metavar="S",
+                           help="seconds per deployment episode (default 30)")
+            p.add_argument("--record-s", type=float, default=30.0, metavar="S",
+                           help="seconds per identification experiment (default 30)")
+            p.add_argument("--speed", type=float, default=1.0, metavar="X",
+                           help="the served rigs' simulated seconds per wall second (default 1: real time)")
+            p.add_argument("--diagnose", choices=("full", "quick", "off"), default="full",
+                           help="the loop's --diagnose (default full)")
+            p.add_argument("--ray", default=None, metavar="ADDRESS",
+                           help="train two seeds per iteration as Ray Tune trials (the loop's --seeds 2 --ray)")
+            p.add_argument("--work", type=Path, default=None, metavar="DIR",
+                           help="keep every loop here, DIR/<rig>-seed<s>/ (default: a temporary folder)")
+            p.add_argument("--resume", action="store_true",
+                           help="continue (or only report, when finished) the loops already in --work")
         if name == "deploy":
             p.add_argument("--firmware", action="store_true",
                            help="through the Uno firmware in simavr (rig serve --firmware): frames/s at 115200 "
@@ -113,7 +137,9 @@ def _run_later(args) -> int:
     fields = {f.name for f in dataclasses.fields(config_cls)} if dataclasses.is_dataclass(config_cls) else set()
     given = {"json": args.json, "quick": args.quick, "seed": args.seed}
     given.update({k: getattr(args, k) for k in ("solver", "duration", "rigs", "seeds", "timesteps", "episodes",
-                                                 "work", "policies", "preset", "workers") if hasattr(args, k)})
+                                                 "work", "policies", "preset", "workers", "iterations",
+                                                 "episode_s", "record_s", "speed", "diagnose", "ray", "resume")
+                  if hasattr(args, k)})
     if hasattr(args, "no_progress"):
         given["progress"] = not args.no_progress
     config = config_cls(**{k: v for k, v in given.items() if k in fields})
