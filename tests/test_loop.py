@@ -410,3 +410,14 @@ def test_an_experiment_cut_short_by_the_track_is_recorded_again(tmp_path, monkey
     seconds = [sum(e["seconds"] for e in r["episodes"]) for r in rec["logs"]]
     assert rec["logs"][0]["status"] == "safety_stop" and seconds[0] < 6.0
     assert sum(seconds) >= 6.0 - R.RECORD_MIN_S or rec["logs"][-1]["status"] != "safety_stop"
+
+
+def test_clock_goes_to_every_recording_and_deployment(tmp_path):
+    from s2r_sysid.loop.run import _runtime
+
+    config = LoopConfig(str(tmp_path), rig="ideal", clock="device")
+    assert _runtime(config, "/dev/null", tmp_path / "a.mcap", experiment="swing").clock == "device"
+    assert _runtime(LoopConfig(str(tmp_path), rig="ideal"), "/dev/null", tmp_path / "a.mcap",
+                    experiment="step").clock == "auto"
+    with pytest.raises(S2RError, match="--clock 'host': expected one of auto, device"):
+        LoopConfig(str(tmp_path), rig="ideal", clock="host")

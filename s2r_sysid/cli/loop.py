@@ -68,6 +68,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--video-s", type=float, default=10.0, metavar="S",
                    help="seconds of that video: the end of the first episode that fell, else of the first "
                         "(default: %(default)s)")
+    p.add_argument("--clock", choices=("auto", "device"), default="auto",
+                   help="the recordings' and deployments' log times: auto (the device's clock when a probe shows "
+                   "it off real time, else the host's) or device (always the device's), as deploy --clock "
+                   "(default: %(default)s)")
     p.add_argument("--resume", action="store_true", help="continue the loop in --out")
     p.set_defaults(func=_run)
 
@@ -82,7 +86,7 @@ def _run(args) -> int:
                         episode_s=args.episode_s, reset_s=args.reset, seed=args.seed,
                         timeout=args.timeout, period=args.period, force=args.force,
                         track_half_length=args.track_half_length, speed=args.speed, ray=args.ray,
-                        video=args.video, video_s=args.video_s,
+                        video=args.video, video_s=args.video_s, clock=args.clock,
                         overrides=parse_assignments(args.set, what="--set"))
     result = run_loop(config)
     print(result.summary())

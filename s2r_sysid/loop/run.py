@@ -113,6 +113,9 @@ class LoopConfig:
     video: bool = True
     #: at most this many seconds of that video: the end of the episode shown
     video_s: float = 10.0
+    #: ``--clock auto|device``: what the times of the recordings' and deployments' logs follow
+    #: (``deploy --clock``, ``RuntimeConfig.clock``)
+    clock: str = "auto"
 
     def __post_init__(self):
         object.__setattr__(self, "overrides", dict(self.overrides))
@@ -158,6 +161,10 @@ class LoopConfig:
             if self.seeds < 2:
                 raise S2RError(f"--ray {self.ray}: Ray runs the trainings of --seeds N; give --seeds 2 or more")
         check_range("--video-s", self.video_s, low=0.0, high=600.0, low_open=True, unit="s")
+        from s2r_sysid.deploy.runtime import LOG_CLOCKS
+
+        if self.clock not in LOG_CLOCKS:
+            raise S2RError(f"--clock {self.clock!r}: expected one of {', '.join(LOG_CLOCKS)}")
 
 
 def check_port(port: str) -> None:
@@ -248,7 +255,7 @@ def _runtime(config: LoopConfig, port: str, log: Path, **kw):
 
     return RuntimeConfig(port=port, log=str(log), baud=config.baud, timeout=config.timeout,
                          ack_timeout=config.ack_timeout, track_half_length=measured_track(config),
-                         reset_s=config.reset_s, **{"seed": config.seed, **kw})
+                         reset_s=config.reset_s, clock=config.clock, **{"seed": config.seed, **kw})
 
 
 def _runtime_summary(result) -> dict:
