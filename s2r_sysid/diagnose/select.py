@@ -613,7 +613,8 @@ def forward_selection(episodes: Sequence[Episode], *, heldout: Sequence[Episode]
                     p = _paired_p(ev_red.window_nrmse(scale) - current.window_nrmse(scale))
                     if (imp >= crit.min_improvement and p < crit.alpha) or reduced in visited:
                         continue
-                    steps.append(Step(selected, current.error, {e: (ev_red.error, imp, p)}, e, True, "remove"))
+                    score = CandidateScore(float(ev_red.error), float(imp), float(p))  # to_json's _asdict
+                    steps.append(Step(selected, current.error, {e: score}, e, True, "remove"))
                     say(f"diagnose: {e} no longer earns its place ({100 * imp:.1f}%, p={p:.2g}): removed")
                     selected, current = reduced, ev_red
                     visited.add(selected)

@@ -361,10 +361,15 @@ def run_bench_loop(config: BenchLoopConfig, *, stream=sys.stderr) -> BenchLoopRe
         t0 = time.monotonic()
         try:
             state = run_loop(lc, stream=stream).state
-        except S2RError as exc:  # a loop that failed is a measured outcome; its state says where
+        except Exception as exc:  # noqa: BLE001 - a loop that failed is a measured outcome; its state says where
+            if not isinstance(exc, S2RError) and stream is not None:
+                import traceback
+
+                traceback.print_exc(file=stream)
             path = Path(lc.out) / "loop.json"
-            state = read_json(path, what="loop state") if path.is_file() else {"status": "failed", "iterations": []}
-            state.setdefault("error", str(exc))
+            state = read_json(path, what="loop state") if path.is_file() else {"iterations": []}
+            why = str(exc) if isinstance(exc, S2RError) else f"{type(exc).__name__}: {exc}"
+            state.update(status="failed", error=state.get("error") or why)
         wall = float(state.get("wall_s", time.monotonic() - t0)) if resumed else time.monotonic() - t0
         truth = None
         feas = next((it["feasibility"] for it in reversed(state.get("iterations") or []) if it.get("feasibility")),
