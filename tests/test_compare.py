@@ -265,3 +265,17 @@ def test_max_gap_keeps_dropped_frames_out_of_the_windows(clean_episodes):
         strict.format_table()
     with pytest.raises(S2RError, match=r"--max-gap 1.0: must be in \[1.2, 10\] frame periods"):
         compare_models([gappy], (gymnasium_model(),), horizons=(0.42,), gap_factor=1.0)
+
+
+def test_a_rigs_recordings_and_deployments_are_one_rig():
+    """``record`` and ``deploy`` write the program's name as the ``rig`` value: their logs of
+    one rig go together (the loop's iteration 2 fits both; it was refused as "different
+    rigs"), and two rigs that name themselves still differ."""
+    from s2r_sysid.logio.contract import PROGRAM_RIG_LABELS
+
+    rec = simulate_episode(duration=1.0, rig=dict(RIG, rig=PROGRAM_RIG_LABELS[1]), source="record.mcap")
+    dep = simulate_episode(duration=1.0, rig=dict(RIG, rig=PROGRAM_RIG_LABELS[0]), source="deploy.mcap")
+    check_same_rig([rec, dep])
+    a = simulate_episode(duration=1.0, rig=dict(RIG, rig="rig A"), source="a.mcap")
+    with pytest.raises(S2RError, match="different rigs: a.mcap has rig metadata rig=rig A"):
+        check_same_rig([a, simulate_episode(duration=1.0, rig=dict(RIG, rig="rig B"), source="b.mcap")])

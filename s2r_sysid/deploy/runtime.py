@@ -883,7 +883,9 @@ def run_deploy(config: RuntimeConfig, *, stream=sys.stderr) -> RuntimeResult:
         runner.reset()
         return runner.act
 
-    rig = {"rig": "s2r-sysid deploy", "policy": str(config.policy)}
+    from s2r_sysid.logio.contract import PROGRAM_RIG_LABELS
+
+    rig = {"rig": PROGRAM_RIG_LABELS[0], "policy": str(config.policy)}
     if config.track_half_length is not None:  # measured by the user
         rig["track_half_length_m"] = float(config.track_half_length)
     if track is not None:  # what the policy was made for: not a measurement of this rig
@@ -942,7 +944,9 @@ def run_record(config: RuntimeConfig, *, stream=sys.stderr) -> RuntimeResult:
 
         return act
 
-    rig = {"rig": "s2r-sysid record", "experiment": config.experiment, "zero": zero}
+    from s2r_sysid.logio.contract import PROGRAM_RIG_LABELS
+
+    rig = {"rig": PROGRAM_RIG_LABELS[1], "experiment": config.experiment, "zero": zero}
     if measured is not None:
         rig["track_half_length_m"] = float(measured)
     return run_episodes(config, factory, control_period=period, kind=config.experiment, rig=rig, balance=False,

@@ -84,8 +84,12 @@ def check_same_rig(episodes: Sequence[Episode]) -> dict[str, str]:
     """The rig identity keys the episodes agree on; a one-line error when two logs
     disagree (logs from different rigs must be analysed separately). Hand-measured
     values (masses, length, force) agree when they are within their uncertainty
-    (``identify.priors.metadata_priors``), not only when equal."""
+    (``identify.priors.metadata_priors``), not only when equal. A ``rig`` value that names
+    the program that wrote the log (``logio.contract.PROGRAM_RIG_LABELS``: ``record``'s and
+    ``deploy``'s) says nothing of the rig: the loop fits a rig's recordings and deployments
+    together."""
     from s2r_sysid.identify.priors import METADATA_KEYS, metadata_priors
+    from s2r_sysid.logio.contract import PROGRAM_RIG_LABELS
 
     metadata_priors(episodes)  # raises when measured values are further apart than their uncertainty
     seen: dict[str, tuple[str, str]] = {}
@@ -94,6 +98,8 @@ def check_same_rig(episodes: Sequence[Episode]) -> dict[str, str]:
             if key in METADATA_KEYS or (key not in RIG_IDENTITY_KEYS and not key.startswith("truth_")):
                 continue
             v = str(value)
+            if key == "rig" and v in PROGRAM_RIG_LABELS:
+                continue
             if key not in seen:
                 seen[key] = (v, ep.source)
                 continue

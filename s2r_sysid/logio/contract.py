@@ -42,6 +42,9 @@ TOPICS: tuple[str, ...] = (TOPIC_COMMAND, TOPIC_MEASUREMENT, TOPIC_EPISODE, TOPI
 
 #: Name of the metadata record holding the rig description.
 RIG_METADATA = "rig"
+#: Values of the ``rig`` record's ``rig`` key that name the program that wrote the log
+#: (``deploy`` and ``record``), not the rig: logs of one rig by both still agree on the rig.
+PROGRAM_RIG_LABELS: tuple[str, ...] = ("s2r-sysid deploy", "s2r-sysid record")
 
 #: Optional contract keys of the ``rig`` metadata record (string values, SI units). A
 #: reader takes a key present here as a measured, known value.
