@@ -82,6 +82,21 @@ def test_resume_continues_from_loop_json(tmp_path):
     assert len(res.state["iterations"]) == 1  # nothing re-run
 
 
+def test_resuming_a_failed_loop_keeps_its_error_with_the_resumption(tmp_path):
+    from s2r_sysid.jsonio import write_json
+    from s2r_sysid.loop.run import _new_state
+
+    out = tmp_path / "loop"
+    out.mkdir()
+    state = _new_state(_tiny(out, iterations=2))
+    state.update(status="failed", error="logs from different rigs: ...")
+    state["iterations"] = [{"index": 1, "done": list(STEPS), "decision": "target_reached"}]
+    write_json(out / "loop.json", state)
+    res = run_loop(_tiny(out, iterations=2, resume=True), stream=None)
+    assert res.state["status"] == "done" and "error" not in res.state
+    assert res.state["resumed"][-1]["after_error"] == "logs from different rigs: ..."
+
+
 def test_infeasible_rig_names_what_it_would_need():
     from s2r_sysid.randomize.train import TrainConfig, resolve_model
 

@@ -251,8 +251,9 @@ def summarize(rig: BenchRig, seed: int, state: Mapping, *, wall_s: float, out: s
                         stopped_at=stopped_at, wall_s=wall_s, truth=truth)
     if state.get("status") == "failed":
         met, note = False, f"the loop failed: {state.get('error')}"
+    error = state.get("error") if state.get("status") == "failed" else None
     return LoopRun(rig.name, rig.preset, dict(rig.overrides), seed, str(state.get("status")), state.get("decision"),
-                   state.get("error"), len(its), survival, verdict, feas,
+                   error, len(its), survival, verdict, feas,
                    tuple(round(sum(s.values()), 3) for s in steps), steps, round(float(wall_s), 3), rig.goal, met,
                    note, truth, out)
 

@@ -746,6 +746,8 @@ def run_loop(config: LoopConfig, *, stream=sys.stderr) -> LoopResult:
             state["status"], state["decision"] = "running", None
         if state["status"] != "done":
             state.setdefault("resumed", []).append({"config": to_jsonable(config), "at_wall_s": state["wall_s"]})
+            if state.get("error"):  # the failure resumed from: kept with the resumption, not as the loop's
+                state["resumed"][-1]["after_error"] = state.pop("error")
             state["config"] = to_jsonable(config)
     if state["status"] == "done":
         return LoopResult(state, out / "loop.json")
