@@ -82,6 +82,21 @@ def test_resume_continues_from_loop_json(tmp_path):
     assert len(res.state["iterations"]) == 1  # nothing re-run
 
 
+def test_resuming_a_failed_loop_keeps_its_error_with_the_resumption(tmp_path):
+    from s2r_sysid.jsonio import write_json
+    from s2r_sysid.loop.run import _new_state
+
+    out = tmp_path / "loop"
+    out.mkdir()
+    state = _new_state(_tiny(out, iterations=2))
+    state.update(status="failed", error="logs from different rigs: ...")
+    state["iterations"] = [{"index": 1, "done": list(STEPS), "decision": "target_reached"}]
+    write_json(out / "loop.json", state)
+    res = run_loop(_tiny(out, iterations=2, resume=True), stream=None)
+    assert res.state["status"] == "done" and "error" not in res.state
+    assert res.state["resumed"][-1]["after_error"] == "logs from different rigs: ..."
+
+
 def test_infeasible_rig_names_what_it_would_need():
     from s2r_sysid.randomize.train import TrainConfig, resolve_model
 
@@ -393,3 +408,31 @@ def test_ray_runs_each_seeds_training_as_a_job_of_json(tmp_path, monkeypatch):
     got = L.step_train(_tiny("loop", seeds=2), "fit.json", Path("train"), seed0=100, stream=None)
     assert len(calls) == 1 and [j["seed"] for j in trained] == [100, 101] and "ray" not in got
     assert trained[0] == {"out": "train/train-seed100", "params": "fit.json", "timesteps": 300, "seed": 100}
+
+
+def test_an_experiment_cut_short_by_the_track_is_recorded_again(tmp_path, monkeypatch):
+    """On the served study rig (400 ms frames) a step experiment runs into the track within
+    seconds: the loop records it again for the seconds left (``record-step-2.mcap``, ...)
+    instead of fitting five frames."""
+    from s2r_sysid.loop import run as R
+
+    monkeypatch.setattr(R, "RECORD_EXPERIMENTS", ("step",))
+    config = LoopConfig(str(tmp_path), rig="study", record_s=6.0, speed=4.0, reset_s=0.0)
+    rec = R.step_record(config, R.Device(config, stream=None), tmp_path / "record", stream=None)
+    names = [os.path.basename(r["log"]) for r in rec["logs"]]
+    assert names[0] == "record-step.mcap" and len(names) >= 2 and names[1] == "record-step-2.mcap"
+    assert all((tmp_path / "record" / n).is_file() for n in names) and len(names) <= R.RECORD_MAX_LOGS
+    seconds = [sum(e["seconds"] for e in r["episodes"]) for r in rec["logs"]]
+    assert rec["logs"][0]["status"] == "safety_stop" and seconds[0] < 6.0
+    assert sum(seconds) >= 6.0 - R.RECORD_MIN_S or rec["logs"][-1]["status"] != "safety_stop"
+
+
+def test_clock_goes_to_every_recording_and_deployment(tmp_path):
+    from s2r_sysid.loop.run import _runtime
+
+    config = LoopConfig(str(tmp_path), rig="ideal", clock="device")
+    assert _runtime(config, "/dev/null", tmp_path / "a.mcap", experiment="swing").clock == "device"
+    assert _runtime(LoopConfig(str(tmp_path), rig="ideal"), "/dev/null", tmp_path / "a.mcap",
+                    experiment="step").clock == "auto"
+    with pytest.raises(S2RError, match="--clock 'host': expected one of auto, device"):
+        LoopConfig(str(tmp_path), rig="ideal", clock="host")
