@@ -41,20 +41,20 @@ def test_a_used_work_folder_is_refused_before_any_loop(tmp_path, capsys, monkeyp
               "is not empty; give another --work, or --resume")
 
 
-def test_lagged2x_doubles_the_presets_dead_time_and_noisy_is_skipped_only_by_default():
+def test_lagged2x_doubles_the_presets_dead_time_and_noisy_is_served():
     from s2r_sysid.rig.presets import PRESET_NAMES, get_preset
 
     rig = B.bench_rig("lagged2x")
     assert rig.preset == "lagged" and rig.overrides == {"latency": 2 * get_preset("lagged").truth["latency"]}
     assert rig.goal == "survive_or_infeasible" and B.bench_rig("study").goal == "infeasible"
     cfg = B.BenchLoopConfig(seeds=1)
-    if "noisy" not in PRESET_NAMES:
-        assert cfg.skipped == ("noisy",) and cfg.rig_names == ("lagged", "lagged2x", "study")
-        with pytest.raises(S2RError, match="--rigs 'noisy': unknown rig"):
-            B.BenchLoopConfig(rigs="noisy")
+    assert "noisy" in PRESET_NAMES  # the policy issue's preset: served, so not skipped
+    assert cfg.skipped == () and cfg.rig_names == ("lagged", "noisy", "lagged2x", "study")
+    assert B.bench_rig("noisy").goal == "survive"
     lcs = cfg.loop_configs(B.Path("/w"))
-    assert [(r.name, s, lc.out) for r, s, lc in lcs][1] == ("lagged2x", 0, "/w/lagged2x-seed0")
-    assert lcs[1][2].overrides == rig.overrides and lcs[1][2].video is False
+    k = [r.name for r, _s, _lc in lcs].index("lagged2x")
+    assert [(r.name, s, lc.out) for r, s, lc in lcs][k] == ("lagged2x", 0, "/w/lagged2x-seed0")
+    assert lcs[k][2].overrides == rig.overrides and lcs[k][2].video is False
 
 
 def _state(decision, survival, *, feas=None, done=None):

@@ -41,7 +41,7 @@ def study_mixed(tmp_path_factory) -> Path:
 
 
 def test_presets_are_documented_and_consistent():
-    assert set(PRESET_NAMES) == {"study", "bench", "ideal", "slow", "lagged"}
+    assert set(PRESET_NAMES) == {"study", "bench", "ideal", "slow", "lagged", "noisy"}
     cat = builtin_catalogue()
     for p in PRESETS.values():
         assert p.description

@@ -197,8 +197,23 @@ LAGGED = RigPreset(
     sensor_models=(GaussianNoise("x", 0.0002), GaussianNoise("theta", 0.001)),
 )
 
+NOISY = RigPreset(
+    name="noisy",
+    description="the bench rig with a noisy angle: 20 mrad of angle noise (an integrated gyro or a cheap "
+                "encoder), one frame (20 ms) of dead time at 50 Hz, dry friction, a 30 ms motor lag",
+    truth=_frozen({"mass_cart": 0.8, "mass_pole": 0.12, "pole_length": 0.5, "force_max": 6.0,
+                   "cart_viscous": 1.5, "cart_coulomb": 0.4, "motor_tau": 0.03, "latency": 0.02}),
+    effects=("cart_viscous", "cart_coulomb", "motor_lag", "latency"),
+    clock=FrameClock(0.02, 0.001),
+    track_half_length=0.4,
+    measured=_BENCH_MEASURED,
+    sensing="encoders",
+    sensor_models=(GaussianNoise("x", 0.001), GaussianNoise("theta", 0.02)),
+)
+
 #: The presets by name (read-only).
-PRESETS: Mapping[str, RigPreset] = MappingProxyType({p.name: p for p in (STUDY, BENCH, IDEAL, SLOW, LAGGED)})
+PRESETS: Mapping[str, RigPreset] = MappingProxyType({p.name: p for p in (STUDY, BENCH, IDEAL, SLOW, LAGGED,
+                                                                          NOISY)})
 PRESET_NAMES: tuple[str, ...] = tuple(PRESETS)
 
 
