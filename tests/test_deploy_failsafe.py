@@ -520,10 +520,13 @@ def _deploy_lqr_on_a_drifting_bench(truth_fit, tmp_path, monkeypatch, *, fitted_
     path = tmp_path / "fit.json"
     dataclasses.replace(fit_result({**dict(fit.values), "gyro_bias": fitted_bias}, tuple(fit.effects) + ("gyro_bias",)),
                         track_half_length=fit.track_half_length).write(path)
-    h = S.serve_in_thread(S.ServeConfig(preset="bench"))
+    # served at half speed and logged on the device's clock: the rig's thread and the host
+    # share this process (and a busy CI machine), and a host late by a frame lets a rig
+    # drifting this fast fall whatever the estimate; at half speed it has two frames' time
+    h = S.serve_in_thread(S.ServeConfig(preset="bench", speed=0.5))
     try:
         return run_deploy(RuntimeConfig(port=h.path, log=str(tmp_path / "d.mcap"), policy=f"lqr:{path}",
-                                        duration=2.5, reset_s=0.0), stream=None)
+                                        duration=2.5, reset_s=0.0, clock="device"), stream=None)
     finally:
         h.stop()
         h.join(HANG)
